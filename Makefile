@@ -1,0 +1,29 @@
+# gspl: the two commands a new user runs are `make test` and `make up`.
+VENV    ?= .venv
+PY      := $(VENV)/bin/python
+GSPL    := $(VENV)/bin/gspl
+STAMP   := $(VENV)/.installed
+RUN     ?= local
+ACTORS  ?= 2
+PRESET  ?= cpu
+
+.PHONY: install test lint smoke up down bench clean
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+test: install
+	$(PY) -m pytest
+
+lint: install
+	$(VENV)/bin/ruff check common services tests
+
+bench: install
+	$(GSPL) bench wire
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache build *.egg-info

@@ -1,0 +1,1 @@
+"""Shared library code: goal graph, configuration, wire format, model, metrics."""

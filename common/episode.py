@@ -1,0 +1,113 @@
+"""Observations and episodes: the records actors produce and replay stores.
+
+Images travel and are stored as uint8: the heightmap over 0..HEIGHTMAP_MAX_M metres,
+the in-hand image over 0..IN_HAND_MAX_M metres. An episode of T steps holds T+1
+observations (the first after reset, one after each action) with the abstract state
+of each, and T actions with the subgoal pursued at each step. Rewards are not
+stored: they follow from the abstract state reached and whatever goal the step is
+labelled with (the subgoal for the method, the end goal for UVFA, or a relabelled
+goal), see ``reached``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+HEIGHTMAP_SIZE = 90
+IN_HAND_SIZE = 24
+HEIGHTMAP_MAX_M = 0.16
+IN_HAND_MAX_M = 0.03
+
+
+def quantize(depth_m: np.ndarray, max_m: float) -> np.ndarray:
+    """Metres to uint8 over 0..max_m (clipped)."""
+    scaled = np.clip(np.asarray(depth_m, dtype=np.float32) / max_m, 0.0, 1.0) * 255.0
+    return np.rint(scaled).astype(np.uint8)
+
+
+def dequantize(image: np.ndarray, max_m: float) -> np.ndarray:
+    """uint8 back to metres (float32)."""
+    return np.asarray(image, dtype=np.float32) * np.float32(max_m / 255.0)
+
+
+@dataclass
+class Observation:
+    """What the policy sees: heightmap and in-hand image in metres, and the holding flag."""
+
+    heightmap: np.ndarray
+    in_hand: np.ndarray
+    holding: bool
+
+
+@dataclass
+class Episode:
+    """A finished episode (or chunk) in compact storage form.
+
+    Per observation (T+1): ``heightmaps`` uint8 (T+1, 90, 90), ``in_hands`` uint8
+    (T+1, 24, 24), ``holding`` bool, ``structures`` int16 (abstract structure index),
+    ``flags`` bool (clutter), ``left_workspace`` bool (a block left the workspace).
+    Per step (T): ``actions`` int16 (T, 2) as pixel (x, y), ``subgoals`` int16.
+    """
+
+    end_goal: int
+    heightmaps: np.ndarray
+    in_hands: np.ndarray
+    holding: np.ndarray
+    structures: np.ndarray
+    flags: np.ndarray
+    left_workspace: np.ndarray
+    actions: np.ndarray
+    subgoals: np.ndarray
+    meta: dict[str, int] = field(default_factory=dict)
+
+    FIELDS = {
+        "heightmaps": (np.uint8, (HEIGHTMAP_SIZE, HEIGHTMAP_SIZE), 1),
+        "in_hands": (np.uint8, (IN_HAND_SIZE, IN_HAND_SIZE), 1),
+        "holding": (np.bool_, (), 1),
+        "structures": (np.int16, (), 1),
+        "flags": (np.bool_, (), 1),
+        "left_workspace": (np.bool_, (), 1),
+        "actions": (np.int16, (2,), 0),
+        "subgoals": (np.int16, (), 0),
+    }
+    """Array fields: dtype, trailing shape, and 1 for per-observation (T+1) or 0 per-step (T)."""
+
+    @property
+    def num_steps(self) -> int:
+        """T, the number of actions taken."""
+        return int(self.actions.shape[0])
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first field whose dtype or shape is wrong."""
+        steps = self.num_steps
+        for name, (dtype, trailing, per_obs) in self.FIELDS.items():
+            arr = getattr(self, name)
+            if not isinstance(arr, np.ndarray):
+                raise ValueError(f"episode field {name!r} is not an array")
+            if arr.dtype != dtype:
+                raise ValueError(f"episode field {name!r} has dtype {arr.dtype}, expected {dtype}")
+            want = (steps + per_obs, *trailing)
+            if arr.shape != want:
+                raise ValueError(f"episode field {name!r} has shape {arr.shape}, expected {want}")
+
+    def reached(self, goals: np.ndarray) -> np.ndarray:
+        """Reward bits R_t for steps labelled with ``goals`` (T,): the state after step t is
+        the goal, unflagged, with an empty hand and nothing out of the workspace."""
+        nxt = slice(1, None)
+        return (
+            (self.structures[nxt] == goals)
+            & ~self.flags[nxt]
+            & ~self.holding[nxt]
+            & ~self.left_workspace[nxt]
+        )
+
+    def success(self) -> bool:
+        """Success of the episode: the final state is the end goal."""
+        return bool(
+            self.structures[-1] == self.end_goal
+            and not self.flags[-1]
+            and not self.holding[-1]
+            and not self.left_workspace[-1]
+        )

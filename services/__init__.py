@@ -1,0 +1,1 @@
+"""gspl services: actor, learner, replay, planner, and the command line."""

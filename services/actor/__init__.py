@@ -1,0 +1,1 @@
+"""Actor: the PyBullet block domain, abstraction, policy and episode loop."""

@@ -1,0 +1,1 @@
+"""The gspl command line (typer)."""

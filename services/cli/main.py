@@ -1,0 +1,23 @@
+"""Entry point of the `gspl` command: one typer app with a sub-app per area."""
+
+from __future__ import annotations
+
+import typer
+
+from services.cli.bench import bench_app
+from services.cli.graph import graph_app
+from services.cli.sim import sim_app
+
+app = typer.Typer(
+    name="gspl",
+    help="Graph-structured policy learning for multi-goal block construction.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+app.add_typer(graph_app, name="graph")
+app.add_typer(sim_app, name="sim")
+app.add_typer(bench_app, name="bench")
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,1 @@
+"""Learner: double DQN updates, target sync, checkpoints."""

@@ -1,0 +1,1 @@
+"""Planner: graph search over the goal graph (next subgoal, full plan)."""

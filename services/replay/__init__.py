@@ -1,0 +1,1 @@
+"""Replay: episode store, sampling, relabelling, rate limiting."""
