@@ -1,0 +1,137 @@
+"""Algorithm 1 on a scripted environment: subgoal switching, m-step failure, records."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.episode import Observation
+from common.goal_graph import AbstractState, default_graph
+from services.actor.episode_loop import SubgoalEpisode, sample_end_goal
+from services.planner.search import Planner
+
+GRAPH = default_graph()
+PLANNER = Planner(GRAPH)
+idx = GRAPH.index
+
+
+class ScriptedEnv:
+    """Each step moves to the next scripted (structure, flag, holding, left) tuple."""
+
+    def __init__(self, script):
+        self.script = list(script)
+        self.now = (0, False, False, False)
+        self.resets = []
+
+    def _obs(self):
+        return Observation(
+            heightmap=np.full((90, 90), 0.01 * len(self.resets), np.float32),
+            in_hand=np.zeros((24, 24), np.float32),
+            holding=self.now[2],
+        )
+
+    def reset(self, goal):
+        self.resets.append(goal)
+        self.now = (0, False, False, False)
+        return self._obs()
+
+    def step(self, px, py):
+        self.now = self.script.pop(0)
+        return self._obs()
+
+    def abstract_state(self):
+        return AbstractState(self.now[0], self.now[1])
+
+    def left_workspace(self):
+        return self.now[3]
+
+    def progress(self, goal):
+        return GRAPH.progress(self.abstract_state(), goal)
+
+
+def hold(structure):
+    return (idx(structure), False, True, False)
+
+
+def put(structure, flag=False):
+    return (idx(structure), flag, False, False)
+
+
+def run(env, goal, method="ours"):
+    ep = SubgoalEpisode(env, GRAPH, PLANNER, idx(goal), method=method, max_height=2)
+    inputs, outcome = [], None
+    while outcome is None:
+        inputs.append(ep.policy_input())
+        outcome = ep.advance(1, 2)
+    return outcome, inputs
+
+
+def test_subgoals_switch_when_reached_and_the_episode_succeeds():
+    env = ScriptedEnv(
+        [hold("___"), put("c__"), hold("c__"), put("c_c"), hold("c_c"), put("c_c,_b_")]
+    )
+    outcome, inputs = run(env, "c_c,_b_")
+    assert outcome.success and outcome.progress == 1.0
+    names = [GRAPH.name(p.goal) for p in inputs]
+    assert names == ["c__", "c__", "c_c", "c_c", "c_c,_b_", "c_c,_b_"]
+    expected = [(idx("c__"), True), (idx("c_c"), True), (idx("c_c,_b_"), True)]
+    assert outcome.subgoal_results == expected
+    episode = outcome.episode
+    assert episode.num_steps == 6 and episode.heightmaps.shape == (7, 90, 90)
+    assert episode.reached(episode.subgoals).tolist() == [False, True] * 3
+    assert episode.success()
+
+
+def test_a_subgoal_not_reached_in_m_steps_fails_the_episode():
+    env = ScriptedEnv([hold("___"), put("___"), hold("___"), put("___"), hold("___")])
+    outcome, inputs = run(env, "_b_,_r_")
+    assert not outcome.success
+    assert outcome.steps == 4
+    assert outcome.subgoal_results == [(idx("_b_"), False)]
+    assert len(env.script) == 1
+
+
+def test_reaching_the_structure_while_holding_is_not_reaching_it():
+    env = ScriptedEnv([hold("_b_"), put("_b_")])
+    outcome, _ = run(env, "_b_")
+    assert outcome.success and outcome.steps == 2
+
+
+def test_a_flagged_state_is_not_the_subgoal():
+    env = ScriptedEnv([hold("___"), put("_b_", flag=True), hold("___"), put("___")])
+    outcome, _ = run(env, "_b_")
+    assert not outcome.success and outcome.steps == 4
+
+
+def test_a_block_leaving_the_workspace_ends_the_episode_at_once():
+    env = ScriptedEnv([hold("___"), (0, False, False, True), hold("___")])
+    outcome, _ = run(env, "_b_,_r_")
+    assert not outcome.success and outcome.steps == 2
+    assert outcome.episode.left_workspace.tolist() == [False, False, True]
+
+
+def test_uvfa_is_conditioned_on_the_end_goal_and_not_cut_by_subgoals():
+    script = [hold("___"), put("___")] * 2 + [hold("___"), put("_b_"), hold("_b_"), put("_b_,_r_")]
+    outcome, inputs = run(ScriptedEnv(script), "_b_,_r_", method="uvfa")
+    assert outcome.success and outcome.steps == 8
+    assert {p.goal for p in inputs} == {idx("_b_,_r_")}
+    assert outcome.episode.subgoals.tolist()[-2:] == [idx("_b_,_r_")] * 2
+
+
+def test_episode_step_limit_is_m_plus_one_times_height():
+    script = [hold("___"), put("___")] * 10
+    outcome, _ = run(ScriptedEnv(script), "_b_,_r_", method="uvfa")
+    assert not outcome.success and outcome.steps == 10
+
+
+def test_unknown_method_is_rejected():
+    with pytest.raises(ValueError, match="method must be one of"):
+        SubgoalEpisode(ScriptedEnv([]), GRAPH, PLANNER, idx("_b_"), method="her-ish")
+
+
+def test_end_goal_sampling_is_uniform_over_lambda():
+    rng = np.random.default_rng(0)
+    support = GRAPH.end_goals(2)
+    draws = [sample_end_goal(rng, support) for _ in range(7000)]
+    counts = np.bincount([support.index(d) for d in draws], minlength=len(support))
+    assert counts.min() > 850 and counts.max() < 1150
