@@ -1,0 +1,1 @@
+"""Single-process runner: the whole method in one process (trainer, evaluation driver)."""
