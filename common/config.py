@@ -6,7 +6,14 @@ validation live further down in this module.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import difflib
+import math
+import re
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, get_type_hints
 
 
 @dataclass
@@ -15,9 +22,9 @@ class RunConfig:
 
     name: str = "local"
     seed: int = 0
-    method: str = "ours"  # ours | uvfa (later: her, neighbor, shaped, curriculum)
+    method: str = "ours"  # ours | uvfa | her | neighbor | shaped
     max_height: int = 5  # Λ_h: end goals of max height h, 1..5
-    env_steps: int = 250_000  # total environment steps of the run
+    env_steps: int = 250_000  # total environment steps; 0 = derived: 50_000 * max_height
     device: str = "auto"  # auto | cpu | cuda
     torch_threads: int = 0  # 0 = torch default
 
@@ -110,3 +117,351 @@ class Config:
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
+
+
+# --- loading -------------------------------------------------------------------------------------
+#
+# A config is built in layers, each checked as it is applied so that an error names its source:
+# the dataclass defaults, then a preset (common/presets/<name>.toml), then an optional TOML file,
+# then "section.key=value" overrides. The merged values are validated, and `resolve_derived` (the
+# one place that gives the "0 = derived" fields their meaning) fills in the derived values.
+
+PRESETS_DIR = Path(__file__).with_name("presets")
+
+_SECTION_TYPES: dict[str, type] = get_type_hints(Config)
+_KEY_TYPES: dict[str, dict[str, type]] = {
+    section: get_type_hints(cls) for section, cls in _SECTION_TYPES.items()
+}
+_DOTTED_KEYS: list[str] = [f"{s}.{k}" for s, keys in _KEY_TYPES.items() for k in keys]
+_BOOL_WORDS = {"true": True, "1": True, "false": False, "0": False}
+
+
+class ConfigError(ValueError):
+    """A bad configuration: unknown preset, section or key, wrong type or value out of range."""
+
+
+def available_presets() -> list[str]:
+    """The names of the bundled presets, sorted."""
+    return sorted(p.stem for p in PRESETS_DIR.glob("*.toml"))
+
+
+def load_config(
+    preset: str | None = "paper", path: Path | None = None, overrides: Sequence[str] = ()
+) -> Config:
+    """Build, validate and resolve a Config: defaults < preset < TOML file < overrides.
+
+    Overrides are "section.key=value", the value parsed by the field's type (bool from
+    true/false/1/0). Raises ConfigError before any work is done.
+    """
+    values = config_to_dict(Config())
+    if preset is not None:
+        _apply_layer(values, _read_preset(preset), f"preset {preset!r}")
+    if path is not None:
+        _apply_layer(values, _read_toml_file(Path(path)), str(path))
+    for text in overrides:
+        section, key, raw = _split_override(text)
+        _check_key(section, key)
+        dotted = f"{section}.{key}"
+        values[section][key] = _coerce(_parse_text(raw, _type_of(dotted), dotted), dotted)
+    cfg = _build(values)
+    validate(cfg)
+    return resolve_derived(cfg)
+
+
+def config_from_dict(d: Mapping[str, Any]) -> Config:
+    """A validated Config from {section: {key: value}} laid over the defaults (not resolved)."""
+    values = config_to_dict(Config())
+    _apply_layer(values, d, "config")
+    cfg = _build(values)
+    validate(cfg)
+    return cfg
+
+
+def config_to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
+    """The config as plain nested dicts {section: {key: value}}, in schema order."""
+    return asdict(cfg)
+
+
+def dump_toml(cfg: Config) -> str:
+    """The config as a TOML document; loading it back gives an equal Config."""
+    lines = ["# gspl configuration"]
+    for section, values in config_to_dict(cfg).items():
+        lines += ["", f"[{section}]"]
+        lines += [f"{k} = {_toml_value(v, f'{section}.{k}')}" for k, v in values.items()]
+    return "\n".join(lines) + "\n"
+
+
+def resolve_derived(cfg: Config) -> Config:
+    """A copy with the derived values filled in; resolving twice changes nothing.
+
+    - run.env_steps 0 -> 50_000 * run.max_height (the paper's budget per unit of height)
+    - policy.eps_anneal_steps 0 -> run.env_steps (epsilon anneals over the whole run)
+    - replay.samples_per_insert 0 -> learner.batch_size * learner.updates_per_env_step
+    """
+    env_steps = cfg.run.env_steps or 50_000 * cfg.run.max_height
+    anneal = cfg.policy.eps_anneal_steps or env_steps
+    spi = cfg.replay.samples_per_insert or cfg.learner.batch_size * cfg.learner.updates_per_env_step
+    return replace(
+        cfg,
+        run=replace(cfg.run, env_steps=env_steps),
+        policy=replace(cfg.policy, eps_anneal_steps=anneal),
+        replay=replace(cfg.replay, samples_per_insert=float(spi)),
+    )
+
+
+def validate(cfg: Config) -> None:
+    """Check every value's type and range; raise one ConfigError listing all problems."""
+    problems: list[str] = []
+    for section, keys in _KEY_TYPES.items():
+        for key in keys:
+            dotted = f"{section}.{key}"
+            value = getattr(getattr(cfg, section), key)
+            try:
+                _coerce(value, dotted)
+            except ConfigError as e:
+                problems.append(str(e))
+                continue
+            problem = _RULES[dotted](value)
+            if problem:
+                problems.append(f"{dotted}: {problem}")
+    if not problems:
+        if cfg.policy.eps_end > cfg.policy.eps_start:
+            problems.append(
+                f"policy.eps_end: must be <= policy.eps_start ({cfg.policy.eps_start!r}), "
+                f"got {cfg.policy.eps_end!r}"
+            )
+        if cfg.env.max_settle_steps < cfg.env.settle_steps:
+            problems.append(
+                f"env.max_settle_steps: must be >= env.settle_steps ({cfg.env.settle_steps!r}), "
+                f"got {cfg.env.max_settle_steps!r}"
+            )
+    if problems:
+        raise ConfigError("; ".join(problems))
+
+
+# --- reading layers ------------------------------------------------------------------------------
+
+
+def _read_preset(name: str) -> dict[str, Any]:
+    names = available_presets()
+    if name not in names:
+        raise ConfigError(f"unknown preset {name!r}; available presets: {', '.join(names)}")
+    text = (PRESETS_DIR / f"{name}.toml").read_text(encoding="utf-8")
+    return _parse_toml(text, f"preset {name!r}")
+
+
+def _read_toml_file(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"cannot read config file {path}: {e}") from None
+    return _parse_toml(text, str(path))
+
+
+def _parse_toml(text: str, source: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{source}: invalid TOML: {e}") from None
+
+
+def _apply_layer(values: dict[str, dict[str, Any]], layer: Mapping[str, Any], source: str) -> None:
+    """Check `layer` against the schema and write its values into `values`."""
+    try:
+        for section, table in layer.items():
+            if not isinstance(table, Mapping):
+                if section in _SECTION_TYPES:
+                    raise ConfigError(f"{section}: expected a [{section}] table, got {table!r}")
+                raise ConfigError(
+                    f"{section!r} is not a section; keys belong in a [section] table"
+                    f"{_hint(section, section)}"
+                )
+            if section not in _SECTION_TYPES and not table:
+                matches = difflib.get_close_matches(section, list(_SECTION_TYPES), n=1)
+                hint = f" (did you mean {matches[0]!r}?)" if matches else ""
+                raise ConfigError(f"unknown section {section!r}{hint}")
+            for key, value in table.items():
+                _check_key(section, key)
+                dotted = f"{section}.{key}"
+                values[section][key] = _coerce(value, dotted)
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {e}") from None
+
+
+def _split_override(text: str) -> tuple[str, str, str]:
+    dotted, sep, raw = text.partition("=")
+    parts = dotted.strip().split(".")
+    if not sep or len(parts) != 2 or not all(parts):
+        hint = _hint(parts[0], parts[0]) if len(parts) == 1 and parts[0] else ""
+        raise ConfigError(f"malformed override {text!r}: expected 'section.key=value'{hint}")
+    return parts[0], parts[1], raw.strip()
+
+
+def _check_key(section: str, key: str) -> None:
+    dotted = f"{section}.{key}"
+    if section not in _SECTION_TYPES:
+        raise ConfigError(f"unknown section {section!r} in {dotted!r}{_hint(dotted, key)}")
+    if key not in _KEY_TYPES[section]:
+        raise ConfigError(f"unknown key {dotted!r}{_hint(dotted, key)}")
+
+
+def _hint(dotted: str, key: str) -> str:
+    """' (did you mean ...?)': the same key in another section, else the closest dotted key."""
+    same_name = [d for d in _DOTTED_KEYS if d.endswith(f".{key}")]
+    matches = same_name or difflib.get_close_matches(dotted, _DOTTED_KEYS, n=1)
+    return f" (did you mean {matches[0]!r}?)" if matches else ""
+
+
+# --- values --------------------------------------------------------------------------------------
+
+
+def _type_of(dotted: str) -> type:
+    section, key = dotted.split(".")
+    return _KEY_TYPES[section][key]
+
+
+def _coerce(value: Any, dotted: str) -> Any:
+    """`value` as the field's type (an int is accepted for a float), or ConfigError."""
+    typ = _type_of(dotted)
+    if typ is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if type(value) is not typ:
+        raise ConfigError(f"{dotted}: expected {typ.__name__}, got {value!r}")
+    if typ is float and not math.isfinite(value):
+        raise ConfigError(f"{dotted}: expected a finite float, got {value!r}")
+    return value
+
+
+def _parse_text(raw: str, typ: type, dotted: str) -> Any:
+    """An override's text as a value of `typ` (the field `dotted`)."""
+    if typ is str:
+        return raw
+    if typ is bool and raw.lower() in _BOOL_WORDS:
+        return _BOOL_WORDS[raw.lower()]
+    if typ in (int, float):
+        try:
+            return typ(raw)
+        except ValueError:
+            pass
+    raise ConfigError(f"{dotted}: expected {typ.__name__}, got {raw!r}")
+
+
+def _build(values: Mapping[str, Mapping[str, Any]]) -> Config:
+    return Config(**{s: cls(**values[s]) for s, cls in _SECTION_TYPES.items()})
+
+
+_TOML_ESCAPES = {
+    '"': '\\"',
+    "\\": "\\\\",
+    "\b": "\\b",
+    "\t": "\\t",
+    "\n": "\\n",
+    "\f": "\\f",
+    "\r": "\\r",
+}
+
+
+def _toml_value(value: Any, dotted: str) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)  # repr round-trips floats; inf and nan are TOML words too
+    if isinstance(value, str):
+        escaped = (
+            _TOML_ESCAPES.get(c, f"\\u{ord(c):04X}" if ord(c) < 0x20 or ord(c) == 0x7F else c)
+            for c in value
+        )
+        return '"' + "".join(escaped) + '"'
+    raise ConfigError(f"{dotted}: cannot write {value!r} as TOML")
+
+
+# --- validation rules: one per key, each returns the problem or None ----------------------------
+
+Rule = Callable[[Any], str | None]
+
+
+def _at_least(low: float) -> Rule:
+    return lambda v: None if v >= low else f"must be >= {low}, got {v!r}"
+
+
+def _positive(v: float) -> str | None:
+    return None if v > 0 else f"must be > 0, got {v!r}"
+
+
+def _between(low: float, high: float) -> Rule:
+    return lambda v: None if low <= v <= high else f"must be in [{low}, {high}], got {v!r}"
+
+
+def _one_of(*choices: str) -> Rule:
+    return lambda v: None if v in choices else f"must be one of {'|'.join(choices)}, got {v!r}"
+
+
+_PROBABILITY = _between(0, 1)
+_RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+_ENDPOINT = re.compile(r"(?P<proto>[a-z][a-z0-9-]*)/(?P<address>[^#?]+)(?:[#?].*)?")
+_HOST_PORT = re.compile(r"(?:\[[0-9A-Fa-f:.]+\]|[^:/\[\]]+):(?P<port>[0-9]+)")
+_PORTED_PROTOCOLS = {"tcp", "udp", "tls", "quic", "ws"}
+
+
+def _run_name(v: str) -> str | None:
+    if _RUN_NAME.fullmatch(v):
+        return None
+    return f"must be letters, digits, '_', '.' or '-' and start with a letter or digit, got {v!r}"
+
+
+def _endpoint(v: str) -> str | None:
+    m = _ENDPOINT.fullmatch(v)
+    if m is None:
+        return f"must be a Zenoh endpoint like 'tcp/127.0.0.1:7447', got {v!r}"
+    if m["proto"] in _PORTED_PROTOCOLS:
+        hp = _HOST_PORT.fullmatch(m["address"])
+        if hp is None or not 1 <= int(hp["port"]) <= 65535:
+            return f"must be '{m['proto']}/<host>:<port>' with a port in 1..65535, got {v!r}"
+    return None
+
+
+_RULES: dict[str, Rule] = {
+    "run.name": _run_name,
+    "run.seed": _at_least(0),
+    "run.method": _one_of("ours", "uvfa", "her", "neighbor", "shaped"),
+    "run.max_height": _between(1, 5),
+    "run.env_steps": _at_least(0),
+    "run.device": _one_of("auto", "cpu", "cuda"),
+    "run.torch_threads": _at_least(0),
+    "env.sim_hz": _positive,
+    "env.settle_steps": _positive,
+    "env.max_settle_steps": _positive,
+    "env.num_envs": _positive,
+    "env.spawn_min_gap_m": _at_least(0),
+    "policy.eps_start": _PROBABILITY,
+    "policy.eps_end": _PROBABILITY,
+    "policy.eps_anneal_steps": _at_least(0),
+    "policy.noise_std_start": _at_least(0),
+    "policy.noise_std_end": _at_least(0),
+    "policy.random_pixel_prob": _PROBABILITY,
+    "policy.subgoal_max_steps": _positive,
+    "model.width": _positive,
+    "learner.batch_size": _positive,
+    "learner.lr": _positive,
+    "learner.gamma": _PROBABILITY,
+    "learner.target_update_period": _positive,
+    "learner.updates_per_env_step": _positive,
+    "learner.grad_clamp": _positive,
+    "learner.learning_starts": _at_least(0),
+    "learner.publish_every_updates": _positive,
+    "learner.checkpoint_every_s": _positive,
+    "replay.capacity_episodes": _positive,
+    "replay.relabel": _one_of("none", "her", "neighbor"),
+    "replay.relabel_prob": _PROBABILITY,
+    "replay.samples_per_insert": _at_least(0),
+    "replay.spi_tolerance": _at_least(0),
+    "eval.trials": _positive,
+    "eval.every_env_steps": _at_least(0),
+    "cluster.actors": _positive,
+    "cluster.zenoh_listen": _endpoint,
+    "cluster.zenoh_router": lambda v: None if v == "" else _endpoint(v),
+    "cluster.metrics_port": _between(1, 65535),
+    "cluster.max_message_bytes": _positive,
+}

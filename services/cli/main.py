@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from services.cli.bench import bench_app
+from services.cli.config_cmd import config_app
 from services.cli.graph import graph_app
 from services.cli.sim import sim_app
 
@@ -17,6 +18,7 @@ app = typer.Typer(
 app.add_typer(graph_app, name="graph")
 app.add_typer(sim_app, name="sim")
 app.add_typer(bench_app, name="bench")
+app.add_typer(config_app, name="config")
 
 
 if __name__ == "__main__":
