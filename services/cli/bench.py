@@ -2,6 +2,39 @@
 
 from __future__ import annotations
 
+import json
+
 import typer
 
 bench_app = typer.Typer(help="Benchmarks; each prints one JSON object.", no_args_is_help=True)
+
+
+@bench_app.command("learner")
+def learner(
+    updates: int = typer.Option(5, "--updates", help="Timed updates per width and path."),
+    threads: int = typer.Option(0, "--threads", help="Torch threads; 0 = torch default."),
+    device: str = typer.Option("cpu", "--device", help="auto | cpu | cuda | cuda:N."),
+) -> None:
+    """DDQN update rate (batch 32) and action latency at the paper and CPU widths."""
+    # Imported here so other `gspl` commands do not pay torch's import time.
+    from common.model import torch_device
+    from services.learner.bench import run_learner_bench
+
+    try:
+        result = run_learner_bench(updates=updates, threads=threads, device=torch_device(device))
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(json.dumps(result))
+
+
+@bench_app.command("wire")
+def wire(
+    episodes: int = typer.Option(500, "--episodes", min=1, help="Synthetic episodes to encode."),
+    steps_per_episode: int = typer.Option(10, "--steps-per-episode", min=1, help="Steps each."),
+    seed: int = typer.Option(0, "--seed", help="Scene generator seed."),
+) -> None:
+    """Wire encode/decode throughput and bytes per transition on synthetic block scenes."""
+    from common.wire_bench import run_wire_bench
+
+    typer.echo(json.dumps(run_wire_bench(episodes, steps_per_episode, seed)))

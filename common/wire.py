@@ -1,0 +1,446 @@
+"""Wire format: versioned msgpack messages with lz4-compressed numpy arrays.
+
+Every message is one msgpack map ``{"v": WIRE_VERSION, "kind": <str>, <field>: <value>, ...}``
+holding exactly the fields of its dataclass. Values are msgpack ints (signed 64-bit), floats,
+maps with str keys, nested maps for nested records (the ``episode`` of an EpisodeMessage),
+and arrays as ``{"dtype": <name>, "shape": [<int>, ...], "data": <bin>}`` where ``data`` is
+the C-order little-endian raw bytes compressed as one lz4 block without a stored size.
+The decoder derives the uncompressed size from dtype and shape and refuses it before
+decompressing when the message's arrays together would exceed ``max_bytes``, so a forged
+shape cannot make it allocate more than the bound. Only the dtypes in ``DTYPES`` travel;
+nothing is ever pickled.
+
+Compression: lz4 block in its default mode (acceleration 1), each array one block, so an
+episode's image stack compresses as a whole and consecutive frames share matches. Measured with
+``gspl bench wire`` (synthetic 90x90 block scenes, 10-step episodes, one thread, under load):
+about 0.3 KB per transition on the wire (31x smaller than raw); 110,000 to 190,000
+transitions/s encoded and 80,000 to 130,000 decoded (the lower figures once the data set
+outgrows the CPU caches). Fast mode (acceleration 4..16) is no faster or smaller on these
+images; high-compression mode shrinks the images 2.2x (level 4) to 3.7x (level 9) but encodes
+10x to 17x slower. Default mode meets both targets (>= 20,000 transitions/s, <= 3 KB) with
+margin while keeping the actor's encode cost lowest, so it is the one used.
+
+Every malformed input to ``decode`` raises ``WireError`` naming what is wrong; encode raises it
+too for a message whose fields do not fit the schema.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import operator
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar, get_args, get_type_hints
+
+import lz4.block
+import msgpack
+import numpy as np
+
+from common.episode import Episode
+
+if TYPE_CHECKING:
+    import torch
+
+WIRE_VERSION = 1
+DEFAULT_MAX_BYTES = 64 * 1024 * 1024
+MAX_NDIM = 8
+_INT_MIN = -(2**63)
+_INT_MAX = 2**63 - 1
+
+DTYPES: dict[str, np.dtype] = {
+    name: np.dtype(name).newbyteorder("<")
+    for name in ("uint8", "bool", "int16", "int32", "int64", "float16", "float32", "float64")
+}
+"""Wire dtype names and their little-endian numpy dtypes: the only dtypes that travel."""
+_WIRE_NAME: dict[np.dtype, str] = {np.dtype(name): name for name in DTYPES}
+_WEIGHT_DTYPES = (np.dtype(np.float32), np.dtype(np.float16))
+
+
+class WireError(ValueError):
+    """A message that cannot be encoded or decoded; the text names what is wrong."""
+
+
+def _check_non_negative(msg: object, *names: str) -> None:
+    for name in names:
+        if getattr(msg, name) < 0:
+            raise ValueError(f"{name} must be >= 0, got {getattr(msg, name)}")
+
+
+def _check_counts(name: str, counts: Mapping[str, int]) -> None:
+    for key, value in counts.items():
+        if value < 0:
+            raise ValueError(f"{name}[{key!r}] must be >= 0, got {value}")
+
+
+@dataclass(frozen=True, eq=False)
+class EpisodeMessage:
+    """A finished episode (or chunk) from an actor, tagged with where and how it was made."""
+
+    KIND: ClassVar[str] = "episode"
+
+    episode: Episode
+    actor_id: int
+    policy_version: int
+    seed: int
+    actor_env_steps: int
+    episode_index: int
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first inconsistent field."""
+        self.episode.validate()
+        _check_non_negative(self, "actor_id", "policy_version", "actor_env_steps", "episode_index")
+
+
+@dataclass(frozen=True, eq=False)
+class WeightsMessage:
+    """Network weights as named float32 or float16 tensors, with the learner's counters."""
+
+    KIND: ClassVar[str] = "weights"
+
+    version: int
+    updates: int
+    tensors: dict[str, np.ndarray]
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first inconsistent field."""
+        _check_non_negative(self, "version", "updates")
+        for name, arr in self.tensors.items():
+            if arr.dtype not in _WEIGHT_DTYPES:
+                raise ValueError(f"tensors[{name!r}] has dtype {arr.dtype}, expected float32/16")
+
+    @classmethod
+    def from_state_dict(
+        cls,
+        state_dict: Mapping[str, torch.Tensor],
+        version: int,
+        updates: int,
+        half: bool = False,
+    ) -> WeightsMessage:
+        """Copy a torch state_dict (floating-point tensors only) into a message, in float16 if
+        ``half``, else float32."""
+        import torch
+
+        dtype = torch.float16 if half else torch.float32
+        tensors: dict[str, np.ndarray] = {}
+        for name, tensor in state_dict.items():
+            if not isinstance(tensor, torch.Tensor):
+                raise WireError(f"tensors[{name!r}]: not a torch.Tensor")
+            if not tensor.is_floating_point():
+                raise WireError(f"tensors[{name!r}]: dtype {tensor.dtype} is not floating point")
+            tensors[name] = tensor.detach().to(device="cpu", dtype=dtype, copy=True).numpy()
+        return cls(version=version, updates=updates, tensors=tensors)
+
+    def to_state_dict(self) -> dict[str, torch.Tensor]:
+        """The tensors as a torch state_dict (copies, in the message's dtype)."""
+        import torch
+
+        return {name: torch.tensor(arr) for name, arr in self.tensors.items()}
+
+
+@dataclass(frozen=True)
+class StatsMessage:
+    """An actor's periodic stats record; goal counts are keyed by goal name."""
+
+    KIND: ClassVar[str] = "stats"
+
+    actor_id: int
+    policy_version: int
+    env_steps: int
+    episodes: int
+    steps_per_s: float
+    wall_time: float
+    goal_attempts: dict[str, int]
+    goal_successes: dict[str, int]
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first inconsistent field."""
+        _check_non_negative(self, "actor_id", "policy_version", "env_steps", "episodes")
+        if not (math.isfinite(self.steps_per_s) and self.steps_per_s >= 0):
+            raise ValueError(f"steps_per_s must be finite and >= 0, got {self.steps_per_s}")
+        if not math.isfinite(self.wall_time):
+            raise ValueError(f"wall_time must be finite, got {self.wall_time}")
+        _check_counts("goal_attempts", self.goal_attempts)
+        _check_counts("goal_successes", self.goal_successes)
+
+
+@dataclass(frozen=True)
+class SampleRequest:
+    """The learner asks replay for one batch."""
+
+    KIND: ClassVar[str] = "sample_request"
+
+    request_id: int
+    batch_size: int
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first inconsistent field."""
+        _check_non_negative(self, "request_id")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+
+
+@dataclass(frozen=True, eq=False)
+class SampleBatch:
+    """Replay's answer to a SampleRequest: named arrays of one batch."""
+
+    KIND: ClassVar[str] = "sample_batch"
+
+    request_id: int
+    arrays: dict[str, np.ndarray]
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first inconsistent field."""
+        _check_non_negative(self, "request_id")
+
+
+Message = EpisodeMessage | WeightsMessage | StatsMessage | SampleRequest | SampleBatch
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.KIND: cls
+    for cls in (EpisodeMessage, WeightsMessage, StatsMessage, SampleRequest, SampleBatch)
+}
+"""Message classes by their ``kind``."""
+_MESSAGE_CLASSES = frozenset(MESSAGE_TYPES.values())
+
+
+def _schema(cls: type) -> tuple[tuple[str, Any], ...]:
+    hints = get_type_hints(cls)
+    return tuple((f.name, hints[f.name]) for f in dataclasses.fields(cls))
+
+
+_SCHEMAS: dict[type, tuple[tuple[str, Any], ...]] = {
+    cls: _schema(cls) for cls in (Episode, *MESSAGE_TYPES.values())
+}
+
+
+def _short(value: Any) -> str:
+    """A repr cut to a readable length, for error messages about hostile input."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _join(path: str, name: str) -> str:
+    return f"{path}.{name}" if path else name
+
+
+# ---------------------------------------------------------------- encoding
+
+
+def _encode_array(value: Any, path: str) -> dict[str, Any]:
+    if not isinstance(value, np.ndarray):
+        raise WireError(f"{path}: expected a numpy array, got {type(value).__name__}")
+    name = _WIRE_NAME.get(value.dtype.newbyteorder("="))
+    if name is None:
+        raise WireError(f"{path}: dtype {value.dtype} is not allowed on the wire")
+    if value.ndim > MAX_NDIM:
+        raise WireError(f"{path}: {value.ndim} dimensions, at most {MAX_NDIM}")
+    raw = np.ascontiguousarray(value, dtype=DTYPES[name])
+    data = lz4.block.compress(raw.data, store_size=False)
+    return {"dtype": name, "shape": list(value.shape), "data": data}
+
+
+def _encode_value(tp: Any, value: Any, path: str) -> Any:
+    if tp is int:
+        if isinstance(value, bool | np.bool_):
+            raise WireError(f"{path}: expected an int, got bool")
+        try:
+            number = operator.index(value)
+        except TypeError:
+            raise WireError(f"{path}: expected an int, got {type(value).__name__}") from None
+        if not _INT_MIN <= number <= _INT_MAX:
+            raise WireError(f"{path}: int {number} outside the signed 64-bit range")
+        return number
+    if tp is float:
+        if isinstance(value, bool | np.bool_) or not isinstance(
+            value, int | float | np.integer | np.floating
+        ):
+            raise WireError(f"{path}: expected a float, got {type(value).__name__}")
+        return float(value)
+    if tp is np.ndarray:
+        return _encode_array(value, path)
+    if tp in _SCHEMAS:
+        if not isinstance(value, tp):
+            raise WireError(f"{path}: expected {tp.__name__}, got {type(value).__name__}")
+        return _encode_fields(tp, value, path)
+    # dict[str, V]
+    value_tp = get_args(tp)[1]
+    if not isinstance(value, Mapping):
+        raise WireError(f"{path}: expected a dict, got {type(value).__name__}")
+    out = {}
+    for key, item in value.items():
+        if not isinstance(key, str):
+            raise WireError(f"{path}: key {_short(key)} is not a str")
+        out[key] = _encode_value(value_tp, item, f"{path}[{key!r}]")
+    return out
+
+
+def _encode_fields(cls: type, obj: Any, path: str) -> dict[str, Any]:
+    return {
+        name: _encode_value(tp, getattr(obj, name), _join(path, name)) for name, tp in _SCHEMAS[cls]
+    }
+
+
+def encode(msg: Message) -> bytes:
+    """Serialize a message; raise WireError if a field does not fit the schema."""
+    cls = type(msg)
+    if cls not in _MESSAGE_CLASSES:
+        raise WireError(f"cannot encode {cls.__name__}: not a message type")
+    body = {"v": WIRE_VERSION, "kind": cls.KIND}
+    body.update(_encode_fields(cls, msg, ""))
+    try:
+        msg.validate()
+    except ValueError as exc:
+        raise WireError(f"invalid {cls.KIND} message: {exc}") from None
+    return msgpack.packb(body, use_bin_type=True)
+
+
+# ---------------------------------------------------------------- decoding
+
+
+class _Budget:
+    """Bytes of array data a message may still decompress to."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.left = limit
+
+    def take(self, nbytes: int, path: str) -> None:
+        if nbytes > self.left:
+            raise WireError(
+                f"{path}: {nbytes} bytes of array data exceed what is left of the "
+                f"{self.limit}-byte bound ({self.left})"
+            )
+        self.left -= nbytes
+
+
+def _check_keys(raw: dict[Any, Any], expected: set[str] | frozenset[str], path: str) -> None:
+    missing = sorted(k for k in expected if k not in raw)
+    if missing:
+        raise WireError(f"missing field {_join(path, missing[0])!r}")
+    extra = sorted(_short(k) for k in raw if k not in expected)
+    if extra:
+        raise WireError(f"unexpected field {extra[0]} in {path or 'message'}")
+
+
+_ARRAY_KEYS = frozenset({"dtype", "shape", "data"})
+
+
+def _decode_array(raw: Any, path: str, budget: _Budget) -> np.ndarray:
+    if not isinstance(raw, dict):
+        raise WireError(f"{path}: expected an array map, got {type(raw).__name__}")
+    _check_keys(raw, _ARRAY_KEYS, path)
+    name, shape, data = raw["dtype"], raw["shape"], raw["data"]
+    if not isinstance(name, str) or name not in DTYPES:
+        raise WireError(f"{path}: dtype {_short(name)} is not allowed on the wire")
+    if not isinstance(shape, list) or len(shape) > MAX_NDIM:
+        raise WireError(f"{path}: shape must be a list of at most {MAX_NDIM} ints")
+    dtype = DTYPES[name]
+    nbytes = dtype.itemsize
+    for dim in shape:
+        if type(dim) is not int or not 0 <= dim <= budget.limit:
+            raise WireError(f"{path}: bad dimension {_short(dim)} in shape {_short(shape)}")
+        nbytes *= dim
+    budget.take(nbytes, path)
+    if not isinstance(data, bytes):
+        raise WireError(f"{path}: data must be bin, got {type(data).__name__}")
+    try:
+        out = lz4.block.decompress(data, uncompressed_size=nbytes, return_bytearray=True)
+    except lz4.block.LZ4BlockError as exc:
+        raise WireError(f"{path}: lz4 data is corrupt or larger than its shape: {exc}") from None
+    if len(out) != nbytes:
+        raise WireError(f"{path}: data holds {len(out)} bytes, shape {shape} needs {nbytes}")
+    arr = np.frombuffer(out, dtype=dtype).reshape(shape)
+    if name == "bool" and nbytes and np.frombuffer(out, dtype=np.uint8).max() > 1:
+        raise WireError(f"{path}: bool array holds bytes other than 0 and 1")
+    return arr
+
+
+def _decode_value(tp: Any, raw: Any, path: str, budget: _Budget) -> Any:
+    if tp is int:
+        if type(raw) is not int or not _INT_MIN <= raw <= _INT_MAX:
+            raise WireError(f"{path}: expected a signed 64-bit int, got {type(raw).__name__}")
+        return raw
+    if tp is float:
+        if type(raw) is not float:
+            raise WireError(f"{path}: expected a float, got {type(raw).__name__}")
+        return raw
+    if tp is np.ndarray:
+        return _decode_array(raw, path, budget)
+    if tp in _SCHEMAS:
+        if not isinstance(raw, dict):
+            raise WireError(f"{path}: expected a map, got {type(raw).__name__}")
+        _check_keys(raw, {name for name, _ in _SCHEMAS[tp]}, path)
+        return tp(**_decode_fields(tp, raw, path, budget))
+    # dict[str, V]
+    value_tp = get_args(tp)[1]
+    if not isinstance(raw, dict):
+        raise WireError(f"{path}: expected a map, got {type(raw).__name__}")
+    out = {}
+    for key, item in raw.items():
+        if not isinstance(key, str):
+            raise WireError(f"{path}: key {_short(key)} is not a str")
+        out[key] = _decode_value(value_tp, item, f"{path}[{_short(key)}]", budget)
+    return out
+
+
+def _decode_fields(cls: type, raw: dict[str, Any], path: str, budget: _Budget) -> dict[str, Any]:
+    return {
+        name: _decode_value(tp, raw[name], _join(path, name), budget) for name, tp in _SCHEMAS[cls]
+    }
+
+
+def _unpack(data: bytes, max_bytes: int) -> Any:
+    try:
+        return msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            max_str_len=max_bytes,
+            max_bin_len=max_bytes,
+            max_array_len=max_bytes,
+            max_map_len=max_bytes // 2,
+            max_ext_len=0,
+        )
+    except Exception as exc:  # msgpack raises several types for hostile input
+        raise WireError(f"not a valid msgpack document: {type(exc).__name__}: {exc}") from None
+
+
+def decode(
+    data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, expect: type[Message] | None = None
+) -> Message:
+    """Parse and validate one message; raise WireError for any malformed input.
+
+    ``max_bytes`` bounds both the encoded size and the total decompressed array size;
+    ``expect`` (a message class) rejects any other kind.
+    """
+    if expect is not None and expect not in _MESSAGE_CLASSES:
+        raise TypeError(f"expect must be a message class, got {expect!r}")
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise WireError(f"message must be bytes, got {type(data).__name__}")
+    size = memoryview(data).nbytes
+    if size > max_bytes:
+        raise WireError(f"message of {size} bytes exceeds max_bytes={max_bytes}")
+    raw = _unpack(data, max_bytes)
+    if not isinstance(raw, dict):
+        raise WireError(f"message must be a msgpack map, got {type(raw).__name__}")
+    if "v" not in raw:
+        raise WireError("missing field 'v' (schema version)")
+    if type(raw["v"]) is not int or raw["v"] != WIRE_VERSION:
+        raise WireError(
+            f"unsupported schema version 'v'={_short(raw['v'])}, expected {WIRE_VERSION}"
+        )
+    if "kind" not in raw:
+        raise WireError("missing field 'kind'")
+    kind = raw["kind"]
+    if not isinstance(kind, str) or kind not in MESSAGE_TYPES:
+        raise WireError(f"unknown message kind {_short(kind)}")
+    cls = MESSAGE_TYPES[kind]
+    if expect is not None and cls is not expect:
+        raise WireError(f"expected kind {expect.KIND!r}, got {kind!r}")
+    _check_keys(raw, {"v", "kind", *(name for name, _ in _SCHEMAS[cls])}, "")
+    msg = cls(**_decode_fields(cls, raw, "", _Budget(max_bytes)))
+    try:
+        msg.validate()
+    except ValueError as exc:
+        raise WireError(f"invalid {kind} message: {exc}") from None
+    return msg
