@@ -1,0 +1,121 @@
+"""Learner benchmark: update rate, action latency and the cost of feeding the learner.
+
+For each width, the full update (sample from a filled ReplayStore of synthetic episodes,
+``batch_to_tensors``, ``DDQNLearner.update``) is timed against a bare update of the
+same learner on one pre-made batch; the two are interleaved so machine load hits both
+alike. Their rate ratio says whether replay and conversion cost anything (target >= 0.9).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from common.config import LearnerConfig
+from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE, Observation
+from common.goal_graph import AbstractState, default_graph
+from common.model import QNetwork, parameter_count
+from services.actor.policy import Policy
+from services.learner.ddqn import DDQNLearner
+from services.replay.store import ReplayStore, batch_to_tensors
+from services.replay.synthetic import synthetic_episode
+
+PAPER_WIDTH = 1.0
+CPU_WIDTH = 0.25
+STORE_EPISODES = 200
+
+
+def _timed(fn: Callable[[], object], device: torch.device) -> float:
+    start = time.perf_counter()
+    fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter() - start
+
+
+def _action_latency_ms(model: QNetwork, device: torch.device, repeats: int) -> float:
+    """Median latency of one epsilon-greedy action for a single observation."""
+    graph = default_graph()
+    policy = Policy(model, graph, device)
+    rng = np.random.default_rng(0)
+    obs = [
+        Observation(
+            heightmap=rng.uniform(0, 0.1, (HEIGHTMAP_SIZE, HEIGHTMAP_SIZE)).astype(np.float32),
+            in_hand=np.zeros((IN_HAND_SIZE, IN_HAND_SIZE), dtype=np.float32),
+            holding=False,
+        )
+    ]
+    state, goal = [AbstractState(graph.root)], [graph.end_goals()[0]]
+
+    def act() -> None:
+        policy.act(obs, state, goal, 0.5, rng)
+
+    act()
+    return 1000.0 * statistics.median(_timed(act, device) for _ in range(repeats))
+
+
+def bench_width(
+    width: float, updates: int, device: torch.device, batch_size: int = 32, seed: int = 0
+) -> dict[str, Any]:
+    """Figures for one network width."""
+    graph = default_graph()
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    store = ReplayStore(STORE_EPISODES, graph, seed=seed)
+    for _ in range(STORE_EPISODES):
+        store.add(synthetic_episode(rng, graph, int(rng.integers(1, 26))))
+    learner = DDQNLearner(QNetwork(graph.state_size, width), LearnerConfig(), device)
+    premade = batch_to_tensors(store.sample(batch_size), device)
+
+    def bare() -> None:
+        learner.update(premade)
+
+    def full() -> None:
+        learner.update(batch_to_tensors(store.sample(batch_size), device))
+
+    bare()
+    full()
+    bare_s = full_s = 0.0
+    for _ in range(updates):
+        bare_s += _timed(bare, device)
+        full_s += _timed(full, device)
+    return {
+        "width": width,
+        "parameters": parameter_count(learner.online),
+        "updates_per_s": updates / full_s,
+        "bare_updates_per_s": updates / bare_s,
+        "full_to_bare_ratio": bare_s / full_s,
+        "action_latency_ms": _action_latency_ms(
+            QNetwork(graph.state_size, width), device, max(5, 2 * updates)
+        ),
+    }
+
+
+def run_learner_bench(
+    updates: int = 5,
+    threads: int = 0,
+    device: torch.device | None = None,
+    widths: Sequence[float] = (PAPER_WIDTH, CPU_WIDTH),
+    batch_size: int = 32,
+) -> dict[str, Any]:
+    """The whole benchmark as one JSON-ready dict."""
+    if updates < 1:
+        raise ValueError(f"updates must be >= 1, got {updates}")
+    if threads < 0:
+        raise ValueError(f"threads must be >= 0, got {threads}")
+    if threads:
+        torch.set_num_threads(threads)
+    dev = device or torch.device("cpu")
+    return {
+        "bench": "learner",
+        "device": str(dev),
+        "threads": torch.get_num_threads(),
+        "batch_size": batch_size,
+        "updates": updates,
+        "widths": [bench_width(w, updates, dev, batch_size) for w in widths],
+    }

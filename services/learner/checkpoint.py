@@ -1,0 +1,118 @@
+"""Learner checkpoints: everything needed to resume so the next update is bit-identical.
+
+A checkpoint holds the learner's state (online and target weights, optimizer state,
+counters), the RNG states of Python's ``random``, numpy's global generator and torch
+(CPU and, when present, CUDA), the states of named numpy Generators the caller owns
+(e.g. the replay sampler's), and a caller's ``extra`` dict. Everything is tensors or
+plain Python values, so it loads with ``torch.load(..., weights_only=True)``; the file
+is written to a temporary name beside the target and renamed into place.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from services.learner.ddqn import DDQNLearner
+
+FORMAT_VERSION = 1
+_PLAIN = (str, int, float, bool, type(None), torch.Tensor)
+
+
+def _check_plain(value: Any, where: str) -> None:
+    """Raise TypeError naming the first value weights-only loading could not restore."""
+    if isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, str | int):
+                raise TypeError(f"{where}: key {key!r} is not a str or int")
+            _check_plain(item, f"{where}.{key}")
+    elif isinstance(value, list | tuple):
+        for i, item in enumerate(value):
+            _check_plain(item, f"{where}[{i}]")
+    elif not isinstance(value, _PLAIN):
+        raise TypeError(f"{where}: {type(value).__name__} cannot be checkpointed")
+
+
+def _rng_state() -> dict[str, Any]:
+    legacy = np.random.get_state(legacy=False)
+    numpy_state = {**legacy, "state": {**legacy["state"], "key": legacy["state"]["key"].tolist()}}
+    state: dict[str, Any] = {
+        "python": random.getstate(),
+        "numpy": numpy_state,
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available():
+        state["torch_cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _restore_rng(state: dict[str, Any]) -> None:
+    py_version, py_internal, py_gauss = state["python"]
+    random.setstate((py_version, tuple(py_internal), py_gauss))
+    numpy_state = state["numpy"]
+    key = np.asarray(numpy_state["state"]["key"], dtype=np.uint32)
+    np.random.set_state({**numpy_state, "state": {**numpy_state["state"], "key": key}})
+    torch.set_rng_state(state["torch"])
+    if "torch_cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["torch_cuda"])
+
+
+def save_checkpoint(
+    path: str | Path,
+    learner: DDQNLearner,
+    extra: dict[str, Any] | None = None,
+    generators: Mapping[str, np.random.Generator] | None = None,
+) -> None:
+    """Write learner, RNG and Generator states and ``extra`` (plain values) atomically."""
+    extra = {} if extra is None else extra
+    _check_plain(extra, "extra")
+    states = {name: g.bit_generator.state for name, g in (generators or {}).items()}
+    _check_plain(states, "generators")
+    payload = {
+        "format": FORMAT_VERSION,
+        "learner": learner.state_dict(),
+        "rng": _rng_state(),
+        "generators": states,
+        "extra": extra,
+    }
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(
+    path: str | Path,
+    learner: DDQNLearner,
+    generators: Mapping[str, np.random.Generator] | None = None,
+) -> dict[str, Any]:
+    """Restore a checkpoint into ``learner``, the global RNGs and ``generators`` (in place);
+    returns ``extra``. Raises ValueError naming a wrong format or a missing generator."""
+    payload = torch.load(Path(path), map_location="cpu", weights_only=True)
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT_VERSION:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise ValueError(f"{path}: checkpoint format {found!r}, expected {FORMAT_VERSION}")
+    saved = payload["generators"]
+    for name in generators or {}:
+        if name not in saved:
+            raise ValueError(f"{path}: checkpoint holds no state for generator {name!r}")
+    learner.load_state_dict(payload["learner"])
+    _restore_rng(payload["rng"])
+    for name, g in (generators or {}).items():
+        g.bit_generator.state = saved[name]
+    return payload["extra"]

@@ -1,0 +1,118 @@
+"""Double DQN on the Q-network: TD targets, the update step, hard target copies.
+
+Reward is -1 per step and 0 on reaching the labelled goal (the bit R ends the
+episode for that goal), so ``target = (R - 1) + gamma * Q_target(s', a*) * (1 - R)``
+with ``a* = argmax_a Q_online(s', a)`` over the head the next holding flag selects.
+The loss is the mean squared TD error; every gradient element is clamped to
+``+-grad_clamp`` before the Adam step; the target network is a hard copy of the online
+one after every ``target_update_period`` optimizer steps.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from common.config import LearnerConfig
+from services.replay.store import TensorBatch
+
+
+def td_target(
+    reward: torch.Tensor,
+    next_q_online: torch.Tensor,
+    next_q_target: torch.Tensor,
+    gamma: float,
+) -> torch.Tensor:
+    """Double-DQN targets (B,) from reward bits (B,) and next-state Q-maps (B, H, W):
+    the action is the online map's argmax, its value is read from the target map."""
+    b = reward.shape[0]
+    best = next_q_online.reshape(b, -1).argmax(dim=1, keepdim=True)
+    value = next_q_target.reshape(b, -1).gather(1, best).squeeze(1)
+    return (reward - 1.0) + gamma * value * (1.0 - reward)
+
+
+class DDQNLearner:
+    """Online and target Q-networks with their Adam optimizer and update counters."""
+
+    def __init__(
+        self,
+        model: nn.Module | Callable[[], nn.Module],
+        config: LearnerConfig,
+        device: torch.device | None = None,
+    ) -> None:
+        if config.target_update_period < 1:
+            raise ValueError(
+                f"target_update_period must be >= 1, got {config.target_update_period}"
+            )
+        if config.grad_clamp <= 0:
+            raise ValueError(f"grad_clamp must be > 0, got {config.grad_clamp}")
+        self.config = config
+        self.device = device or torch.device("cpu")
+        online = model if isinstance(model, nn.Module) else model()
+        self.online = online.to(self.device).train()
+        self.target = copy.deepcopy(self.online).requires_grad_(False)
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr)
+        self.updates = 0
+        self.target_syncs = 0
+
+    def targets(self, batch: TensorBatch) -> torch.Tensor:
+        """TD targets (B,) of a batch, without gradients."""
+        with torch.no_grad():
+            args = (batch.next_heightmap, batch.next_in_hand, batch.next_state_goal)
+            next_online = self.online(*args, batch.next_holding)
+            next_target = self.target(*args, batch.next_holding)
+            return td_target(batch.reward, next_online, next_target, self.config.gamma)
+
+    def update(self, batch: TensorBatch) -> dict[str, float | int]:
+        """One optimizer step on a batch; returns loss, mean Q(s, a) and target_syncs."""
+        target = self.targets(batch)
+        q = self.online(batch.heightmap, batch.in_hand, batch.state_goal, batch.holding)
+        rows = torch.arange(q.shape[0], device=q.device)
+        q_taken = q[rows, batch.action[:, 0], batch.action[:, 1]]
+        loss = F.mse_loss(q_taken, target)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        clamp = self.config.grad_clamp
+        for p in self.online.parameters():
+            if p.grad is not None:
+                p.grad.clamp_(-clamp, clamp)
+        self.optimizer.step()
+        self.updates += 1
+        if self.updates % self.config.target_update_period == 0:
+            self.sync_target()
+        return {
+            "loss": float(loss.detach()),
+            "q_mean": float(q_taken.detach().mean()),
+            "target_syncs": self.target_syncs,
+        }
+
+    def sync_target(self) -> None:
+        """Hard copy of the online weights into the target network."""
+        self.target.load_state_dict(self.online.state_dict())
+        self.target_syncs += 1
+
+    def state_dict(self) -> dict[str, Any]:
+        """Networks, optimizer and counters (tensors and plain values only)."""
+        return {
+            "online": self.online.state_dict(),
+            "target": self.target.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "updates": self.updates,
+            "target_syncs": self.target_syncs,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what ``state_dict`` returned; raises ValueError naming a missing part."""
+        for key in ("online", "target", "optimizer", "updates", "target_syncs"):
+            if key not in state:
+                raise ValueError(f"learner state lacks {key!r}")
+        self.online.load_state_dict(state["online"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = int(state["updates"])
+        self.target_syncs = int(state["target_syncs"])

@@ -1,0 +1,194 @@
+"""Episode replay: whole episodes in a bounded store, uniform sampling, goal labelling.
+
+Sampling picks a stored episode uniformly, then one of its steps uniformly. The goal a
+step is trained towards comes from a ``Labeller`` chosen by the run's method (``ours``:
+the subgoal pursued at that step; ``uvfa``: the episode's end goal); relabelling
+strategies plug in as further labellers. The reward bit follows from the label through
+``Episode.reached``. Pure logic: no threads, no I/O.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from common.episode import HEIGHTMAP_MAX_M, IN_HAND_MAX_M, Episode, dequantize
+from common.goal_graph import AbstractState, GoalGraph
+
+Labeller = Callable[[Episode, int, np.random.Generator], int]
+"""Goal structure index a sampled step ``t`` of an episode is trained towards."""
+
+
+def label_subgoal(episode: Episode, t: int, rng: np.random.Generator) -> int:
+    """Our method: the subgoal the planner gave at step t."""
+    return int(episode.subgoals[t])
+
+
+def label_end_goal(episode: Episode, t: int, rng: np.random.Generator) -> int:
+    """UVFA: the episode's end goal, no relabelling."""
+    return int(episode.end_goal)
+
+
+LABELLERS: dict[str, Labeller] = {"ours": label_subgoal, "uvfa": label_end_goal}
+
+
+def labeller(method: str) -> Labeller:
+    """The labeller of a method; raises ValueError naming an unknown one."""
+    try:
+        return LABELLERS[method]
+    except KeyError:
+        known = ", ".join(sorted(LABELLERS))
+        raise ValueError(f"no labeller for method {method!r} (known: {known})") from None
+
+
+@dataclass
+class Batch:
+    """Sampled transitions as numpy arrays (B = batch size); images stay uint8."""
+
+    heightmap: np.ndarray  # uint8 (B, 90, 90)
+    in_hand: np.ndarray  # uint8 (B, 24, 24)
+    holding: np.ndarray  # bool (B,)
+    state_goal: np.ndarray  # float32 (B, 2*state_size): encode_pair(state_t, label)
+    action: np.ndarray  # int64 (B, 2) pixel (x, y)
+    reward: np.ndarray  # float32 (B,) the bit R: state_{t+1} reached the label
+    next_heightmap: np.ndarray
+    next_in_hand: np.ndarray
+    next_holding: np.ndarray
+    next_state_goal: np.ndarray  # encode_pair(state_{t+1}, label)
+
+
+@dataclass
+class TensorBatch:
+    """A batch on a device: images (B, 1, H, W) float32 in metres, the rest as in Batch."""
+
+    heightmap: torch.Tensor
+    in_hand: torch.Tensor
+    holding: torch.Tensor
+    state_goal: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    next_heightmap: torch.Tensor
+    next_in_hand: torch.Tensor
+    next_holding: torch.Tensor
+    next_state_goal: torch.Tensor
+
+
+def batch_to_tensors(batch: Batch, device: torch.device) -> TensorBatch:
+    """Dequantize the images to metres and move every array to ``device``."""
+
+    def image(a: np.ndarray, max_m: float) -> torch.Tensor:
+        return torch.from_numpy(dequantize(a, max_m)).unsqueeze(1).to(device)
+
+    def plain(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(a).to(device)
+
+    return TensorBatch(
+        heightmap=image(batch.heightmap, HEIGHTMAP_MAX_M),
+        in_hand=image(batch.in_hand, IN_HAND_MAX_M),
+        holding=plain(batch.holding),
+        state_goal=plain(batch.state_goal),
+        action=plain(batch.action),
+        reward=plain(batch.reward),
+        next_heightmap=image(batch.next_heightmap, HEIGHTMAP_MAX_M),
+        next_in_hand=image(batch.next_in_hand, IN_HAND_MAX_M),
+        next_holding=plain(batch.next_holding),
+        next_state_goal=plain(batch.next_state_goal),
+    )
+
+
+class ReplayStore:
+    """At most ``capacity`` episodes; adding beyond it evicts the oldest."""
+
+    def __init__(
+        self, capacity: int, graph: GoalGraph, method: str = "ours", seed: int = 0
+    ) -> None:
+        if capacity < 1:
+            raise ValueError(f"replay capacity must be >= 1 episode, got {capacity}")
+        self.capacity = capacity
+        self.graph = graph
+        self.label = labeller(method)
+        self.rng = np.random.default_rng(seed)
+        self._episodes: list[Episode] = []
+        self._next = 0  # slot the next episode overwrites once full
+        self._steps = np.zeros(capacity, dtype=np.int64)
+        self.num_steps = 0
+        """Steps (transitions) currently stored."""
+
+    def __len__(self) -> int:
+        return len(self._episodes)
+
+    def add(self, episode: Episode) -> None:
+        """Store a validated episode of at least one step, evicting the oldest when full."""
+        episode.validate()
+        if episode.num_steps < 1:
+            raise ValueError("episode has no steps: nothing to learn from")
+        for name in ("structures", "subgoals"):
+            values = getattr(episode, name)
+            if values.min() < 0 or values.max() >= len(self.graph):
+                raise ValueError(f"episode field {name!r} holds a structure outside the graph")
+        if not 0 <= episode.end_goal < len(self.graph):
+            raise ValueError(f"episode end_goal {episode.end_goal} is outside the graph")
+        slot = self._next
+        if len(self._episodes) < self.capacity:
+            self._episodes.append(episode)
+        else:
+            self.num_steps -= int(self._steps[slot])
+            self._episodes[slot] = episode
+        self._steps[slot] = episode.num_steps
+        self.num_steps += episode.num_steps
+        self._next = (slot + 1) % self.capacity
+
+    def episodes(self) -> list[Episode]:
+        """Stored episodes, oldest first."""
+        if len(self._episodes) < self.capacity:
+            return list(self._episodes)
+        return self._episodes[self._next :] + self._episodes[: self._next]
+
+    def can_sample(self, learning_starts: int) -> bool:
+        """True once at least ``learning_starts`` steps (and at least one) are stored."""
+        return self.num_steps >= max(1, learning_starts)
+
+    def sample_indices(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+        """(slots, steps): an episode uniformly, then one of its steps uniformly."""
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if not self._episodes:
+            raise ValueError("cannot sample from an empty replay store")
+        slots = self.rng.integers(len(self._episodes), size=batch_size)
+        steps = (self.rng.random(batch_size) * self._steps[slots]).astype(np.int64)
+        return slots, steps
+
+    def sample(self, batch_size: int) -> Batch:
+        """A batch of uniformly sampled, labelled transitions."""
+        slots, steps = self.sample_indices(batch_size)
+        picked = [self._episodes[s] for s in slots]
+        labels = [self.label(e, int(t), self.rng) for e, t in zip(picked, steps, strict=True)]
+
+        def obs(t_of: np.ndarray, field: str) -> np.ndarray:
+            return np.stack([getattr(e, field)[t] for e, t in zip(picked, t_of, strict=True)])
+
+        def pairs(t_of: np.ndarray) -> np.ndarray:
+            return np.stack(
+                [
+                    self.graph.encode_pair(AbstractState(int(e.structures[t]), bool(e.flags[t])), g)
+                    for e, t, g in zip(picked, t_of, labels, strict=True)
+                ]
+            )
+
+        nxt = steps + 1
+        reward = [e.reached(np.int16(g))[t] for e, t, g in zip(picked, steps, labels, strict=True)]
+        return Batch(
+            heightmap=obs(steps, "heightmaps"),
+            in_hand=obs(steps, "in_hands"),
+            holding=obs(steps, "holding"),
+            state_goal=pairs(steps),
+            action=obs(steps, "actions").astype(np.int64),
+            reward=np.asarray(reward, dtype=np.float32),
+            next_heightmap=obs(nxt, "heightmaps"),
+            next_in_hand=obs(nxt, "in_hands"),
+            next_holding=obs(nxt, "holding"),
+            next_state_goal=pairs(nxt),
+        )

@@ -1,0 +1,93 @@
+"""Learner checkpoints: save, stop, load, and the next update is bit-identical."""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import LearnerConfig
+from common.goal_graph import default_graph
+from common.model import QNetwork
+from services.learner.checkpoint import load_checkpoint, save_checkpoint
+from services.learner.ddqn import DDQNLearner
+from services.replay.store import ReplayStore, batch_to_tensors
+from services.replay.synthetic import synthetic_episode
+
+GRAPH = default_graph()
+CPU = torch.device("cpu")
+CONFIG = LearnerConfig(lr=1e-3, target_update_period=2)
+
+
+def store_of(seed: int) -> ReplayStore:
+    """Identical episodes whatever the seed; the seed only sets the sampler."""
+    rng = np.random.default_rng(0)
+    store = ReplayStore(20, GRAPH, seed=seed)
+    for _ in range(20):
+        store.add(synthetic_episode(rng, GRAPH, int(rng.integers(2, 10))))
+    return store
+
+
+def learner_of(seed: int) -> DDQNLearner:
+    torch.manual_seed(seed)
+    return DDQNLearner(QNetwork(GRAPH.state_size, width=0.125), CONFIG, CPU)
+
+
+def step(learner: DDQNLearner, store: ReplayStore) -> float:
+    return learner.update(batch_to_tensors(store.sample(8), CPU))["loss"]
+
+
+def test_resume_gives_a_bit_identical_next_update(tmp_path: Path) -> None:
+    learner, store = learner_of(0), store_of(1)
+    for _ in range(3):
+        step(learner, store)
+    path = tmp_path / "ckpt" / "learner.pt"
+    save_checkpoint(path, learner, {"env_steps": 1234, "run": "t"}, {"replay": store.rng})
+    draws = (random.random(), np.random.random(), torch.rand(3))
+    loss = step(learner, store)
+    weights = [p.detach().clone() for p in learner.online.parameters()]
+    targets = [p.detach().clone() for p in learner.target.parameters()]
+
+    resumed, resumed_store = learner_of(99), store_of(42)
+    extra = load_checkpoint(path, resumed, {"replay": resumed_store.rng})
+    assert extra == {"env_steps": 1234, "run": "t"}
+    assert (resumed.updates, resumed.target_syncs) == (3, 1)
+    assert random.random() == draws[0]
+    assert np.random.random() == draws[1]
+    assert torch.equal(torch.rand(3), draws[2])
+    assert step(resumed, resumed_store) == loss
+    online = resumed.online.parameters()
+    assert all(torch.equal(a, b) for a, b in zip(weights, online, strict=True))
+    target = resumed.target.parameters()
+    assert all(torch.equal(a, b) for a, b in zip(targets, target, strict=True))
+    assert resumed.target_syncs == learner.target_syncs == 2
+    assert [p.name for p in path.parent.iterdir()] == ["learner.pt"]
+
+
+def test_checkpoint_is_plain_tensors_and_values(tmp_path: Path) -> None:
+    path = tmp_path / "c.pt"
+    save_checkpoint(path, learner_of(0))
+    payload = torch.load(path, weights_only=True)
+    assert set(payload) == {"format", "learner", "rng", "generators", "extra"}
+    assert isinstance(payload["rng"]["torch"], torch.Tensor)
+    assert isinstance(payload["rng"]["numpy"]["state"]["key"], list)
+
+
+def test_bad_extra_and_bad_files_are_named(tmp_path: Path) -> None:
+    learner = learner_of(0)
+    with pytest.raises(TypeError, match=r"extra\.stats\.hist"):
+        save_checkpoint(tmp_path / "x.pt", learner, {"stats": {"hist": np.zeros(3)}})
+    mt = np.random.Generator(np.random.MT19937(0))
+    with pytest.raises(TypeError, match=r"generators\.mt\.state\.key"):
+        save_checkpoint(tmp_path / "x.pt", learner, generators={"mt": mt})
+    assert not list(tmp_path.iterdir())
+    path = tmp_path / "c.pt"
+    save_checkpoint(path, learner)
+    with pytest.raises(ValueError, match="'replay'"):
+        load_checkpoint(path, learner, {"replay": np.random.default_rng(0)})
+    torch.save({"format": 99}, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="format 99"):
+        load_checkpoint(tmp_path / "old.pt", learner)

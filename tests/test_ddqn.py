@@ -1,0 +1,143 @@
+"""Double DQN: TD targets, head choice, target syncs, gradient clamp, a falling loss."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import LearnerConfig
+from common.goal_graph import default_graph
+from common.model import QNetwork
+from services.learner.ddqn import DDQNLearner, td_target
+from services.replay.store import ReplayStore, TensorBatch, batch_to_tensors
+from services.replay.synthetic import synthetic_episode
+
+GRAPH = default_graph()
+CPU = torch.device("cpu")
+
+
+def small_model() -> QNetwork:
+    return QNetwork(GRAPH.state_size, width=0.125)
+
+
+def filled_store(seed: int = 0, episodes: int = 30) -> ReplayStore:
+    rng = np.random.default_rng(seed)
+    store = ReplayStore(episodes, GRAPH, seed=seed)
+    for _ in range(episodes):
+        store.add(synthetic_episode(rng, GRAPH, int(rng.integers(2, 12))))
+    return store
+
+
+def batch(store: ReplayStore, size: int = 8) -> TensorBatch:
+    return batch_to_tensors(store.sample(size), CPU)
+
+
+def test_reached_subgoal_gives_target_zero_whatever_q_next() -> None:
+    reward = torch.ones(3)
+    online = torch.randn(3, 90, 90) * 100
+    target = torch.randn(3, 90, 90) * 100
+    assert torch.equal(td_target(reward, online, target, 1.0), torch.zeros(3))
+
+
+def test_not_reached_bootstraps_from_target_at_online_argmax() -> None:
+    online = torch.zeros(2, 90, 90)
+    target = torch.zeros(2, 90, 90)
+    online[0, 3, 4] = 5.0  # online's choice for sample 0 ...
+    target[0, 3, 4] = -2.5  # ... valued by the target net,
+    target[0, 80, 80] = 9.0  # not the target's own best pixel.
+    online[1, 60, 7] = 1.0
+    target[1, 60, 7] = -4.0
+    reward = torch.zeros(2)
+    assert torch.equal(td_target(reward, online, target, 1.0), torch.tensor([-3.5, -5.0]))
+    assert torch.equal(td_target(reward, online, target, 0.5), torch.tensor([-2.25, -3.0]))
+    assert torch.equal(td_target(reward, online, target, 0.0), torch.tensor([-1.0, -1.0]))
+    mixed = td_target(torch.tensor([0.0, 1.0]), online, target, 1.0)
+    assert torch.equal(mixed, torch.tensor([-3.5, 0.0]))
+
+
+def test_learner_targets_use_the_next_holding_head_and_both_networks() -> None:
+    torch.manual_seed(0)
+    learner = DDQNLearner(small_model, LearnerConfig(), CPU)
+    with torch.no_grad():
+        for p in learner.target.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    b = batch(filled_store(), 16)
+    b.reward = torch.zeros(16)
+    assert b.next_holding.any() and not b.next_holding.all()
+    with torch.no_grad():
+        args = (b.next_heightmap, b.next_in_hand, b.next_state_goal)
+        rows = torch.arange(16)
+        head = b.next_holding.long()
+        online = learner.online.q_maps(*args)[rows, head]
+        target = learner.target.q_maps(*args)[rows, head]
+    got = learner.targets(b)
+    assert torch.equal(got, td_target(b.reward, online, target, 1.0))
+    assert not torch.equal(got, td_target(b.reward, target, target, 1.0))
+    assert not torch.equal(got, td_target(b.reward, online, online, 1.0))
+
+
+def test_target_syncs_exactly_every_period() -> None:
+    torch.manual_seed(0)
+    learner = DDQNLearner(small_model(), LearnerConfig(target_update_period=3, lr=1e-3), CPU)
+    store = filled_store()
+
+    def same() -> bool:
+        pairs = zip(learner.online.parameters(), learner.target.parameters(), strict=True)
+        return all(torch.equal(a, b) for a, b in pairs)
+
+    assert same()
+    for step in range(1, 8):
+        out = learner.update(batch(store))
+        assert learner.updates == step
+        assert out["target_syncs"] == learner.target_syncs == step // 3
+        assert same() == (step % 3 == 0)
+
+
+def test_gradients_are_clamped_element_wise() -> None:
+    torch.manual_seed(0)
+    clamp = 1e-5
+    learner = DDQNLearner(small_model(), LearnerConfig(grad_clamp=clamp), CPU)
+    before = [p.detach().clone() for p in learner.online.parameters()]
+    learner.update(batch(filled_store()))
+    grads = torch.cat([p.grad.flatten() for p in learner.online.parameters()])
+    assert grads.abs().max().item() == pytest.approx(clamp, rel=1e-6)
+    assert (grads.abs() == grads.abs().max()).sum() > 100
+    after = list(learner.online.parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(before, after, strict=True))
+
+
+def test_update_reports_loss_and_mean_q() -> None:
+    torch.manual_seed(0)
+    learner = DDQNLearner(small_model(), LearnerConfig(), CPU)
+    b = batch(filled_store())
+    with torch.no_grad():
+        q = learner.online(b.heightmap, b.in_hand, b.state_goal, b.holding)
+        q_taken = q[torch.arange(8), b.action[:, 0], b.action[:, 1]]
+        loss = torch.mean((q_taken - learner.targets(b)) ** 2)
+    out = learner.update(b)
+    assert out["loss"] == pytest.approx(loss.item(), rel=1e-5)
+    assert out["q_mean"] == pytest.approx(q_taken.mean().item(), rel=1e-5)
+    assert out["target_syncs"] == 0
+
+
+def test_bad_config_and_state_are_named() -> None:
+    with pytest.raises(ValueError, match="target_update_period"):
+        DDQNLearner(small_model(), LearnerConfig(target_update_period=0), CPU)
+    with pytest.raises(ValueError, match="grad_clamp"):
+        DDQNLearner(small_model(), LearnerConfig(grad_clamp=0.0), CPU)
+    learner = DDQNLearner(small_model(), LearnerConfig(), CPU)
+    state = learner.state_dict()
+    del state["optimizer"]
+    with pytest.raises(ValueError, match="optimizer"):
+        learner.load_state_dict(state)
+
+
+def test_loss_falls_on_a_tiny_synthetic_problem() -> None:
+    torch.manual_seed(0)
+    config = LearnerConfig(lr=1e-3, target_update_period=1000)
+    learner = DDQNLearner(small_model(), config, CPU)
+    store = filled_store(seed=1, episodes=20)
+    losses = [learner.update(batch(store, 16))["loss"] for _ in range(60)]
+    first, last = np.mean(losses[:10]), np.mean(losses[-10:])
+    assert last < 0.5 * first, (first, last)
