@@ -8,6 +8,7 @@ from services.cli.bench import bench_app
 from services.cli.config_cmd import config_app
 from services.cli.graph import graph_app
 from services.cli.sim import sim_app
+from services.cli.train import evaluate, train
 
 app = typer.Typer(
     name="gspl",
@@ -19,6 +20,8 @@ app.add_typer(graph_app, name="graph")
 app.add_typer(sim_app, name="sim")
 app.add_typer(bench_app, name="bench")
 app.add_typer(config_app, name="config")
+app.command("train")(train)
+app.command("eval")(evaluate)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,93 @@
+"""`gspl train` (single process) and `gspl eval` (a checkpoint over a goal set)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from services.cli.config_cmd import (
+    ConfigFileOption,
+    OverridesOption,
+    PresetOption,
+    resolve_config,
+)
+
+
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(2)
+
+
+def train(
+    run: Annotated[str, typer.Option("--run", help="Run name: writes runs/<name>/.")] = "local",
+    preset: PresetOption = "paper",
+    config_file: ConfigFileOption = None,
+    overrides: OverridesOption = None,
+    max_height: Annotated[int | None, typer.Option("--max-height", help="Λ_h.")] = None,
+    steps: Annotated[int | None, typer.Option("--steps", help="Total env steps.")] = None,
+    method: Annotated[str | None, typer.Option("--method", help="ours | uvfa.")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Run seed.")] = None,
+    device: Annotated[str | None, typer.Option("--device", help="auto | cpu | cuda.")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue runs/<name>/.")] = False,
+    evaluate_after: Annotated[
+        bool, typer.Option("--eval/--no-eval", help="Greedy evaluation at the end.")
+    ] = True,
+    root: Annotated[Path, typer.Option("--root", help="Folder of runs.")] = Path("runs"),
+) -> None:
+    """Train in one process: several simulators stepped in turn, DDQN on the UNet."""
+    from services.learner.run_dir import RunDir
+
+    flags = {
+        "run.name": run,
+        "run.max_height": max_height,
+        "run.env_steps": steps,
+        "run.method": method,
+        "run.seed": seed,
+        "run.device": device,
+    }
+    sets = [f"{k}={v}" for k, v in flags.items() if v is not None] + list(overrides or [])
+    run_dir = RunDir(run, root)
+    if resume:
+        if not run_dir.config.exists():
+            raise _fail(f"cannot resume: {run_dir.config} does not exist")
+        cfg = resolve_config(None, run_dir.config, sets)
+    else:
+        cfg = resolve_config(preset, config_file, sets)
+    from services.cli.train_progress import run_training
+
+    summary = run_training(cfg, run_dir, resume, evaluate_after)
+    typer.echo(json.dumps(summary), err=True)
+
+
+def evaluate(
+    checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A trainer .pt file.")],
+    max_height: Annotated[
+        int | None, typer.Option("--max-height", help="End goals of Λ_h.")
+    ] = None,
+    goals: Annotated[
+        str | None, typer.Option("--goals", help="all | h<N> | end<N> | names split by ';'.")
+    ] = None,
+    trials: Annotated[int, typer.Option("--trials", min=1, help="Episodes per goal.")] = 10,
+    envs: Annotated[int, typer.Option("--envs", min=1, help="Simulators stepped in turn.")] = 2,
+    seed: Annotated[int, typer.Option("--seed", help="Simulator seed.")] = 1234,
+    device: Annotated[str, typer.Option("--device", help="auto | cpu | cuda.")] = "auto",
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Report folder (default: beside the checkpoint).")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the JSON report only.")] = False,
+) -> None:
+    """Run a checkpoint greedily over a goal set and report per-goal success and progress."""
+    if (max_height is None) == (goals is None):
+        raise _fail("give exactly one of --max-height H or --goals SET")
+    from services.cli.train_progress import run_evaluation
+
+    try:
+        doc, md = run_evaluation(
+            checkpoint, max_height, goals, trials, envs, seed, device, out, quiet=as_json
+        )
+    except (ValueError, FileNotFoundError) as exc:
+        raise _fail(str(exc)) from None
+    typer.echo(json.dumps(doc) if as_json else md)

@@ -1,0 +1,126 @@
+"""Drivers behind `gspl train` and `gspl eval`: progress bars, summaries and reports."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from common.config import Config
+from common.goal_graph import default_graph
+from common.goal_sets import parse_goal_set
+from common.model import torch_device
+from services.actor.env import BlockEnv
+from services.actor.evaluate import markdown_table, results_json, summary, write_report
+from services.learner.run_dir import RunDir
+from services.local.evaluation import greedy_evaluation, policy_from_checkpoint
+from services.local.trainer import LocalTrainer
+
+STDERR = Console(stderr=True)
+
+
+def _bar(description: str, quiet: bool = False) -> Progress:
+    return Progress(
+        TextColumn(f"[bold]{description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[info]}"),
+        console=STDERR,
+        disable=quiet,
+    )
+
+
+def _fmt(value: Any, pattern: str) -> str:
+    return "-" if value is None else pattern.format(value)
+
+
+def run_training(cfg: Config, run_dir: RunDir, resume: bool, evaluate_after: bool) -> dict:
+    """Train with a live progress bar, then evaluate greedily; returns the run summary."""
+    started = time.perf_counter()
+    trainer = LocalTrainer(cfg, run_dir, resume)
+    try:
+        with _bar(f"train {cfg.run.name}") as bar:
+            task = bar.add_task(
+                "train", total=cfg.run.env_steps, completed=trainer.counters.env_steps, info=""
+            )
+
+            def on_log(r: dict[str, Any]) -> None:
+                info = (
+                    f"success {_fmt(r['charts/success_rate'], '{:.0%}')}"
+                    f"  loss {_fmt(r['losses/td_loss'], '{:.4f}')}"
+                    f"  eps {r['charts/epsilon']:.2f}  {r['charts/SPS']:.1f} steps/s"
+                    f"  updates {r['updates']}"
+                )
+                bar.update(task, completed=r["env_steps"], info=info)
+
+            last = trainer.train(on_log)
+        result: dict[str, Any] = {
+            "run": cfg.run.name,
+            "env_steps": trainer.counters.env_steps,
+            "episodes": trainer.counters.episodes,
+            "updates": trainer.learner.updates,
+            "train_wall_s": round(time.perf_counter() - started, 1),
+            "train_success_rate": last.get("charts/success_rate"),
+            "checkpoint": str(run_dir.latest_checkpoint),
+        }
+        if evaluate_after:
+            graph = trainer.graph
+            goals = graph.end_goals(cfg.run.max_height)
+            with _bar("eval") as bar:
+                task = bar.add_task("eval", total=len(goals) * cfg.eval.trials, info="")
+                results = greedy_evaluation(
+                    trainer.learner.online,
+                    graph,
+                    cfg,
+                    goals,
+                    cfg.eval.trials,
+                    trainer.envs,
+                    trainer.device,
+                    on_episode=lambda _: bar.advance(task),
+                )
+            meta = {"checkpoint": str(run_dir.latest_checkpoint), "env_steps": result["env_steps"]}
+            write_report(results, meta, run_dir.path / "eval")
+            result["eval"] = summary(results)
+            result["total_wall_s"] = round(time.perf_counter() - started, 1)
+            run_dir.log({"event": "eval", **result["eval"], "env_steps": result["env_steps"]})
+            print(markdown_table(results))
+        return result
+    finally:
+        trainer.close()
+
+
+def run_evaluation(
+    checkpoint: Path,
+    max_height: int | None,
+    goal_set: str | None,
+    trials: int,
+    num_envs: int,
+    seed: int,
+    device_name: str,
+    out: Path | None,
+    quiet: bool,
+) -> tuple[dict[str, Any], str]:
+    """Evaluate a checkpoint; saves eval.json and eval.md and returns (JSON doc, markdown)."""
+    graph = default_graph()
+    device = torch_device(device_name)
+    model, cfg = policy_from_checkpoint(checkpoint, device)
+    goals = graph.end_goals(max_height) if max_height is not None else None
+    if goals is None:
+        goals = parse_goal_set(graph, goal_set or "")
+    envs = [BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(num_envs)]
+    try:
+        with _bar("eval", quiet) as bar:
+            task = bar.add_task("eval", total=len(goals) * trials, info="")
+            results = greedy_evaluation(
+                model, graph, cfg, goals, trials, envs, device, lambda _: bar.advance(task)
+            )
+    finally:
+        for env in envs:
+            env.close()
+    meta = {"checkpoint": str(checkpoint), "trials": trials, "seed": seed}
+    write_report(results, meta, out or checkpoint.parent.parent / "eval")
+    return results_json(results, meta), markdown_table(results)

@@ -1,0 +1,234 @@
+"""The single-process trainer: Algorithm 1 with double DQN, read top to bottom.
+
+Several simulators are stepped in turn with one batched action choice per round;
+finished episodes go to the replay store (and to append-only segments on disk so a
+resumed run gets its replay back); the learner makes ``updates_per_env_step``
+updates per environment step once ``learning_starts`` steps are stored. Metrics are
+appended to ``runs/<name>/metrics.jsonl`` under CleanRL-style names, checkpoints
+written on a timer and at the end.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from common.config import Config, config_to_dict, dump_toml
+from common.goal_graph import GoalGraph, default_graph
+from common.model import QNetwork, torch_device
+from common.wire import EpisodeMessage
+from services.actor.env import BlockEnv
+from services.actor.episode_loop import EpisodeOutcome, PolicyInput, SubgoalEpisode, sample_end_goal
+from services.actor.episode_pool import EpisodePool
+from services.actor.policy import LinearSchedule, Policy
+from services.learner.checkpoint import load_checkpoint, save_checkpoint
+from services.learner.ddqn import DDQNLearner
+from services.learner.run_dir import RunDir
+from services.planner.search import Planner
+from services.replay.segments import ReadStats, SegmentWriter, read_segments
+from services.replay.store import ReplayStore, batch_to_tensors
+
+LOG_EVERY_STEPS = 250
+WINDOW_EPISODES = 100
+
+
+@dataclass
+class Counters:
+    """What a resumed run carries on from."""
+
+    env_steps: int = 0
+    episodes: int = 0
+    updates_due: float = 0.0
+
+
+@dataclass
+class Window:
+    """Recent figures for logging and the progress bar."""
+
+    success: deque = field(default_factory=lambda: deque(maxlen=WINDOW_EPISODES))
+    progress: deque = field(default_factory=lambda: deque(maxlen=WINDOW_EPISODES))
+    losses: list[float] = field(default_factory=list)
+    goal_attempts: dict[str, int] = field(default_factory=dict)
+    goal_successes: dict[str, int] = field(default_factory=dict)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed the global RNGs torch and numpy use."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+
+
+class LocalTrainer:
+    """Owns the simulators, policy, replay and learner of one run."""
+
+    def __init__(self, cfg: Config, run: RunDir, resume: bool = False) -> None:
+        self.cfg, self.run = cfg, run
+        seed_everything(cfg.run.seed)
+        if cfg.run.torch_threads > 0:
+            torch.set_num_threads(cfg.run.torch_threads)
+        self.device = torch_device(cfg.run.device)
+        self.graph: GoalGraph = default_graph()
+        self.planner = Planner(self.graph)
+        self.end_goals = self.graph.end_goals(cfg.run.max_height)
+        self.rngs = {
+            "goals": np.random.default_rng([cfg.run.seed, 1]),
+            "policy": np.random.default_rng([cfg.run.seed, 2]),
+        }
+        self.learner = DDQNLearner(
+            QNetwork(self.graph.state_size, cfg.model.width), cfg.learner, self.device
+        )
+        self.policy = Policy(self.learner.online, self.graph, self.device, cfg.policy)
+        self.store = ReplayStore(
+            cfg.replay.capacity_episodes, self.graph, cfg.run.method, seed=cfg.run.seed
+        )
+        self.rngs["replay"] = self.store.rng
+        self.schedule = LinearSchedule(
+            cfg.policy.eps_start, cfg.policy.eps_end, cfg.policy.eps_anneal_steps
+        )
+        self.counters = Counters()
+        self.window = Window()
+        if resume:
+            self._resume()
+        else:
+            run.config.write_text(dump_toml(cfg))
+        self.segments = SegmentWriter(run.replay)
+        self.envs = [
+            BlockEnv(self.graph, seed=cfg.run.seed * 1000 + i, config=cfg.env)
+            for i in range(cfg.env.num_envs)
+        ]
+
+    # -- resume -------------------------------------------------------------------------------
+    def _resume(self) -> None:
+        path = self.run.latest_checkpoint
+        if not path.exists():
+            raise FileNotFoundError(f"cannot resume: no checkpoint at {path}")
+        extra = load_checkpoint(path, self.learner, generators=self.rngs)
+        self.counters = Counters(**extra["counters"])
+        stats = ReadStats()
+        for message in read_segments(self.run.replay, stats=stats):
+            self.store.add(message.episode)
+        self.run.log({"event": "resume", "replay_episodes": len(self.store), **vars(stats)})
+
+    def checkpoint(self) -> None:
+        """Write ``latest.pt`` (learner, counters, RNGs) atomically."""
+        extra = {
+            "counters": vars(self.counters).copy(),
+            "config": config_to_dict(self.cfg),
+            "state_size": self.graph.state_size,
+        }
+        save_checkpoint(self.run.latest_checkpoint, self.learner, extra, generators=self.rngs)
+
+    # -- one round ----------------------------------------------------------------------------
+    def _start_episode(self, i: int) -> SubgoalEpisode:
+        goal = sample_end_goal(self.rngs["goals"], self.end_goals)
+        return SubgoalEpisode(
+            self.envs[i],
+            self.graph,
+            self.planner,
+            goal,
+            self.cfg.run.method,
+            self.cfg.policy.subgoal_max_steps,
+            self.cfg.run.max_height,
+        )
+
+    def _choose(self, inputs: list[PolicyInput]) -> list[tuple[int, int]]:
+        eps = self.schedule(self.counters.env_steps)
+        return self.policy.act(
+            [p.observation for p in inputs],
+            [p.state for p in inputs],
+            [p.goal for p in inputs],
+            eps,
+            self.rngs["policy"],
+        )
+
+    def _record(self, outcome: EpisodeOutcome) -> None:
+        c, w = self.counters, self.window
+        self.store.add(outcome.episode)
+        message = EpisodeMessage(
+            outcome.episode,
+            actor_id=0,
+            policy_version=self.learner.updates,
+            seed=self.cfg.run.seed,
+            actor_env_steps=c.env_steps,
+            episode_index=c.episodes,
+        )
+        self.segments.append(message, flush=False)
+        c.episodes += 1
+        w.success.append(float(outcome.success))
+        w.progress.append(outcome.progress)
+        end = self.graph.name(outcome.episode.end_goal)
+        w.goal_attempts[end] = w.goal_attempts.get(end, 0) + 1
+        w.goal_successes[end] = w.goal_successes.get(end, 0) + int(outcome.success)
+
+    def _learn(self, new_steps: int) -> None:
+        c = self.counters
+        c.updates_due += self.cfg.learner.updates_per_env_step * new_steps
+        if not self.store.can_sample(self.cfg.learner.learning_starts):
+            c.updates_due = min(c.updates_due, 1.0)
+            return
+        while c.updates_due >= 1.0:
+            batch = batch_to_tensors(self.store.sample(self.cfg.learner.batch_size), self.device)
+            info = self.learner.update(batch)
+            self.window.losses.append(float(info["loss"]))
+            c.updates_due -= 1.0
+
+    # -- the loop -----------------------------------------------------------------------------
+    def train(self, on_log: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+        """Run until ``run.env_steps``; returns the last metrics record."""
+        total = self.cfg.run.env_steps
+        pool = EpisodePool(len(self.envs), self._start_episode)
+        started, start_steps = time.perf_counter(), self.counters.env_steps
+        last_log, last_ckpt = self.counters.env_steps, time.monotonic()
+        record: dict[str, Any] = {}
+        while self.counters.env_steps < total:
+            steps, finished = pool.step(self._choose)
+            self.counters.env_steps += steps
+            for outcome in finished:
+                self._record(outcome)
+            self._learn(steps)
+            done = self.counters.env_steps >= total
+            if self.counters.env_steps - last_log >= LOG_EVERY_STEPS or done:
+                elapsed = time.perf_counter() - started
+                sps = (self.counters.env_steps - start_steps) / max(elapsed, 1e-9)
+                record = self._log(sps)
+                last_log = self.counters.env_steps
+                if on_log is not None:
+                    on_log(record)
+            if done or time.monotonic() - last_ckpt >= self.cfg.learner.checkpoint_every_s:
+                self.segments.sync()
+                self.segments.prune(self.cfg.replay.capacity_episodes)
+                self.checkpoint()
+                last_ckpt = time.monotonic()
+        return record
+
+    def _log(self, sps: float) -> dict[str, Any]:
+        c, w = self.counters, self.window
+        record = {
+            "env_steps": c.env_steps,
+            "episodes": c.episodes,
+            "updates": self.learner.updates,
+            "target_syncs": self.learner.target_syncs,
+            "replay_episodes": len(self.store),
+            "charts/epsilon": round(self.schedule(c.env_steps), 4),
+            "charts/SPS": round(sps, 2),
+            "charts/success_rate": round(float(np.mean(w.success)), 4) if w.success else None,
+            "charts/progress": round(float(np.mean(w.progress)), 4) if w.progress else None,
+            "losses/td_loss": round(float(np.mean(w.losses)), 6) if w.losses else None,
+            "goals/attempts": dict(w.goal_attempts),
+            "goals/successes": dict(w.goal_successes),
+        }
+        w.losses.clear()
+        self.run.log(record)
+        return record
+
+    def close(self) -> None:
+        """Close simulators and the replay segment."""
+        self.segments.close()
+        for env in self.envs:
+            env.close()
