@@ -26,10 +26,12 @@ from common.wire import EpisodeMessage
 from services.actor.env import BlockEnv
 from services.actor.episode_loop import EpisodeOutcome, PolicyInput, SubgoalEpisode, sample_end_goal
 from services.actor.episode_pool import EpisodePool
+from services.actor.evaluate import summary
 from services.actor.policy import LinearSchedule, Policy
 from services.learner.checkpoint import load_checkpoint, save_checkpoint
 from services.learner.ddqn import DDQNLearner
 from services.learner.run_dir import RunDir
+from services.local.evaluation import greedy_evaluation
 from services.planner.search import Planner
 from services.replay.segments import ReadStats, SegmentWriter, read_segments
 from services.replay.store import ReplayStore, batch_to_tensors
@@ -98,6 +100,7 @@ class LocalTrainer:
         else:
             run.config.write_text(dump_toml(cfg))
         self.segments = SegmentWriter(run.replay)
+        self.eval_envs: list[BlockEnv] = []
         self.envs = [
             BlockEnv(self.graph, seed=cfg.run.seed * 1000 + i, config=cfg.env)
             for i in range(cfg.env.num_envs)
@@ -185,6 +188,8 @@ class LocalTrainer:
         pool = EpisodePool(len(self.envs), self._start_episode)
         started, start_steps = time.perf_counter(), self.counters.env_steps
         last_log, last_ckpt = self.counters.env_steps, time.monotonic()
+        every = self.cfg.eval.every_env_steps
+        next_eval = (self.counters.env_steps // every + 1) * every if every else None
         record: dict[str, Any] = {}
         while self.counters.env_steps < total:
             steps, finished = pool.step(self._choose)
@@ -200,11 +205,41 @@ class LocalTrainer:
                 last_log = self.counters.env_steps
                 if on_log is not None:
                     on_log(record)
+            if next_eval is not None and self.counters.env_steps >= next_eval and not done:
+                record = {**record, **self.evaluate_now()}
+                next_eval += every
             if done or time.monotonic() - last_ckpt >= self.cfg.learner.checkpoint_every_s:
                 self.segments.sync()
                 self.segments.prune(self.cfg.replay.capacity_episodes)
                 self.checkpoint()
                 last_ckpt = time.monotonic()
+        return record
+
+    def evaluate_now(self) -> dict[str, Any]:
+        """Greedy evaluation on Λ_h with separate simulators; logged as ``eval/*``."""
+        if not self.eval_envs:
+            seed = self.cfg.run.seed * 1000 + 500
+            self.eval_envs = [
+                BlockEnv(self.graph, seed=seed + i, config=self.cfg.env)
+                for i in range(len(self.envs))
+            ]
+        results = greedy_evaluation(
+            self.learner.online,
+            self.graph,
+            self.cfg,
+            self.end_goals,
+            self.cfg.eval.trials,
+            self.eval_envs,
+            self.device,
+        )
+        figures = summary(results)
+        record = {
+            "eval/success": round(figures["success"], 4),
+            "eval/progress": round(figures["progress"], 4),
+            "eval/worst_goal": figures["worst_goal"],
+            "eval/per_goal": {r.name: r.success_rate for r in results},
+        }
+        self.run.log({"event": "eval", "env_steps": self.counters.env_steps, **record})
         return record
 
     def _log(self, sps: float) -> dict[str, Any]:
@@ -230,5 +265,5 @@ class LocalTrainer:
     def close(self) -> None:
         """Close simulators and the replay segment."""
         self.segments.close()
-        for env in self.envs:
+        for env in self.envs + self.eval_envs:
             env.close()
