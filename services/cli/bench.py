@@ -38,3 +38,20 @@ def wire(
     from common.wire_bench import run_wire_bench
 
     typer.echo(json.dumps(run_wire_bench(episodes, steps_per_episode, seed)))
+
+
+@bench_app.command("sim")
+def sim(
+    episodes: int = typer.Option(2000, "--episodes", min=1, help="Oracle episodes (RSS run)."),
+    random_episodes: int = typer.Option(500, "--random-episodes", min=1, help="Random episodes."),
+    quick: bool = typer.Option(
+        False, "--quick", envvar="GSPL_BENCH_QUICK", help="Short run: 124 oracle, 40 random."
+    ),
+    seed: int = typer.Option(0, "--seed", help="Environment seed."),
+) -> None:
+    """Block domain: oracle and random steps/s, reset and render times, peak RSS."""
+    from services.actor.bench import run_sim_bench
+
+    if quick:
+        episodes, random_episodes = 124, 40
+    typer.echo(json.dumps(run_sim_bench(episodes, random_episodes, seed)))

@@ -1,0 +1,164 @@
+"""A scripted oracle that builds a goal from true poses through the policy's action interface.
+
+The oracle places the goal's blocks bottom up, left cube before right (the graph's
+canonical path). For each block it picks a free block of the needed kind (one not
+touching the platform, nearest to the platform centre) at the pixel nearest to its
+centre, then places it so that its centre lands on the target: the platform centre
+line at x = 0.595 for the bottom layer (centre y for a brick or roof, centre y -+
+0.0225 m for a left/right cube), and on the blocks actually below for upper layers
+(the midpoint of two cubes or a brick's centre for a centred block; the cube below,
+or the brick's centre -+ 0.0225 m, for a cube). The place pixel is the one nearest to
+target - held offset (the env reports the offset).
+
+After every step it compares the abstraction with its intent (the structure it has
+built so far, unflagged) and counts disagreements. After a disagreement it carries
+on from the state it reads if that is an unflagged structure on its path, and gives
+up otherwise (it does not clear clutter).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.goal_graph import AbstractState, GoalGraph
+from services.actor import geometry as g
+from services.actor.abstraction import touches_platform
+from services.actor.env import BlockEnv
+
+
+@dataclass(frozen=True)
+class Target:
+    """One block of a build plan: kind, side ('left', 'right', 'centre'), layer index and
+    the structure index the platform shows once it is placed."""
+
+    kind: str
+    side: str
+    layer: int
+    structure: int
+
+
+@dataclass(frozen=True)
+class OracleResult:
+    """The outcome of one oracle episode."""
+
+    goal: int
+    success: bool
+    steps: int
+    disagreements: int
+    failed_picks: int
+    progress: float
+    left_workspace: bool
+
+
+def build_plan(graph: GoalGraph, goal: int) -> list[Target]:
+    """The blocks of ``goal`` in build order with the structure reached after each."""
+    targets: list[Target] = []
+    built: list[str] = []
+    for layer_index, name in enumerate(graph.structures[goal]):
+        layer = graph.layers[name]
+        if layer.blocks == 2:
+            single = next(n for n in layer.completes if n[0] != "_")
+            steps = [(single, "left"), (name, "right")]
+        elif name[0] != "_":
+            steps = [(name, "left")]
+        elif name[-1] != "_":
+            steps = [(name, "right")]
+        else:
+            steps = [(name, "centre")]
+        for step_name, side in steps:
+            structure = graph.index(tuple(built + [step_name]))
+            targets.append(Target(layer.block, side, layer_index, structure))
+        built.append(name)
+    return targets
+
+
+def target_xy(target: Target, poses: list[g.BlockPose]) -> tuple[float, float]:
+    """Where the centre of ``target``'s block should land, from the blocks below it."""
+    xc, yc = g.PLATFORM_CENTER
+    offset = {"left": -g.CUBE_SIDE_OFFSET, "right": g.CUBE_SIDE_OFFSET, "centre": 0.0}[target.side]
+    if target.layer == 0:
+        return xc, yc + offset
+    below = sorted(
+        (p for p in poses if touches_platform(p) and g.layer_of(p.position[2]) == target.layer - 1),
+        key=lambda p: float(p.position[1]),
+    )
+    if not below:
+        return xc, yc + offset
+    if len(below) == 2:
+        if target.side == "centre":
+            mid = (below[0].position[:2] + below[1].position[:2]) / 2
+            return float(mid[0]), float(mid[1])
+        support = below[0] if target.side == "left" else below[1]
+        return float(support.position[0]), float(support.position[1])
+    x, y = below[0].position[:2]
+    return float(x), float(y) + offset
+
+
+class Oracle:
+    """Builds goals on a ``BlockEnv`` with pick/place pixels computed from true poses."""
+
+    def __init__(self, env: BlockEnv) -> None:
+        self.env = env
+        self.graph = env.graph
+
+    def pick_pixel(self, kind: str) -> tuple[int, int] | None:
+        """The pixel at the centre of the free block of ``kind`` nearest the platform."""
+        centre = np.array(g.PLATFORM_CENTER)
+        free = [
+            p
+            for p in self.env.poses()
+            if p.kind == kind and not touches_platform(p) and g.in_workspace(*p.position[:2])
+        ]
+        if not free:
+            return None
+        best = min(free, key=lambda p: float(np.linalg.norm(p.position[:2] - centre)))
+        return g.world_to_pixel(*best.position[:2])
+
+    def place_pixel(self, target: Target) -> tuple[int, int]:
+        """The pixel that lands the held block's centre nearest to the target."""
+        held = self.env.held
+        if held is None:
+            raise RuntimeError("place_pixel needs a held block")
+        tx, ty = target_xy(target, self.env.poses())
+        return g.world_to_pixel(tx - held.offset[0], ty - held.offset[1])
+
+    def run(self, goal: int, max_steps: int = 25) -> OracleResult:
+        """Reset the env for ``goal`` and build it in at most ``max_steps`` actions (25 is
+        the episode limit (m + 1) * H of PAPER.md)."""
+        env = self.env
+        env.reset(goal)
+        plan = build_plan(self.graph, goal)
+        path = [t.structure for t in plan]
+        done = 0  # blocks of the plan in place
+        steps = disagreements = failed_picks = 0
+        while done < len(plan) and steps < max_steps:
+            target = plan[done]
+            placing = env.holding
+            if placing:
+                env.step(*self.place_pixel(target))
+            else:
+                pixel = self.pick_pixel(target.kind)
+                if pixel is None:
+                    break
+                env.step(*pixel)
+                failed_picks += not env.holding
+            steps += 1
+            if env.left_workspace():
+                break
+            intent = target.structure if placing else path[done - 1] if done else self.graph.root
+            state = env.abstract_state()
+            if state == AbstractState(intent, False):
+                done += placing
+                continue
+            disagreements += 1
+            if state.flag or (state.structure not in path and state.structure != self.graph.root):
+                break
+            done = path.index(state.structure) + 1 if state.structure in path else 0
+        state = env.abstract_state()
+        left = env.left_workspace()
+        success = state == AbstractState(goal, False) and not env.holding and not left
+        return OracleResult(
+            goal, success, steps, disagreements, failed_picks, env.progress(goal), left
+        )
