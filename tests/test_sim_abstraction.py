@@ -71,7 +71,9 @@ def test_left_is_smaller_y_and_the_side_offset_threshold() -> None:
 def test_brick_must_be_centred_within_1_5_cm() -> None:
     assert abstract_state(G, [on("brick", 0.014)]) == state("_b_")
     assert abstract_state(G, [on("brick", 0.016)]) == AbstractState(0, True)
-    assert abstract_state(G, [on("brick", 0.0, dx=0.016)]) == AbstractState(0, True)
+    # across the platform only the platform's edge counts (PAPER.md): x is free inside it
+    assert abstract_state(G, [on("brick", 0.0, dx=0.016)]) == state("_b_")
+    assert abstract_state(G, [on("brick", 0.0, dx=0.03)]) == AbstractState(0, True)
 
 
 @pytest.mark.parametrize(

@@ -13,8 +13,8 @@ Rules (PAPER.md, with the decisions this module takes; distances in metres):
   roofs, either end down for a cylinder); it is rotated when its yaw (modulo its
   symmetry: 90 deg for cubes, 180 deg for bricks and roofs, none for cylinders) is
   ``YAW_MAX`` (0.4 rad) or more. Either dirties its layer.
-- Every block in a layer lies within ``CENTRE_TOL`` (1.5 cm) of the platform's
-  centre line x = 0.595 (the structure is one column along y).
+- Across the platform (x) a block only has to stay inside it, as in the reference;
+  the side and centre rules below are along the platform (y).
 - One cube (or cylinder) is left (smaller y, ``c__``) or right (``__c``) by the sign
   of its y offset from the centre y = -0.075, which must be at least 1.5 cm. A
   brick or roof must be within 1.5 cm of the centre in y. Two cubes are 3.3..6.75 cm
@@ -121,8 +121,6 @@ def _placed(pose: g.BlockPose) -> _Placed:
         problem = f"{pose.kind} tilted"
     elif yaw >= YAW_MAX:
         problem = f"{pose.kind} rotated {yaw:.2f} rad"
-    elif abs(xy[0] - g.PLATFORM_CENTER[0]) >= CENTRE_TOL:
-        problem = f"{pose.kind} off the centre line by {abs(xy[0] - g.PLATFORM_CENTER[0]):.3f} m"
     else:
         problem = ""
     return _Placed(pose.kind, xy, problem)
