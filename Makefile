@@ -22,6 +22,17 @@ test: install
 lint: install
 	$(VENV)/bin/ruff check common services tests
 
+smoke: install
+	$(PY) -m pytest tests/test_cluster_smoke.py
+
+# The whole distributed run on this machine (embedded Zenoh peers, no router or Docker);
+# Ctrl-C or `make down` stops it.
+up: install
+	$(GSPL) up --run $(RUN) --actors $(ACTORS) --preset $(PRESET)
+
+down: install
+	$(GSPL) down --run $(RUN)
+
 bench: install
 	$(GSPL) bench wire
 

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import typer
+
+from services.cli.config_cmd import ConfigFileOption, OverridesOption, PresetOption
 
 bench_app = typer.Typer(help="Benchmarks; each prints one JSON object.", no_args_is_help=True)
 
@@ -55,3 +58,40 @@ def sim(
     if quick:
         episodes, random_episodes = 124, 40
     typer.echo(json.dumps(run_sim_bench(episodes, random_episodes, seed)))
+
+
+@bench_app.command("cluster")
+def cluster(
+    actors: int = typer.Option(2, "--actors", min=1, help="Actor processes in both phases."),
+    seconds: float = typer.Option(20.0, "--seconds", min=1.0, help="Measured window per phase."),
+    spi: float = typer.Option(
+        0.01, "--spi", min=0.0, help="Replay samples per insert; 0 = the config's (learner-paced)."
+    ),
+    preset: PresetOption = "smoke",
+    config_file: ConfigFileOption = None,
+    overrides: OverridesOption = None,
+) -> None:
+    """Env steps/s through the cluster vs the same actors without transport, and more."""
+    from services.cli.config_cmd import resolve_config
+    from services.cluster.bench import run_cluster_bench
+    from services.cluster.processes import LaunchSpec, next_free_port
+
+    sets = [
+        "run.name=bench",
+        f"cluster.actors={actors}",
+        f"cluster.zenoh_listen=tcp/127.0.0.1:{next_free_port(17447, set())}",
+        *([f"replay.samples_per_insert={spi}"] if spi > 0 else []),
+        *(overrides or []),
+    ]
+    cfg = resolve_config(preset, config_file, sets)
+    spec = LaunchSpec("bench", preset, config_file.resolve() if config_file else None, tuple(sets))
+
+    def log(line: str) -> None:
+        print(f"gspl bench cluster: {line}", file=sys.stderr, flush=True)
+
+    try:
+        result = run_cluster_bench(cfg, spec, actors, seconds, log)
+    except (ValueError, TimeoutError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(json.dumps(result))

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import typer
 
+from services.cli.actor_cmd import actor
 from services.cli.bench import bench_app
+from services.cli.cluster_cmd import down, scale, up
 from services.cli.config_cmd import config_app
 from services.cli.graph import graph_app
+from services.cli.services_cmd import learner, planner, replay, serve
 from services.cli.sim import sim_app
 from services.cli.train import evaluate, train
 
@@ -22,6 +25,14 @@ app.add_typer(bench_app, name="bench")
 app.add_typer(config_app, name="config")
 app.command("train")(train)
 app.command("eval")(evaluate)
+app.command("actor")(actor)
+app.command("replay")(replay)
+app.command("learner")(learner)
+app.command("planner")(planner)
+app.command("serve")(serve)
+app.command("up")(up)
+app.command("down")(down)
+app.command("scale")(scale)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,195 @@
+"""Prometheus metric definitions shared by the services, and the /metrics HTTP server.
+
+Each process builds its metrics on its own CollectorRegistry (never the global one), one
+class per service, so that several roles in one process (``gspl serve``) share a registry
+and one HTTP port without clashing. Names follow ``gspl_<service>_<what>``; counters get
+Prometheus' ``_total`` suffix when exposed.
+"""
+
+from __future__ import annotations
+
+import urllib.request
+from collections.abc import Iterable
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+from prometheus_client.parser import text_string_to_metric_families
+
+PORT_TRIES = 100
+"""How many consecutive ports start_metrics_server tries before giving up."""
+
+GOAL_KINDS = ("subgoal", "end_goal")
+"""Values of the ``kind`` label of the per-goal actor counters."""
+
+
+class ReplayMetrics:
+    """Metrics of the replay service."""
+
+    def __init__(self, registry: CollectorRegistry) -> None:
+        r = registry
+        self.episodes = Gauge("gspl_replay_episodes", "Episodes stored", registry=r)
+        self.steps = Gauge("gspl_replay_steps", "Transitions (steps) stored", registry=r)
+        self.inserts = Counter(
+            "gspl_replay_inserts", "Episodes accepted by the insert protocol", registry=r
+        )
+        self.inserted_steps = Counter(
+            "gspl_replay_inserted_steps", "Transitions accepted by the insert protocol", registry=r
+        )
+        self.samples = Counter("gspl_replay_samples", "Transitions sampled", registry=r)
+        self.samples_per_insert = Gauge(
+            "gspl_replay_samples_per_insert",
+            "Sampled transitions per inserted transition beyond the minimum size",
+            registry=r,
+        )
+        self.rate_limited = Counter(
+            "gspl_replay_rate_limited",
+            "Requests refused by the samples-per-insert limiter",
+            ["side"],
+            registry=r,
+        )
+        self.malformed = Counter(
+            "gspl_replay_malformed_messages", "Messages that failed to decode", registry=r
+        )
+        self.restored_episodes = Gauge(
+            "gspl_replay_restored_episodes", "Episodes restored from segments", registry=r
+        )
+        self.restoring = Gauge(
+            "gspl_replay_restoring", "1 while segments are being restored", registry=r
+        )
+        for side in ("insert", "sample"):
+            self.rate_limited.labels(side=side)
+
+
+class LearnerMetrics:
+    """Metrics of the learner service."""
+
+    def __init__(self, registry: CollectorRegistry) -> None:
+        r = registry
+        self.updates = Counter("gspl_learner_updates", "Optimizer updates", registry=r)
+        self.updates_per_s = Gauge(
+            "gspl_learner_updates_per_s", "Recent optimizer updates per second", registry=r
+        )
+        self.loss = Gauge("gspl_learner_loss", "TD loss of the last update", registry=r)
+        self.target_syncs = Counter(
+            "gspl_learner_target_syncs", "Hard copies into the target network", registry=r
+        )
+        self.weights_version = Gauge(
+            "gspl_learner_weights_version", "Version of the last published weights", registry=r
+        )
+        self.checkpoints = Counter("gspl_learner_checkpoints", "Checkpoints written", registry=r)
+        self.sample_latency = Histogram(
+            "gspl_learner_sample_latency_seconds",
+            "Time from a sample request to its batch",
+            buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0),
+            registry=r,
+        )
+        self.sample_refused = Counter(
+            "gspl_learner_sample_refused",
+            "Sample requests answered not_ready, rate_limited or not at all",
+            ["reason"],
+            registry=r,
+        )
+        self.malformed = Counter(
+            "gspl_learner_malformed_messages", "Messages that failed to decode", registry=r
+        )
+
+
+class ActorMetrics:
+    """Metrics of one actor process."""
+
+    def __init__(self, registry: CollectorRegistry) -> None:
+        r = registry
+        self.env_steps = Counter("gspl_actor_env_steps", "Environment steps", registry=r)
+        self.env_steps_per_s = Gauge(
+            "gspl_actor_env_steps_per_s", "Recent environment steps per second", registry=r
+        )
+        self.episodes = Counter("gspl_actor_episodes", "Episodes finished", registry=r)
+        self.goal_attempts = Counter(
+            "gspl_actor_goal_attempts",
+            "Attempts at a goal (structure name), by kind subgoal|end_goal",
+            ["goal", "kind"],
+            registry=r,
+        )
+        self.goal_successes = Counter(
+            "gspl_actor_goal_successes",
+            "Goals reached (structure name), by kind subgoal|end_goal",
+            ["goal", "kind"],
+            registry=r,
+        )
+        self.policy_version = Gauge(
+            "gspl_actor_policy_version", "Weights version the actor acts with", registry=r
+        )
+        self.policy_lag = Gauge(
+            "gspl_actor_policy_lag",
+            "Latest weights version seen minus the version acted with",
+            registry=r,
+        )
+        self.buffered_episodes = Gauge(
+            "gspl_actor_buffered_episodes", "Episodes waiting for replay to confirm", registry=r
+        )
+        self.malformed = Counter(
+            "gspl_actor_malformed_messages", "Messages that failed to decode", registry=r
+        )
+
+    def goal_attempt(self, goal: str, kind: str, success: bool) -> None:
+        """Count one attempt at ``goal`` (kind "subgoal" or "end_goal") and its outcome; the
+        successes series exists (at 0) from the first attempt, so rates can be computed."""
+        if kind not in GOAL_KINDS:
+            raise ValueError(f"goal kind must be one of {GOAL_KINDS}, got {kind!r}")
+        self.goal_attempts.labels(goal=goal, kind=kind).inc()
+        self.goal_successes.labels(goal=goal, kind=kind).inc(int(success))
+
+
+class PlannerMetrics:
+    """Metrics of the planner service."""
+
+    def __init__(self, registry: CollectorRegistry) -> None:
+        r = registry
+        self.queries = Counter(
+            "gspl_planner_queries", "Plan queries answered, by outcome", ["outcome"], registry=r
+        )
+        self.malformed = Counter(
+            "gspl_planner_malformed_messages", "Queries that were not a valid request", registry=r
+        )
+        for outcome in ("plan", "error"):
+            self.queries.labels(outcome=outcome)
+
+
+def start_metrics_server(
+    first_port: int, registry: CollectorRegistry, host: str = "0.0.0.0"
+) -> tuple[int, str]:
+    """Serve ``registry`` on /metrics at the first free port from ``first_port``.
+
+    ``first_port`` 0 takes any free port. Returns (port, url); the server runs on a
+    daemon thread for the life of the process. Raises OSError naming the range tried.
+    """
+    ports: Iterable[int] = (
+        [0] if first_port == 0 else range(first_port, min(first_port + PORT_TRIES, 65536))
+    )
+    last: OSError | None = None
+    for port in ports:
+        try:
+            server, _ = start_http_server(port, addr=host, registry=registry)
+        except OSError as e:
+            last = e
+            continue
+        actual = server.server_port
+        return actual, f"http://127.0.0.1:{actual}/metrics"
+    raise OSError(f"no free metrics port in {first_port}..{first_port + PORT_TRIES - 1}: {last}")
+
+
+def scrape(url: str, timeout: float = 2.0) -> dict[str, float]:
+    """Fetch a /metrics page: {sample: value}, a sample written ``name{k="v",...}``.
+
+    Labels appear sorted by name, e.g. ``gspl_replay_rate_limited_total{side="insert"}``;
+    the ``*_created`` timestamps are left out.
+    """
+    with urllib.request.urlopen(url, timeout=timeout) as response:
+        text = response.read().decode("utf-8")
+    values: dict[str, float] = {}
+    for family in text_string_to_metric_families(text):
+        for s in family.samples:
+            if s.name.endswith("_created"):
+                continue
+            labels = ",".join(f'{k}="{v}"' for k, v in sorted(s.labels.items()))
+            values[f"{s.name}{{{labels}}}" if labels else s.name] = s.value
+    return values

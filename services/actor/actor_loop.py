@@ -1,0 +1,157 @@
+"""The actor's work without transport: Algorithm 1 over several simulators with one policy.
+
+``ActorLoop`` owns ``cfg.env.num_envs`` BlockEnvs, an EpisodePool of SubgoalEpisodes and
+an epsilon-greedy Policy on its own QNetwork. Each ``step()`` takes one batched action
+in every environment and returns the episodes that finished, already wrapped as
+EpisodeMessages. The distributed actor (``services.actor.service``) feeds it weights
+and ships its episodes; ``gspl bench cluster`` runs it bare as the no-transport baseline.
+
+Seeding rule: the actor's root is ``numpy.random.SeedSequence([run.seed, actor_id])``.
+Its first 32-bit word is the actor seed carried in every EpisodeMessage; its three
+spawned children seed, in order, the simulators (one 32-bit word per env), the end-goal
+draws and the policy's exploration. The same run seed and id replay the same goals and
+layouts; different ids never share a stream.
+
+Epsilon rule: the schedule runs over the run's global env steps, estimated from the
+learner's update count carried by the weights the actor acts with. The learner makes
+``updates_per_env_step`` updates per inserted step once ``learning_starts`` steps are
+stored (the replay rate limiter keeps it there), so global steps are about
+``learning_starts + updates / updates_per_env_step``. Before the first update (and if
+that estimate ever trails) the actor's own env steps are used, since they are a lower
+bound. Unlike "own steps x number of actors", this survives scaling and a restarted
+actor resumes at the run's epsilon instead of starting over at ``eps_start``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from common.config import Config
+from common.goal_graph import GoalGraph, default_graph
+from common.model import QNetwork, load_weights
+from common.wire import EpisodeMessage, WeightsMessage
+from services.actor.env import BlockEnv
+from services.actor.episode_loop import EpisodeOutcome, PolicyInput, SubgoalEpisode, sample_end_goal
+from services.actor.episode_pool import EpisodePool
+from services.actor.policy import LinearSchedule, Policy
+from services.planner.search import Planner
+
+
+@dataclass(frozen=True)
+class ActorSeeds:
+    """Every seed of one actor, derived from the run seed and the actor id."""
+
+    seed: int
+    env_seeds: tuple[int, ...]
+    goals: np.random.SeedSequence
+    policy: np.random.SeedSequence
+
+
+def actor_seeds(run_seed: int, actor_id: int, num_envs: int) -> ActorSeeds:
+    """The seeds of actor ``actor_id`` (see the module docstring for the rule)."""
+    if run_seed < 0 or actor_id < 0:
+        raise ValueError(f"run seed and actor id must be >= 0, got {run_seed} and {actor_id}")
+    root = np.random.SeedSequence([run_seed, actor_id])
+    envs, goals, policy = root.spawn(3)
+    env_seeds = tuple(int(s) for s in envs.generate_state(num_envs, np.uint32))
+    return ActorSeeds(int(root.generate_state(1, np.uint32)[0]), env_seeds, goals, policy)
+
+
+@dataclass(frozen=True)
+class Finished:
+    """A finished episode: the message for replay and the outcome for metrics."""
+
+    message: EpisodeMessage
+    outcome: EpisodeOutcome
+
+
+class ActorLoop:
+    """Algorithm 1 on ``cfg.env.num_envs`` simulators, acting with weights it is given."""
+
+    def __init__(self, cfg: Config, actor_id: int, graph: GoalGraph | None = None) -> None:
+        self.cfg, self.actor_id = cfg, actor_id
+        self.graph = graph or default_graph()
+        self.seeds = actor_seeds(cfg.run.seed, actor_id, cfg.env.num_envs)
+        self.model = QNetwork(self.graph.state_size, cfg.model.width)
+        self.model.requires_grad_(False)
+        self.policy = Policy(self.model, self.graph, torch.device("cpu"), cfg.policy)
+        self.planner = Planner(self.graph)
+        self.end_goals = self.graph.end_goals(cfg.run.max_height)
+        self.schedule = LinearSchedule(
+            cfg.policy.eps_start, cfg.policy.eps_end, cfg.policy.eps_anneal_steps
+        )
+        self.goal_rng = np.random.default_rng(self.seeds.goals)
+        self.policy_rng = np.random.default_rng(self.seeds.policy)
+        self.version = -1
+        self.learner_updates = 0
+        self.env_steps = 0
+        self.episodes = 0
+        self.envs = [BlockEnv(self.graph, seed=s, config=cfg.env) for s in self.seeds.env_seeds]
+        self._pool: EpisodePool | None = None
+
+    def load(self, weights: WeightsMessage) -> None:
+        """Act with ``weights`` from now on (raises ValueError for tensors that do not fit)."""
+        load_weights(self.model, weights.tensors)
+        self.version, self.learner_updates = weights.version, weights.updates
+
+    def global_steps(self) -> int:
+        """Estimated env steps of the whole run (see the epsilon rule in the module docstring)."""
+        upes = self.cfg.learner.updates_per_env_step
+        if self.learner_updates <= 0:
+            return self.env_steps
+        estimate = self.cfg.learner.learning_starts + int(self.learner_updates / upes)
+        return max(self.env_steps, estimate)
+
+    def epsilon(self) -> float:
+        """The exploration rate the next action uses."""
+        return self.schedule(self.global_steps())
+
+    def step(self) -> tuple[int, list[Finished]]:
+        """One action in every environment: (env steps taken, episodes that finished)."""
+        if self._pool is None:
+            self._pool = EpisodePool(len(self.envs), self._start_episode)
+        steps, outcomes = self._pool.step(self._choose)
+        self.env_steps += steps
+        finished = []
+        for outcome in outcomes:
+            message = EpisodeMessage(
+                outcome.episode,
+                actor_id=self.actor_id,
+                policy_version=max(self.version, 0),
+                seed=self.seeds.seed,
+                actor_env_steps=self.env_steps,
+                episode_index=self.episodes,
+            )
+            self.episodes += 1
+            finished.append(Finished(message, outcome))
+        return steps, finished
+
+    def _start_episode(self, i: int) -> SubgoalEpisode:
+        goal = sample_end_goal(self.goal_rng, self.end_goals)
+        c = self.cfg
+        return SubgoalEpisode(
+            self.envs[i],
+            self.graph,
+            self.planner,
+            goal,
+            c.run.method,
+            c.policy.subgoal_max_steps,
+            c.run.max_height,
+        )
+
+    def _choose(self, inputs: list[PolicyInput]) -> list[tuple[int, int]]:
+        return self.policy.act(
+            [p.observation for p in inputs],
+            [p.state for p in inputs],
+            [p.goal for p in inputs],
+            self.epsilon(),
+            self.policy_rng,
+        )
+
+    def close(self) -> None:
+        """Release the simulators."""
+        for env in self.envs:
+            env.close()

@@ -1,0 +1,200 @@
+"""The actor process: Algorithm 1 in PyBullet, weights from the learner, episodes to replay.
+
+Start-up: metrics server, Zenoh session (opened here, in the process that uses it, after
+any fork), liveliness token ``keys.alive("actor", id)``, the simulators, a subscriber on
+``keys.weights``; then it queries ``keys.weights_latest`` until the learner answers and
+acts only once it has weights. Acting: ``ActorLoop`` (the same loop ``gspl bench cluster``
+runs without transport) with one torch thread; newer weights are swapped in between
+actions; each finished episode goes through the insert protocol (``outbox``), at most
+``MAX_BUFFERED_EPISODES`` unconfirmed, the loop waiting while the buffer is full. A
+StatsMessage goes on ``keys.stats(id)`` every ``STATS_EVERY_S``. Stopping (the stop event,
+set by SIGTERM/SIGINT in the CLI) gives the sender ``DRAIN_S`` to empty the buffer, then
+closes the session and the simulators. Seeds and the epsilon estimate: ``actor_loop``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+from collections import Counter
+
+import torch
+import zenoh
+from prometheus_client import CollectorRegistry
+
+from common.bus import Keys, open_session
+from common.config import Config
+from common.metrics import ActorMetrics, start_metrics_server
+from common.wire import StatsMessage, encode
+from services.actor.actor_loop import ActorLoop, Finished
+from services.actor.outbox import (
+    InsertResult,
+    InsertSender,
+    Outbox,
+    parse_insert_error,
+    parse_insert_reply,
+)
+from services.actor.weights_inbox import WeightsInbox
+
+STATS_EVERY_S = 2.0
+WEIGHTS_QUERY_TIMEOUT_S = 2.0
+WEIGHTS_RETRY_S = 0.5
+INSERT_TIMEOUT_S = 5.0
+DRAIN_S = 3.0
+MALFORMED_LOGGED = 5
+"""Malformed messages logged one by one; after that every hundredth."""
+
+
+def _log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+class ActorService:
+    """One actor of a run; ``run`` blocks until ``stop`` is set."""
+
+    def __init__(self, cfg: Config, actor_id: int, metrics_port: int | None = None) -> None:
+        if actor_id < 0:
+            raise ValueError(f"actor id must be >= 0, got {actor_id}")
+        self.cfg, self.actor_id = cfg, actor_id
+        self.metrics_port = cfg.cluster.metrics_port if metrics_port is None else metrics_port
+        self.keys = Keys(cfg.run.name)
+        self.registry = CollectorRegistry()
+        self.metrics = ActorMetrics(self.registry)
+        self.outbox = Outbox()
+        self.goal_attempts: Counter[str] = Counter()
+        self.goal_successes: Counter[str] = Counter()
+        self.malformed_count = 0
+        self.metrics.policy_version.set(-1)  # no weights yet
+
+    def run(self, stop: threading.Event) -> None:
+        """Serve until ``stop`` is set, then shut down cleanly."""
+        torch.set_num_threads(1)
+        _, url = start_metrics_server(self.metrics_port, self.registry)
+        loop = ActorLoop(self.cfg, self.actor_id)
+        session = open_session(self.cfg.cluster, {"actor"})
+        try:
+            self._serve(session, loop, url, stop)
+        finally:
+            session.close()
+            loop.close()
+
+    def _serve(
+        self, session: zenoh.Session, loop: ActorLoop, url: str, stop: threading.Event
+    ) -> None:
+        keys, cluster = self.keys, self.cfg.cluster
+        token = session.liveliness().declare_token(keys.alive("actor", self.actor_id))
+        shapes = {name: tuple(t.shape) for name, t in loop.model.state_dict().items()}
+        inbox = WeightsInbox(shapes, cluster.max_message_bytes, self._malformed)
+        subscriber = session.declare_subscriber(
+            keys.weights, lambda sample: inbox.offer(sample.payload.to_bytes())
+        )
+        endpoint = cluster.zenoh_router or cluster.zenoh_listen
+        _log(
+            f"gspl actor ready: role=actor id={self.actor_id} pid={os.getpid()} "
+            f"metrics={url} zenoh={endpoint}"
+        )
+        sender = InsertSender(self.outbox, lambda p: self._insert(session, p), self._on_insert)
+        try:
+            if self._await_weights(session, inbox, loop, stop):
+                _log(f"gspl actor {self.actor_id}: acting with weights version {loop.version}")
+                sender.start()
+                self._act(session, loop, inbox, stop)
+                if not self.outbox.wait_empty(DRAIN_S):
+                    _log(f"gspl actor {self.actor_id}: {len(self.outbox)} episodes unconfirmed")
+        finally:
+            if sender.is_alive():
+                sender.stop()
+            subscriber.undeclare()
+            token.undeclare()
+
+    # -- weights ------------------------------------------------------------------------------
+    def _await_weights(
+        self, session: zenoh.Session, inbox: WeightsInbox, loop: ActorLoop, stop: threading.Event
+    ) -> bool:
+        """Query the latest weights until some arrive (or ``stop``); True once applied."""
+        while not stop.is_set():
+            for reply in session.get(self.keys.weights_latest, timeout=WEIGHTS_QUERY_TIMEOUT_S):
+                if reply.ok is not None:
+                    inbox.offer(reply.ok.payload.to_bytes())
+                else:
+                    self._malformed(reply.err.payload.to_bytes().decode(errors="replace"))
+            if self._apply(inbox, loop):
+                return True
+            stop.wait(WEIGHTS_RETRY_S)
+        return False
+
+    def _apply(self, inbox: WeightsInbox, loop: ActorLoop) -> bool:
+        msg = inbox.take()
+        if msg is not None:
+            loop.load(msg)
+            self.metrics.policy_version.set(loop.version)
+        self.metrics.policy_lag.set(max(inbox.newest_version - loop.version, 0))
+        return msg is not None
+
+    def _malformed(self, reason: str) -> None:
+        self.metrics.malformed.inc()
+        self.malformed_count += 1
+        if self.malformed_count <= MALFORMED_LOGGED or self.malformed_count % 100 == 0:
+            _log(f"gspl actor {self.actor_id}: malformed message #{self.malformed_count}: {reason}")
+
+    # -- acting -------------------------------------------------------------------------------
+    def _act(
+        self, session: zenoh.Session, loop: ActorLoop, inbox: WeightsInbox, stop: threading.Event
+    ) -> None:
+        last_stats, last_steps = time.monotonic(), loop.env_steps
+        while not stop.is_set():
+            self._apply(inbox, loop)
+            steps, finished = loop.step()
+            self.metrics.env_steps.inc(steps)
+            for item in finished:
+                self._record(loop, item)
+                if not self.outbox.put(encode(item.message), stop):
+                    break
+            self.metrics.buffered_episodes.set(len(self.outbox))
+            now = time.monotonic()
+            if now - last_stats >= STATS_EVERY_S:
+                rate = (loop.env_steps - last_steps) / (now - last_stats)
+                self.metrics.env_steps_per_s.set(rate)
+                session.put(self.keys.stats(self.actor_id), encode(self._stats(loop, rate)))
+                last_stats, last_steps = now, loop.env_steps
+
+    def _record(self, loop: ActorLoop, item: Finished) -> None:
+        name = loop.graph.name
+        outcome = item.outcome
+        self.metrics.episodes.inc()
+        for subgoal, reached in outcome.subgoal_results:
+            self.metrics.goal_attempt(name(subgoal), "subgoal", reached)
+        end = name(outcome.episode.end_goal)
+        self.metrics.goal_attempt(end, "end_goal", outcome.success)
+        self.goal_attempts[end] += 1
+        self.goal_successes[end] += int(outcome.success)
+
+    def _stats(self, loop: ActorLoop, rate: float) -> StatsMessage:
+        return StatsMessage(
+            actor_id=self.actor_id,
+            policy_version=max(loop.version, 0),
+            env_steps=loop.env_steps,
+            episodes=loop.episodes,
+            steps_per_s=rate,
+            wall_time=time.time(),
+            goal_attempts=dict(self.goal_attempts),
+            goal_successes=dict(self.goal_successes),
+        )
+
+    # -- inserting ----------------------------------------------------------------------------
+    def _insert(self, session: zenoh.Session, payload: bytes) -> InsertResult:
+        replies = session.get(self.keys.episodes, payload=payload, timeout=INSERT_TIMEOUT_S)
+        for reply in replies:
+            if reply.ok is not None:
+                return parse_insert_reply(reply.ok.payload.to_bytes())
+            return parse_insert_error(reply.err.payload.to_bytes().decode(errors="replace"))
+        return InsertResult("unanswered")
+
+    def _on_insert(self, result: InsertResult) -> None:
+        if result.status == "bad_reply":
+            self._malformed(result.detail)
+        elif result.status in ("rejected", "unanswered") and result.detail:
+            _log(f"gspl actor {self.actor_id}: insert {result.status}: {result.detail}")
+        self.metrics.buffered_episodes.set(len(self.outbox))

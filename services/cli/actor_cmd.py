@@ -1,0 +1,81 @@
+"""`gspl actor --id N`: one actor process of a distributed run."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import threading
+import zlib
+from typing import Annotated
+
+import typer
+
+from services.cli.config_cmd import (
+    ConfigFileOption,
+    OverridesOption,
+    PresetOption,
+    resolve_config,
+)
+
+ACTOR_ID_ENV = "GSPL_ACTOR_ID"
+
+
+def resolve_actor_id(text: str, hostname: str | None = None) -> int:
+    """An actor id from ``--id``: a number, or ``auto``: the ``GSPL_ACTOR_ID`` variable,
+    else the trailing number of the hostname (``actor-3`` -> 3), else a 31-bit CRC of the
+    hostname (compose replicas, whose hostname is their container id)."""
+    if text != "auto":
+        if not text.isdigit():
+            raise ValueError(f"--id must be a number >= 0 or 'auto', got {text!r}")
+        return int(text)
+    env = os.environ.get(ACTOR_ID_ENV, "")
+    if env:
+        if not env.isdigit():
+            raise ValueError(f"{ACTOR_ID_ENV} must be a number >= 0, got {env!r}")
+        return int(env)
+    host = hostname if hostname is not None else socket.gethostname()
+    stem = host.split(".")[0]
+    digits = stem[len(stem.rstrip("0123456789")) :]
+    if digits and len(digits) < len(stem) and stem[-len(digits) - 1] in "-_":
+        return int(digits)
+    return zlib.crc32(host.encode()) & 0x7FFFFFFF
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by the first SIGINT or SIGTERM; a second one acts as the default."""
+    stop = threading.Event()
+
+    def handler(signum: int, frame: object) -> None:
+        stop.set()
+        signal.signal(signum, signal.SIG_DFL)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handler)
+    return stop
+
+
+def actor(
+    actor_id: Annotated[
+        str, typer.Option("--id", help="Actor id: a number, or auto (env GSPL_ACTOR_ID/hostname).")
+    ],
+    run: Annotated[str, typer.Option("--run", help="Run name (the key prefix).")] = "local",
+    preset: PresetOption = "paper",
+    config_file: ConfigFileOption = None,
+    overrides: OverridesOption = None,
+    metrics_port: Annotated[
+        int | None,
+        typer.Option("--metrics-port", help="First /metrics port tried (default cluster's)."),
+    ] = None,
+) -> None:
+    """Run one actor: PyBullet episodes with the learner's weights, sent to replay."""
+    try:
+        ident = resolve_actor_id(actor_id)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    cfg = resolve_config(preset, config_file, [f"run.name={run}", *(overrides or [])])
+    stop = stop_on_signals()
+    from services.actor.service import ActorService
+
+    ActorService(cfg, ident, metrics_port).run(stop)

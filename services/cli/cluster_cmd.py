@@ -1,0 +1,194 @@
+"""`gspl up`, `gspl down`, `gspl scale`: a whole distributed run on this machine."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Annotated, TextIO
+
+import typer
+
+from services.cli.config_cmd import (
+    ConfigFileOption,
+    OverridesOption,
+    PresetOption,
+    resolve_config,
+)
+
+RunOption = Annotated[str, typer.Option("--run", help="Run name: keys gspl/<name>/, runs/<name>/.")]
+RootOption = Annotated[Path, typer.Option("--root", help="Folder of runs.")]
+DOWN_WAIT_S = 60.0
+SCALE_WAIT_S = 10.0
+
+
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(2)
+
+
+def _is_gspl_process(pid: int) -> bool:
+    """True if ``pid`` runs and is a gspl command (guards against a reused pid)."""
+    if pid <= 0:
+        return False
+    try:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
+    return b"gspl" in cmdline or b"services.cli.main" in cmdline
+
+
+def _wait_gone(pids: list[int], timeout: float) -> list[int]:
+    """Wait until none of ``pids`` runs; return those still running at the deadline."""
+    deadline = time.monotonic() + timeout
+    alive = [p for p in pids if _is_gspl_process(p)]
+    while alive and time.monotonic() < deadline:
+        time.sleep(0.2)
+        alive = [p for p in alive if _is_gspl_process(p)]
+    return alive
+
+
+def _say(line: str, stream: TextIO) -> None:
+    """Print a line, ignoring a terminal that has gone away (the cluster must still stop)."""
+    with contextlib.suppress(OSError):
+        print(line, file=stream, flush=True)
+
+
+def _supervisor_stop_event() -> threading.Event:
+    """Set by SIGINT, SIGTERM or SIGHUP (terminal closed); later signals only say that the
+    cluster is stopping."""
+    stop = threading.Event()
+
+    def handler(signum: int, frame: object) -> None:
+        if stop.is_set():
+            _say("gspl up: stopping the cluster, please wait", sys.stderr)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, handler)
+    return stop
+
+
+def up(
+    run: RunOption = "local",
+    actors: Annotated[
+        int | None, typer.Option("--actors", min=0, help="Actors (default cluster.actors).")
+    ] = None,
+    preset: PresetOption = "cpu",
+    config_file: ConfigFileOption = None,
+    overrides: OverridesOption = None,
+    no_tui: Annotated[
+        bool, typer.Option("--no-tui", help="Print a one-line summary instead of the dashboard.")
+    ] = False,
+    root: RootOption = Path("runs"),
+) -> None:
+    """Launch replay, learner and N actors; supervise, restart and show them until Ctrl-C."""
+    from rich.console import Console
+
+    from services.cluster.cluster_file import read_cluster
+    from services.cluster.processes import LaunchSpec
+    from services.cluster.supervisor import Supervisor
+    from services.cluster.up import run_cluster
+    from services.learner.run_dir import RunDir
+
+    sets = [f"run.name={run}", *(overrides or [])]
+    cfg = resolve_config(preset, config_file, sets)
+    count = cfg.cluster.actors if actors is None else actors
+    sets.append(f"cluster.actors={max(count, 1)}")
+    try:
+        run_dir = RunDir(run, root)
+    except ValueError as exc:
+        raise _fail(str(exc)) from None
+    try:
+        current = read_cluster(run_dir.path)
+    except (FileNotFoundError, ValueError):
+        current = None
+    if current is not None and _is_gspl_process(current.supervisor_pid):
+        raise _fail(f"run {run!r} is already up (supervisor pid {current.supervisor_pid})")
+    spec = LaunchSpec(
+        run=run,
+        preset=preset,
+        config_file=config_file.resolve() if config_file is not None else None,
+        overrides=tuple(sets[1:]),
+        root=root.resolve(),
+    )
+    console = Console(stderr=True)
+
+    def echo(line: str) -> None:
+        _say(line, sys.stdout)
+
+    def log(line: str) -> None:
+        if no_tui:
+            _say(f"gspl up: {line}", sys.stderr)
+        else:
+            with contextlib.suppress(OSError):
+                console.log(line)
+
+    sup = Supervisor(
+        spec,
+        run_dir.path,
+        count,
+        first_port=cfg.cluster.metrics_port,
+        zenoh=cfg.cluster.zenoh_router or cfg.cluster.zenoh_listen,
+        log=log,
+    )
+    stop = _supervisor_stop_event()
+    log(f"run {run!r}: {count} actors, preset {preset}, cluster file {run_dir.path}/cluster.json")
+    run_cluster(sup, cfg.replay.capacity_episodes, stop, tui=not no_tui, console=console, echo=echo)
+    log("stopped")
+
+
+def down(
+    run: RunOption = "local",
+    root: RootOption = Path("runs"),
+) -> None:
+    """Stop a cluster started by `gspl up`: its supervisor stops every process in order."""
+    from services.cluster.cluster_file import read_cluster, remove_cluster
+
+    path = root / run
+    try:
+        state = read_cluster(path)
+    except (FileNotFoundError, ValueError) as exc:
+        raise _fail(str(exc)) from None
+    if _is_gspl_process(state.supervisor_pid):
+        os.kill(state.supervisor_pid, signal.SIGTERM)
+        if not _wait_gone([state.supervisor_pid], DOWN_WAIT_S):
+            typer.echo(f"stopped run {run!r} (supervisor pid {state.supervisor_pid})")
+            return
+        typer.echo(f"supervisor {state.supervisor_pid} did not stop; stopping its processes")
+    pids = [p.pid for p in state.processes if _is_gspl_process(p.pid)]
+    for pid in pids:
+        os.kill(pid, signal.SIGTERM)
+    for pid in _wait_gone(pids, DOWN_WAIT_S / 2):
+        os.kill(pid, signal.SIGKILL)
+    remove_cluster(path)
+    typer.echo(f"stopped run {run!r} ({len(pids)} processes without a supervisor)")
+
+
+def scale(
+    run: RunOption = "local",
+    actors: Annotated[int, typer.Option("--actors", min=0, help="Wanted actor count.")] = 2,
+    root: RootOption = Path("runs"),
+) -> None:
+    """Change the number of actors of a running cluster."""
+    from services.cluster.cluster_file import read_cluster, write_scale
+
+    path = root / run
+    try:
+        state = read_cluster(path)
+    except (FileNotFoundError, ValueError) as exc:
+        raise _fail(str(exc)) from None
+    if not _is_gspl_process(state.supervisor_pid):
+        raise _fail(f"the supervisor of run {run!r} (pid {state.supervisor_pid}) is not running")
+    write_scale(path, actors)
+    deadline = time.monotonic() + SCALE_WAIT_S
+    while time.monotonic() < deadline:
+        if read_cluster(path).actors_target == actors:
+            typer.echo(f"run {run!r}: scaling to {actors} actors")
+            return
+        time.sleep(0.2)
+    raise _fail(f"the supervisor did not take the request within {SCALE_WAIT_S:.0f} s")

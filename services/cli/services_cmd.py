@@ -1,0 +1,201 @@
+"""`gspl replay`, `gspl learner`, `gspl planner` and `gspl serve --roles ...`: service processes.
+
+Each process opens one Zenoh session for all its roles, serves one /metrics port, prints
+one line on stderr when ready (``gspl <command> ready: role=... pid=... metrics=<url>
+zenoh=<endpoint>``) and stops cleanly on SIGINT/SIGTERM: the learner checkpoints, every
+service undeclares its keys, the session closes.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from services.cli.config_cmd import (
+    ConfigFileOption,
+    OverridesOption,
+    PresetOption,
+    resolve_config,
+)
+
+ROLES = ("replay", "learner", "planner")
+
+RunOption = Annotated[str, typer.Option("--run", help="Run name: keys gspl/<name>/, runs/<name>/.")]
+MetricsPortOption = Annotated[
+    int | None,
+    typer.Option("--metrics-port", help="First /metrics port tried (default cluster's)."),
+]
+RootOption = Annotated[Path, typer.Option("--root", help="Folder of runs.")]
+
+
+def _log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _stop_event() -> threading.Event:
+    """Set by the first SIGINT or SIGTERM; a second signal acts as the default."""
+    stop = threading.Event()
+
+    def handler(signum: int, frame: object) -> None:
+        stop.set()
+        signal.signal(signum, signal.SIG_DFL)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handler)
+    return stop
+
+
+def parse_roles(text: str) -> list[str]:
+    """Roles from "replay,learner[,planner]" in a fixed start order; raises ValueError."""
+    names = [r.strip() for r in text.split(",") if r.strip()]
+    unknown = [r for r in names if r not in ROLES]
+    if unknown or not names:
+        raise ValueError(f"--roles must be a comma list of {', '.join(ROLES)}, got {text!r}")
+    return [r for r in ROLES if r in names]
+
+
+def serve_roles(
+    command: str,
+    roles: list[str],
+    run: str,
+    preset: str,
+    config_file: Path | None,
+    overrides: list[str] | None,
+    metrics_port: int | None,
+    root: Path,
+) -> None:
+    """Run ``roles`` in this process until SIGINT/SIGTERM."""
+    cfg = resolve_config(preset, config_file, [f"run.name={run}", *(overrides or [])])
+    stop = _stop_event()
+
+    import torch
+    import zenoh
+    from prometheus_client import CollectorRegistry
+
+    from common.bus import open_session
+    from common.config import dump_toml
+    from common.goal_graph import default_graph
+    from common.metrics import LearnerMetrics, PlannerMetrics, ReplayMetrics, start_metrics_server
+    from common.model import torch_device
+    from services.learner.run_dir import RunDir
+    from services.learner.service import LearnerService
+    from services.planner.search import Planner
+    from services.planner.service import PlannerService
+    from services.replay.service import ReplayService
+
+    if cfg.run.torch_threads > 0:
+        torch.set_num_threads(cfg.run.torch_threads)
+    registry = CollectorRegistry()
+    graph = default_graph()
+    run_dir = RunDir(cfg.run.name, root)
+    if "replay" in roles or "learner" in roles:
+        run_dir.config.write_text(dump_toml(cfg))
+    replay: ReplayService | None = None
+    learner: LearnerService | None = None
+    try:
+        if "replay" in roles:
+            replay = ReplayService(cfg, run_dir, graph, ReplayMetrics(registry))
+        if "learner" in roles:
+            device = torch_device(cfg.run.device)
+            learner = LearnerService(cfg, run_dir, graph, LearnerMetrics(registry), device)
+    except (ValueError, OSError) as e:
+        if replay is not None:
+            replay.close()
+        _log(f"error: {e}")
+        raise typer.Exit(2) from None
+    planner = (
+        PlannerService(cfg.run.name, Planner(graph), PlannerMetrics(registry))
+        if "planner" in roles
+        else None
+    )
+    first_port = cfg.cluster.metrics_port if metrics_port is None else metrics_port
+    endpoint = cfg.cluster.zenoh_router or cfg.cluster.zenoh_listen
+    try:
+        _, url = start_metrics_server(first_port, registry)
+        session = open_session(cfg.cluster, set(roles))
+    except (OSError, zenoh.ZError) as e:
+        for service in (replay, learner):
+            if service is not None:
+                service.close()
+        _log(f"error: cannot start serving (metrics from port {first_port}, zenoh {endpoint}): {e}")
+        raise typer.Exit(2) from None
+    started = [s for s in (replay, planner, learner) if s is not None]
+    try:
+        for service in started:
+            service.start(session)
+        _log(
+            f"gspl {command} ready: role={','.join(roles)} pid={os.getpid()} "
+            f"metrics={url} zenoh={endpoint}"
+        )
+        if learner is not None:
+            learner.run(stop)
+        else:
+            while not stop.wait(0.5):
+                pass
+    finally:
+        for service in reversed(started):
+            service.close()
+        session.close()
+    _log(f"gspl {command} stopped: role={','.join(roles)} pid={os.getpid()}")
+
+
+def replay(
+    run: RunOption = "local",
+    preset: PresetOption = "paper",
+    config_file: ConfigFileOption = None,
+    overrides: OverridesOption = None,
+    metrics_port: MetricsPortOption = None,
+    root: RootOption = Path("runs"),
+) -> None:
+    """Run the replay service: confirmed inserts, sampling, rate limiting, persistence."""
+    serve_roles("replay", ["replay"], run, preset, config_file, overrides, metrics_port, root)
+
+
+def learner(
+    run: RunOption = "local",
+    preset: PresetOption = "paper",
+    config_file: ConfigFileOption = None,
+    overrides: OverridesOption = None,
+    metrics_port: MetricsPortOption = None,
+    root: RootOption = Path("runs"),
+) -> None:
+    """Run the learner: DDQN on sampled batches, versioned weights, checkpoints."""
+    serve_roles("learner", ["learner"], run, preset, config_file, overrides, metrics_port, root)
+
+
+def planner(
+    run: RunOption = "local",
+    preset: PresetOption = "paper",
+    config_file: ConfigFileOption = None,
+    overrides: OverridesOption = None,
+    metrics_port: MetricsPortOption = None,
+    root: RootOption = Path("runs"),
+) -> None:
+    """Run the planner service: JSON plan queries over the goal graph."""
+    serve_roles("planner", ["planner"], run, preset, config_file, overrides, metrics_port, root)
+
+
+def serve(
+    roles: Annotated[
+        str, typer.Option("--roles", help="Comma list of replay, learner, planner.")
+    ] = "replay,learner",
+    run: RunOption = "local",
+    preset: PresetOption = "paper",
+    config_file: ConfigFileOption = None,
+    overrides: OverridesOption = None,
+    metrics_port: MetricsPortOption = None,
+    root: RootOption = Path("runs"),
+) -> None:
+    """Run several service roles in one process (one session, one /metrics port)."""
+    try:
+        names = parse_roles(roles)
+    except ValueError as e:
+        _log(f"error: {e}")
+        raise typer.Exit(2) from None
+    serve_roles("serve", names, run, preset, config_file, overrides, metrics_port, root)

@@ -1,0 +1,202 @@
+"""The cluster's figures, scraped from every process's /metrics, as a rich view or one line.
+
+``build_snapshot`` is pure: it turns the scraped pages (``common.metrics.scrape`` format,
+grouped by role) into the figures the dashboard shows: per-goal success rates (end goals
+and subgoals, summed over actors), env steps/s (the actors' own gauges, summed), replay
+fill, loss, updates/s, weights version and policy lag, actors alive and restarts.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+
+from rich.console import Group, RenderableType
+from rich.table import Table
+
+from common.metrics import scrape
+
+MAX_GOAL_ROWS = 12
+"""Goals listed per kind in the rich view (the most attempted)."""
+_SAMPLE = re.compile(r"(?P<name>[a-zA-Z_:][a-zA-Z0-9_:]*)(?:\{(?P<labels>.*)\})?")
+_LABEL = re.compile(r'(\w+)="((?:[^"\\]|\\.)*)"')
+
+Scrapes = Mapping[str, Sequence[Mapping[str, float]]]
+"""Scraped pages by role: {"replay": [page], "learner": [page], "actor": [page, ...]}."""
+
+
+def labelled(page: Mapping[str, float], name: str) -> Iterator[tuple[dict[str, str], float]]:
+    """(labels, value) of every sample of metric ``name`` on a scraped page."""
+    for key, value in page.items():
+        m = _SAMPLE.fullmatch(key)
+        if m is not None and m["name"] == name:
+            yield dict(_LABEL.findall(m["labels"] or "")), value
+
+
+@dataclass(frozen=True)
+class GoalRate:
+    """Attempts and successes at one goal, summed over actors."""
+
+    goal: str
+    kind: str
+    attempts: float
+    successes: float
+
+    @property
+    def rate(self) -> float:
+        """Success rate (0 when never attempted)."""
+        return self.successes / self.attempts if self.attempts else 0.0
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """The figures of one scrape of the whole cluster (None: the process did not answer)."""
+
+    actors_alive: int
+    actors_target: int
+    restarts: int
+    env_steps: float
+    env_steps_per_s: float
+    episodes: float
+    replay_episodes: float | None
+    replay_steps: float | None
+    replay_capacity: int
+    samples_per_insert: float | None
+    updates: float | None
+    updates_per_s: float | None
+    loss: float | None
+    weights_version: float | None
+    policy_lag: float | None
+    goals: list[GoalRate] = field(default_factory=list)
+
+    @property
+    def replay_fill(self) -> float | None:
+        """Stored episodes over capacity."""
+        if self.replay_episodes is None:
+            return None
+        return self.replay_episodes / max(self.replay_capacity, 1)
+
+    def success_rate(self, kind: str) -> float | None:
+        """Overall success rate of one goal kind (None before any attempt)."""
+        tried = [g for g in self.goals if g.kind == kind]
+        attempts = sum(g.attempts for g in tried)
+        return sum(g.successes for g in tried) / attempts if attempts else None
+
+
+def _first(pages: Sequence[Mapping[str, float]], name: str) -> float | None:
+    for page in pages:
+        if name in page:
+            return page[name]
+    return None
+
+
+def build_snapshot(
+    scrapes: Scrapes, actors_target: int, restarts: int, replay_capacity: int
+) -> Snapshot:
+    """The dashboard figures from scraped pages (see the module docstring)."""
+    actors = list(scrapes.get("actor", ()))
+    replay, learner = scrapes.get("replay", ()), scrapes.get("learner", ())
+    totals: dict[tuple[str, str], list[float]] = {}
+    for page in actors:
+        for index, metric in enumerate(
+            ("gspl_actor_goal_attempts_total", "gspl_actor_goal_successes_total")
+        ):
+            for labels, value in labelled(page, metric):
+                key = (labels.get("goal", "?"), labels.get("kind", "?"))
+                totals.setdefault(key, [0.0, 0.0])[index] += value
+    lags = [page["gspl_actor_policy_lag"] for page in actors if "gspl_actor_policy_lag" in page]
+    return Snapshot(
+        actors_alive=len(actors),
+        actors_target=actors_target,
+        restarts=restarts,
+        env_steps=sum(p.get("gspl_actor_env_steps_total", 0.0) for p in actors),
+        env_steps_per_s=sum(p.get("gspl_actor_env_steps_per_s", 0.0) for p in actors),
+        episodes=sum(p.get("gspl_actor_episodes_total", 0.0) for p in actors),
+        replay_episodes=_first(replay, "gspl_replay_episodes"),
+        replay_steps=_first(replay, "gspl_replay_steps"),
+        replay_capacity=replay_capacity,
+        samples_per_insert=_first(replay, "gspl_replay_samples_per_insert"),
+        updates=_first(learner, "gspl_learner_updates_total"),
+        updates_per_s=_first(learner, "gspl_learner_updates_per_s"),
+        loss=_first(learner, "gspl_learner_loss"),
+        weights_version=_first(learner, "gspl_learner_weights_version"),
+        policy_lag=max(lags) if lags else None,
+        goals=sorted(
+            (GoalRate(goal, kind, a, s) for (goal, kind), (a, s) in totals.items()),
+            key=lambda g: (g.kind, g.goal),
+        ),
+    )
+
+
+def scrape_pages(urls_by_role: Mapping[str, Sequence[str]], timeout: float = 1.0) -> Scrapes:
+    """Scrape every URL; a process that does not answer is left out of its role's list."""
+    pages: dict[str, list[dict[str, float]]] = {}
+    for role, urls in urls_by_role.items():
+        pages[role] = []
+        for url in urls:
+            try:
+                pages[role].append(scrape(url, timeout=timeout))
+            except (OSError, ValueError):
+                continue
+    return pages
+
+
+def _num(value: float | None, digits: int = 1) -> str:
+    return "-" if value is None else f"{value:,.{digits}f}"
+
+
+def _pct(value: float | None) -> str:
+    return "-" if value is None else f"{100 * value:.1f}%"
+
+
+def summary_line(s: Snapshot, elapsed_s: float) -> str:
+    """One line for ``--no-tui``."""
+    return (
+        f"[{elapsed_s:6.0f}s] actors {s.actors_alive}/{s.actors_target} "
+        f"restarts {s.restarts} | env {_num(s.env_steps, 0)} steps {_num(s.env_steps_per_s)}/s "
+        f"eps {_num(s.episodes, 0)} | replay {_num(s.replay_episodes, 0)} ep "
+        f"{_num(s.replay_steps, 0)} st ({_pct(s.replay_fill)}) spi {_num(s.samples_per_insert)} "
+        f"| learner {_num(s.updates, 0)} upd {_num(s.updates_per_s)}/s "
+        f"loss {_num(s.loss, 4)} v{_num(s.weights_version, 0)} lag {_num(s.policy_lag, 0)} "
+        f"| success end {_pct(s.success_rate('end_goal'))} sub {_pct(s.success_rate('subgoal'))}"
+    )
+
+
+def render(s: Snapshot, run: str, elapsed_s: float) -> RenderableType:
+    """The live dashboard: cluster figures, then per-goal success rates."""
+    figures = Table(title=f"gspl cluster {run!r}  {elapsed_s:.0f} s", show_header=False)
+    figures.add_column("figure", style="bold")
+    figures.add_column("value", justify="right")
+    rows = [
+        ("actors alive", f"{s.actors_alive} / {s.actors_target}"),
+        ("restarts", str(s.restarts)),
+        ("env steps/s", _num(s.env_steps_per_s)),
+        ("env steps", _num(s.env_steps, 0)),
+        ("episodes", _num(s.episodes, 0)),
+        ("replay fill", f"{_num(s.replay_episodes, 0)} episodes ({_pct(s.replay_fill)})"),
+        ("replay steps", _num(s.replay_steps, 0)),
+        ("samples/insert", _num(s.samples_per_insert, 2)),
+        ("updates/s", _num(s.updates_per_s, 2)),
+        ("updates", _num(s.updates, 0)),
+        ("loss", _num(s.loss, 5)),
+        ("weights version", _num(s.weights_version, 0)),
+        ("policy lag (max)", _num(s.policy_lag, 0)),
+    ]
+    for name, value in rows:
+        figures.add_row(name, value)
+    parts: list[RenderableType] = [figures]
+    for kind, title in (("end_goal", "end goals"), ("subgoal", "subgoals")):
+        goals = sorted((g for g in s.goals if g.kind == kind), key=lambda g: -g.attempts)
+        if not goals:
+            continue
+        hidden = len(goals) - MAX_GOAL_ROWS
+        table = Table(title=f"{title}: success {_pct(s.success_rate(kind))}")
+        for column in ("goal", "attempts", "successes", "rate"):
+            table.add_column(column, justify="left" if column == "goal" else "right")
+        for g in goals[:MAX_GOAL_ROWS]:
+            table.add_row(g.goal, f"{g.attempts:.0f}", f"{g.successes:.0f}", _pct(g.rate))
+        if hidden > 0:
+            table.caption = f"{hidden} more not shown"
+        parts.append(table)
+    return Group(*parts)

@@ -1,0 +1,173 @@
+"""Child processes of a cluster: their command lines, logs, ports and lifecycle.
+
+Every child is ``python -m services.cli.main <role> --run NAME <config flags>
+--metrics-port P`` (actors add ``--id N``, replay and learner ``--root``), in its own
+process group so a Ctrl-C in the terminal reaches only the supervisor, which then stops
+the children in order, and started through ``guard`` so that they get SIGTERM should the
+supervisor die without stopping them. Its stdout and stderr are appended to
+``runs/<name>/logs/<role>-<id>.log``; the metrics URL is read from the ready line every
+service prints (``... metrics=<url> ...``), since a service takes the next free port
+when its first one is busy.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from services.cluster.cluster_file import ProcessRecord
+
+ROLES = ("replay", "learner", "actor")
+READY_URL = re.compile(r"metrics=(http://\S+)")
+
+
+@dataclass(frozen=True)
+class LaunchSpec:
+    """What every child of one cluster shares: the run and its configuration flags."""
+
+    run: str
+    preset: str | None = None
+    config_file: Path | None = None
+    overrides: tuple[str, ...] = ()
+    root: Path | None = None  # runs folder of replay and learner (they write runs/<name>/)
+    python: str = sys.executable
+
+    def argv(self, role: str, ident: int, metrics_port: int) -> list[str]:
+        """The command line of ``role`` number ``ident``."""
+        if role not in ROLES:
+            raise ValueError(f"unknown role {role!r}; expected one of {', '.join(ROLES)}")
+        args = [self.python, "-m", "services.cli.main", role, "--run", self.run]
+        if role == "actor":
+            args += ["--id", str(ident)]
+        if self.preset is not None:
+            args += ["--preset", self.preset]
+        if self.config_file is not None:
+            args += ["--config", str(self.config_file)]
+        for override in self.overrides:
+            args += ["--set", override]
+        if self.root is not None and role != "actor":
+            args += ["--root", str(self.root)]
+        return [*args, "--metrics-port", str(metrics_port)]
+
+
+def port_is_free(port: int) -> bool:
+    """True if a TCP server could bind ``port`` on every interface now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        try:
+            sock.bind(("0.0.0.0", port))
+        except OSError:
+            return False
+    return True
+
+
+def next_free_port(first: int, taken: set[int]) -> int:
+    """The lowest port >= ``first`` that is neither in ``taken`` nor bound by anyone."""
+    for port in range(first, 65536):
+        if port not in taken and port_is_free(port):
+            return port
+    raise OSError(f"no free TCP port from {first}")
+
+
+class Child:
+    """One supervised process; restarted by the supervisor under the same role, id and port."""
+
+    def __init__(
+        self, spec: LaunchSpec, role: str, ident: int, port: int, log_dir: Path, cwd: Path
+    ) -> None:
+        self.spec, self.role, self.ident, self.port = spec, role, ident, port
+        self.log_path = log_dir / f"{role}-{ident}.log"
+        self.cwd = cwd
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.restarts = 0
+        self.crash_streak = 0
+        self.started_at = 0.0
+        self.restart_at: float | None = None
+        self.stopping_since: float | None = None
+        self.metrics_url = ""
+        self._log_offset = 0
+
+    @property
+    def name(self) -> str:
+        """``role-id``, as in the log file name."""
+        return f"{self.role}-{self.ident}"
+
+    @property
+    def pid(self) -> int:
+        """The pid of the current process (0 when none runs)."""
+        return self.proc.pid if self.proc is not None and self.proc.poll() is None else 0
+
+    def start(self, now: float) -> None:
+        """Start (or restart) the process."""
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with self.log_path.open("ab") as log:
+            self._log_offset = log.tell()
+            env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+            guard = [sys.executable, "-m", "services.cluster.guard", str(os.getpid())]
+            self.proc = subprocess.Popen(
+                [*guard, *self.spec.argv(self.role, self.ident, self.port)],
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                cwd=self.cwd,
+                env=env,
+                process_group=0,
+            )
+        self.started_at, self.restart_at, self.stopping_since = now, None, None
+        self.metrics_url = ""
+
+    def poll(self) -> int | None:
+        """The exit code once the process has ended, else None (also reads the ready line)."""
+        if self.proc is None:
+            return None
+        code = self.proc.poll()
+        if not self.metrics_url:
+            self._read_ready_line()
+        return code
+
+    def signal(self, sig: signal.Signals) -> None:
+        """Send ``sig`` to the process if it still runs."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(sig)
+
+    def terminate(self, now: float) -> None:
+        """Ask the process to stop (SIGTERM) and never restart it."""
+        self.stopping_since, self.restart_at = now, None
+        self.signal(signal.SIGTERM)
+
+    def state(self) -> str:
+        """starting | running | backoff | stopping | exited."""
+        if self.proc is None or self.proc.poll() is not None:
+            return "backoff" if self.restart_at is not None else "exited"
+        if self.stopping_since is not None:
+            return "stopping"
+        return "running" if self.metrics_url else "starting"
+
+    def record(self, zenoh: str) -> ProcessRecord:
+        """This process as a ``cluster.json`` record."""
+        return ProcessRecord(
+            role=self.role,
+            id=self.ident,
+            pid=self.pid,
+            metrics_url=self.metrics_url,
+            zenoh=zenoh,
+            restarts=self.restarts,
+            state=self.state(),
+            log=str(self.log_path),
+        )
+
+    def _read_ready_line(self) -> None:
+        try:
+            with self.log_path.open("rb") as log:
+                log.seek(self._log_offset)
+                text = log.read().decode(errors="replace")
+        except FileNotFoundError:
+            return
+        match = READY_URL.search(text)
+        if match:
+            self.metrics_url = match.group(1)

@@ -1,0 +1,239 @@
+"""The learner service: double DQN on batches pulled from replay, versioned weights out.
+
+- Several sample requests are kept in flight by ``IN_FLIGHT`` fetcher threads, each
+  doing a blocking ``session.get(keys.sample)`` and handing the decoded, validated batch
+  to the update loop through a small queue. A refusal ("not_ready", "rate_limited",
+  "busy") or no answer at all makes that fetcher back off (doubling, up to
+  ``MAX_BACKOFF_S``) and retry; a malformed answer is counted and dropped.
+- The update loop (the caller's thread, ``run``) applies ``DDQNLearner.update`` and every
+  ``publish_every_updates`` updates puts the weights as a WeightsMessage on
+  ``keys.weights``; the latest encoded message is served on ``keys.weights_latest``.
+  Version 0 is the initial network, published at start; each publish adds one.
+- Checkpoints (``runs/<run>/checkpoints/latest.pt``, extra: weights version, config,
+  state size) are written every ``checkpoint_every_s`` and when the loop stops. A
+  restart resumes from it: the update count carries on (gspl_learner_updates_total and
+  target_syncs_total start from the saved counts) and the first publish is the saved
+  version plus one.
+"""
+
+from __future__ import annotations
+
+import itertools
+import queue
+import threading
+import time
+from typing import Any
+
+import torch
+import zenoh
+
+from common.bus import Keys
+from common.config import Config, config_to_dict
+from common.goal_graph import GoalGraph
+from common.metrics import LearnerMetrics
+from common.model import QNetwork
+from common.wire import SampleBatch, SampleRequest, WeightsMessage, WireError, decode, encode
+from services.learner.checkpoint import load_checkpoint, save_checkpoint
+from services.learner.ddqn import DDQNLearner
+from services.learner.run_dir import RunDir
+from services.replay.batch_codec import batch_from_arrays
+from services.replay.store import Batch, batch_to_tensors
+
+IN_FLIGHT = 3
+"""Sample requests kept in flight (one fetcher thread each)."""
+SAMPLE_TIMEOUT_S = 2.0
+"""How long one sample request waits for replay."""
+MIN_BACKOFF_S, MAX_BACKOFF_S = 0.02, 1.0
+"""Retry delays of a fetcher after a refusal or no answer."""
+RATE_WINDOW_S = 2.0
+"""Window of the updates/s gauge."""
+REFUSALS = frozenset({"not_ready", "rate_limited", "busy"})
+
+
+class LearnerService:
+    """Owns the DDQN learner, its fetchers, weight publishing and checkpoints."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        run: RunDir,
+        graph: GoalGraph,
+        metrics: LearnerMetrics,
+        device: torch.device,
+    ) -> None:
+        self.cfg, self.run_dir, self.metrics, self.device = cfg, run, metrics, device
+        self.keys = Keys(run.name)
+        self.state_size = graph.state_size
+        self.learner = DDQNLearner(QNetwork(graph.state_size, cfg.model.width), cfg.learner, device)
+        self.version = -1  # version of the last published weights
+        if run.latest_checkpoint.exists():
+            self._resume()
+        self.resumed_updates = self.learner.updates
+        self.metrics.updates.inc(self.learner.updates)
+        self.metrics.target_syncs.inc(self.learner.target_syncs)
+        self._batches: queue.Queue[Batch] = queue.Queue(IN_FLIGHT)
+        self._stop = threading.Event()
+        self._ids = itertools.count()
+        self._threads: list[threading.Thread] = []
+        self._latest: bytes = b""
+        self._latest_lock = threading.Lock()
+        self._publisher: zenoh.Publisher | None = None
+        self._declared: list[Any] = []
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def _resume(self) -> None:
+        path = self.run_dir.latest_checkpoint
+        extra = load_checkpoint(path, self.learner)
+        if extra.get("state_size") != self.state_size:
+            raise ValueError(
+                f"{path}: checkpoint state_size {extra.get('state_size')!r} does not match the "
+                f"goal graph's {self.state_size}"
+            )
+        width = extra.get("config", {}).get("model", {}).get("width")
+        if width != self.cfg.model.width:
+            raise ValueError(
+                f"{path}: checkpoint model.width {width!r} does not match model.width "
+                f"{self.cfg.model.width!r} of this run"
+            )
+        self.version = int(extra["weights_version"])
+
+    def checkpoint(self) -> None:
+        """Write ``latest.pt`` with the weights version and the config."""
+        extra = {
+            "weights_version": self.version,
+            "config": config_to_dict(self.cfg),
+            "state_size": self.state_size,
+        }
+        save_checkpoint(self.run_dir.latest_checkpoint, self.learner, extra)
+        self.metrics.checkpoints.inc()
+
+    # -- weights -------------------------------------------------------------------------------
+    def publish(self) -> None:
+        """Publish the online weights as the next version and keep them as the latest."""
+        self.version += 1
+        message = WeightsMessage.from_state_dict(
+            self.learner.online.state_dict(), self.version, self.learner.updates
+        )
+        data = encode(message)
+        with self._latest_lock:
+            self._latest = data
+        if self._publisher is not None:
+            self._publisher.put(data)
+        self.metrics.weights_version.set(self.version)
+
+    def _on_weights_query(self, query: zenoh.Query) -> None:
+        with query:
+            if query.payload is not None and len(query.payload) > 0:
+                self.metrics.malformed.inc()
+                query.reply_err("malformed weights query: weights_latest takes no payload")
+                return
+            with self._latest_lock:
+                data = self._latest
+            query.reply(self.keys.weights_latest, data)
+
+    # -- sampling ------------------------------------------------------------------------------
+    def _fetch_one(self, session: zenoh.Session) -> Batch | str:
+        """One sample request: the batch, or why there is none."""
+        request_id = next(self._ids)
+        request = encode(SampleRequest(request_id, self.cfg.learner.batch_size))
+        started = time.perf_counter()
+        outcome: Batch | str = "no_reply"
+        for reply in session.get(self.keys.sample, payload=request, timeout=SAMPLE_TIMEOUT_S):
+            if reply.err is not None:
+                reason = reply.err.payload.to_bytes()[:64].decode("utf-8", "replace")
+                outcome = reason if reason in REFUSALS else "error"
+                continue
+            try:
+                message = decode(
+                    reply.ok.payload.to_bytes(),
+                    self.cfg.cluster.max_message_bytes,
+                    expect=SampleBatch,
+                )
+                if message.request_id != request_id:
+                    raise ValueError(f"reply to request {message.request_id}, not {request_id}")
+                outcome = batch_from_arrays(message.arrays, self.state_size)
+            except (WireError, ValueError):
+                self.metrics.malformed.inc()
+                outcome = "malformed"
+                continue
+            self.metrics.sample_latency.observe(time.perf_counter() - started)
+        return outcome
+
+    def _fetch_loop(self, session: zenoh.Session) -> None:
+        backoff = MIN_BACKOFF_S
+        while not self._stop.is_set():
+            try:
+                outcome = self._fetch_one(session)
+            except zenoh.ZError:
+                if self._stop.is_set():
+                    return
+                outcome = "error"
+            if isinstance(outcome, str):
+                self.metrics.sample_refused.labels(reason=outcome).inc()
+                self._stop.wait(backoff)
+                backoff = min(2 * backoff, MAX_BACKOFF_S)
+                continue
+            backoff = MIN_BACKOFF_S
+            while not self._stop.is_set():
+                try:
+                    self._batches.put(outcome, timeout=0.2)
+                    break
+                except queue.Full:
+                    continue
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    def start(self, session: zenoh.Session) -> None:
+        """Publish the current weights, then declare the latest-weights queryable and the
+        token (so every answer carries weights), and start the fetchers."""
+        self._publisher = session.declare_publisher(self.keys.weights)
+        self.publish()
+        self._declared.append(
+            session.declare_queryable(self.keys.weights_latest, self._on_weights_query)
+        )
+        self._declared.append(session.liveliness().declare_token(self.keys.alive("learner", 0)))
+        for i in range(IN_FLIGHT):
+            thread = threading.Thread(
+                target=self._fetch_loop, args=(session,), name=f"learner-fetch-{i}", daemon=True
+            )
+            thread.start()
+            self._threads.append(thread)
+
+    def run(self, stop: threading.Event) -> None:
+        """Update until ``stop`` is set, then write a checkpoint."""
+        every = self.cfg.learner.publish_every_updates
+        last_ckpt = time.monotonic()
+        window_start, window_updates = time.monotonic(), self.learner.updates
+        while not stop.is_set():
+            try:
+                batch = self._batches.get(timeout=0.2)
+            except queue.Empty:
+                batch = None
+            if batch is not None:
+                syncs = self.learner.target_syncs
+                info = self.learner.update(batch_to_tensors(batch, self.device))
+                self.metrics.updates.inc()
+                self.metrics.loss.set(float(info["loss"]))
+                self.metrics.target_syncs.inc(self.learner.target_syncs - syncs)
+                if self.learner.updates % every == 0:
+                    self.publish()
+            now = time.monotonic()
+            if now - window_start >= RATE_WINDOW_S:
+                rate = (self.learner.updates - window_updates) / (now - window_start)
+                self.metrics.updates_per_s.set(rate)
+                window_start, window_updates = now, self.learner.updates
+            if now - last_ckpt >= self.cfg.learner.checkpoint_every_s:
+                self.checkpoint()
+                last_ckpt = now
+        self.checkpoint()
+
+    def close(self) -> None:
+        """Stop the fetchers and undeclare everything (the caller closes the session)."""
+        self._stop.set()
+        for entity in reversed(self._declared):
+            entity.undeclare()
+        self._declared.clear()
+        if self._publisher is not None:
+            self._publisher.undeclare()
+            self._publisher = None
+        for thread in self._threads:
+            thread.join(timeout=SAMPLE_TIMEOUT_S + 1.0)

@@ -1,0 +1,382 @@
+"""Replay, learner and planner as real processes on loopback: the insert protocol and its
+rate limit, restore after a restart, learner resume with carried-on versions, malformed
+input on every served key, planner answers."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+import zenoh
+
+from common.bus import Keys, open_session
+from common.config import ClusterConfig, load_config
+from common.goal_graph import default_graph
+from common.metrics import scrape
+from common.wire import (
+    EpisodeMessage,
+    SampleBatch,
+    SampleRequest,
+    WeightsMessage,
+    decode,
+    encode,
+)
+from services.replay.service import insert_slack_steps
+from services.replay.synthetic import synthetic_episode
+
+pytestmark = pytest.mark.timeout(120)
+
+REPO = Path(__file__).resolve().parents[1]
+GRAPH = default_graph()
+START_S = 90.0  # a process start (torch and zenoh imports) on 2 busy cores
+# A tiny, fast learner: 0.03 width and batches of 2 make an update well under a second.
+FAST_LEARNER = [
+    "model.width=0.03",
+    "learner.batch_size=2",
+    "learner.publish_every_updates=1",
+    "run.torch_threads=1",
+]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(condition: Callable[[], object], timeout: float, what: str) -> object:
+    """Poll ``condition`` until it returns a truthy value; fail naming ``what``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+class Service:
+    """A `gspl` service subprocess whose stderr is collected line by line."""
+
+    def __init__(self, args: list[str]) -> None:
+        self.args = args
+        self.lines: list[str] = []
+        self.url = ""
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli.main", *args],
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.lines.append(line.rstrip("\n"))
+
+    def output(self) -> str:
+        return "\n".join(self.lines[-40:])
+
+    def wait_ready(self) -> str:
+        def ready() -> str:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"{self.args[0]} exited early:\n{self.output()}")
+            for line in self.lines:
+                if " ready: " in line:
+                    return line.split("metrics=")[1].split()[0]
+            return ""
+
+        self.url = str(wait_until(ready, START_S, f"{self.args[0]} to be ready"))
+        return self.url
+
+    def metric(self, name: str) -> float:
+        return scrape(self.url).get(name, 0.0)
+
+    def stop(self) -> int:
+        """SIGTERM and wait; the exit code."""
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            raise AssertionError(f"{self.args[0]} ignored SIGTERM:\n{self.output()}") from None
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+
+class Cluster:
+    """Services of one test: unique ports, a tmp runs root, a client session."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.services: list[Service] = []
+        self._session: zenoh.Session | None = None
+
+    def start(self, command: list[str], run: str, sets: list[str] = ()) -> Service:
+        args = [
+            *command,
+            "--run",
+            run,
+            "--preset",
+            "smoke",
+            "--root",
+            str(self.root),
+            "--metrics-port",
+            str(free_port()),
+            "--set",
+            f"cluster.zenoh_listen={self.endpoint}",
+        ]
+        for s in sets:
+            args += ["--set", s]
+        service = Service(args)
+        self.services.append(service)
+        service.wait_ready()
+        return service
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            self._session = open_session(ClusterConfig(zenoh_listen=self.endpoint), {"test"})
+        return self._session
+
+    def query(
+        self, key: str, payload: bytes | str | None = None, timeout: float = 10.0
+    ) -> list[tuple[bool, bytes]]:
+        """(ok, payload) of every reply."""
+        out = []
+        for reply in self.session.get(key, payload=payload, timeout=timeout):
+            if reply.ok is not None:
+                out.append((True, reply.ok.payload.to_bytes()))
+            else:
+                out.append((False, reply.err.payload.to_bytes()))
+        return out
+
+    def query_one(self, key: str, payload: bytes | str | None = None) -> tuple[bool, bytes]:
+        """The single reply to a query, retried while nobody answers (a peer reconnecting)."""
+        replies = wait_until(lambda: self.query(key, payload), 30.0, f"an answer on {key}")
+        assert len(replies) == 1, replies
+        return replies[0]
+
+    def close(self) -> None:
+        if self._session is not None:
+            self._session.close()
+        for service in self.services:
+            if service.alive():
+                service.proc.kill()
+            service.proc.wait(timeout=10)
+
+
+@pytest.fixture
+def cluster(tmp_path: Path) -> Iterator[Cluster]:
+    c = Cluster(tmp_path / "runs")
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+def episode_message(rng: np.random.Generator, index: int, steps: int = 8) -> EpisodeMessage:
+    episode = synthetic_episode(rng, GRAPH, steps)
+    return EpisodeMessage(episode, 0, 0, 0, steps * (index + 1), index)
+
+
+def insert(cluster: Cluster, keys: Keys, message: EpisodeMessage) -> dict:
+    ok, body = cluster.query_one(keys.episodes, encode(message))
+    assert ok, body
+    return json.loads(body)
+
+
+def status(cluster: Cluster, keys: Keys) -> dict:
+    ok, body = cluster.query_one(keys.replay_status)
+    assert ok
+    return json.loads(body)
+
+
+def test_replay_limits_inserts_and_restores_its_episodes_after_a_restart(cluster: Cluster):
+    cfg = load_config("smoke")
+    # The limiter's numbers for the smoke preset: spi 32 * 0.4, learning_starts 40 steps,
+    # tolerance 0.5 and an insert slack of 2 longest episodes (5 steps) per actor (2).
+    assert cfg.replay.samples_per_insert == 12.8
+    assert cfg.learner.learning_starts == 40
+    assert insert_slack_steps(cfg) == 20
+    # Without a learner S = 0, so an insert goes while 0 >= 12.8 * I * 0.5 - 12.8 * 20,
+    # i.e. I <= 40 steps beyond the first 40: eleven 8-step episodes (I = 40 before the
+    # eleventh), and the twelfth (I = 48) is refused.
+    keys = Keys("restore")
+    replay = cluster.start(["replay"], "restore")
+    rng = np.random.default_rng(0)
+    for i in range(11):
+        assert insert(cluster, keys, episode_message(rng, i)) == {
+            "ok": True,
+            "episodes": i + 1,
+            "inserts": i + 1,
+        }
+    refused = insert(cluster, keys, episode_message(rng, 11))
+    assert refused["ok"] is False and refused["reason"] == "rate_limited"
+    assert refused["retry_after_s"] > 0
+    before = status(cluster, keys)
+    assert (before["episodes"], before["steps"], before["inserts"]) == (11, 88, 11)
+    assert replay.metric('gspl_replay_rate_limited_total{side="insert"}') == 1
+    assert replay.metric("gspl_replay_inserts_total") == 11
+    assert replay.stop() == 0
+
+    replay = cluster.start(["replay"], "restore")
+    after = wait_until(
+        lambda: (s := status(cluster, keys))["restoring"] is False and s, 30.0, "the restore"
+    )
+    assert (after["episodes"], after["steps"], after["restored_episodes"]) == (11, 88, 11)
+    assert after["inserts"] == 0
+    assert replay.metric("gspl_replay_restored_episodes") == 11
+    assert replay.metric("gspl_replay_episodes") == 11
+    # Restored steps only fill the minimum size, so inserting goes on at once.
+    assert insert(cluster, keys, episode_message(rng, 12)) == {
+        "ok": True,
+        "episodes": 12,
+        "inserts": 1,
+    }
+
+
+def test_learner_resumes_from_its_checkpoint_with_updates_and_version(cluster: Cluster):
+    keys = Keys("resume")
+    replay = cluster.start(["replay"], "resume", FAST_LEARNER)
+    rng = np.random.default_rng(1)
+    for i in range(10):  # 80 steps, 40 beyond learning_starts
+        assert insert(cluster, keys, episode_message(rng, i))["ok"]
+    learner = cluster.start(["learner"], "resume", FAST_LEARNER)
+    wait_until(lambda: learner.metric("gspl_learner_updates_total") >= 5, 60.0, "5 updates")
+    assert learner.stop() == 0
+    assert replay.stop() == 0
+
+    path = cluster.root / "resume" / "checkpoints" / "latest.pt"
+    saved = torch.load(path, map_location="cpu", weights_only=True)
+    updates, version = saved["learner"]["updates"], saved["extra"]["weights_version"]
+    assert updates >= 5
+    assert version == updates  # version 0 at start, then one publish per update
+    assert saved["extra"]["config"]["model"]["width"] == 0.03
+
+    # A replay that is never ready to sample keeps the resumed learner from updating, so
+    # its state is exactly the checkpoint's.
+    replay = cluster.start(["replay"], "resume", [*FAST_LEARNER, "learner.learning_starts=9999"])
+    learner = cluster.start(["learner"], "resume", FAST_LEARNER)
+    ok, body = cluster.query_one(keys.weights_latest)
+    message = decode(body, expect=WeightsMessage)
+    assert ok and (message.version, message.updates) == (version + 1, updates)
+    assert learner.metric("gspl_learner_updates_total") == updates
+    assert learner.metric("gspl_learner_weights_version") == version + 1
+    assert replay.stop() == 0
+
+    # Replay comes back ready (restoring its episodes); fresh data grants sampling credit.
+    cluster.start(["replay"], "resume", FAST_LEARNER)
+    for i in range(10, 14):
+        assert insert(cluster, keys, episode_message(rng, i))["ok"]
+    wait_until(
+        lambda: learner.metric("gspl_learner_updates_total") > updates, 60.0, "a resumed update"
+    )
+    ok, body = cluster.query_one(keys.weights_latest)
+    assert ok and decode(body, expect=WeightsMessage).version > version + 1
+
+
+def bad_episode_message(rng: np.random.Generator) -> bytes:
+    """A well-formed message whose episode names a structure outside the graph."""
+    message = episode_message(rng, 0)
+    message.episode.structures[1] = len(GRAPH) + 5
+    return encode(message)
+
+
+def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster):
+    keys, fake = Keys("fuzz"), Keys("fake")
+    sets = [*FAST_LEARNER, "cluster.max_message_bytes=1000000"]
+    serve = cluster.start(["serve", "--roles", "replay,planner"], "fuzz", sets)
+    rng = np.random.default_rng(2)
+    noise = [rng.bytes(n) for n in (1, 17, 300, 5000)]
+    not_a_message = msgpack.packb({"v": 1, "kind": "episode"})
+
+    episodes = [
+        *noise,
+        b"",
+        not_a_message,
+        encode(SampleRequest(1, 2)),
+        bad_episode_message(rng),
+        rng.bytes(1_500_000),
+    ]
+    for payload in episodes:
+        ok, body = cluster.query_one(keys.episodes, payload)
+        assert not ok and body.startswith(b"malformed episode"), body
+    samples = [*noise, encode(episode_message(rng, 0)), encode(SampleRequest(3, 5000))]
+    for payload in samples:
+        ok, body = cluster.query_one(keys.sample, payload)
+        assert not ok and (b"malformed" in body or body.startswith(b"bad_request")), body
+    wait_until(
+        lambda: (
+            serve.metric("gspl_replay_malformed_messages_total") == len(episodes) + len(samples)
+        ),
+        10.0,
+        "the replay malformed count",
+    )
+    assert status(cluster, keys)["episodes"] == 0
+    assert insert(cluster, keys, episode_message(rng, 0))["ok"]
+
+    plans = [*noise, b"[1]", b'{"start": ""}', b'{"start": "", "goal": 3}', b" " * 5000]
+    for payload in plans:
+        ok, body = cluster.query_one(keys.plan, payload)
+        assert ok and json.loads(body)["error"].startswith("malformed plan request")
+    assert serve.metric("gspl_planner_malformed_messages_total") == len(plans)
+    ok, body = cluster.query_one(keys.plan, json.dumps({"start": "", "goal": "c_c,_b_,_r_"}))
+    assert ok and json.loads(body) == {"plan": ["c__", "c_c", "c_c,_b_", "c_c,_b_,_r_"]}
+    ok, body = cluster.query_one(keys.plan, json.dumps({"start": "c__", "goal": "__c"}))
+    assert ok and "cannot be reached" in json.loads(body)["error"]
+    ok, body = cluster.query_one(keys.plan, json.dumps({"start": "x", "goal": "c__"}))
+    assert ok and "unknown layer" in json.loads(body)["error"]
+    assert serve.metric('gspl_planner_queries_total{outcome="plan"}') == 1
+    assert serve.metric('gspl_planner_queries_total{outcome="error"}') == 2
+
+    # A learner whose "replay" answers garbage: a fake sample queryable run by the test.
+    bad_batches = [
+        rng.bytes(64),
+        encode(SampleBatch(0, {"heightmap": np.zeros((2, 90, 90), np.uint8)})),
+        encode(episode_message(rng, 0)),
+    ]
+    served = []
+
+    def fake_replay(query: zenoh.Query) -> None:
+        with query:
+            query.reply(fake.sample, bad_batches[len(served) % len(bad_batches)])
+            served.append(1)
+
+    queryable = cluster.session.declare_queryable(fake.sample, fake_replay)
+    try:
+        learner = cluster.start(["learner"], "fake", sets)
+        wait_until(
+            lambda: learner.metric("gspl_learner_malformed_messages_total") >= 6,
+            30.0,
+            "the learner to count malformed batches",
+        )
+    finally:
+        queryable.undeclare()
+    for payload in noise:
+        ok, body = cluster.query_one(fake.weights_latest, payload)
+        assert not ok and body.startswith(b"malformed weights query")
+    ok, body = cluster.query_one(fake.weights_latest)
+    assert ok and decode(body, expect=WeightsMessage).version == 0
+    assert learner.metric("gspl_learner_updates_total") == 0
+    assert serve.alive() and learner.alive()
+    assert status(cluster, keys)["episodes"] == 1
+    assert serve.stop() == 0 and learner.stop() == 0

@@ -1,0 +1,281 @@
+"""The cluster supervisor, cluster files and dashboard figures, with stand-in child processes.
+
+The children are a small shell script in place of the Python interpreter: it prints a
+ready line like a service and waits; on SIGTERM it appends its role to a file and exits.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cluster_testing as ct
+import pytest
+from rich.console import Console
+
+from services.cluster.cluster_file import (
+    ClusterState,
+    ProcessRecord,
+    read_cluster,
+    read_scale,
+    write_cluster,
+    write_scale,
+)
+from services.cluster.dashboard import build_snapshot, labelled, render, summary_line
+from services.cluster.processes import LaunchSpec, next_free_port
+from services.cluster.supervisor import Supervisor, restart_delay
+
+FAKE = """#!/bin/bash
+# argv: -m services.cli.main ROLE --run NAME ... --metrics-port PORT
+role="$3"
+port="${@: -1}"
+trap 'echo "$role" >> "$ORDER_FILE"; exit 0' TERM
+echo "gspl $role ready: role=$role pid=$$ metrics=http://127.0.0.1:$port/metrics zenoh=x"
+sleep 60 &
+wait $!
+"""
+
+
+def _until(what: str, check: Callable[[], bool], sup: Supervisor, timeout: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        sup.tick()
+        if check():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}: {read_cluster(sup.run_path)}")
+
+
+@pytest.fixture
+def supervisor(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    script = tmp_path / "fake-python"
+    script.write_text(FAKE)
+    script.chmod(script.stat().st_mode | stat.S_IXUSR)
+    monkeypatch.setenv("ORDER_FILE", str(tmp_path / "order"))
+    spec = LaunchSpec(run="t", preset="smoke", overrides=("cluster.actors=2",), python=str(script))
+    run_path = tmp_path / "runs" / "t"
+    run_path.mkdir(parents=True)
+    sup = Supervisor(spec, run_path, 2, next_free_port(20000, set()), "tcp/127.0.0.1:1", tmp_path)
+    yield sup
+    for child in sup.children + sup.retiring:
+        child.signal(signal.SIGKILL)
+
+
+def _running(sup: Supervisor) -> list[ProcessRecord]:
+    return [p for p in read_cluster(sup.run_path).processes if p.state == "running"]
+
+
+def test_launch_restart_scale_and_ordered_stop(supervisor: Supervisor, tmp_path: Path) -> None:
+    sup = supervisor
+    write_scale(sup.run_path, 5)  # left by a killed run: must not be followed
+    sup.start()
+    _until("all running", lambda: len(_running(sup)) == 4, sup)
+    state = read_cluster(sup.run_path)
+    assert state.supervisor_pid == os.getpid() and state.actors_target == 2
+    assert [(p.role, p.id) for p in state.processes] == [
+        ("replay", 0),
+        ("learner", 0),
+        ("actor", 0),
+        ("actor", 1),
+    ]
+    ports = [int(p.metrics_url.rsplit(":", 1)[1].split("/")[0]) for p in state.processes]
+    assert len(set(ports)) == 4
+    assert all(p.zenoh == "tcp/127.0.0.1:1" and p.restarts == 0 for p in state.processes)
+    replay_args = sup.spec.argv("replay", 0, 1)
+    assert replay_args[-2:] == ["--metrics-port", "1"] and "--id" not in replay_args
+    assert sup.spec.argv("actor", 3, 1)[3:7] == ["actor", "--run", "t", "--id"]
+
+    victim = next(p for p in state.processes if p.role == "actor" and p.id == 1)
+    os.kill(victim.pid, signal.SIGKILL)
+
+    def restarted() -> bool:
+        record = next(p for p in _running(sup) if (p.role, p.id) == ("actor", 1))
+        return record.restarts == 1 and record.pid != victim.pid
+
+    _until("actor 1 restarted", lambda: _safe(restarted), sup)
+    assert sup.restarts == 1
+
+    write_scale(sup.run_path, 3)
+    _until("three actors", lambda: len([p for p in _running(sup) if p.role == "actor"]) == 3, sup)
+    assert sorted(c.ident for c in sup.actors()) == [0, 1, 2]
+    write_scale(sup.run_path, 1)
+    _until(
+        "one actor left",
+        lambda: [p.id for p in read_cluster(sup.run_path).processes if p.role == "actor"] == [0],
+        sup,
+    )
+    assert read_cluster(sup.run_path).actors_target == 1
+    assert (tmp_path / "order").read_text().split() == ["actor", "actor"]
+
+    pids = [p.pid for p in read_cluster(sup.run_path).processes]
+    sup.stop()
+    assert (tmp_path / "order").read_text().split() == ["actor"] * 3 + ["learner", "replay"]
+    assert not (sup.run_path / "cluster.json").exists()
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
+def _safe(check: Callable[[], bool]) -> bool:
+    """``check()``, False while the record it looks for is missing (between restarts)."""
+    try:
+        return check()
+    except StopIteration:
+        return False
+
+
+def test_restart_delay_doubles_up_to_the_cap() -> None:
+    assert [restart_delay(n) for n in (1, 2, 3, 4, 5, 6, 7)] == [1, 2, 4, 8, 16, 30, 30]
+    with pytest.raises(ValueError, match="crash streak"):
+        restart_delay(0)
+
+
+def test_cluster_and_scale_files_round_trip(tmp_path: Path) -> None:
+    record = ProcessRecord("actor", 3, 42, "http://x/metrics", "tcp/a:1", 2, "running", "l.log")
+    state = ClusterState("r", 7, "tcp/a:1", 4, 1.5, 2.5, [record])
+    write_cluster(tmp_path, state)
+    assert read_cluster(tmp_path) == state
+    (tmp_path / "cluster.json").write_text("{")
+    with pytest.raises(ValueError, match="cluster.json is not a valid cluster file"):
+        read_cluster(tmp_path)
+    with pytest.raises(FileNotFoundError, match="no running cluster"):
+        read_cluster(tmp_path / "missing")
+    assert read_scale(tmp_path) is None
+    write_scale(tmp_path, 5)
+    assert read_scale(tmp_path) == 5
+    for bad in ('{"actors": -1}', '{"actors": true}', '{"actors": "2"}', "[]", "{"):
+        (tmp_path / "scale.json").write_text(bad)
+        assert read_scale(tmp_path) is None, bad
+    with pytest.raises(ValueError, match="actor count"):
+        write_scale(tmp_path, -1)
+
+
+def test_launch_spec_command_lines() -> None:
+    spec = LaunchSpec("r", "cpu", Path("/c.toml"), ("a.b=1",), Path("/runs"), python="py")
+    assert spec.argv("learner", 0, 9101) == [
+        *("py", "-m", "services.cli.main", "learner", "--run", "r", "--preset", "cpu"),
+        *("--config", "/c.toml", "--set", "a.b=1", "--root", "/runs", "--metrics-port", "9101"),
+    ]
+    assert spec.argv("actor", 2, 9102) == [
+        *("py", "-m", "services.cli.main", "actor", "--run", "r", "--id", "2"),
+        *("--preset", "cpu", "--config", "/c.toml", "--set", "a.b=1", "--metrics-port", "9102"),
+    ]
+    with pytest.raises(ValueError, match="unknown role 'planer'"):
+        spec.argv("planer", 0, 1)
+
+
+def _actor_page(goal_counts: dict[tuple[str, str], tuple[int, int]], sps: float, lag: float):
+    page = {
+        "gspl_actor_env_steps_total": 100.0,
+        "gspl_actor_env_steps_per_s": sps,
+        "gspl_actor_episodes_total": 25.0,
+        "gspl_actor_policy_lag": lag,
+    }
+    for (goal, kind), (attempts, successes) in goal_counts.items():
+        labels = f'{{goal="{goal}",kind="{kind}"}}'
+        page[f"gspl_actor_goal_attempts_total{labels}"] = float(attempts)
+        page[f"gspl_actor_goal_successes_total{labels}"] = float(successes)
+    return page
+
+
+def test_snapshot_sums_actors_and_reads_services() -> None:
+    pages = {
+        "actor": [
+            _actor_page({("c_c", "end_goal"): (4, 1), ("c__", "subgoal"): (4, 3)}, 10.0, 1.0),
+            _actor_page({("c_c", "end_goal"): (6, 4), ("_b_", "end_goal"): (2, 0)}, 5.5, 3.0),
+        ],
+        "replay": [
+            {"gspl_replay_episodes": 250.0, "gspl_replay_steps": 1000.0},
+        ],
+        "learner": [
+            {
+                "gspl_learner_updates_total": 40.0,
+                "gspl_learner_updates_per_s": 2.5,
+                "gspl_learner_loss": 0.125,
+                "gspl_learner_weights_version": 8.0,
+            }
+        ],
+    }
+    s = build_snapshot(pages, actors_target=3, restarts=2, replay_capacity=1000)
+    assert (s.actors_alive, s.actors_target, s.restarts) == (2, 3, 2)
+    assert (s.env_steps, s.env_steps_per_s, s.episodes) == (200.0, 15.5, 50.0)
+    assert (s.replay_episodes, s.replay_fill, s.replay_steps) == (250.0, 0.25, 1000.0)
+    assert (s.updates, s.updates_per_s, s.loss, s.weights_version) == (40.0, 2.5, 0.125, 8.0)
+    assert s.policy_lag == 3.0 and s.samples_per_insert is None
+    rates = {(g.goal, g.kind): (g.attempts, g.successes, g.rate) for g in s.goals}
+    assert rates == {
+        ("c_c", "end_goal"): (10.0, 5.0, 0.5),
+        ("_b_", "end_goal"): (2.0, 0.0, 0.0),
+        ("c__", "subgoal"): (4.0, 3.0, 0.75),
+    }
+    assert s.success_rate("end_goal") == pytest.approx(5 / 12)
+    line = summary_line(s, 12.0)
+    assert "actors 2/3" in line and "15.5/s" in line and "v8" in line and "end 41.7%" in line
+    out = io.StringIO()
+    Console(file=out, width=120).print(render(s, "demo", 12.0))
+    text = out.getvalue()
+    assert "c_c" in text and "50.0%" in text and "75.0%" in text and "'demo'" in text
+    empty = build_snapshot({}, 1, 0, 10)
+    assert empty.actors_alive == 0 and empty.replay_fill is None
+    assert empty.success_rate("end_goal") is None and "replay - ep" in summary_line(empty, 0)
+
+
+def test_labelled_parses_label_sets() -> None:
+    page = {
+        'gspl_actor_goal_attempts_total{goal="c_c,_b_",kind="end_goal"}': 3.0,
+        "gspl_actor_goal_attempts_total": 9.0,
+        'gspl_other{goal="x"}': 1.0,
+    }
+    assert list(labelled(page, "gspl_actor_goal_attempts_total")) == [
+        ({"goal": "c_c,_b_", "kind": "end_goal"}, 3.0),
+        ({}, 9.0),
+    ]
+    assert list(labelled(page, "missing")) == []
+
+
+def test_guard_stops_the_child_when_its_parent_dies() -> None:
+    code = (
+        "import os, subprocess, sys, time\n"
+        "guard = [sys.executable, '-m', 'services.cluster.guard', str(os.getpid())]\n"
+        "child = subprocess.Popen([*guard, '/bin/sleep', '60'])\n"
+        "print(child.pid, flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert parent.stdout is not None
+        child = int(parent.stdout.readline())
+        ct.wait_for(
+            "the guard to exec the command",
+            lambda: Path(f"/proc/{child}/cmdline").read_bytes().startswith(b"/bin/sleep"),
+            10.0,
+        )
+        parent.kill()
+        parent.wait()
+        ct.wait_for("the orphaned child to stop", lambda: not ct.running(child), 10.0)
+    finally:
+        parent.kill()
+        parent.wait()
+
+
+def test_guard_refuses_bad_arguments_and_a_dead_parent() -> None:
+    usage = subprocess.run(
+        [sys.executable, "-m", "services.cluster.guard", "x", "/bin/true"],
+        capture_output=True,
+        text=True,
+    )
+    assert usage.returncode != 0 and "usage:" in usage.stderr
+    orphan = subprocess.run(
+        [sys.executable, "-m", "services.cluster.guard", "1", "/bin/echo", "ran"],
+        capture_output=True,
+        text=True,
+    )
+    assert orphan.returncode != 0 and "has already exited" in orphan.stderr
+    assert "ran" not in orphan.stdout
