@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import os
-import signal
 import socket
-import threading
 import zlib
 from typing import Annotated
 
@@ -17,6 +15,7 @@ from services.cli.config_cmd import (
     PresetOption,
     resolve_config,
 )
+from services.cli.signals import stop_on_signals
 
 ACTOR_ID_ENV = "GSPL_ACTOR_ID"
 
@@ -40,19 +39,6 @@ def resolve_actor_id(text: str, hostname: str | None = None) -> int:
     if digits and len(digits) < len(stem) and stem[-len(digits) - 1] in "-_":
         return int(digits)
     return zlib.crc32(host.encode()) & 0x7FFFFFFF
-
-
-def stop_on_signals() -> threading.Event:
-    """An event set by the first SIGINT or SIGTERM; a second one acts as the default."""
-    stop = threading.Event()
-
-    def handler(signum: int, frame: object) -> None:
-        stop.set()
-        signal.signal(signum, signal.SIG_DFL)
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, handler)
-    return stop
 
 
 def actor(

@@ -9,9 +9,7 @@ service undeclares its keys, the session closes.
 from __future__ import annotations
 
 import os
-import signal
 import sys
-import threading
 from pathlib import Path
 from typing import Annotated
 
@@ -23,6 +21,7 @@ from services.cli.config_cmd import (
     PresetOption,
     resolve_config,
 )
+from services.cli.signals import stop_on_signals
 
 ROLES = ("replay", "learner", "planner")
 
@@ -36,19 +35,6 @@ RootOption = Annotated[Path, typer.Option("--root", help="Folder of runs.")]
 
 def _log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
-
-
-def _stop_event() -> threading.Event:
-    """Set by the first SIGINT or SIGTERM; a second signal acts as the default."""
-    stop = threading.Event()
-
-    def handler(signum: int, frame: object) -> None:
-        stop.set()
-        signal.signal(signum, signal.SIG_DFL)
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, handler)
-    return stop
 
 
 def parse_roles(text: str) -> list[str]:
@@ -72,7 +58,7 @@ def serve_roles(
 ) -> None:
     """Run ``roles`` in this process until SIGINT/SIGTERM."""
     cfg = resolve_config(preset, config_file, [f"run.name={run}", *(overrides or [])])
-    stop = _stop_event()
+    stop = stop_on_signals()
 
     import torch
     import zenoh
