@@ -96,9 +96,10 @@ def test_cpu_preset_values() -> None:
     cfg = load_config("cpu")
     assert (cfg.model.width, cfg.env.num_envs, cfg.replay.capacity_episodes) == (0.25, 2, 5000)
     assert (cfg.run.env_steps, cfg.run.max_height, cfg.run.torch_threads) == (20_000, 1, 2)
-    assert cfg.eval.trials == 20
+    assert (cfg.eval.trials, cfg.eval.every_env_steps, cfg.env.settle_steps) == (20, 2500, 40)
     paper = load_config("paper")
-    assert cfg.learner == paper.learner
+    assert cfg.learner == replace(paper.learner, updates_per_env_step=0.2)
+    assert cfg.replay.samples_per_insert == 32 * 0.2
     assert cfg.policy == replace(paper.policy, eps_anneal_steps=20_000)
 
 
