@@ -47,14 +47,22 @@ def peaked_map() -> np.ndarray:
     return q
 
 
-def test_eps_zero_is_the_pure_argmax_and_draws_nothing() -> None:
+def test_greedy_is_the_pure_argmax_and_draws_nothing() -> None:
     rng = np.random.default_rng(0)
     before = rng.bit_generator.state
     q = np.random.default_rng(1).normal(size=(90, 90))
     px, py = np.unravel_index(np.argmax(q), q.shape)
-    assert select_action(q, 0.0, rng) == (px, py)
-    assert select_action(torch.from_numpy(q), 0.0, rng) == (px, py)
+    assert select_action(q, None, rng) == (px, py)
+    assert select_action(torch.from_numpy(q), None, rng) == (px, py)
     assert rng.bit_generator.state == before
+
+
+def test_eps_zero_keeps_the_end_noise_of_training() -> None:
+    q = np.zeros((90, 90))
+    q[10, 10], q[50, 50] = 1.0, 0.99  # closer than the 0.05 end noise
+    rng = np.random.default_rng(0)
+    picks = {select_action(q, 0.0, rng) for _ in range(200)}
+    assert picks == {(10, 10), (50, 50)}
 
 
 def test_small_eps_mostly_argmax_large_eps_spread() -> None:
@@ -115,7 +123,7 @@ def test_policy_batches_observations(policy: Policy) -> None:
                 torch.tensor([o.holding]),
             )[0].numpy()
             np.testing.assert_allclose(maps[i], single, rtol=1e-5, atol=1e-6)
-    actions = policy.act(obs, states, goals, 0.0, np.random.default_rng(0))
+    actions = policy.act(obs, states, goals, None, np.random.default_rng(0))
     assert actions == [np.unravel_index(int(np.argmax(m)), m.shape) for m in maps]
 
 

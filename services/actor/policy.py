@@ -2,9 +2,9 @@
 
 Following the paper, epsilon sets both the Gaussian noise added to the Q-map (std
 ``eps*noise_std_start + (1-eps)*noise_std_end``) and the probability of acting at a
-uniformly random pixel (``eps*random_pixel_prob``). At exactly ``eps == 0`` the action
-is the pure argmax of the Q-map, with no noise, so evaluation is greedy and draws
-nothing from the generator; any ``eps > 0`` adds noise of the scheduled std.
+uniformly random pixel (``eps*random_pixel_prob``); at ``eps == 0`` training still
+adds the end noise. ``eps=None`` is the greedy policy of evaluation: the pure argmax,
+drawing nothing from the generator.
 """
 
 from __future__ import annotations
@@ -54,17 +54,19 @@ def exploration(eps: float, config: PolicyConfig | None = None) -> tuple[float, 
 
 def select_action(
     qmap: np.ndarray | torch.Tensor,
-    eps: float,
+    eps: float | None,
     rng: np.random.Generator,
     config: PolicyConfig | None = None,
 ) -> Pixel:
     """Pixel (px, py) of a (H, W) Q-map: a uniformly random pixel with the random-pixel
-    probability, else the argmax of the Q-map plus Gaussian noise (none at eps == 0)."""
+    probability, else the argmax of the Q-map plus Gaussian noise. Training keeps the
+    end noise (``noise_std_end``) at eps == 0 as the paper does; ``eps=None`` is the
+    greedy policy of evaluation (pure argmax, draws nothing)."""
     q = qmap.detach().cpu().numpy() if isinstance(qmap, torch.Tensor) else np.asarray(qmap)
     if q.ndim != 2:
         raise ValueError(f"qmap must be 2-D (H, W), got shape {q.shape}")
-    noise_std, random_prob = exploration(eps, config)
-    if eps > 0.0:
+    if eps is not None:
+        noise_std, random_prob = exploration(eps, config)
         if rng.random() < random_prob:
             return int(rng.integers(q.shape[0])), int(rng.integers(q.shape[1]))
         q = q + rng.normal(0.0, noise_std, size=q.shape)
@@ -129,10 +131,10 @@ class Policy:
         observations: Sequence[Observation],
         states: Sequence[AbstractState],
         goals: Sequence[int],
-        eps: float,
+        eps: float | None,
         rng: np.random.Generator,
     ) -> list[Pixel]:
         """One epsilon-greedy pixel per observation (state = current abstract state,
-        goal = the structure index pursued)."""
+        goal = the structure index pursued); ``eps=None`` acts greedily."""
         maps = self.q_maps(observations, states, goals)
         return [select_action(q, eps, rng, self.config) for q in maps]

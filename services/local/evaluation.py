@@ -43,7 +43,7 @@ def greedy_evaluation(
     device: torch.device,
     on_episode: Callable[[EpisodeOutcome], None] | None = None,
 ) -> list[GoalResult]:
-    """Run the policy with epsilon 0 over ``goals``, ``trials`` episodes each."""
+    """Run the greedy policy (no exploration noise) over ``goals``, ``trials`` episodes each."""
     policy = Policy(model, graph, device, cfg.policy)
     rng = np.random.default_rng([cfg.run.seed, 99])
 
@@ -52,7 +52,7 @@ def greedy_evaluation(
             [p.observation for p in inputs],
             [p.state for p in inputs],
             [p.goal for p in inputs],
-            0.0,
+            None,
             rng,
         )
 
