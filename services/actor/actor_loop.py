@@ -143,13 +143,7 @@ class ActorLoop:
         )
 
     def _choose(self, inputs: list[PolicyInput]) -> list[tuple[int, int]]:
-        return self.policy.act(
-            [p.observation for p in inputs],
-            [p.state for p in inputs],
-            [p.goal for p in inputs],
-            self.epsilon(),
-            self.policy_rng,
-        )
+        return self.policy.choose(inputs, self.epsilon(), self.policy_rng)
 
     def close(self) -> None:
         """Release the simulators."""

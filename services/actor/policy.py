@@ -19,6 +19,7 @@ from common.config import PolicyConfig
 from common.episode import Observation
 from common.goal_graph import AbstractState, GoalGraph
 from common.model import QNetwork
+from services.actor.episode_loop import PolicyInput
 
 Pixel = tuple[int, int]
 
@@ -138,3 +139,15 @@ class Policy:
         goal = the structure index pursued); ``eps=None`` acts greedily."""
         maps = self.q_maps(observations, states, goals)
         return [select_action(q, eps, rng, self.config) for q in maps]
+
+    def choose(
+        self, inputs: Sequence[PolicyInput], eps: float | None, rng: np.random.Generator
+    ) -> list[Pixel]:
+        """``act`` on the inputs of an episode loop (observation, state, conditioning goal)."""
+        return self.act(
+            [p.observation for p in inputs],
+            [p.state for p in inputs],
+            [p.goal for p in inputs],
+            eps,
+            rng,
+        )

@@ -48,13 +48,7 @@ def greedy_evaluation(
     rng = np.random.default_rng([cfg.run.seed, 99])
 
     def choose(inputs: Sequence[PolicyInput]) -> list[tuple[int, int]]:
-        return policy.act(
-            [p.observation for p in inputs],
-            [p.state for p in inputs],
-            [p.goal for p in inputs],
-            None,
-            rng,
-        )
+        return policy.choose(inputs, None, rng)
 
     return evaluate(
         envs, graph, goals, trials, choose, cfg.run.method, cfg.policy.subgoal_max_steps, on_episode

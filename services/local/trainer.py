@@ -142,13 +142,7 @@ class LocalTrainer:
 
     def _choose(self, inputs: list[PolicyInput]) -> list[tuple[int, int]]:
         eps = self.schedule(self.counters.env_steps)
-        return self.policy.act(
-            [p.observation for p in inputs],
-            [p.state for p in inputs],
-            [p.goal for p in inputs],
-            eps,
-            self.rngs["policy"],
-        )
+        return self.policy.choose(inputs, eps, self.rngs["policy"])
 
     def _record(self, outcome: EpisodeOutcome) -> None:
         c, w = self.counters, self.window
