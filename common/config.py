@@ -70,6 +70,7 @@ class LearnerConfig:
     target_update_period: int = 1000  # optimizer steps between hard target copies
     updates_per_env_step: float = 0.4
     grad_clamp: float = 1.0  # element-wise gradient clamp
+    precision: str = "fp32"  # fp32 | bf16 (autocast forward passes; weights and Adam stay fp32)
     learning_starts: int = 320  # env steps before the first update
     publish_every_updates: int = 50  # weights broadcast period (distributed)
     checkpoint_every_s: float = 300.0
@@ -449,6 +450,7 @@ _RULES: dict[str, Rule] = {
     "learner.target_update_period": _positive,
     "learner.updates_per_env_step": _positive,
     "learner.grad_clamp": _positive,
+    "learner.precision": _one_of("fp32", "bf16"),
     "learner.learning_starts": _at_least(0),
     "learner.publish_every_updates": _positive,
     "learner.checkpoint_every_s": _positive,

@@ -126,6 +126,8 @@ def test_bad_config_and_state_are_named() -> None:
         DDQNLearner(small_model(), LearnerConfig(target_update_period=0), CPU)
     with pytest.raises(ValueError, match="grad_clamp"):
         DDQNLearner(small_model(), LearnerConfig(grad_clamp=0.0), CPU)
+    with pytest.raises(ValueError, match="precision.*'fp16'"):
+        DDQNLearner(small_model(), LearnerConfig(precision="fp16"), CPU)
     learner = DDQNLearner(small_model(), LearnerConfig(), CPU)
     state = learner.state_dict()
     del state["optimizer"]
@@ -141,3 +143,26 @@ def test_loss_falls_on_a_tiny_synthetic_problem() -> None:
     losses = [learner.update(batch(store, 16))["loss"] for _ in range(60)]
     first, last = np.mean(losses[:10]), np.mean(losses[-10:])
     assert last < 0.5 * first, (first, last)
+
+
+def test_bf16_targets_stay_float32_and_track_the_fp32_ones() -> None:
+    torch.manual_seed(0)
+    fp32 = DDQNLearner(small_model(), LearnerConfig(), CPU)
+    bf16 = DDQNLearner(small_model(), LearnerConfig(precision="bf16"), CPU)
+    bf16.online.load_state_dict(fp32.online.state_dict())
+    bf16.sync_target()
+    b = batch(filled_store())
+    exact, approx = fp32.targets(b), bf16.targets(b)
+    assert approx.dtype == torch.float32
+    assert torch.allclose(approx, exact, atol=0.05), (approx, exact)
+
+
+def test_bf16_updates_learn_the_tiny_problem_too() -> None:
+    torch.manual_seed(0)
+    config = LearnerConfig(lr=1e-3, precision="bf16")
+    learner = DDQNLearner(small_model(), config, CPU)
+    store = filled_store(seed=1, episodes=20)
+    losses = [learner.update(batch(store, 16))["loss"] for _ in range(60)]
+    assert all(np.isfinite(losses))
+    assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
+    assert all(p.dtype == torch.float32 for p in learner.online.parameters())

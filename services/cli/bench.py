@@ -17,6 +17,9 @@ def learner(
     updates: int = typer.Option(5, "--updates", help="Timed updates per width and path."),
     threads: int = typer.Option(0, "--threads", help="Torch threads; 0 = torch default."),
     device: str = typer.Option("cpu", "--device", help="auto | cpu | cuda | cuda:N."),
+    precision: str = typer.Option(
+        "fp32,bf16", "--precision", help="Comma-separated learner precisions: fp32, bf16."
+    ),
 ) -> None:
     """DDQN update rate (batch 32) and action latency at the paper and CPU widths."""
     # Imported here so other `gspl` commands do not pay torch's import time.
@@ -24,7 +27,12 @@ def learner(
     from services.learner.bench import run_learner_bench
 
     try:
-        result = run_learner_bench(updates=updates, threads=threads, device=torch_device(device))
+        result = run_learner_bench(
+            updates=updates,
+            threads=threads,
+            device=torch_device(device),
+            precisions=[p.strip() for p in precision.split(",") if p.strip()],
+        )
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None

@@ -4,6 +4,7 @@ For each width, the full update (sample from a filled ReplayStore of synthetic e
 ``batch_to_tensors``, ``DDQNLearner.update``) is timed against a bare update of the
 same learner on one pre-made batch; the two are interleaved so machine load hits both
 alike. Their rate ratio says whether replay and conversion cost anything (target >= 0.9).
+Each width is measured at both learner precisions (fp32, bf16 autocast).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE, Observation
 from common.goal_graph import AbstractState, default_graph
 from common.model import QNetwork, parameter_count
 from services.actor.policy import Policy
-from services.learner.ddqn import DDQNLearner
+from services.learner.ddqn import PRECISIONS, DDQNLearner
 from services.replay.store import ReplayStore, batch_to_tensors
 from services.replay.synthetic import synthetic_episode
 
@@ -60,16 +61,22 @@ def _action_latency_ms(model: QNetwork, device: torch.device, repeats: int) -> f
 
 
 def bench_width(
-    width: float, updates: int, device: torch.device, batch_size: int = 32, seed: int = 0
+    width: float,
+    updates: int,
+    device: torch.device,
+    batch_size: int = 32,
+    seed: int = 0,
+    precision: str = "fp32",
 ) -> dict[str, Any]:
-    """Figures for one network width."""
+    """Figures for one network width at one learner precision."""
     graph = default_graph()
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     store = ReplayStore(STORE_EPISODES, graph, seed=seed)
     for _ in range(STORE_EPISODES):
         store.add(synthetic_episode(rng, graph, int(rng.integers(1, 26))))
-    learner = DDQNLearner(QNetwork(graph.state_size, width), LearnerConfig(), device)
+    config = LearnerConfig(precision=precision)
+    learner = DDQNLearner(QNetwork(graph.state_size, width), config, device)
     premade = batch_to_tensors(store.sample(batch_size), device)
 
     def bare() -> None:
@@ -86,6 +93,7 @@ def bench_width(
         full_s += _timed(full, device)
     return {
         "width": width,
+        "precision": precision,
         "parameters": parameter_count(learner.online),
         "updates_per_s": updates / full_s,
         "bare_updates_per_s": updates / bare_s,
@@ -102,12 +110,16 @@ def run_learner_bench(
     device: torch.device | None = None,
     widths: Sequence[float] = (PAPER_WIDTH, CPU_WIDTH),
     batch_size: int = 32,
+    precisions: Sequence[str] = PRECISIONS,
 ) -> dict[str, Any]:
     """The whole benchmark as one JSON-ready dict."""
     if updates < 1:
         raise ValueError(f"updates must be >= 1, got {updates}")
     if threads < 0:
         raise ValueError(f"threads must be >= 0, got {threads}")
+    unknown = [p for p in precisions if p not in PRECISIONS]
+    if unknown or not precisions:
+        raise ValueError(f"precisions must be among {PRECISIONS}, got {list(precisions)}")
     if threads:
         torch.set_num_threads(threads)
     dev = device or torch.device("cpu")
@@ -117,5 +129,9 @@ def run_learner_bench(
         "threads": torch.get_num_threads(),
         "batch_size": batch_size,
         "updates": updates,
-        "widths": [bench_width(w, updates, dev, batch_size) for w in widths],
+        "widths": [
+            bench_width(w, updates, dev, batch_size, precision=p)
+            for w in widths
+            for p in precisions
+        ],
     }

@@ -6,10 +6,15 @@ with ``a* = argmax_a Q_online(s', a)`` over the head the next holding flag selec
 The loss is the mean squared TD error; every gradient element is clamped to
 ``+-grad_clamp`` before the Adam step; the target network is a hard copy of the online
 one after every ``target_update_period`` optimizer steps.
+
+``precision = "bf16"`` runs the three forward passes (and so the backward) under
+bfloat16 autocast; weights, Adam state, the TD target and the loss stay float32. On
+CPUs with AMX or AVX-512 BF16 this roughly halves the cost of an update.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 from collections.abc import Callable
 from typing import Any
@@ -36,6 +41,9 @@ def td_target(
     return (reward - 1.0) + gamma * value * (1.0 - reward)
 
 
+PRECISIONS = ("fp32", "bf16")
+
+
 class DDQNLearner:
     """Online and target Q-networks with their Adam optimizer and update counters."""
 
@@ -51,6 +59,8 @@ class DDQNLearner:
             )
         if config.grad_clamp <= 0:
             raise ValueError(f"grad_clamp must be > 0, got {config.grad_clamp}")
+        if config.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {config.precision!r}")
         self.config = config
         self.device = device or torch.device("cpu")
         online = model if isinstance(model, nn.Module) else model()
@@ -60,20 +70,29 @@ class DDQNLearner:
         self.updates = 0
         self.target_syncs = 0
 
+    def _autocast(self) -> contextlib.AbstractContextManager[None]:
+        if self.config.precision == "fp32":
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=torch.bfloat16)
+
     def targets(self, batch: TensorBatch) -> torch.Tensor:
-        """TD targets (B,) of a batch, without gradients."""
+        """TD targets (B,) of a batch, without gradients (float32 at any precision)."""
         with torch.no_grad():
             args = (batch.next_heightmap, batch.next_in_hand, batch.next_state_goal)
-            next_online = self.online(*args, batch.next_holding)
-            next_target = self.target(*args, batch.next_holding)
-            return td_target(batch.reward, next_online, next_target, self.config.gamma)
+            with self._autocast():
+                next_online = self.online(*args, batch.next_holding)
+                next_target = self.target(*args, batch.next_holding)
+            return td_target(
+                batch.reward, next_online.float(), next_target.float(), self.config.gamma
+            )
 
     def update(self, batch: TensorBatch) -> dict[str, float | int]:
         """One optimizer step on a batch; returns loss, mean Q(s, a) and target_syncs."""
         target = self.targets(batch)
-        q = self.online(batch.heightmap, batch.in_hand, batch.state_goal, batch.holding)
+        with self._autocast():
+            q = self.online(batch.heightmap, batch.in_hand, batch.state_goal, batch.holding)
         rows = torch.arange(q.shape[0], device=q.device)
-        q_taken = q[rows, batch.action[:, 0], batch.action[:, 1]]
+        q_taken = q[rows, batch.action[:, 0], batch.action[:, 1]].float()
         loss = F.mse_loss(q_taken, target)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
