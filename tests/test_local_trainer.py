@@ -47,6 +47,10 @@ def test_training_writes_metrics_checkpoint_and_replay(trained):
     assert run.latest_checkpoint.exists() and run.config.exists()
     assert set(last["goals/attempts"]) <= {"c_c", "_b_", "_r_"}
     assert sum(last["goals/attempts"].values()) == last["episodes"]
+    assert set(last["subgoals/attempts"]) <= {"c__", "c_c", "_b_", "_r_"}
+    assert sum(last["subgoals/attempts"].values()) >= last["episodes"]
+    for name, won in last["subgoals/successes"].items():
+        assert 0 <= won <= last["subgoals/attempts"][name]
 
 
 def test_resume_carries_on_counters_replay_and_updates(trained):
@@ -57,10 +61,13 @@ def test_resume_carries_on_counters_replay_and_updates(trained):
         assert trainer.counters.env_steps == last["env_steps"]
         assert trainer.learner.updates == last["updates"]
         assert len(trainer.store) == last["episodes"]
+        assert trainer.counters.goal_attempts == last["goals/attempts"]
+        assert trainer.counters.subgoal_successes == last["subgoals/successes"]
         after = trainer.train()
     finally:
         trainer.close()
     assert after["env_steps"] >= 72
+    assert sum(after["goals/attempts"].values()) == after["episodes"]
     assert after["updates"] > last["updates"]
     assert after["episodes"] > last["episodes"]
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -42,11 +42,28 @@ WINDOW_EPISODES = 100
 
 @dataclass
 class Counters:
-    """What a resumed run carries on from."""
+    """What a resumed run carries on from: totals since the run began."""
 
     env_steps: int = 0
     episodes: int = 0
     updates_due: float = 0.0
+    goal_attempts: dict[str, int] = field(default_factory=dict)
+    goal_successes: dict[str, int] = field(default_factory=dict)
+    subgoal_attempts: dict[str, int] = field(default_factory=dict)
+    subgoal_successes: dict[str, int] = field(default_factory=dict)
+
+    def count_goal(self, name: str, success: bool) -> None:
+        """One episode towards end goal ``name``."""
+        _tally(self.goal_attempts, self.goal_successes, name, success)
+
+    def count_subgoal(self, name: str, success: bool) -> None:
+        """One subgoal pursued (reached or not) within an episode."""
+        _tally(self.subgoal_attempts, self.subgoal_successes, name, success)
+
+
+def _tally(attempts: dict[str, int], successes: dict[str, int], name: str, ok: bool) -> None:
+    attempts[name] = attempts.get(name, 0) + 1
+    successes[name] = successes.get(name, 0) + int(ok)
 
 
 @dataclass
@@ -56,8 +73,6 @@ class Window:
     success: deque = field(default_factory=lambda: deque(maxlen=WINDOW_EPISODES))
     progress: deque = field(default_factory=lambda: deque(maxlen=WINDOW_EPISODES))
     losses: list[float] = field(default_factory=list)
-    goal_attempts: dict[str, int] = field(default_factory=dict)
-    goal_successes: dict[str, int] = field(default_factory=dict)
 
 
 def seed_everything(seed: int) -> None:
@@ -121,7 +136,7 @@ class LocalTrainer:
     def checkpoint(self) -> None:
         """Write ``latest.pt`` (learner, counters, RNGs) atomically."""
         extra = {
-            "counters": vars(self.counters).copy(),
+            "counters": asdict(self.counters),
             "config": config_to_dict(self.cfg),
             "state_size": self.graph.state_size,
         }
@@ -159,9 +174,9 @@ class LocalTrainer:
         c.episodes += 1
         w.success.append(float(outcome.success))
         w.progress.append(outcome.progress)
-        end = self.graph.name(outcome.episode.end_goal)
-        w.goal_attempts[end] = w.goal_attempts.get(end, 0) + 1
-        w.goal_successes[end] = w.goal_successes.get(end, 0) + int(outcome.success)
+        c.count_goal(self.graph.name(outcome.episode.end_goal), outcome.success)
+        for subgoal, reached in outcome.subgoal_results:
+            c.count_subgoal(self.graph.name(subgoal), reached)
 
     def _learn(self, new_steps: int) -> None:
         c = self.counters
@@ -249,8 +264,10 @@ class LocalTrainer:
             "charts/success_rate": round(float(np.mean(w.success)), 4) if w.success else None,
             "charts/progress": round(float(np.mean(w.progress)), 4) if w.progress else None,
             "losses/td_loss": round(float(np.mean(w.losses)), 6) if w.losses else None,
-            "goals/attempts": dict(w.goal_attempts),
-            "goals/successes": dict(w.goal_successes),
+            "goals/attempts": dict(c.goal_attempts),
+            "goals/successes": dict(c.goal_successes),
+            "subgoals/attempts": dict(c.subgoal_attempts),
+            "subgoals/successes": dict(c.subgoal_successes),
         }
         w.losses.clear()
         self.run.log(record)
