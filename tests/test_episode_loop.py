@@ -135,3 +135,19 @@ def test_end_goal_sampling_is_uniform_over_lambda():
     draws = [sample_end_goal(rng, support) for _ in range(7000)]
     counts = np.bincount([support.index(d) for d in draws], minlength=len(support))
     assert counts.min() > 850 and counts.max() < 1150
+
+
+def test_training_episodes_draw_from_lambda_h_with_the_run_settings():
+    from common.config import load_config
+    from services.actor.episode_pool import training_episodes
+
+    cfg = load_config("smoke", overrides=["run.max_height=2", "policy.subgoal_max_steps=3"])
+    envs = [ScriptedEnv([]), ScriptedEnv([])]
+    start = training_episodes(envs, GRAPH, PLANNER, cfg, np.random.default_rng(4))
+    episodes = [start(i % 2) for i in range(40)]
+    assert {e.end_goal for e in episodes} <= set(GRAPH.end_goals(2))
+    assert len({e.end_goal for e in episodes}) > 3
+    assert all(e.max_steps == (3 + 1) * 2 and e.subgoal_max_steps == 3 for e in episodes)
+    assert envs[0].resets and len(envs[0].resets) == len(envs[1].resets) == 20
+    again = training_episodes(envs, GRAPH, PLANNER, cfg, np.random.default_rng(4))
+    assert [again(0).end_goal for _ in range(40)] == [e.end_goal for e in episodes]

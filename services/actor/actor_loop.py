@@ -34,8 +34,8 @@ from common.goal_graph import GoalGraph, default_graph
 from common.model import QNetwork, load_weights
 from common.wire import EpisodeMessage, WeightsMessage
 from services.actor.env import BlockEnv
-from services.actor.episode_loop import EpisodeOutcome, PolicyInput, SubgoalEpisode, sample_end_goal
-from services.actor.episode_pool import EpisodePool
+from services.actor.episode_loop import EpisodeOutcome, PolicyInput
+from services.actor.episode_pool import EpisodePool, training_episodes
 from services.actor.policy import LinearSchedule, Policy
 from services.planner.search import Planner
 
@@ -79,7 +79,6 @@ class ActorLoop:
         self.model.requires_grad_(False)
         self.policy = Policy(self.model, self.graph, torch.device("cpu"), cfg.policy)
         self.planner = Planner(self.graph)
-        self.end_goals = self.graph.end_goals(cfg.run.max_height)
         self.schedule = LinearSchedule(
             cfg.policy.eps_start, cfg.policy.eps_end, cfg.policy.eps_anneal_steps
         )
@@ -112,7 +111,8 @@ class ActorLoop:
     def step(self) -> tuple[int, list[Finished]]:
         """One action in every environment: (env steps taken, episodes that finished)."""
         if self._pool is None:
-            self._pool = EpisodePool(len(self.envs), self._start_episode)
+            start = training_episodes(self.envs, self.graph, self.planner, self.cfg, self.goal_rng)
+            self._pool = EpisodePool(len(self.envs), start)
         steps, outcomes = self._pool.step(self._choose)
         self.env_steps += steps
         finished = []
@@ -128,19 +128,6 @@ class ActorLoop:
             self.episodes += 1
             finished.append(Finished(message, outcome))
         return steps, finished
-
-    def _start_episode(self, i: int) -> SubgoalEpisode:
-        goal = sample_end_goal(self.goal_rng, self.end_goals)
-        c = self.cfg
-        return SubgoalEpisode(
-            self.envs[i],
-            self.graph,
-            self.planner,
-            goal,
-            c.run.method,
-            c.policy.subgoal_max_steps,
-            c.run.max_height,
-        )
 
     def _choose(self, inputs: list[PolicyInput]) -> list[tuple[int, int]]:
         return self.policy.choose(inputs, self.epsilon(), self.policy_rng)

@@ -4,13 +4,49 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-from services.actor.episode_loop import EpisodeOutcome, PolicyInput, SubgoalEpisode
+import numpy as np
+
+from common.config import Config
+from common.goal_graph import GoalGraph
+from services.actor.episode_loop import (
+    Env,
+    EpisodeOutcome,
+    PolicyInput,
+    SubgoalEpisode,
+    sample_end_goal,
+)
+from services.planner.search import Planner
 
 Choose = Callable[[Sequence[PolicyInput]], Sequence[tuple[int, int]]]
 """Maps the inputs of every active episode to one pixel action each."""
 
 StartEpisode = Callable[[int], SubgoalEpisode | None]
 """Starts the next episode on environment ``i``, or returns None when there is no more work."""
+
+
+def training_episodes(
+    envs: Sequence[Env],
+    graph: GoalGraph,
+    planner: Planner,
+    cfg: Config,
+    goal_rng: np.random.Generator,
+) -> StartEpisode:
+    """Starts, on environment ``i``, an episode of the run's method towards an end goal
+    drawn from Λ_h (h = ``cfg.run.max_height``) with ``goal_rng``; never runs dry."""
+    end_goals = graph.end_goals(cfg.run.max_height)
+
+    def start(i: int) -> SubgoalEpisode:
+        return SubgoalEpisode(
+            envs[i],
+            graph,
+            planner,
+            sample_end_goal(goal_rng, end_goals),
+            cfg.run.method,
+            cfg.policy.subgoal_max_steps,
+            cfg.run.max_height,
+        )
+
+    return start
 
 
 class EpisodePool:

@@ -24,8 +24,8 @@ from common.goal_graph import GoalGraph, default_graph
 from common.model import QNetwork, torch_device
 from common.wire import EpisodeMessage
 from services.actor.env import BlockEnv
-from services.actor.episode_loop import EpisodeOutcome, PolicyInput, SubgoalEpisode, sample_end_goal
-from services.actor.episode_pool import EpisodePool
+from services.actor.episode_loop import EpisodeOutcome, PolicyInput
+from services.actor.episode_pool import EpisodePool, training_episodes
 from services.actor.evaluate import summary
 from services.actor.policy import LinearSchedule, Policy
 from services.learner.checkpoint import load_checkpoint, save_checkpoint
@@ -143,18 +143,6 @@ class LocalTrainer:
         save_checkpoint(self.run.latest_checkpoint, self.learner, extra, generators=self.rngs)
 
     # -- one round ----------------------------------------------------------------------------
-    def _start_episode(self, i: int) -> SubgoalEpisode:
-        goal = sample_end_goal(self.rngs["goals"], self.end_goals)
-        return SubgoalEpisode(
-            self.envs[i],
-            self.graph,
-            self.planner,
-            goal,
-            self.cfg.run.method,
-            self.cfg.policy.subgoal_max_steps,
-            self.cfg.run.max_height,
-        )
-
     def _choose(self, inputs: list[PolicyInput]) -> list[tuple[int, int]]:
         eps = self.schedule(self.counters.env_steps)
         return self.policy.choose(inputs, eps, self.rngs["policy"])
@@ -194,7 +182,8 @@ class LocalTrainer:
     def train(self, on_log: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
         """Run until ``run.env_steps``; returns the last metrics record."""
         total = self.cfg.run.env_steps
-        pool = EpisodePool(len(self.envs), self._start_episode)
+        start = training_episodes(self.envs, self.graph, self.planner, self.cfg, self.rngs["goals"])
+        pool = EpisodePool(len(self.envs), start)
         started, start_steps = time.perf_counter(), self.counters.env_steps
         last_log, last_ckpt = self.counters.env_steps, time.monotonic()
         every = self.cfg.eval.every_env_steps
