@@ -49,6 +49,11 @@ class ReplayMetrics:
         self.malformed = Counter(
             "gspl_replay_malformed_messages", "Messages that failed to decode", registry=r
         )
+        self.duplicates = Counter(
+            "gspl_replay_duplicate_episodes",
+            "Resent episodes recognised and not stored twice",
+            registry=r,
+        )
         self.restored_episodes = Gauge(
             "gspl_replay_restored_episodes", "Episodes restored from segments", registry=r
         )

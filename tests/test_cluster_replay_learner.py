@@ -223,8 +223,9 @@ def test_replay_limits_inserts_and_restores_its_episodes_after_a_restart(cluster
     keys = Keys("restore")
     replay = cluster.start(["replay"], "restore")
     rng = np.random.default_rng(0)
-    for i in range(11):
-        assert insert(cluster, keys, episode_message(rng, i)) == {
+    sent = [episode_message(rng, i) for i in range(11)]
+    for i, message in enumerate(sent):
+        assert insert(cluster, keys, message) == {
             "ok": True,
             "episodes": i + 1,
             "inserts": i + 1,
@@ -232,10 +233,19 @@ def test_replay_limits_inserts_and_restores_its_episodes_after_a_restart(cluster
     refused = insert(cluster, keys, episode_message(rng, 11))
     assert refused["ok"] is False and refused["reason"] == "rate_limited"
     assert refused["retry_after_s"] > 0
+    # A resend (its confirmation lost) is confirmed again but not stored twice, even
+    # while the limiter holds new inserts back.
+    assert insert(cluster, keys, sent[3]) == {
+        "ok": True,
+        "duplicate": True,
+        "episodes": 11,
+        "inserts": 11,
+    }
     before = status(cluster, keys)
     assert (before["episodes"], before["steps"], before["inserts"]) == (11, 88, 11)
     assert replay.metric('gspl_replay_rate_limited_total{side="insert"}') == 1
     assert replay.metric("gspl_replay_inserts_total") == 11
+    assert replay.metric("gspl_replay_duplicate_episodes_total") == 1
     assert replay.stop() == 0
 
     replay = cluster.start(["replay"], "restore")
@@ -246,6 +256,8 @@ def test_replay_limits_inserts_and_restores_its_episodes_after_a_restart(cluster
     assert after["inserts"] == 0
     assert replay.metric("gspl_replay_restored_episodes") == 11
     assert replay.metric("gspl_replay_episodes") == 11
+    # Restored episodes are recognised too: a resend racing the restart is not stored.
+    assert insert(cluster, keys, sent[0])["duplicate"] is True
     # Restored steps only fill the minimum size, so inserting goes on at once.
     assert insert(cluster, keys, episode_message(rng, 12)) == {
         "ok": True,

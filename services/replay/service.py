@@ -6,8 +6,10 @@ Zenoh bindings (all under ``gspl/<run>/replay/``):
   ``{"ok": true, "episodes": <stored>, "inserts": <total>}`` once the episode is stored
   and appended to its segment file, ``{"ok": false, "reason": "rate_limited",
   "retry_after_s": <float>}`` when the samples-per-insert limiter holds the actors back
-  (nothing stored), ``{"ok": false, "reason": "busy", ...}`` when the ingest queue is
-  full, or a reply_err with the decoding or validation error (counted as malformed).
+  (nothing stored), ``{"ok": true, "duplicate": true, ...}`` for an episode already
+  stored (a resend after a lost confirmation; it is not stored twice),
+  ``{"ok": false, "reason": "busy", ...}`` when the ingest queue is full, or a reply_err
+  with the decoding or validation error (counted as malformed).
 - ``sample`` (queryable): an encoded SampleRequest in, an encoded SampleBatch out (its
   arrays are the fields of ``services.replay.store.Batch``), or a reply_err "not_ready"
   (fewer than learning_starts steps stored), "rate_limited" or "busy".
@@ -41,6 +43,7 @@ from common.metrics import ReplayMetrics
 from common.wire import EpisodeMessage, SampleBatch, SampleRequest, WireError, decode, encode
 from services.learner.run_dir import RunDir
 from services.replay.batch_codec import batch_to_arrays
+from services.replay.dedup import RecentEpisodes, episode_digest
 from services.replay.rate_limiter import SampleToInsertRatio
 from services.replay.segments import ReadStats, SegmentWriter, read_segments
 from services.replay.store import ReplayStore
@@ -53,6 +56,8 @@ RESTORE_CHUNK = 32
 """Episodes restored per hold of the store lock."""
 MAINTAIN_EVERY_S = 2.0
 """Period of the segment sync/prune and the sample-rate estimate."""
+DEDUP_WINDOW = 65_536
+"""Most recent stored episodes whose resends are recognised."""
 
 
 class Refused(Exception):
@@ -89,6 +94,7 @@ class ReplayService:
         )
         self.lock = threading.Lock()
         self.inserts = 0
+        self.recent = RecentEpisodes(DEDUP_WINDOW)
         self.restore_stats = ReadStats()
         self.restored = 0
         # The restore generator lists the segment files on its first step: take that step
@@ -108,12 +114,22 @@ class ReplayService:
     def insert(self, message: EpisodeMessage) -> dict[str, Any]:
         """Store one episode per the insert protocol; returns the JSON reply document.
         Raises ValueError naming what is wrong with an episode the store refuses."""
+        digest = episode_digest(message)
         with self.lock:
+            if digest in self.recent:
+                self.metrics.duplicates.inc()
+                return {
+                    "ok": True,
+                    "duplicate": True,
+                    "episodes": len(self.store),
+                    "inserts": self.inserts,
+                }
             if not self.limiter.can_insert():
                 self.metrics.rate_limited.labels(side="insert").inc()
                 return {"ok": False, "reason": "rate_limited", "retry_after_s": self._retry_after()}
             self.store.add(message.episode)
             self.segments.append(message)
+            self.recent.remember(digest)
             steps = message.episode.num_steps
             self.limiter.insert(steps)
             self.inserts += 1
@@ -194,6 +210,7 @@ class ReplayService:
                     except ValueError:
                         self.restore_stats.corrupt += 1
                         continue
+                    self.recent.remember(episode_digest(message))
                     self.limiter.fill(message.episode.num_steps)
                     self.restored += 1
                 self._update_gauges()
