@@ -85,6 +85,8 @@ class ReplayConfig:
     relabel_prob: float = 0.0
     samples_per_insert: float = 0.0  # 0 = derived: batch_size * updates_per_env_step
     spi_tolerance: float = 0.5  # allowed relative deviation before someone is slowed
+    priority_exponent: float = 0.0  # alpha of prioritized replay; 0 = uniform (the paper)
+    importance_exponent: float = 0.4  # beta at the start, annealed to 1 over the run
 
 
 @dataclass
@@ -238,6 +240,16 @@ def validate(cfg: Config) -> None:
             )
     if problems:
         raise ConfigError("; ".join(problems))
+
+
+def check_distributed(cfg: Config) -> None:
+    """Raise ConfigError for settings only the single-process trainer supports."""
+    if cfg.replay.priority_exponent > 0:
+        raise ConfigError(
+            "replay.priority_exponent: prioritized replay runs in `gspl train` only; "
+            f"the replay service samples uniformly (got {cfg.replay.priority_exponent!r}, "
+            "set it to 0)"
+        )
 
 
 # --- reading layers ------------------------------------------------------------------------------
@@ -457,6 +469,8 @@ _RULES: dict[str, Rule] = {
     "replay.capacity_episodes": _positive,
     "replay.relabel": _one_of("none", "her", "neighbor"),
     "replay.relabel_prob": _PROBABILITY,
+    "replay.priority_exponent": _PROBABILITY,
+    "replay.importance_exponent": _PROBABILITY,
     "replay.samples_per_insert": _at_least(0),
     "replay.spi_tolerance": _at_least(0),
     "eval.trials": _positive,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -109,3 +110,20 @@ def test_eval_cli_rejects_bad_arguments(trained):
     assert both.exit_code == 2 and "exactly one" in both.stderr
     bad = CliRunner().invoke(app, ["eval", "--checkpoint", ckpt, "--goals", "c_c,_x_"])
     assert bad.exit_code == 2 and "unknown layer" in bad.stderr
+
+
+def test_prioritized_replay_trains_and_moves_priorities(tmp_path):
+    cfg = load_config("smoke", overrides=[*TINY, "replay.priority_exponent=0.6"])
+    trainer = LocalTrainer(cfg, RunDir("per", tmp_path))
+    try:
+        last = trainer.train()
+        priorities = trainer.store.priorities
+        assert priorities is not None and last["updates"] > 0
+        assert np.isfinite(last["losses/td_loss"])
+        episodes = trainer.store.episodes()  # slot order while the store is not full
+        assert len(episodes) < trainer.store.capacity
+        stored = [(s, t) for s, e in enumerate(episodes) for t in range(e.num_steps)]
+        chances = {round(priorities.probability(s, t), 9) for s, t in stored}
+        assert len(chances) > 1  # sampled steps left the shared top priority
+    finally:
+        trainer.close()

@@ -60,7 +60,9 @@ def actor(
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
-    cfg = resolve_config(preset, config_file, [f"run.name={run}", *(overrides or [])])
+    cfg = resolve_config(
+        preset, config_file, [f"run.name={run}", *(overrides or [])], distributed=True
+    )
     stop = stop_on_signals()
     from services.actor.service import ActorService
 

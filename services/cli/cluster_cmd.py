@@ -96,7 +96,7 @@ def up(
     from services.learner.run_dir import RunDir
 
     sets = [f"run.name={run}", *(overrides or [])]
-    cfg = resolve_config(preset, config_file, sets)
+    cfg = resolve_config(preset, config_file, sets, distributed=True)
     count = cfg.cluster.actors if actors is None else actors
     sets.append(f"cluster.actors={max(count, 1)}")
     try:

@@ -13,6 +13,7 @@ from common.config import (
     Config,
     ConfigError,
     available_presets,
+    check_distributed,
     config_to_dict,
     dump_toml,
     load_config,
@@ -35,11 +36,18 @@ OverridesOption = Annotated[
 
 
 def resolve_config(
-    preset: str | None, config_file: Path | None, overrides: Sequence[str] | None
+    preset: str | None,
+    config_file: Path | None,
+    overrides: Sequence[str] | None,
+    distributed: bool = False,
 ) -> Config:
-    """load_config for a command: on a ConfigError print it to stderr and exit with code 2."""
+    """load_config for a command: on a ConfigError print it to stderr and exit with code 2.
+    ``distributed`` also refuses settings the cluster services do not support."""
     try:
-        return load_config(preset, config_file, overrides or ())
+        cfg = load_config(preset, config_file, overrides or ())
+        if distributed:
+            check_distributed(cfg)
+        return cfg
     except ConfigError as e:
         typer.echo(f"config error: {e}", err=True)
         raise typer.Exit(2) from None

@@ -57,7 +57,9 @@ def serve_roles(
     root: Path,
 ) -> None:
     """Run ``roles`` in this process until SIGINT/SIGTERM."""
-    cfg = resolve_config(preset, config_file, [f"run.name={run}", *(overrides or [])])
+    cfg = resolve_config(
+        preset, config_file, [f"run.name={run}", *(overrides or [])], distributed=True
+    )
     stop = stop_on_signals()
 
     import torch

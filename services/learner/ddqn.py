@@ -69,6 +69,7 @@ class DDQNLearner:
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr)
         self.updates = 0
         self.target_syncs = 0
+        self.last_td_errors = torch.zeros(0)
 
     def _autocast(self) -> contextlib.AbstractContextManager[None]:
         if self.config.precision == "fp32":
@@ -86,14 +87,22 @@ class DDQNLearner:
                 batch.reward, next_online.float(), next_target.float(), self.config.gamma
             )
 
-    def update(self, batch: TensorBatch) -> dict[str, float | int]:
-        """One optimizer step on a batch; returns loss, mean Q(s, a) and target_syncs."""
+    def update(
+        self, batch: TensorBatch, weights: torch.Tensor | None = None
+    ) -> dict[str, float | int]:
+        """One optimizer step on a batch; returns loss, mean Q(s, a) and target_syncs.
+        ``weights`` (B,) are importance weights of prioritized replay: the loss becomes
+        their weighted mean of squared TD errors. ``last_td_errors`` then holds |TD error|."""
         target = self.targets(batch)
         with self._autocast():
             q = self.online(batch.heightmap, batch.in_hand, batch.state_goal, batch.holding)
         rows = torch.arange(q.shape[0], device=q.device)
         q_taken = q[rows, batch.action[:, 0], batch.action[:, 1]].float()
-        loss = F.mse_loss(q_taken, target)
+        if weights is None:
+            loss = F.mse_loss(q_taken, target)
+        else:
+            loss = torch.mean(weights * (q_taken - target) ** 2)
+        self.last_td_errors = (q_taken - target).detach().abs()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         clamp = self.config.grad_clamp

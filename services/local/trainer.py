@@ -2,7 +2,9 @@
 
 Several simulators are stepped in turn with one batched action choice per round;
 finished episodes go to the replay store (and to append-only segments on disk so a
-resumed run gets its replay back); the learner makes ``updates_per_env_step``
+resumed run gets its replay back; with ``replay.priority_exponent`` > 0 batches are
+drawn by priority, and a resumed run starts every restored step at top priority); the
+learner makes ``updates_per_env_step``
 updates per environment step once ``learning_starts`` steps are stored. Metrics are
 appended to ``runs/<name>/metrics.jsonl`` under CleanRL-style names, checkpoints
 written on a timer and at the end.
@@ -33,6 +35,7 @@ from services.learner.ddqn import DDQNLearner
 from services.learner.run_dir import RunDir
 from services.local.evaluation import greedy_evaluation
 from services.planner.search import Planner
+from services.replay.priorities import StepPriorities
 from services.replay.segments import ReadStats, SegmentWriter, read_segments
 from services.replay.store import ReplayStore, batch_to_tensors
 
@@ -75,6 +78,15 @@ class Window:
     losses: list[float] = field(default_factory=list)
 
 
+def step_priorities(cfg: Config) -> StepPriorities | None:
+    """Prioritized replay's step priorities when ``replay.priority_exponent`` > 0."""
+    alpha = cfg.replay.priority_exponent
+    if alpha <= 0:
+        return None
+    longest = (cfg.policy.subgoal_max_steps + 1) * cfg.run.max_height
+    return StepPriorities(cfg.replay.capacity_episodes, longest, alpha)
+
+
 def seed_everything(seed: int) -> None:
     """Seed the global RNGs torch and numpy use."""
     torch.manual_seed(seed)
@@ -102,8 +114,13 @@ class LocalTrainer:
         )
         self.policy = Policy(self.learner.online, self.graph, self.device, cfg.policy)
         self.store = ReplayStore(
-            cfg.replay.capacity_episodes, self.graph, cfg.run.method, seed=cfg.run.seed
+            cfg.replay.capacity_episodes,
+            self.graph,
+            cfg.run.method,
+            seed=cfg.run.seed,
+            priorities=step_priorities(cfg),
         )
+        self.beta = LinearSchedule(cfg.replay.importance_exponent, 1.0, cfg.run.env_steps)
         self.rngs["replay"] = self.store.rng
         self.schedule = LinearSchedule(
             cfg.policy.eps_start, cfg.policy.eps_end, cfg.policy.eps_anneal_steps
@@ -173,10 +190,19 @@ class LocalTrainer:
             c.updates_due = min(c.updates_due, 1.0)
             return
         while c.updates_due >= 1.0:
-            batch = batch_to_tensors(self.store.sample(self.cfg.learner.batch_size), self.device)
-            info = self.learner.update(batch)
+            info = self._update()
             self.window.losses.append(float(info["loss"]))
             c.updates_due -= 1.0
+
+    def _update(self) -> dict[str, float | int]:
+        size = self.cfg.learner.batch_size
+        if self.store.priorities is None:
+            return self.learner.update(batch_to_tensors(self.store.sample(size), self.device))
+        sample = self.store.sample_prioritized(size, self.beta(self.counters.env_steps))
+        weights = torch.from_numpy(sample.weights).to(self.device)
+        info = self.learner.update(batch_to_tensors(sample.batch, self.device), weights)
+        self.store.update_priorities(sample, self.learner.last_td_errors.cpu().numpy())
+        return info
 
     # -- the loop -----------------------------------------------------------------------------
     def train(self, on_log: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:

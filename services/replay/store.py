@@ -1,6 +1,8 @@
 """Episode replay: whole episodes in a bounded store, uniform sampling, goal labelling.
 
-Sampling picks a stored episode uniformly, then one of its steps uniformly. The goal a
+Sampling picks a stored episode uniformly, then one of its steps uniformly (the
+paper's rule); a store built with ``StepPriorities`` can instead draw steps by
+priority (``sample_prioritized``, with importance weights). The goal a
 step is trained towards comes from a ``Labeller`` chosen by the run's method (``ours``:
 the subgoal pursued at that step; ``uvfa``: the episode's end goal); relabelling
 strategies plug in as further labellers. The reward bit follows from the label through
@@ -17,6 +19,7 @@ import torch
 
 from common.episode import HEIGHTMAP_MAX_M, IN_HAND_MAX_M, Episode, dequantize
 from common.goal_graph import AbstractState, GoalGraph
+from services.replay.priorities import StepPriorities
 
 Labeller = Callable[[Episode, int, np.random.Generator], int]
 """Goal structure index a sampled step ``t`` of an episode is trained towards."""
@@ -99,15 +102,33 @@ def batch_to_tensors(batch: Batch, device: torch.device) -> TensorBatch:
     )
 
 
+@dataclass
+class PrioritizedSample:
+    """A batch drawn by priority, with where its steps live and their importance weights."""
+
+    batch: Batch
+    slots: np.ndarray  # int64 (B,)
+    steps: np.ndarray  # int64 (B,)
+    weights: np.ndarray  # float32 (B,), the largest 1
+
+
 class ReplayStore:
     """At most ``capacity`` episodes; adding beyond it evicts the oldest."""
 
     def __init__(
-        self, capacity: int, graph: GoalGraph, method: str = "ours", seed: int = 0
+        self,
+        capacity: int,
+        graph: GoalGraph,
+        method: str = "ours",
+        seed: int = 0,
+        priorities: StepPriorities | None = None,
     ) -> None:
         if capacity < 1:
             raise ValueError(f"replay capacity must be >= 1 episode, got {capacity}")
+        if priorities is not None and priorities.capacity != capacity:
+            raise ValueError("step priorities must have one row per episode slot")
         self.capacity = capacity
+        self.priorities = priorities
         self.graph = graph
         self.label = labeller(method)
         self.rng = np.random.default_rng(seed)
@@ -132,6 +153,8 @@ class ReplayStore:
         if not 0 <= episode.end_goal < len(self.graph):
             raise ValueError(f"episode end_goal {episode.end_goal} is outside the graph")
         slot = self._next
+        if self.priorities is not None:
+            self.priorities.store(slot, episode.num_steps)
         if len(self._episodes) < self.capacity:
             self._episodes.append(episode)
         else:
@@ -163,7 +186,24 @@ class ReplayStore:
 
     def sample(self, batch_size: int) -> Batch:
         """A batch of uniformly sampled, labelled transitions."""
-        slots, steps = self.sample_indices(batch_size)
+        return self._batch(*self.sample_indices(batch_size))
+
+    def sample_prioritized(self, batch_size: int, beta: float) -> PrioritizedSample:
+        """A batch drawn by step priority with importance exponent ``beta``."""
+        if self.priorities is None:
+            raise ValueError("this replay store was built without step priorities")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        slots, steps, weights = self.priorities.sample(self.rng, batch_size, beta)
+        return PrioritizedSample(self._batch(slots, steps), slots, steps, weights)
+
+    def update_priorities(self, sample: PrioritizedSample, td_errors: np.ndarray) -> None:
+        """Set the priorities of a prioritized sample's steps from their TD errors."""
+        if self.priorities is None:
+            raise ValueError("this replay store was built without step priorities")
+        self.priorities.update(sample.slots, sample.steps, td_errors)
+
+    def _batch(self, slots: np.ndarray, steps: np.ndarray) -> Batch:
         picked = [self._episodes[s] for s in slots]
         labels = [self.label(e, int(t), self.rng) for e, t in zip(picked, steps, strict=True)]
 
