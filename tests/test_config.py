@@ -98,8 +98,8 @@ def test_cpu_preset_values() -> None:
     assert (cfg.run.env_steps, cfg.run.max_height, cfg.run.torch_threads) == (20_000, 1, 2)
     assert (cfg.eval.trials, cfg.eval.every_env_steps, cfg.env.settle_steps) == (20, 2500, 40)
     paper = load_config("paper")
-    assert cfg.learner == replace(paper.learner, updates_per_env_step=0.2, target_update_period=500)
-    assert cfg.replay.samples_per_insert == 32 * 0.2
+    assert cfg.learner == replace(paper.learner, precision="bf16", target_update_period=500)
+    assert cfg.replay.samples_per_insert == 32 * 0.4
     assert cfg.policy == replace(paper.policy, eps_anneal_steps=20_000)
 
 
