@@ -21,6 +21,11 @@ HEIGHTMAP_MAX_M = 0.16
 IN_HAND_MAX_M = 0.03
 
 
+def max_episode_steps(subgoal_max_steps: int, max_height: int) -> int:
+    """The episode limit of PAPER.md: (m + 1) * H actions."""
+    return (subgoal_max_steps + 1) * max_height
+
+
 def quantize(depth_m: np.ndarray, max_m: float) -> np.ndarray:
     """Metres to uint8 over 0..max_m (clipped)."""
     scaled = np.clip(np.asarray(depth_m, dtype=np.float32) / max_m, 0.0, 1.0) * 255.0

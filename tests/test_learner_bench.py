@@ -15,6 +15,9 @@ def test_bench_reports_every_width_at_every_precision() -> None:
         assert row["updates_per_s"] > 0 and row["bare_updates_per_s"] > 0
         assert row["full_to_bare_ratio"] > 0
         assert row["parameters"] == rows[(0.125, "fp32")]["parameters"]
+    # One fp32 policy latency per width, whatever the learner's precision.
+    assert rows[(0.125, "bf16")]["action_latency_ms"] == rows[(0.125, "fp32")]["action_latency_ms"]
+    assert rows[(0.125, "fp32")]["action_latency_ms"] > 0
 
 
 def test_bench_names_an_unknown_precision() -> None:

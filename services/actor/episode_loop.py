@@ -24,6 +24,7 @@ from common.episode import (
     IN_HAND_MAX_M,
     Episode,
     Observation,
+    max_episode_steps,
     quantize,
 )
 from common.goal_graph import AbstractState, GoalGraph
@@ -134,7 +135,7 @@ class SubgoalEpisode:
         self.env, self.graph, self.planner = env, graph, planner
         self.end_goal, self.method = end_goal, method
         self.subgoal_max_steps = subgoal_max_steps
-        self.max_steps = (subgoal_max_steps + 1) * max_height
+        self.max_steps = max_episode_steps(subgoal_max_steps, max_height)
         self._record = _Recorder()
         self._obs = env.reset(end_goal)
         self._state = env.abstract_state()

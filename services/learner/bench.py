@@ -4,7 +4,8 @@ For each width, the full update (sample from a filled ReplayStore of synthetic e
 ``batch_to_tensors``, ``DDQNLearner.update``) is timed against a bare update of the
 same learner on one pre-made batch; the two are interleaved so machine load hits both
 alike. Their rate ratio says whether replay and conversion cost anything (target >= 0.9).
-Each width is measured at both learner precisions (fp32, bf16 autocast).
+Each width is measured at both learner precisions (fp32, bf16 autocast); the action
+latency (the policy's fp32 forward pass) once per width.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ def bench_width(
     seed: int = 0,
     precision: str = "fp32",
 ) -> dict[str, Any]:
-    """Figures for one network width at one learner precision."""
+    """Update figures for one network width at one learner precision."""
     graph = default_graph()
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -98,9 +99,6 @@ def bench_width(
         "updates_per_s": updates / full_s,
         "bare_updates_per_s": updates / bare_s,
         "full_to_bare_ratio": bare_s / full_s,
-        "action_latency_ms": _action_latency_ms(
-            QNetwork(graph.state_size, width), device, max(5, 2 * updates)
-        ),
     }
 
 
@@ -123,15 +121,22 @@ def run_learner_bench(
     if threads:
         torch.set_num_threads(threads)
     dev = device or torch.device("cpu")
+    graph = default_graph()
+    rows = []
+    for w in widths:
+        latency = _action_latency_ms(QNetwork(graph.state_size, w), dev, max(5, 2 * updates))
+        for p in precisions:
+            rows.append(
+                {
+                    **bench_width(w, updates, dev, batch_size, precision=p),
+                    "action_latency_ms": latency,
+                }
+            )
     return {
         "bench": "learner",
         "device": str(dev),
         "threads": torch.get_num_threads(),
         "batch_size": batch_size,
         "updates": updates,
-        "widths": [
-            bench_width(w, updates, dev, batch_size, precision=p)
-            for w in widths
-            for p in precisions
-        ],
+        "widths": rows,
     }

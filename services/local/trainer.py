@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from common.config import Config, config_to_dict, dump_toml
+from common.episode import max_episode_steps
 from common.goal_graph import GoalGraph, default_graph
 from common.model import QNetwork, torch_device
 from common.wire import EpisodeMessage
@@ -83,7 +84,7 @@ def step_priorities(cfg: Config) -> StepPriorities | None:
     alpha = cfg.replay.priority_exponent
     if alpha <= 0:
         return None
-    longest = (cfg.policy.subgoal_max_steps + 1) * cfg.run.max_height
+    longest = max_episode_steps(cfg.policy.subgoal_max_steps, cfg.run.max_height)
     return StepPriorities(cfg.replay.capacity_episodes, longest, alpha)
 
 

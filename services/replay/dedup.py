@@ -17,9 +17,14 @@ from common.wire import EpisodeMessage, encode
 DIGEST_BYTES = 16
 
 
+def payload_digest(payload: bytes) -> bytes:
+    """A digest of an episode's canonical wire encoding (``common.wire.encode``)."""
+    return hashlib.blake2b(payload, digest_size=DIGEST_BYTES).digest()
+
+
 def episode_digest(message: EpisodeMessage) -> bytes:
-    """A digest of the message's canonical wire encoding."""
-    return hashlib.blake2b(encode(message), digest_size=DIGEST_BYTES).digest()
+    """``payload_digest`` of the message's encoding."""
+    return payload_digest(encode(message))
 
 
 class RecentEpisodes:

@@ -59,7 +59,10 @@ class SegmentWriter:
 
     def append(self, message: EpisodeMessage, flush: bool = True) -> int:
         """Write one episode; returns the record size in bytes."""
-        payload = encode(message)
+        return self.append_encoded(encode(message), flush)
+
+    def append_encoded(self, payload: bytes, flush: bool = True) -> int:
+        """Write one episode already encoded with ``common.wire.encode``."""
         record = HEADER.pack(len(payload), zlib.crc32(payload)) + payload
         self._file.write(record)
         if flush:

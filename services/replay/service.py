@@ -38,12 +38,13 @@ import zenoh
 
 from common.bus import Keys
 from common.config import Config
+from common.episode import max_episode_steps
 from common.goal_graph import GoalGraph
 from common.metrics import ReplayMetrics
 from common.wire import EpisodeMessage, SampleBatch, SampleRequest, WireError, decode, encode
 from services.learner.run_dir import RunDir
 from services.replay.batch_codec import batch_to_arrays
-from services.replay.dedup import RecentEpisodes, episode_digest
+from services.replay.dedup import RecentEpisodes, episode_digest, payload_digest
 from services.replay.rate_limiter import SampleToInsertRatio
 from services.replay.segments import ReadStats, SegmentWriter, read_segments
 from services.replay.store import ReplayStore
@@ -71,7 +72,7 @@ class Refused(Exception):
 
 def insert_slack_steps(cfg: Config) -> int:
     """Steps actors may run ahead of the ratio: two of the longest episodes per actor."""
-    longest = (cfg.policy.subgoal_max_steps + 1) * cfg.run.max_height
+    longest = max_episode_steps(cfg.policy.subgoal_max_steps, cfg.run.max_height)
     return 2 * longest * cfg.cluster.actors
 
 
@@ -114,7 +115,8 @@ class ReplayService:
     def insert(self, message: EpisodeMessage) -> dict[str, Any]:
         """Store one episode per the insert protocol; returns the JSON reply document.
         Raises ValueError naming what is wrong with an episode the store refuses."""
-        digest = episode_digest(message)
+        payload = encode(message)  # one encoding for the digest and the segment record
+        digest = payload_digest(payload)
         with self.lock:
             if digest in self.recent:
                 self.metrics.duplicates.inc()
@@ -128,7 +130,7 @@ class ReplayService:
                 self.metrics.rate_limited.labels(side="insert").inc()
                 return {"ok": False, "reason": "rate_limited", "retry_after_s": self._retry_after()}
             self.store.add(message.episode)
-            self.segments.append(message)
+            self.segments.append_encoded(payload)
             self.recent.remember(digest)
             steps = message.episode.num_steps
             self.limiter.insert(steps)
