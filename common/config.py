@@ -22,7 +22,7 @@ class RunConfig:
 
     name: str = "local"
     seed: int = 0
-    method: str = "ours"  # ours | uvfa | her | neighbor | shaped
+    method: str = "ours"  # ours | uvfa
     max_height: int = 5  # Λ_h: end goals of max height h, 1..5
     env_steps: int = 250_000  # total environment steps; 0 = derived: 50_000 * max_height
     device: str = "auto"  # auto | cpu | cuda
@@ -36,7 +36,7 @@ class EnvConfig:
     sim_hz: int = 240
     settle_steps: int = 100  # physics steps after a place before the rest check
     max_settle_steps: int = 480  # hard bound on simulation after a place
-    num_envs: int = 5  # parallel environments in the single-process trainer
+    num_envs: int = 5  # simulators per actor (the single-process trainer is actor 0)
     spawn_min_gap_m: float = 0.02
 
 
@@ -81,10 +81,7 @@ class ReplayConfig:
     """Episode replay."""
 
     capacity_episodes: int = 30_000
-    relabel: str = "none"  # none | her | neighbor
-    relabel_prob: float = 0.0
     samples_per_insert: float = 0.0  # 0 = derived: batch_size * updates_per_env_step
-    spi_tolerance: float = 0.5  # allowed relative deviation before someone is slowed
     priority_exponent: float = 0.0  # alpha of prioritized replay; 0 = uniform (the paper)
     importance_exponent: float = 0.4  # beta at the start, annealed to 1 over the run
 
@@ -438,7 +435,7 @@ def _endpoint(v: str) -> str | None:
 _RULES: dict[str, Rule] = {
     "run.name": _run_name,
     "run.seed": _at_least(0),
-    "run.method": _one_of("ours", "uvfa", "her", "neighbor", "shaped"),
+    "run.method": _one_of("ours", "uvfa"),
     "run.max_height": _between(1, 5),
     "run.env_steps": _at_least(0),
     "run.device": _one_of("auto", "cpu", "cuda"),
@@ -467,12 +464,9 @@ _RULES: dict[str, Rule] = {
     "learner.publish_every_updates": _positive,
     "learner.checkpoint_every_s": _positive,
     "replay.capacity_episodes": _positive,
-    "replay.relabel": _one_of("none", "her", "neighbor"),
-    "replay.relabel_prob": _PROBABILITY,
     "replay.priority_exponent": _PROBABILITY,
     "replay.importance_exponent": _PROBABILITY,
     "replay.samples_per_insert": _at_least(0),
-    "replay.spi_tolerance": _at_least(0),
     "eval.trials": _positive,
     "eval.every_env_steps": _at_least(0),
     "cluster.actors": _positive,

@@ -60,6 +60,26 @@ class ReplayMetrics:
         self.restoring = Gauge(
             "gspl_replay_restoring", "1 while segments are being restored", registry=r
         )
+        self.run_env_steps = Gauge(
+            "gspl_replay_run_env_steps",
+            "Env steps of the whole run (every stored episode, restarts included)",
+            registry=r,
+        )
+        self.run_episodes = Gauge(
+            "gspl_replay_run_episodes", "Episodes of the whole run stored so far", registry=r
+        )
+        self.run_goal_attempts = Gauge(
+            "gspl_replay_run_goal_attempts",
+            "Attempts at a goal over the whole run, by kind subgoal|end_goal",
+            ["goal", "kind"],
+            registry=r,
+        )
+        self.run_goal_successes = Gauge(
+            "gspl_replay_run_goal_successes",
+            "Goals reached over the whole run, by kind subgoal|end_goal",
+            ["goal", "kind"],
+            registry=r,
+        )
         for side in ("insert", "sample"):
             self.rate_limited.labels(side=side)
 
@@ -95,6 +115,18 @@ class LearnerMetrics:
         )
         self.malformed = Counter(
             "gspl_learner_malformed_messages", "Messages that failed to decode", registry=r
+        )
+        self.eval_success = Gauge(
+            "gspl_eval_success",
+            "Greedy success of the latest evaluation, by end goal (all: the mean)",
+            ["goal"],
+            registry=r,
+        )
+        self.eval_env_steps = Gauge(
+            "gspl_eval_env_steps", "Run env steps at the latest evaluation", registry=r
+        )
+        self.run_env_steps = Gauge(
+            "gspl_learner_run_env_steps", "Run env steps as replay last reported them", registry=r
         )
 
 

@@ -2,8 +2,9 @@
 
 Every message is one msgpack map ``{"v": WIRE_VERSION, "kind": <str>, <field>: <value>, ...}``
 holding exactly the fields of its dataclass. Values are msgpack ints (signed 64-bit), floats,
-maps with str keys, nested maps for nested records (the ``episode`` of an EpisodeMessage),
-and arrays as ``{"dtype": <name>, "shape": [<int>, ...], "data": <bin>}`` where ``data`` is
+bools, strs of at most ``MAX_STR_LEN`` characters, maps with str keys, nested maps for
+nested records (the ``episode`` of an EpisodeMessage), and arrays as
+``{"dtype": <name>, "shape": [<int>, ...], "data": <bin>}`` where ``data`` is
 the C-order little-endian raw bytes compressed as one lz4 block without a stored size.
 The decoder derives the uncompressed size from dtype and shape and refuses it before
 decompressing when the message's arrays together would exceed ``max_bytes``, so a forged
@@ -42,9 +43,11 @@ from common.episode import Episode
 if TYPE_CHECKING:
     import torch
 
-WIRE_VERSION = 1
+WIRE_VERSION = 2
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 MAX_NDIM = 8
+MAX_STR_LEN = 256
+"""Longest str field a message may carry (reasons, names)."""
 _INT_MIN = -(2**63)
 _INT_MAX = 2**63 - 1
 
@@ -85,11 +88,75 @@ class EpisodeMessage:
     seed: int
     actor_env_steps: int
     episode_index: int
+    progress: float
+    """Fraction of the end goal's blocks placed correctly at the end (0..1)."""
 
     def validate(self) -> None:
         """Raise ValueError naming the first inconsistent field."""
         self.episode.validate()
         _check_non_negative(self, "actor_id", "policy_version", "actor_env_steps", "episode_index")
+        if not (math.isfinite(self.progress) and 0.0 <= self.progress <= 1.0):
+            raise ValueError(f"progress must be in [0, 1], got {self.progress}")
+
+
+INSERT_STATUSES = ("stored", "duplicate", "rate_limited", "busy", "finished")
+"""What replay says of one insert: stored; already stored (a resend); refused for now
+(limiter, full queue: send again after ``retry_after_s``); refused for good (the run's
+env-step budget is spent)."""
+
+
+@dataclass(frozen=True)
+class InsertReply:
+    """Replay's answer to an EpisodeMessage, with the run's env steps inserted so far."""
+
+    KIND: ClassVar[str] = "insert_reply"
+
+    status: str
+    env_steps: int
+    episodes: int
+    retry_after_s: float
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first inconsistent field."""
+        if self.status not in INSERT_STATUSES:
+            raise ValueError(f"status must be one of {INSERT_STATUSES}, got {self.status!r}")
+        _check_non_negative(self, "env_steps", "episodes")
+        if not (math.isfinite(self.retry_after_s) and self.retry_after_s >= 0):
+            raise ValueError(f"retry_after_s must be finite and >= 0, got {self.retry_after_s}")
+
+
+@dataclass(frozen=True)
+class RunStatus:
+    """Replay's run totals (counted from every inserted episode) and fill, for the learner's
+    run record and dashboards. ``recent_success``/``recent_progress`` are means over the
+    last episodes, -1 before any."""
+
+    KIND: ClassVar[str] = "run_status"
+
+    env_steps: int
+    episodes: int
+    stored_episodes: int
+    stored_steps: int
+    sampled: int
+    finished: bool
+    recent_success: float
+    recent_progress: float
+    goal_attempts: dict[str, int]
+    goal_successes: dict[str, int]
+    subgoal_attempts: dict[str, int]
+    subgoal_successes: dict[str, int]
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first inconsistent field."""
+        _check_non_negative(
+            self, "env_steps", "episodes", "stored_episodes", "stored_steps", "sampled"
+        )
+        for name in ("goal_attempts", "goal_successes", "subgoal_attempts", "subgoal_successes"):
+            _check_counts(name, getattr(self, name))
+        for name in ("recent_success", "recent_progress"):
+            value = getattr(self, name)
+            if not (value == -1.0 or 0.0 <= value <= 1.0):
+                raise ValueError(f"{name} must be -1 or in [0, 1], got {value}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -194,10 +261,26 @@ class SampleBatch:
         _check_non_negative(self, "request_id")
 
 
-Message = EpisodeMessage | WeightsMessage | StatsMessage | SampleRequest | SampleBatch
+Message = (
+    EpisodeMessage
+    | WeightsMessage
+    | StatsMessage
+    | SampleRequest
+    | SampleBatch
+    | InsertReply
+    | RunStatus
+)
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.KIND: cls
-    for cls in (EpisodeMessage, WeightsMessage, StatsMessage, SampleRequest, SampleBatch)
+    for cls in (
+        EpisodeMessage,
+        WeightsMessage,
+        StatsMessage,
+        SampleRequest,
+        SampleBatch,
+        InsertReply,
+        RunStatus,
+    )
 }
 """Message classes by their ``kind``."""
 _MESSAGE_CLASSES = frozenset(MESSAGE_TYPES.values())
@@ -240,6 +323,16 @@ def _encode_array(value: Any, path: str) -> dict[str, Any]:
 
 
 def _encode_value(tp: Any, value: Any, path: str) -> Any:
+    if tp is bool:
+        if not isinstance(value, bool | np.bool_):
+            raise WireError(f"{path}: expected a bool, got {type(value).__name__}")
+        return bool(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise WireError(f"{path}: expected a str, got {type(value).__name__}")
+        if len(value) > MAX_STR_LEN:
+            raise WireError(f"{path}: str of {len(value)} characters, at most {MAX_STR_LEN}")
+        return value
     if tp is int:
         if isinstance(value, bool | np.bool_):
             raise WireError(f"{path}: expected an int, got bool")
@@ -356,6 +449,14 @@ def _decode_array(raw: Any, path: str, budget: _Budget) -> np.ndarray:
 
 
 def _decode_value(tp: Any, raw: Any, path: str, budget: _Budget) -> Any:
+    if tp is bool:
+        if type(raw) is not bool:
+            raise WireError(f"{path}: expected a bool, got {type(raw).__name__}")
+        return raw
+    if tp is str:
+        if type(raw) is not str or len(raw) > MAX_STR_LEN:
+            raise WireError(f"{path}: expected a str of at most {MAX_STR_LEN} characters")
+        return raw
     if tp is int:
         if type(raw) is not int or not _INT_MIN <= raw <= _INT_MAX:
             raise WireError(f"{path}: expected a signed 64-bit int, got {type(raw).__name__}")

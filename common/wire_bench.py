@@ -285,6 +285,7 @@ def run_wire_bench(episodes: int, steps_per_episode: int, seed: int) -> dict[str
             seed=seed,
             actor_env_steps=(i + 1) * steps_per_episode,
             episode_index=i,
+            progress=0.0,
         )
         for i in range(episodes)
     ]

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 import torch
 
+from common.batch import batch_to_tensors
 from common.config import LearnerConfig
 from common.goal_graph import default_graph
 from common.model import QNetwork
 from services.learner.checkpoint import load_checkpoint, save_checkpoint
 from services.learner.ddqn import DDQNLearner
-from services.replay.store import ReplayStore, batch_to_tensors
+from services.replay.store import ReplayStore
 from services.replay.synthetic import synthetic_episode
 
 GRAPH = default_graph()

@@ -3,7 +3,6 @@ hand-over and the transport-free acting loop."""
 
 from __future__ import annotations
 
-import json
 import threading
 
 import numpy as np
@@ -12,7 +11,7 @@ import pytest
 from common.config import load_config
 from common.goal_graph import default_graph
 from common.model import QNetwork
-from common.wire import StatsMessage, WeightsMessage, encode
+from common.wire import InsertReply, StatsMessage, WeightsMessage, encode
 from services.actor.actor_loop import ActorLoop, actor_seeds
 from services.actor.outbox import (
     RATE_LIMIT_MAX_WAIT_S,
@@ -60,21 +59,30 @@ def test_actor_id_from_flag_env_or_hostname(monkeypatch: pytest.MonkeyPatch) -> 
 @pytest.mark.parametrize(
     ("reply", "status", "wait"),
     [
-        ({"ok": True, "episodes": 3, "inserts": 9}, "stored", 0.0),
-        ({"ok": False, "reason": "rate_limited", "retry_after_s": 0.25}, "refused", 0.25),
-        ({"ok": False, "reason": "busy", "retry_after_s": 0.5}, "refused", 0.5),
-        ({"ok": False, "reason": "rate_limited", "retry_after_s": 1e9}, "refused", 5.0),
-        ({"ok": False, "reason": "rate_limited", "retry_after_s": -1}, "bad_reply", 0.0),
-        ({"ok": False, "reason": "rate_limited", "retry_after_s": True}, "bad_reply", 0.0),
-        ({"ok": False, "reason": "full"}, "bad_reply", 0.0),
-        ({"ok": "yes"}, "bad_reply", 0.0),
-        ([1, 2], "bad_reply", 0.0),
+        (InsertReply("stored", 40, 9, 0.0), "stored", 0.0),
+        (InsertReply("duplicate", 40, 9, 0.0), "stored", 0.0),
+        (InsertReply("rate_limited", 40, 9, 0.25), "refused", 0.25),
+        (InsertReply("busy", 40, 9, 0.5), "refused", 0.5),
+        (InsertReply("rate_limited", 40, 9, 1e9), "refused", 5.0),
+        (InsertReply("finished", 40, 9, 0.0), "finished", 0.0),
     ],
 )
-def test_insert_replies(reply: object, status: str, wait: float) -> None:
-    result = parse_insert_reply(json.dumps(reply).encode())
-    assert (result.status, result.retry_after_s) == (status, wait)
+def test_insert_replies(reply: InsertReply, status: str, wait: float) -> None:
+    result = parse_insert_reply(encode(reply))
+    assert (result.status, result.retry_after_s, result.run_env_steps) == (status, wait, 40)
     assert RATE_LIMIT_MAX_WAIT_S == 5.0
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b'{"ok": true}',  # the JSON replies of wire version 1
+        encode(StatsMessage(0, 0, 0, 0, 0.0, 0.0, {}, {})),
+        b"\x00" * 5000,
+    ],
+)
+def test_off_protocol_insert_replies_are_bad_replies(payload: bytes) -> None:
+    assert parse_insert_reply(payload).status == "bad_reply"
 
 
 def test_insert_errors_and_non_json() -> None:
@@ -106,7 +114,7 @@ def test_outbox_blocks_when_full_until_confirmed() -> None:
 
 
 def test_sender_retries_until_stored_in_order() -> None:
-    box, stop = Outbox(), threading.Event()
+    box, stop = Outbox(capacity=3), threading.Event()
     for payload in (b"e0", b"e1", b"e2"):
         box.put(payload, stop)
     script = {
@@ -156,19 +164,33 @@ def test_weights_inbox_keeps_only_newer_valid_weights() -> None:
     assert not small.offer(_weights(1)) and "max_bytes" in problems[3]
 
 
+def test_sender_stops_after_finished() -> None:
+    box, stop = Outbox(capacity=2), threading.Event()
+    box.put(b"e0", stop)
+    box.put(b"e1", stop)
+    sender = InsertSender(box, lambda p: InsertResult("finished", run_env_steps=400))
+    sender.start()
+    assert sender.finished.wait(5.0)
+    assert box.wait_empty(5.0)
+    sender.stop()
+
+
 def test_actor_loop_episodes_and_epsilon_rule() -> None:
+    """Epsilon follows the run's env steps that replay reports, plus the actor's own steps
+    since; the learner's update count plays no part (it was an estimate that went wrong
+    whenever the measured ratio differed from the configured one, issue #9)."""
     cfg = load_config("smoke", overrides=["run.seed=3", "policy.eps_anneal_steps=1000"])
     loop = ActorLoop(cfg, actor_id=2)
     twin = ActorLoop(cfg, actor_id=2)
     try:
-        assert loop.version == -1 and loop.global_steps() == 0 and loop.epsilon() == 1.0
+        assert loop.version == -1 and loop.run_steps() == 0 and loop.epsilon() == 1.0
         net = QNetwork(default_graph().state_size, cfg.model.width)
-        weights = WeightsMessage.from_state_dict(net.state_dict(), version=4, updates=100)
+        weights = WeightsMessage.from_state_dict(net.state_dict(), version=4, updates=100_000)
         loop.load(weights)
         twin.load(weights)
-        # learning_starts 40 + 100 updates / 0.4 updates per step
-        assert loop.version == 4 and loop.global_steps() == 290
-        assert loop.epsilon() == pytest.approx(1.0 - 0.29)
+        assert loop.version == 4 and loop.run_steps() == 0
+        loop.observe_run_steps(290)
+        assert loop.run_steps() == 290 and loop.epsilon() == pytest.approx(1.0 - 0.29)
         finished = []
         while len(finished) < 2:
             steps, done = loop.step()
@@ -181,11 +203,14 @@ def test_actor_loop_episodes_and_epsilon_rule() -> None:
             msg = item.message
             assert (msg.actor_id, msg.policy_version, msg.seed) == (2, 4, loop.seeds.seed)
             assert msg.episode_index == index and msg.episode.num_steps == item.outcome.steps
+            assert msg.progress == item.outcome.progress
             twin_episode = twin_finished[index].message.episode
             assert (msg.episode.actions == twin_episode.actions).all()
             assert msg.episode.end_goal == twin_episode.end_goal
         assert finished[1].message.actor_env_steps == loop.env_steps
-        assert loop.global_steps() == max(290, loop.env_steps)
+        assert loop.run_steps() == 290 + loop.env_steps
+        loop.observe_run_steps(5000)  # other actors inserted meanwhile
+        assert loop.run_steps() == 5000 and loop.epsilon() == 0.0
     finally:
         loop.close()
         twin.close()

@@ -27,13 +27,15 @@ from common.goal_graph import default_graph
 from common.metrics import scrape
 from common.wire import (
     EpisodeMessage,
+    InsertReply,
+    RunStatus,
     SampleBatch,
     SampleRequest,
     WeightsMessage,
     decode,
     encode,
 )
-from services.replay.service import insert_slack_steps
+from services.replay.core import insert_slack_steps
 from services.replay.synthetic import synthetic_episode
 
 pytestmark = pytest.mark.timeout(120)
@@ -195,83 +197,79 @@ def cluster(tmp_path: Path) -> Iterator[Cluster]:
 
 def episode_message(rng: np.random.Generator, index: int, steps: int = 8) -> EpisodeMessage:
     episode = synthetic_episode(rng, GRAPH, steps)
-    return EpisodeMessage(episode, 0, 0, 0, steps * (index + 1), index)
+    return EpisodeMessage(episode, 0, 0, 0, steps * (index + 1), index, 0.0)
 
 
-def insert(cluster: Cluster, keys: Keys, message: EpisodeMessage) -> dict:
+def insert(cluster: Cluster, keys: Keys, message: EpisodeMessage) -> InsertReply:
     ok, body = cluster.query_one(keys.episodes, encode(message))
     assert ok, body
-    return json.loads(body)
+    return decode(body, expect=InsertReply)
 
 
-def status(cluster: Cluster, keys: Keys) -> dict:
+def status(cluster: Cluster, keys: Keys) -> RunStatus:
     ok, body = cluster.query_one(keys.replay_status)
     assert ok
-    return json.loads(body)
+    return decode(body, expect=RunStatus)
 
 
 def test_replay_limits_inserts_and_restores_its_episodes_after_a_restart(cluster: Cluster):
     cfg = load_config("smoke")
-    # The limiter's numbers for the smoke preset: spi 32 * 0.4, learning_starts 40 steps,
-    # tolerance 0.5 and an insert slack of 2 longest episodes (5 steps) per actor (2).
+    # The limiter's numbers for the smoke preset: spi 32 * 0.4, learning_starts 40 steps
+    # and an insert slack of 2 longest episodes (5 steps) per actor (2).
     assert cfg.replay.samples_per_insert == 12.8
     assert cfg.learner.learning_starts == 40
     assert insert_slack_steps(cfg) == 20
-    # Without a learner S = 0, so an insert goes while 0 >= 12.8 * I * 0.5 - 12.8 * 20,
-    # i.e. I <= 40 steps beyond the first 40: eleven 8-step episodes (I = 40 before the
-    # eleventh), and the twelfth (I = 48) is refused.
+    # Without a learner S = 0, so an insert goes while 0 >= 12.8 * (I - 20), i.e. while
+    # I <= 20 steps beyond the first 40: eight 8-step episodes (I = 16 before the eighth),
+    # and the ninth (I = 24) is refused.
     keys = Keys("restore")
     replay = cluster.start(["replay"], "restore")
     rng = np.random.default_rng(0)
-    sent = [episode_message(rng, i) for i in range(11)]
+    sent = [episode_message(rng, i) for i in range(8)]
     for i, message in enumerate(sent):
-        assert insert(cluster, keys, message) == {
-            "ok": True,
-            "episodes": i + 1,
-            "inserts": i + 1,
-        }
-    refused = insert(cluster, keys, episode_message(rng, 11))
-    assert refused["ok"] is False and refused["reason"] == "rate_limited"
-    assert refused["retry_after_s"] > 0
+        assert insert(cluster, keys, message) == InsertReply("stored", 8 * (i + 1), i + 1, 0.0)
+    refused = insert(cluster, keys, episode_message(rng, 8))
+    assert refused.status == "rate_limited" and refused.retry_after_s > 0
+    assert refused.env_steps == 64
     # A resend (its confirmation lost) is confirmed again but not stored twice, even
     # while the limiter holds new inserts back.
-    assert insert(cluster, keys, sent[3]) == {
-        "ok": True,
-        "duplicate": True,
-        "episodes": 11,
-        "inserts": 11,
-    }
+    assert insert(cluster, keys, sent[3]) == InsertReply("duplicate", 64, 8, 0.0)
     before = status(cluster, keys)
-    assert (before["episodes"], before["steps"], before["inserts"]) == (11, 88, 11)
+    assert (before.stored_episodes, before.stored_steps, before.episodes) == (8, 64, 8)
+    assert before.env_steps == 64 and not before.finished
     assert replay.metric('gspl_replay_rate_limited_total{side="insert"}') == 1
-    assert replay.metric("gspl_replay_inserts_total") == 11
+    assert replay.metric("gspl_replay_inserts_total") == 8
     assert replay.metric("gspl_replay_duplicate_episodes_total") == 1
     assert replay.stop() == 0
 
     replay = cluster.start(["replay"], "restore")
-    after = wait_until(
-        lambda: (s := status(cluster, keys))["restoring"] is False and s, 30.0, "the restore"
+    wait_until(
+        lambda: (
+            replay.metric("gspl_replay_restoring") == 0
+            and replay.metric("gspl_replay_restored_episodes") == 8
+        ),
+        30.0,
+        "the restore",
     )
-    assert (after["episodes"], after["steps"], after["restored_episodes"]) == (11, 88, 11)
-    assert after["inserts"] == 0
-    assert replay.metric("gspl_replay_restored_episodes") == 11
-    assert replay.metric("gspl_replay_episodes") == 11
+    after = status(cluster, keys)
+    assert (after.stored_episodes, after.stored_steps) == (8, 64)
+    # The run totals come back too: a restarted replay resumes the run's count.
+    assert (after.env_steps, after.episodes) == (64, 8)
+    assert after.goal_attempts == before.goal_attempts
+    assert replay.metric("gspl_replay_episodes") == 8
+    assert replay.metric("gspl_replay_run_env_steps") == 64
     # Restored episodes are recognised too: a resend racing the restart is not stored.
-    assert insert(cluster, keys, sent[0])["duplicate"] is True
+    assert insert(cluster, keys, sent[0]).status == "duplicate"
     # Restored steps only fill the minimum size, so inserting goes on at once.
-    assert insert(cluster, keys, episode_message(rng, 12)) == {
-        "ok": True,
-        "episodes": 12,
-        "inserts": 1,
-    }
+    assert insert(cluster, keys, episode_message(rng, 12)) == InsertReply("stored", 72, 9, 0.0)
 
 
 def test_learner_resumes_from_its_checkpoint_with_updates_and_version(cluster: Cluster):
     keys = Keys("resume")
     replay = cluster.start(["replay"], "resume", FAST_LEARNER)
     rng = np.random.default_rng(1)
-    for i in range(10):  # 80 steps, 40 beyond learning_starts
-        assert insert(cluster, keys, episode_message(rng, i))["ok"]
+    for i in range(7):  # 56 steps, 16 beyond learning_starts
+        assert insert(cluster, keys, episode_message(rng, i)).status == "stored"
     learner = cluster.start(["learner"], "resume", FAST_LEARNER)
     wait_until(lambda: learner.metric("gspl_learner_updates_total") >= 5, 60.0, "5 updates")
     assert learner.stop() == 0
@@ -297,8 +295,8 @@ def test_learner_resumes_from_its_checkpoint_with_updates_and_version(cluster: C
 
     # Replay comes back ready (restoring its episodes); fresh data grants sampling credit.
     cluster.start(["replay"], "resume", FAST_LEARNER)
-    for i in range(10, 14):
-        assert insert(cluster, keys, episode_message(rng, i))["ok"]
+    for i in range(10, 13):
+        assert insert(cluster, keys, episode_message(rng, i)).status == "stored"
     wait_until(
         lambda: learner.metric("gspl_learner_updates_total") > updates, 60.0, "a resumed update"
     )
@@ -343,8 +341,8 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
         10.0,
         "the replay malformed count",
     )
-    assert status(cluster, keys)["episodes"] == 0
-    assert insert(cluster, keys, episode_message(rng, 0))["ok"]
+    assert status(cluster, keys).stored_episodes == 0
+    assert insert(cluster, keys, episode_message(rng, 0)).status == "stored"
 
     plans = [*noise, b"[1]", b'{"start": ""}', b'{"start": "", "goal": 3}', b" " * 5000]
     for payload in plans:
@@ -390,5 +388,5 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
     assert ok and decode(body, expect=WeightsMessage).version == 0
     assert learner.metric("gspl_learner_updates_total") == 0
     assert serve.alive() and learner.alive()
-    assert status(cluster, keys)["episodes"] == 1
+    assert status(cluster, keys).stored_episodes == 1
     assert serve.stop() == 0 and learner.stop() == 0

@@ -171,28 +171,34 @@ def test_launch_spec_command_lines() -> None:
         spec.argv("planer", 0, 1)
 
 
-def _actor_page(goal_counts: dict[tuple[str, str], tuple[int, int]], sps: float, lag: float):
-    page = {
-        "gspl_actor_env_steps_total": 100.0,
-        "gspl_actor_env_steps_per_s": sps,
-        "gspl_actor_episodes_total": 25.0,
-        "gspl_actor_policy_lag": lag,
-    }
-    for (goal, kind), (attempts, successes) in goal_counts.items():
+def _goal_gauges(counts: dict[tuple[str, str], tuple[int, int]]) -> dict[str, float]:
+    page = {}
+    for (goal, kind), (attempts, successes) in counts.items():
         labels = f'{{goal="{goal}",kind="{kind}"}}'
-        page[f"gspl_actor_goal_attempts_total{labels}"] = float(attempts)
-        page[f"gspl_actor_goal_successes_total{labels}"] = float(successes)
+        page[f"gspl_replay_run_goal_attempts{labels}"] = float(attempts)
+        page[f"gspl_replay_run_goal_successes{labels}"] = float(successes)
     return page
 
 
-def test_snapshot_sums_actors_and_reads_services() -> None:
+def test_snapshot_reads_run_totals_from_replay_and_rates_from_actors() -> None:
+    """The run's steps, episodes and per-goal tallies come from replay, so they never fall
+    when an actor leaves (they fell from 15,970 to 8,076 steps when summed over the actors
+    alive, issue #9); steps/s and policy lag come from the actors alive."""
+    actor = {"gspl_actor_env_steps_total": 100.0, "gspl_actor_episodes_total": 25.0}
+    counts = {("c_c", "end_goal"): (10, 5), ("_b_", "end_goal"): (2, 0), ("c__", "subgoal"): (4, 3)}
     pages = {
         "actor": [
-            _actor_page({("c_c", "end_goal"): (4, 1), ("c__", "subgoal"): (4, 3)}, 10.0, 1.0),
-            _actor_page({("c_c", "end_goal"): (6, 4), ("_b_", "end_goal"): (2, 0)}, 5.5, 3.0),
+            {**actor, "gspl_actor_env_steps_per_s": 10.0, "gspl_actor_policy_lag": 1.0},
+            {**actor, "gspl_actor_env_steps_per_s": 5.5, "gspl_actor_policy_lag": 3.0},
         ],
         "replay": [
-            {"gspl_replay_episodes": 250.0, "gspl_replay_steps": 1000.0},
+            {
+                "gspl_replay_episodes": 250.0,
+                "gspl_replay_steps": 1000.0,
+                "gspl_replay_run_env_steps": 15_970.0,
+                "gspl_replay_run_episodes": 4000.0,
+                **_goal_gauges(counts),
+            },
         ],
         "learner": [
             {
@@ -200,15 +206,19 @@ def test_snapshot_sums_actors_and_reads_services() -> None:
                 "gspl_learner_updates_per_s": 2.5,
                 "gspl_learner_loss": 0.125,
                 "gspl_learner_weights_version": 8.0,
+                "gspl_eval_env_steps": 15_000.0,
+                'gspl_eval_success{goal="all"}': 0.9,
+                'gspl_eval_success{goal="c_c"}': 0.7,
             }
         ],
     }
     s = build_snapshot(pages, actors_target=3, restarts=2, replay_capacity=1000)
     assert (s.actors_alive, s.actors_target, s.restarts) == (2, 3, 2)
-    assert (s.env_steps, s.env_steps_per_s, s.episodes) == (200.0, 15.5, 50.0)
+    assert (s.env_steps, s.env_steps_per_s, s.episodes) == (15_970.0, 15.5, 4000.0)
     assert (s.replay_episodes, s.replay_fill, s.replay_steps) == (250.0, 0.25, 1000.0)
     assert (s.updates, s.updates_per_s, s.loss, s.weights_version) == (40.0, 2.5, 0.125, 8.0)
     assert s.policy_lag == 3.0 and s.samples_per_insert is None
+    assert s.eval_success == {"all": 0.9, "c_c": 0.7} and s.eval_env_steps == 15_000.0
     rates = {(g.goal, g.kind): (g.attempts, g.successes, g.rate) for g in s.goals}
     assert rates == {
         ("c_c", "end_goal"): (10.0, 5.0, 0.5),
@@ -218,10 +228,14 @@ def test_snapshot_sums_actors_and_reads_services() -> None:
     assert s.success_rate("end_goal") == pytest.approx(5 / 12)
     line = summary_line(s, 12.0)
     assert "actors 2/3" in line and "15.5/s" in line and "v8" in line and "end 41.7%" in line
+    assert "eval 90.0% at 15,000" in line
+    one_left = build_snapshot({**pages, "actor": pages["actor"][:1]}, 3, 2, 1000)
+    assert (one_left.env_steps, one_left.episodes) == (15_970.0, 4000.0)
     out = io.StringIO()
     Console(file=out, width=120).print(render(s, "demo", 12.0))
     text = out.getvalue()
     assert "c_c" in text and "50.0%" in text and "75.0%" in text and "'demo'" in text
+    assert "greedy" in text and "15,000" in text and "70.0%" in text
     empty = build_snapshot({}, 1, 0, 10)
     assert empty.actors_alive == 0 and empty.replay_fill is None
     assert empty.success_rate("end_goal") is None and "replay - ep" in summary_line(empty, 0)

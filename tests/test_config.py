@@ -98,7 +98,9 @@ def test_cpu_preset_values() -> None:
     assert (cfg.run.env_steps, cfg.run.max_height, cfg.run.torch_threads) == (20_000, 1, 2)
     assert (cfg.eval.trials, cfg.eval.every_env_steps, cfg.env.settle_steps) == (20, 2500, 40)
     paper = load_config("paper")
-    assert cfg.learner == replace(paper.learner, precision="bf16", target_update_period=500)
+    assert cfg.learner == replace(
+        paper.learner, precision="bf16", target_update_period=500, publish_every_updates=10
+    )
     assert cfg.replay.samples_per_insert == 32 * 0.4
     assert cfg.policy == replace(paper.policy, eps_anneal_steps=20_000)
 
@@ -223,8 +225,8 @@ def test_malformed_override_suggests_the_dotted_key() -> None:
         ("run.name=", "run.name"),
         ("policy.eps_start=1.5", "policy.eps_start"),
         ("policy.random_pixel_prob=-0.1", "policy.random_pixel_prob"),
-        ("replay.relabel_prob=2", "replay.relabel_prob"),
-        ("replay.relabel=future", "replay.relabel"),
+        ("run.method=her", "run.method"),
+        ("replay.priority_exponent=2", "replay.priority_exponent"),
         ("replay.capacity_episodes=0", "replay.capacity_episodes"),
         ("learner.lr=0", "learner.lr"),
         ("learner.batch_size=-32", "learner.batch_size"),

@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 import torch
 
+from common.batch import TensorBatch, batch_to_tensors
 from common.config import LearnerConfig
 from common.goal_graph import default_graph
 from common.model import QNetwork
 from services.learner.ddqn import DDQNLearner, td_target
-from services.replay.store import ReplayStore, TensorBatch, batch_to_tensors
+from services.replay.store import ReplayStore
 from services.replay.synthetic import synthetic_episode
 
 GRAPH = default_graph()

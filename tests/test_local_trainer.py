@@ -1,5 +1,6 @@
-"""The single-process trainer end to end on the real simulator: it learns, checkpoints,
-resumes where it stopped, and `gspl eval` reads its checkpoint."""
+"""The single-process trainer end to end on the real simulator: it learns at the configured
+ratio, checkpoints, evaluates, resumes where it stopped, is actor 0 of the cluster, and
+`gspl eval` reads its checkpoint."""
 
 from __future__ import annotations
 
@@ -10,8 +11,10 @@ import pytest
 from typer.testing import CliRunner
 
 from common.config import load_config
+from common.run_dir import RunDir
+from common.wire import WeightsMessage
+from services.actor.actor_loop import ActorLoop
 from services.cli.main import app
-from services.learner.run_dir import RunDir
 from services.local.trainer import LocalTrainer
 
 TINY = [
@@ -32,20 +35,27 @@ def trained(tmp_path_factory):
     cfg = load_config("smoke", overrides=TINY)
     trainer = LocalTrainer(cfg, RunDir("t", root))
     try:
-        last = trainer.train()
+        summary = trainer.train()
     finally:
         trainer.close()
-    return root, cfg, last
+    return root, cfg, summary
 
 
-def test_training_writes_metrics_checkpoint_and_replay(trained):
-    root, cfg, last = trained
+def _last_record(run: RunDir) -> dict:
+    return [r for r in run.read_metrics() if "event" not in r][-1]
+
+
+def test_training_writes_metrics_checkpoint_eval_and_summary(trained):
+    root, cfg, summary = trained
     run = RunDir("t", root)
-    assert last["env_steps"] >= 48 and last["updates"] > 0
+    last = _last_record(run)
+    assert summary["env_steps"] == last["env_steps"] >= 48
+    assert summary["updates"] == last["updates"] > 0
     assert last["losses/td_loss"] is not None
-    records = run.read_metrics()
-    assert records[-1]["env_steps"] == last["env_steps"]
     assert run.latest_checkpoint.exists() and run.config.exists()
+    assert json.loads(run.finished.read_text()) == summary
+    assert set(summary["eval/per_goal"]) == {"c_c", "_b_", "_r_"}
+    assert (run.path / "eval" / "eval.json").exists()
     assert set(last["goals/attempts"]) <= {"c_c", "_b_", "_r_"}
     assert sum(last["goals/attempts"].values()) == last["episodes"]
     assert set(last["subgoals/attempts"]) <= {"c__", "c_c", "_b_", "_r_"}
@@ -54,23 +64,51 @@ def test_training_writes_metrics_checkpoint_and_replay(trained):
         assert 0 <= won <= last["subgoals/attempts"][name]
 
 
-def test_resume_carries_on_counters_replay_and_updates(trained):
-    root, cfg, last = trained
+def test_the_update_ratio_is_the_configured_one(trained):
+    """0.25 updates per env step beyond learning_starts, to within one batch."""
+    _, cfg, summary = trained
+    beyond = summary["env_steps"] - cfg.learner.learning_starts
+    assert abs(summary["updates"] - 0.25 * beyond) <= 1
+
+
+def test_resume_carries_on_totals_replay_and_updates(trained):
+    root, cfg, summary = trained
     resumed = load_config(None, RunDir("t", root).config, ["run.env_steps=72"])
     trainer = LocalTrainer(resumed, RunDir("t", root), resume=True)
     try:
-        assert trainer.counters.env_steps == last["env_steps"]
-        assert trainer.learner.updates == last["updates"]
-        assert len(trainer.store) == last["episodes"]
-        assert trainer.counters.goal_attempts == last["goals/attempts"]
-        assert trainer.counters.subgoal_successes == last["subgoals/successes"]
+        assert trainer.status().env_steps == summary["env_steps"]
+        assert trainer.status().episodes == summary["episodes"]
+        assert trainer.learner.updates == summary["updates"]
+        assert len(trainer.replay.store) == summary["episodes"]
+        assert trainer.actor.run_steps() == summary["env_steps"]
         after = trainer.train()
     finally:
         trainer.close()
+    last = _last_record(RunDir("t", root))
     assert after["env_steps"] >= 72
-    assert sum(after["goals/attempts"].values()) == after["episodes"]
-    assert after["updates"] > last["updates"]
-    assert after["episodes"] > last["episodes"]
+    assert sum(last["goals/attempts"].values()) == after["episodes"]
+    assert after["updates"] > summary["updates"]
+    assert after["episodes"] > summary["episodes"]
+
+
+def test_actor_zero_draws_the_same_goals_and_resets_in_both_runners(tmp_path):
+    """``gspl train`` is actor 0 of the cluster: the same end goals and spawn layouts (and,
+    with the same weights, the same episodes) as ``gspl actor --id 0`` of the same seed."""
+    cfg = load_config("smoke", overrides=[*TINY, "run.seed=5"])
+    trainer = LocalTrainer(cfg, RunDir("same", tmp_path))
+    actor = ActorLoop(cfg, actor_id=0)
+    try:
+        actor.load(WeightsMessage.from_state_dict(trainer.learner.online.state_dict(), 0, 0))
+        ours = [f.message.episode for _ in range(6) for f in trainer.actor.step()[1]]
+        theirs = [f.message.episode for _ in range(6) for f in actor.step()[1]]
+    finally:
+        trainer.close()
+        actor.close()
+    assert len(ours) == len(theirs) > 0
+    for a, b in zip(ours, theirs, strict=True):
+        assert a.end_goal == b.end_goal
+        assert np.array_equal(a.heightmaps, b.heightmaps)
+        assert np.array_equal(a.actions, b.actions)
 
 
 def test_eval_cli_reads_the_checkpoint_and_writes_reports(trained, tmp_path):
@@ -116,12 +154,13 @@ def test_prioritized_replay_trains_and_moves_priorities(tmp_path):
     cfg = load_config("smoke", overrides=[*TINY, "replay.priority_exponent=0.6"])
     trainer = LocalTrainer(cfg, RunDir("per", tmp_path))
     try:
-        last = trainer.train()
-        priorities = trainer.store.priorities
-        assert priorities is not None and last["updates"] > 0
-        assert np.isfinite(last["losses/td_loss"])
-        episodes = trainer.store.episodes()  # slot order while the store is not full
-        assert len(episodes) < trainer.store.capacity
+        summary = trainer.train()
+        store = trainer.replay.store
+        priorities = store.priorities
+        assert priorities is not None and summary["updates"] > 0
+        assert np.isfinite(_last_record(RunDir("per", tmp_path))["losses/td_loss"])
+        episodes = store.episodes()  # slot order while the store is not full
+        assert len(episodes) < store.capacity
         stored = [(s, t) for s, e in enumerate(episodes) for t in range(e.num_steps)]
         chances = {round(priorities.probability(s, t), 9) for s, t in stored}
         assert len(chances) > 1  # sampled steps left the shared top priority

@@ -10,7 +10,8 @@ from common.config import PolicyConfig
 from common.episode import Observation
 from common.goal_graph import AbstractState, default_graph
 from common.model import QNetwork
-from services.actor.policy import LinearSchedule, Policy, exploration, select_action
+from common.schedule import LinearSchedule
+from services.actor.policy import Policy, exploration, select_action
 
 GRAPH = default_graph()
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common.batch import BATCH_FIELDS, batch_from_arrays, batch_to_arrays
 from common.goal_graph import default_graph
 from common.wire import SampleBatch, decode, encode
-from services.replay.batch_codec import BATCH_FIELDS, batch_from_arrays, batch_to_arrays
 from services.replay.store import ReplayStore
 from services.replay.synthetic import synthetic_episode
 

@@ -8,13 +8,14 @@ import pytest
 import torch
 import typer
 
+from common.batch import batch_to_tensors
 from common.config import ConfigError, LearnerConfig, check_distributed, load_config
 from common.goal_graph import default_graph
 from common.model import QNetwork
 from services.cli.config_cmd import resolve_config
 from services.learner.ddqn import DDQNLearner
 from services.replay.priorities import EPSILON, StepPriorities
-from services.replay.store import ReplayStore, batch_to_tensors
+from services.replay.store import ReplayStore
 from services.replay.synthetic import synthetic_episode
 
 GRAPH = default_graph()

@@ -1,4 +1,5 @@
-"""The samples-per-insert limiter: exact thresholds, no deadlock, restored data."""
+"""The samples-per-insert limiter: exact thresholds, no deadlock, restored data, and the
+measured ratio held to the configured one whichever side is the bottleneck."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from services.replay.rate_limiter import SampleToInsertRatio
 
 
 def limiter(**kw) -> SampleToInsertRatio:
-    args = {"spi": 2.0, "min_size": 10, "tolerance": 0.5, "sample_slack": 4, "insert_slack": 3}
+    args = {"spi": 2.0, "min_size": 10, "sample_slack": 4, "insert_slack": 3}
     return SampleToInsertRatio(**(args | kw))
 
 
@@ -26,31 +27,31 @@ def test_no_sampling_below_min_size_and_inserts_always_allowed_there():
     assert not lim.can_sample(1)
 
 
-def test_sample_threshold_is_spi_times_beyond_min_times_one_plus_tol_plus_slack():
+def test_sample_threshold_is_spi_times_beyond_min_plus_slack():
     lim = limiter()
-    lim.insert(20)  # I = 10: S + n <= 2 * 10 * 1.5 + 4 = 34
-    lim.sample(31)
+    lim.insert(20)  # I = 10: S + n <= 2 * 10 + 4 = 24
+    lim.sample(21)
     assert lim.can_sample(3)
     assert not lim.can_sample(4)
-    lim.insert(1)  # I = 11: S + n <= 37
+    lim.insert(1)  # I = 11: S + n <= 26
     assert lim.can_sample(4)
-    lim.sample(6)
+    lim.sample(5)
     assert not lim.can_sample(1)
 
 
 def test_a_batch_bigger_than_the_slack_is_its_own_slack():
     lim = limiter()
-    lim.insert(20)  # bound without slack: 30
-    lim.sample(30)
-    assert lim.can_sample(50)  # S <= 30: one batch of any size may go
+    lim.insert(20)  # bound without slack: 20
+    lim.sample(20)
+    assert lim.can_sample(50)  # S <= 20: one batch of any size may go
     lim.sample(1)
     assert not lim.can_sample(50)
 
 
-def test_insert_threshold_is_spi_times_beyond_min_times_one_minus_tol_minus_slack():
+def test_insert_threshold_is_spi_times_beyond_min_minus_slack():
     lim = limiter()
-    lim.insert(10 + 13)  # I = 13: low = 2 * 13 * 0.5 - 2 * 3 = 7
-    lim.sample(6)
+    lim.insert(10 + 13)  # I = 13: inserts need S >= 2 * (13 - 3) = 20
+    lim.sample(19)
     assert not lim.can_insert()
     lim.sample(1)
     assert lim.can_insert()
@@ -78,10 +79,33 @@ def test_restored_steps_fill_the_minimum_but_grant_no_credit():
     assert lim.inserted == 13
 
 
-def test_tolerance_of_one_never_slows_actors():
-    lim = limiter(tolerance=1.0, insert_slack=0)
-    lim.insert(10_000)
-    assert lim.can_insert()
+def _run(lim: SampleToInsertRatio, insert_cost: float, sample_cost: float, steps: int) -> float:
+    """Actors (5-step episodes) and a learner (batches of 32) acting on a shared clock, each
+    as often as its cost allows and the limiter lets it; returns the measured S / I."""
+    clock_insert = clock_sample = 0.0
+    while lim.inserted < steps:
+        if clock_insert <= clock_sample:
+            if lim.can_insert():
+                lim.insert(5)
+            clock_insert += insert_cost
+        else:
+            if lim.can_sample(32):
+                lim.sample(32)
+            clock_sample += sample_cost
+    return lim.samples_per_insert()
+
+
+@pytest.mark.parametrize(
+    ("insert_cost", "sample_cost", "bottleneck"),
+    [(0.01, 1.0, "learner"), (1.0, 0.01, "actors"), (0.5, 0.6, "neither")],
+)
+def test_measured_ratio_is_the_configured_one(insert_cost, sample_cost, bottleneck):
+    """12.8 sampled per inserted step is 0.4 updates of 32 per env step. The ratio stays
+    within 10% (here 2%) of it whichever side is slower; a tolerance band relative to the
+    inserted count let it settle at the band's edge (0.19 against 0.4, issue #9)."""
+    lim = SampleToInsertRatio(12.8, 320, sample_slack=32, insert_slack=20)
+    ratio = _run(lim, insert_cost, sample_cost, 20_000)
+    assert ratio == pytest.approx(12.8, rel=0.02), bottleneck
 
 
 @pytest.mark.parametrize(
@@ -89,7 +113,6 @@ def test_tolerance_of_one_never_slows_actors():
     [
         ({"spi": 0.0}, "samples_per_insert"),
         ({"min_size": -1}, "min_size"),
-        ({"tolerance": -0.1}, "tolerance"),
         ({"sample_slack": 0}, "sample_slack"),
         ({"insert_slack": -1}, "insert_slack"),
     ],
@@ -113,20 +136,18 @@ def test_bad_counts_are_refused():
 @given(
     spi=st.floats(0.1, 50.0),
     min_size=st.integers(0, 100),
-    tol=st.floats(0.0, 0.9),
     batch=st.integers(1, 64),
     slack=st.integers(0, 100),
     ops=st.lists(st.tuples(st.booleans(), st.integers(1, 30)), max_size=200),
 )
-def test_one_side_can_always_go_on(spi, min_size, tol, batch, slack, ops):
+def test_one_side_can_always_go_on(spi, min_size, batch, slack, ops):
     """Whatever the history, either an episode can be inserted or a batch sampled, and the
-    observed ratio stays inside the tolerance band plus the slacks."""
-    lim = SampleToInsertRatio(spi, min_size, tol, batch, slack)
+    sampled count stays within the absolute error buffer above spi * I."""
+    lim = SampleToInsertRatio(spi, min_size, batch, slack)
     for want_insert, size in ops:
         if want_insert and lim.can_insert():
             lim.insert(size)
         elif not want_insert and lim.can_sample(batch):
             lim.sample(batch)
         assert lim.can_insert() or lim.can_sample(batch)
-        i, s = lim.beyond_min, lim.sampled
-        assert s <= spi * i * (1 + tol) + batch + 1e-9
+        assert lim.sampled <= spi * lim.beyond_min + batch + 1e-9

@@ -14,7 +14,13 @@ def message(i: int) -> EpisodeMessage:
     rng = np.random.default_rng(i)
     episode = synthetic_episode(rng, default_graph(), num_steps=3)
     return EpisodeMessage(
-        episode, actor_id=1, policy_version=i, seed=7, actor_env_steps=3 * i, episode_index=i
+        episode,
+        actor_id=1,
+        policy_version=i,
+        seed=7,
+        actor_env_steps=3 * i,
+        episode_index=i,
+        progress=0.0,
     )
 
 

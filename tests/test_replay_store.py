@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from common.batch import batch_to_tensors
 from common.episode import HEIGHTMAP_MAX_M, IN_HAND_MAX_M, Episode, dequantize
 from common.goal_graph import AbstractState, default_graph
-from services.replay.store import ReplayStore, batch_to_tensors, labeller
+from services.replay.store import ReplayStore, labeller
 from services.replay.synthetic import synthetic_episode
 
 GRAPH = default_graph()

@@ -23,6 +23,8 @@ from common.wire import (
     MESSAGE_TYPES,
     WIRE_VERSION,
     EpisodeMessage,
+    InsertReply,
+    RunStatus,
     SampleBatch,
     SampleRequest,
     StatsMessage,
@@ -83,6 +85,7 @@ def episode_message(steps: int = 2, seed: int = 0) -> EpisodeMessage:
         seed=-5,
         actor_env_steps=1234,
         episode_index=9,
+        progress=0.5,
     )
 
 
@@ -112,6 +115,21 @@ def samples() -> list[Any]:
         SampleBatch(
             request_id=11,
             arrays={"obs": np.zeros((2, 3), np.uint8), "reward": np.array([1.0, 0.0])},
+        ),
+        InsertReply(status="rate_limited", env_steps=1200, episodes=300, retry_after_s=0.1),
+        RunStatus(
+            env_steps=1200,
+            episodes=300,
+            stored_episodes=290,
+            stored_steps=1160,
+            sampled=11_000,
+            finished=False,
+            recent_success=0.25,
+            recent_progress=-1.0,
+            goal_attempts={"c_c": 100},
+            goal_successes={"c_c": 25},
+            subgoal_attempts={"c__": 100, "c_c": 60},
+            subgoal_successes={"c__": 60, "c_c": 25},
         ),
     ]
 
@@ -158,6 +176,7 @@ def episode_messages(draw: st.DrawFn) -> EpisodeMessage:
         seed=draw(INT64),
         actor_env_steps=draw(COUNT),
         episode_index=draw(COUNT),
+        progress=draw(st.floats(0.0, 1.0)),
     )
 
 
@@ -368,7 +387,7 @@ def test_bad_msgpack_and_not_a_map() -> None:
 
 @pytest.mark.parametrize(
     ("v", "fragment"),
-    [(None, "missing field 'v'"), (2, "version"), ("1", "version"), (True, "version")],
+    [(None, "missing field 'v'"), (1, "version"), ("2", "version"), (True, "version")],
 )
 def test_wrong_or_missing_version(v: Any, fragment: str) -> None:
     body = unpacked(SampleRequest(1, 2))
@@ -575,4 +594,25 @@ def test_wire_layout_is_a_flat_versioned_map() -> None:
     assert hm["shape"] == [3, 90, 90]
     raw = lz4.block.decompress(hm["data"], uncompressed_size=3 * 90 * 90)
     assert raw == samples()[0].episode.heightmaps.tobytes()
-    assert set(MESSAGE_TYPES) == {"episode", "weights", "stats", "sample_request", "sample_batch"}
+    assert set(MESSAGE_TYPES) == {
+        "episode",
+        "weights",
+        "stats",
+        "sample_request",
+        "sample_batch",
+        "insert_reply",
+        "run_status",
+    }
+
+
+def test_bools_and_strs_are_typed_and_bounded() -> None:
+    body = unpacked(samples()[5])
+    body["status"] = 3
+    raises(repack(body), "status", "str")
+    body["status"] = "x" * 300
+    raises(repack(body), "status", "256")
+    body = unpacked(samples()[6])
+    body["finished"] = 1
+    raises(repack(body), "finished", "bool")
+    with pytest.raises(WireError, match="status must be one of"):
+        decode(encode(InsertReply("lost", 0, 0, 0.0)))

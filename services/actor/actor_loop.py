@@ -12,14 +12,10 @@ spawned children seed, in order, the simulators (one 32-bit word per env), the e
 draws and the policy's exploration. The same run seed and id replay the same goals and
 layouts; different ids never share a stream.
 
-Epsilon rule: the schedule runs over the run's global env steps, estimated from the
-learner's update count carried by the weights the actor acts with. The learner makes
-``updates_per_env_step`` updates per inserted step once ``learning_starts`` steps are
-stored (the replay rate limiter keeps it there), so global steps are about
-``learning_starts + updates / updates_per_env_step``. Before the first update (and if
-that estimate ever trails) the actor's own env steps are used, since they are a lower
-bound. Unlike "own steps x number of actors", this survives scaling and a restarted
-actor resumes at the run's epsilon instead of starting over at ``eps_start``.
+Epsilon rule: the schedule runs over the run's env steps. Replay counts every step it
+stores and tells the actor that figure in each insert reply (``observe_run_steps``); the
+actor adds the steps it has taken since. So a restarted or late actor resumes at the
+run's epsilon, and the figure stays true whatever the update ratio or the actor count.
 """
 
 from __future__ import annotations
@@ -32,11 +28,12 @@ import torch
 from common.config import Config
 from common.goal_graph import GoalGraph, default_graph
 from common.model import QNetwork, load_weights
+from common.schedule import epsilon_schedule
 from common.wire import EpisodeMessage, WeightsMessage
 from services.actor.env import BlockEnv
 from services.actor.episode_loop import EpisodeOutcome, PolicyInput
 from services.actor.episode_pool import EpisodePool, training_episodes
-from services.actor.policy import LinearSchedule, Policy
+from services.actor.policy import Policy
 from services.planner.search import Planner
 
 
@@ -79,14 +76,12 @@ class ActorLoop:
         self.model.requires_grad_(False)
         self.policy = Policy(self.model, self.graph, torch.device("cpu"), cfg.policy)
         self.planner = Planner(self.graph)
-        self.schedule = LinearSchedule(
-            cfg.policy.eps_start, cfg.policy.eps_end, cfg.policy.eps_anneal_steps
-        )
+        self.schedule = epsilon_schedule(cfg)
         self.goal_rng = np.random.default_rng(self.seeds.goals)
         self.policy_rng = np.random.default_rng(self.seeds.policy)
         self.version = -1
-        self.learner_updates = 0
         self.env_steps = 0
+        self._report = (0, 0)  # (the run's env steps at replay's last report, ours then)
         self.episodes = 0
         self.envs = [BlockEnv(self.graph, seed=s, config=cfg.env) for s in self.seeds.env_seeds]
         self._pool: EpisodePool | None = None
@@ -94,19 +89,20 @@ class ActorLoop:
     def load(self, weights: WeightsMessage) -> None:
         """Act with ``weights`` from now on (raises ValueError for tensors that do not fit)."""
         load_weights(self.model, weights.tensors)
-        self.version, self.learner_updates = weights.version, weights.updates
+        self.version = weights.version
 
-    def global_steps(self) -> int:
-        """Estimated env steps of the whole run (see the epsilon rule in the module docstring)."""
-        upes = self.cfg.learner.updates_per_env_step
-        if self.learner_updates <= 0:
-            return self.env_steps
-        estimate = self.cfg.learner.learning_starts + int(self.learner_updates / upes)
-        return max(self.env_steps, estimate)
+    def observe_run_steps(self, run_env_steps: int) -> None:
+        """Replay's count of the run's env steps, from an insert reply (any thread)."""
+        self._report = (run_env_steps, self.env_steps)
+
+    def run_steps(self) -> int:
+        """The run's env steps: replay's last count plus this actor's steps since."""
+        run_steps, own = self._report
+        return run_steps + self.env_steps - own
 
     def epsilon(self) -> float:
         """The exploration rate the next action uses."""
-        return self.schedule(self.global_steps())
+        return self.schedule(self.run_steps())
 
     def step(self) -> tuple[int, list[Finished]]:
         """One action in every environment: (env steps taken, episodes that finished)."""
@@ -124,6 +120,7 @@ class ActorLoop:
                 seed=self.seeds.seed,
                 actor_env_steps=self.env_steps,
                 episode_index=self.episodes,
+                progress=outcome.progress,
             )
             self.episodes += 1
             finished.append(Finished(message, outcome))

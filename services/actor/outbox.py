@@ -1,69 +1,69 @@
 """The actor's side of the insert protocol: a bounded buffer of episodes and the thread
 that sends them to replay until each one is confirmed.
 
-Protocol (see ``services.replay``): the actor sends one encoded EpisodeMessage as the
-payload of a query on ``keys.episodes``. Replay answers ``{"ok": true, ...}`` once the
-episode is stored, ``{"ok": false, "reason": "rate_limited", "retry_after_s": s}`` when
-the samples-per-insert limiter refuses it (not stored), or an error reply for a payload
-it cannot decode (``malformed ...``). ``{"ok": false, "reason": "busy", ...}`` (ingest
-queue full) is treated like a rate limit, and any other error reply (an internal error
-such as a failed disk write) like no answer: the episode is kept and resent. Delivery is
-at least once: an episode leaves the buffer only when replay stores it or calls it
-malformed, so a confirmation lost to a timeout means a resend.
+Protocol (see ``services.replay.core``): the actor sends one encoded EpisodeMessage as
+the payload of a query on ``keys.episodes``; replay answers with an encoded InsertReply.
+``stored`` and ``duplicate`` (a resend of a stored episode) confirm it; ``rate_limited``
+and ``busy`` ask for the same episode again after ``retry_after_s``; ``finished`` means
+the run's env-step budget is spent, so the episode is dropped and the actor stops. An
+error reply ``malformed ...`` rejects the episode for good; any other error reply (an
+internal error such as a failed disk write) or no answer means a resend with backoff.
+Delivery is at least once: an episode leaves the buffer only when replay confirms,
+rejects or finishes it.
 
-The buffer holds at most ``MAX_BUFFERED_EPISODES``; when it is full the acting loop
-blocks in ``Outbox.put`` until replay confirms something, so an actor whose replay is
-away (or rate-limits it) stops acting instead of growing without bound.
+The buffer holds ``capacity`` episodes (the actor's simulator count: one finished episode
+each); when it is full the acting loop blocks in ``Outbox.put`` until replay confirms
+something. So an actor never acts more than one round of episodes ahead of what replay
+has accepted: the samples-per-insert limiter paces acting itself, and the data the
+learner sees is never older than that.
 """
 
 from __future__ import annotations
 
-import json
 import threading
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
-MAX_BUFFERED_EPISODES = 64
-"""Unconfirmed episodes an actor keeps before it stops acting."""
+from common.wire import InsertReply, WireError, decode
+
 RETRY_MIN_S = 0.1
 RETRY_MAX_S = 2.0
 """Backoff bounds between resends when replay does not answer."""
 RATE_LIMIT_MAX_WAIT_S = 5.0
 """Cap on a ``retry_after_s`` hint, so a bad hint cannot park the actor."""
+MAX_REPLY_BYTES = 4096
+"""Largest insert reply accepted."""
 
-Status = Literal["stored", "refused", "rejected", "unanswered", "bad_reply"]
-RETRY_REASONS = ("rate_limited", "busy")
-"""Refusals after which replay wants the same episode again later."""
+Status = Literal["stored", "refused", "finished", "rejected", "unanswered", "bad_reply"]
 
 
 @dataclass(frozen=True)
 class InsertResult:
-    """What replay said about one insert."""
+    """What replay said about one insert (``run_env_steps``: its count, -1 if unknown)."""
 
     status: Status
     retry_after_s: float = 0.0
     detail: str = ""
+    run_env_steps: int = -1
 
 
 def parse_insert_reply(payload: bytes) -> InsertResult:
-    """Interpret replay's JSON answer; anything off-protocol is a ``bad_reply`` naming why."""
+    """Interpret replay's InsertReply; anything off-protocol is a ``bad_reply`` naming why."""
     try:
-        doc = json.loads(payload)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        return InsertResult("bad_reply", detail=f"insert reply is not JSON: {exc}")
-    if not isinstance(doc, dict) or not isinstance(doc.get("ok"), bool):
-        return InsertResult("bad_reply", detail=f"insert reply lacks a boolean 'ok': {doc!r:.80}")
-    if doc["ok"]:
-        return InsertResult("stored")
-    reason = doc.get("reason")
-    if reason not in RETRY_REASONS:
-        return InsertResult("bad_reply", detail=f"unknown refusal reason {reason!r}")
-    wait = doc.get("retry_after_s", RETRY_MIN_S)
-    if isinstance(wait, bool) or not isinstance(wait, int | float) or not wait >= 0:
-        return InsertResult("bad_reply", detail=f"bad retry_after_s {wait!r}")
-    return InsertResult("refused", min(float(wait), RATE_LIMIT_MAX_WAIT_S), reason)
+        reply = decode(payload, MAX_REPLY_BYTES, expect=InsertReply)
+    except WireError as exc:
+        return InsertResult("bad_reply", detail=f"bad insert reply: {exc}")
+    steps = reply.env_steps
+    if reply.status in ("stored", "duplicate"):
+        return InsertResult("stored", detail=reply.status, run_env_steps=steps)
+    if reply.status == "finished":
+        return InsertResult(
+            "finished", detail="the run's env-step budget is spent", run_env_steps=steps
+        )
+    wait = min(reply.retry_after_s, RATE_LIMIT_MAX_WAIT_S)
+    return InsertResult("refused", wait, reply.status, run_env_steps=steps)
 
 
 def parse_insert_error(text: str) -> InsertResult:
@@ -77,7 +77,7 @@ def parse_insert_error(text: str) -> InsertResult:
 class Outbox:
     """Bounded FIFO of encoded episodes waiting for replay's confirmation (thread-safe)."""
 
-    def __init__(self, capacity: int = MAX_BUFFERED_EPISODES) -> None:
+    def __init__(self, capacity: int) -> None:
         if capacity < 1:
             raise ValueError(f"outbox capacity must be >= 1, got {capacity}")
         self.capacity = capacity
@@ -136,6 +136,7 @@ class InsertSender(threading.Thread):
         super().__init__(name="insert-sender", daemon=True)
         self.outbox, self.send, self.on_result = outbox, send, on_result
         self.stopping = threading.Event()
+        self.finished = threading.Event()
 
     def run(self) -> None:
         backoff = RETRY_MIN_S
@@ -146,9 +147,11 @@ class InsertSender(threading.Thread):
             result = self.send(payload)
             if self.on_result is not None:
                 self.on_result(result)
-            if result.status in ("stored", "rejected"):
+            if result.status in ("stored", "rejected", "finished"):
                 self.outbox.pop()
                 backoff = RETRY_MIN_S
+                if result.status == "finished":
+                    self.finished.set()
             elif result.status == "refused":
                 self.stopping.wait(result.retry_after_s)
                 backoff = RETRY_MIN_S

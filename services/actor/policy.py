@@ -10,7 +10,6 @@ drawing nothing from the generator.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -22,26 +21,6 @@ from common.model import QNetwork
 from services.actor.episode_loop import PolicyInput
 
 Pixel = tuple[int, int]
-
-
-@dataclass(frozen=True)
-class LinearSchedule:
-    """Linear interpolation from ``start`` to ``end`` over ``steps``, constant afterwards."""
-
-    start: float
-    end: float
-    steps: int
-
-    def __post_init__(self) -> None:
-        if self.steps < 0:
-            raise ValueError(f"schedule steps must be >= 0, got {self.steps}")
-
-    def __call__(self, step: int) -> float:
-        """Value after ``step`` steps."""
-        if self.steps == 0 or step >= self.steps:
-            return self.end
-        frac = max(step, 0) / self.steps
-        return self.start + frac * (self.end - self.start)
 
 
 def exploration(eps: float, config: PolicyConfig | None = None) -> tuple[float, float]:

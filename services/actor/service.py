@@ -5,11 +5,14 @@ any fork), liveliness token ``keys.alive("actor", id)``, the simulators, a subsc
 ``keys.weights``; then it queries ``keys.weights_latest`` until the learner answers and
 acts only once it has weights. Acting: ``ActorLoop`` (the same loop ``gspl bench cluster``
 runs without transport) with one torch thread; newer weights are swapped in between
-actions; each finished episode goes through the insert protocol (``outbox``), at most
-``MAX_BUFFERED_EPISODES`` unconfirmed, the loop waiting while the buffer is full. A
+actions; each finished episode goes through the insert protocol (``outbox``), at most one
+per simulator unconfirmed, the loop waiting while the buffer is full; every insert reply
+carries the run's env steps, which set the actor's epsilon. Once replay answers
+``finished`` (the run's budget is spent) the actor stops acting and idles until told to
+stop. A
 StatsMessage goes on ``keys.stats(id)`` every ``STATS_EVERY_S``. Stopping (the stop event,
 set by SIGTERM/SIGINT in the CLI) gives the sender ``DRAIN_S`` to empty the buffer, then
-closes the session and the simulators. Seeds and the epsilon estimate: ``actor_loop``.
+closes the session and the simulators. Seeds and the epsilon rule: ``actor_loop``.
 """
 
 from __future__ import annotations
@@ -62,7 +65,7 @@ class ActorService:
         self.keys = Keys(cfg.run.name)
         self.registry = CollectorRegistry()
         self.metrics = ActorMetrics(self.registry)
-        self.outbox = Outbox()
+        self.outbox = Outbox(cfg.env.num_envs)
         self.goal_attempts: Counter[str] = Counter()
         self.goal_successes: Counter[str] = Counter()
         self.malformed_count = 0
@@ -95,12 +98,14 @@ class ActorService:
             f"gspl actor ready: role=actor id={self.actor_id} pid={os.getpid()} "
             f"metrics={url} zenoh={endpoint}"
         )
-        sender = InsertSender(self.outbox, lambda p: self._insert(session, p), self._on_insert)
+        sender = InsertSender(
+            self.outbox, lambda p: self._insert(session, p), lambda r: self._on_insert(loop, r)
+        )
         try:
             if self._await_weights(session, inbox, loop, stop):
                 _log(f"gspl actor {self.actor_id}: acting with weights version {loop.version}")
                 sender.start()
-                self._act(session, loop, inbox, stop)
+                self._act(session, loop, inbox, stop, sender.finished)
                 if not self.outbox.wait_empty(DRAIN_S):
                     _log(f"gspl actor {self.actor_id}: {len(self.outbox)} episodes unconfirmed")
         finally:
@@ -141,10 +146,19 @@ class ActorService:
 
     # -- acting -------------------------------------------------------------------------------
     def _act(
-        self, session: zenoh.Session, loop: ActorLoop, inbox: WeightsInbox, stop: threading.Event
+        self,
+        session: zenoh.Session,
+        loop: ActorLoop,
+        inbox: WeightsInbox,
+        stop: threading.Event,
+        budget_spent: threading.Event,
     ) -> None:
         last_stats, last_steps = time.monotonic(), loop.env_steps
         while not stop.is_set():
+            if budget_spent.is_set():
+                _log(f"gspl actor {self.actor_id}: the run's env-step budget is spent; idle")
+                stop.wait()
+                break
             self._apply(inbox, loop)
             steps, finished = loop.step()
             self.metrics.env_steps.inc(steps)
@@ -192,7 +206,9 @@ class ActorService:
             return parse_insert_error(reply.err.payload.to_bytes().decode(errors="replace"))
         return InsertResult("unanswered")
 
-    def _on_insert(self, result: InsertResult) -> None:
+    def _on_insert(self, loop: ActorLoop, result: InsertResult) -> None:
+        if result.run_env_steps >= 0:
+            loop.observe_run_steps(result.run_env_steps)
         if result.status == "bad_reply":
             self._malformed(result.detail)
         elif result.status in ("rejected", "unanswered") and result.detail:

@@ -81,21 +81,30 @@ def up(
     preset: PresetOption = "cpu",
     config_file: ConfigFileOption = None,
     overrides: OverridesOption = None,
+    steps: Annotated[
+        int | None, typer.Option("--steps", min=1, help="Env-step budget (run.env_steps).")
+    ] = None,
+    seed: Annotated[int | None, typer.Option("--seed", min=0, help="Run seed.")] = None,
     no_tui: Annotated[
         bool, typer.Option("--no-tui", help="Print a one-line summary instead of the dashboard.")
     ] = False,
     root: RootOption = Path("runs"),
 ) -> None:
-    """Launch replay, learner and N actors; supervise, restart and show them until Ctrl-C."""
+    """Launch replay, learner and N actors; supervise, restart and show them until the
+    run's env-step budget is spent (then evaluated) or Ctrl-C."""
     from rich.console import Console
 
+    from common.run_dir import RunDir
     from services.cluster.cluster_file import read_cluster
     from services.cluster.processes import LaunchSpec
     from services.cluster.supervisor import Supervisor
     from services.cluster.up import run_cluster
-    from services.learner.run_dir import RunDir
 
     sets = [f"run.name={run}", *(overrides or [])]
+    if steps is not None:
+        sets.append(f"run.env_steps={steps}")
+    if seed is not None:
+        sets.append(f"run.seed={seed}")
     cfg = resolve_config(preset, config_file, sets, distributed=True)
     count = cfg.cluster.actors if actors is None else actors
     sets.append(f"cluster.actors={max(count, 1)}")
@@ -139,6 +148,8 @@ def up(
     stop = _supervisor_stop_event()
     log(f"run {run!r}: {count} actors, preset {preset}, cluster file {run_dir.path}/cluster.json")
     run_cluster(sup, cfg.replay.capacity_episodes, stop, tui=not no_tui, console=console, echo=echo)
+    if sup.finished:
+        _say(run_dir.finished.read_text(encoding="utf-8").strip(), sys.stdout)
     log("stopped")
 
 

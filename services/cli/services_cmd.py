@@ -71,8 +71,9 @@ def serve_roles(
     from common.goal_graph import default_graph
     from common.metrics import LearnerMetrics, PlannerMetrics, ReplayMetrics, start_metrics_server
     from common.model import torch_device
-    from services.learner.run_dir import RunDir
+    from common.run_dir import RunDir
     from services.learner.service import LearnerService
+    from services.local.evaluation import run_evaluator
     from services.planner.search import Planner
     from services.planner.service import PlannerService
     from services.replay.service import ReplayService
@@ -91,7 +92,10 @@ def serve_roles(
             replay = ReplayService(cfg, run_dir, graph, ReplayMetrics(registry))
         if "learner" in roles:
             device = torch_device(cfg.run.device)
-            learner = LearnerService(cfg, run_dir, graph, LearnerMetrics(registry), device)
+            evaluate = run_evaluator(cfg, graph, run_dir, torch.device("cpu"))
+            learner = LearnerService(
+                cfg, run_dir, graph, LearnerMetrics(registry), device, evaluate
+            )
     except (ValueError, OSError) as e:
         if replay is not None:
             replay.close()
@@ -121,9 +125,9 @@ def serve_roles(
             f"gspl {command} ready: role={','.join(roles)} pid={os.getpid()} "
             f"metrics={url} zenoh={endpoint}"
         )
-        if learner is not None:
-            learner.run(stop)
-        else:
+        if learner is not None and learner.run(stop):
+            _log(f"gspl {command} finished: the run's summary is in {run_dir.finished}")
+        elif learner is None:
             while not stop.wait(0.5):
                 pass
     finally:

@@ -32,13 +32,10 @@ def train(
     seed: Annotated[int | None, typer.Option("--seed", help="Run seed.")] = None,
     device: Annotated[str | None, typer.Option("--device", help="auto | cpu | cuda.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue runs/<name>/.")] = False,
-    evaluate_after: Annotated[
-        bool, typer.Option("--eval/--no-eval", help="Greedy evaluation at the end.")
-    ] = True,
     root: Annotated[Path, typer.Option("--root", help="Folder of runs.")] = Path("runs"),
 ) -> None:
     """Train in one process: several simulators stepped in turn, DDQN on the UNet."""
-    from services.learner.run_dir import RunDir
+    from common.run_dir import RunDir
 
     flags = {
         "run.name": run,
@@ -49,16 +46,17 @@ def train(
         "run.device": device,
     }
     sets = [f"{k}={v}" for k, v in flags.items() if v is not None] + list(overrides or [])
-    run_dir = RunDir(run, root)
+    saved = root / run / "config.toml"
     if resume:
-        if not run_dir.config.exists():
-            raise _fail(f"cannot resume: {run_dir.config} does not exist")
-        cfg = resolve_config(None, run_dir.config, sets)
+        if not saved.exists():
+            raise _fail(f"cannot resume: {saved} does not exist")
+        cfg = resolve_config(None, saved, sets)
     else:
         cfg = resolve_config(preset, config_file, sets)
+    run_dir = RunDir(run, root)  # only once the config is known to be good
     from services.cli.train_progress import run_training
 
-    summary = run_training(cfg, run_dir, resume, evaluate_after)
+    summary = run_training(cfg, run_dir, resume)
     typer.echo(json.dumps(summary), err=True)
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
@@ -13,9 +12,9 @@ from common.config import Config
 from common.goal_graph import default_graph
 from common.goal_sets import parse_goal_set
 from common.model import torch_device
+from common.run_dir import RunDir
 from services.actor.env import BlockEnv
-from services.actor.evaluate import markdown_table, results_json, summary, write_report
-from services.learner.run_dir import RunDir
+from services.actor.evaluate import markdown_table, results_json, write_report
 from services.local.evaluation import greedy_evaluation, policy_from_checkpoint
 from services.local.trainer import LocalTrainer
 
@@ -38,17 +37,20 @@ def _fmt(value: Any, pattern: str) -> str:
     return "-" if value is None else pattern.format(value)
 
 
-def run_training(cfg: Config, run_dir: RunDir, resume: bool, evaluate_after: bool) -> dict:
-    """Train with a live progress bar, then evaluate greedily; returns the run summary."""
-    started = time.perf_counter()
+def run_training(cfg: Config, run_dir: RunDir, resume: bool) -> dict:
+    """Train with a live progress bar (the run ends with its greedy evaluation); returns the
+    run's summary (also in ``finished.json``)."""
     trainer = LocalTrainer(cfg, run_dir, resume)
     try:
         with _bar(f"train {cfg.run.name}") as bar:
             task = bar.add_task(
-                "train", total=cfg.run.env_steps, completed=trainer.counters.env_steps, info=""
+                "train", total=cfg.run.env_steps, completed=trainer.status().env_steps, info=""
             )
 
             def on_log(r: dict[str, Any]) -> None:
+                if r.get("final"):
+                    bar.update(task, completed=r["env_steps"], info="evaluated")
+                    return
                 info = (
                     f"success {_fmt(r['charts/success_rate'], '{:.0%}')}"
                     f"  loss {_fmt(r['losses/td_loss'], '{:.4f}')}"
@@ -57,38 +59,11 @@ def run_training(cfg: Config, run_dir: RunDir, resume: bool, evaluate_after: boo
                 )
                 bar.update(task, completed=r["env_steps"], info=info)
 
-            last = trainer.train(on_log)
-        result: dict[str, Any] = {
-            "run": cfg.run.name,
-            "env_steps": trainer.counters.env_steps,
-            "episodes": trainer.counters.episodes,
-            "updates": trainer.learner.updates,
-            "train_wall_s": round(time.perf_counter() - started, 1),
-            "train_success_rate": last.get("charts/success_rate"),
-            "checkpoint": str(run_dir.latest_checkpoint),
-        }
-        if evaluate_after:
-            graph = trainer.graph
-            goals = graph.end_goals(cfg.run.max_height)
-            with _bar("eval") as bar:
-                task = bar.add_task("eval", total=len(goals) * cfg.eval.trials, info="")
-                results = greedy_evaluation(
-                    trainer.learner.online,
-                    graph,
-                    cfg,
-                    goals,
-                    cfg.eval.trials,
-                    trainer.envs,
-                    trainer.device,
-                    on_episode=lambda _: bar.advance(task),
-                )
-            meta = {"checkpoint": str(run_dir.latest_checkpoint), "env_steps": result["env_steps"]}
-            write_report(results, meta, run_dir.path / "eval")
-            result["eval"] = summary(results)
-            result["total_wall_s"] = round(time.perf_counter() - started, 1)
-            run_dir.log({"event": "eval", **result["eval"], "env_steps": result["env_steps"]})
-            print(markdown_table(results))
-        return result
+            summary = trainer.train(on_log)
+        report = run_dir.path / "eval" / "eval.md"
+        if report.exists():
+            print(report.read_text())
+        return summary
     finally:
         trainer.close()
 

@@ -1,9 +1,11 @@
 """The cluster's figures, scraped from every process's /metrics, as a rich view or one line.
 
 ``build_snapshot`` is pure: it turns the scraped pages (``common.metrics.scrape`` format,
-grouped by role) into the figures the dashboard shows: per-goal success rates (end goals
-and subgoals, summed over actors), env steps/s (the actors' own gauges, summed), replay
-fill, loss, updates/s, weights version and policy lag, actors alive and restarts.
+grouped by role) into the figures the dashboard shows: the run's env steps, episodes and
+per-goal success rates (end goals and subgoals) as replay counts them over the whole run
+(so they never fall when actors leave), env steps/s (the actors' own gauges, summed),
+replay fill, loss, updates/s, weights version and policy lag, the latest greedy
+evaluation per goal, actors alive and restarts.
 """
 
 from __future__ import annotations
@@ -69,6 +71,8 @@ class Snapshot:
     weights_version: float | None
     policy_lag: float | None
     goals: list[GoalRate] = field(default_factory=list)
+    eval_env_steps: float | None = None
+    eval_success: dict[str, float] = field(default_factory=dict)
 
     @property
     def replay_fill(self) -> float | None:
@@ -98,21 +102,27 @@ def build_snapshot(
     actors = list(scrapes.get("actor", ()))
     replay, learner = scrapes.get("replay", ()), scrapes.get("learner", ())
     totals: dict[tuple[str, str], list[float]] = {}
-    for page in actors:
+    for page in replay[:1]:
         for index, metric in enumerate(
-            ("gspl_actor_goal_attempts_total", "gspl_actor_goal_successes_total")
+            ("gspl_replay_run_goal_attempts", "gspl_replay_run_goal_successes")
         ):
             for labels, value in labelled(page, metric):
                 key = (labels.get("goal", "?"), labels.get("kind", "?"))
                 totals.setdefault(key, [0.0, 0.0])[index] += value
     lags = [page["gspl_actor_policy_lag"] for page in actors if "gspl_actor_policy_lag" in page]
+    evals = {
+        labels.get("goal", "?"): value
+        for page in learner[:1]
+        for labels, value in labelled(page, "gspl_eval_success")
+    }
+    eval_steps = _first(learner, "gspl_eval_env_steps")
     return Snapshot(
         actors_alive=len(actors),
         actors_target=actors_target,
         restarts=restarts,
-        env_steps=sum(p.get("gspl_actor_env_steps_total", 0.0) for p in actors),
+        env_steps=_first(replay, "gspl_replay_run_env_steps") or 0.0,
         env_steps_per_s=sum(p.get("gspl_actor_env_steps_per_s", 0.0) for p in actors),
-        episodes=sum(p.get("gspl_actor_episodes_total", 0.0) for p in actors),
+        episodes=_first(replay, "gspl_replay_run_episodes") or 0.0,
         replay_episodes=_first(replay, "gspl_replay_episodes"),
         replay_steps=_first(replay, "gspl_replay_steps"),
         replay_capacity=replay_capacity,
@@ -126,6 +136,8 @@ def build_snapshot(
             (GoalRate(goal, kind, a, s) for (goal, kind), (a, s) in totals.items()),
             key=lambda g: (g.kind, g.goal),
         ),
+        eval_env_steps=eval_steps if evals else None,
+        eval_success=evals,
     )
 
 
@@ -160,6 +172,7 @@ def summary_line(s: Snapshot, elapsed_s: float) -> str:
         f"| learner {_num(s.updates, 0)} upd {_num(s.updates_per_s)}/s "
         f"loss {_num(s.loss, 4)} v{_num(s.weights_version, 0)} lag {_num(s.policy_lag, 0)} "
         f"| success end {_pct(s.success_rate('end_goal'))} sub {_pct(s.success_rate('subgoal'))}"
+        f" | eval {_pct(s.eval_success.get('all'))} at {_num(s.eval_env_steps, 0)}"
     )
 
 
@@ -186,6 +199,13 @@ def render(s: Snapshot, run: str, elapsed_s: float) -> RenderableType:
     for name, value in rows:
         figures.add_row(name, value)
     parts: list[RenderableType] = [figures]
+    if s.eval_success:
+        table = Table(title=f"greedy evaluation at {_num(s.eval_env_steps, 0)} env steps")
+        table.add_column("goal")
+        table.add_column("success", justify="right")
+        for goal in sorted(s.eval_success, key=lambda g: (g != "all", g)):
+            table.add_row(goal, _pct(s.eval_success[goal]))
+        parts.append(table)
     for kind, title in (("end_goal", "end goals"), ("subgoal", "subgoals")):
         goals = sorted((g for g in s.goals if g.kind == kind), key=lambda g: -g.attempts)
         if not goals:

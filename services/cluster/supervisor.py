@@ -7,7 +7,9 @@ streak resets once a process has run ``STABLE_S`` seconds. Scaling: ``scale.json
 ``cluster_file``) is checked every tick; new actors take the lowest free ids, removed
 ones are the highest ids, stopped with SIGTERM and not restarted. Stopping: actors first
 (so they can flush their episodes), then the learner (it checkpoints), then replay, each
-group SIGTERMed and given ``STOP_TIMEOUT_S`` before SIGKILL.
+group SIGTERMed and given ``STOP_TIMEOUT_S`` before SIGKILL. The end: once the learner
+exits 0 having written ``finished.json`` (the run spent its env-step budget and was
+evaluated), ``finished`` is set and nothing is restarted.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ BACKOFF_MAX_S = 30.0
 STABLE_S = 60.0
 STOP_TIMEOUT_S = 15.0
 STOP_ORDER = ("actor", "learner", "replay")
+FINISHED_FILE = "finished.json"
 
 
 def restart_delay(streak: int) -> float:
@@ -64,12 +67,14 @@ class Supervisor:
         self.children: list[Child] = []
         self.retiring: list[Child] = []
         self.started = time.time()
+        self.finished = False
         self._dirty = True
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
         """Start replay, the learner and the actors (dropping files a killed run left)."""
         remove_cluster(self.run_path)
+        (self.run_path / FINISHED_FILE).unlink(missing_ok=True)
         now = time.monotonic()
         for role in ("replay", "learner"):
             self._launch(role, 0, now)
@@ -164,6 +169,12 @@ class Supervisor:
                 self.log(f"restarted {child.name} (pid {child.pid}, restart {child.restarts})")
             return
         if code is None or child.proc is None:
+            return
+        if child.role == "learner" and code == 0 and (self.run_path / FINISHED_FILE).exists():
+            child.proc = None
+            self.finished = True
+            self._dirty = True
+            self.log(f"{child.name} finished the run: {self.run_path / FINISHED_FILE}")
             return
         ran = now - child.started_at
         child.crash_streak = 1 if ran >= STABLE_S else child.crash_streak + 1

@@ -38,7 +38,8 @@ def run_cluster(
     console: Console,
     echo: Callable[[str], None],
 ) -> None:
-    """Start the cluster, supervise it until ``stop`` is set, then stop every process."""
+    """Start the cluster, supervise it until ``stop`` is set or the run has finished,
+    then stop every process."""
     began = time.monotonic()
     sup.start()
     try:
@@ -66,7 +67,7 @@ def _since(began: float) -> float:
 
 def _loop(sup: Supervisor, stop: threading.Event, every_s: float, show: Callable[[], None]) -> None:
     last_show = float("-inf")
-    while not stop.is_set():
+    while not stop.is_set() and not sup.finished:
         sup.tick()
         now = time.monotonic()
         if now - last_show >= every_s:

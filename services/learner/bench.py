@@ -18,13 +18,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from common.batch import batch_to_tensors
 from common.config import LearnerConfig
 from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE, Observation
 from common.goal_graph import AbstractState, default_graph
 from common.model import QNetwork, parameter_count
 from services.actor.policy import Policy
 from services.learner.ddqn import PRECISIONS, DDQNLearner
-from services.replay.store import ReplayStore, batch_to_tensors
+from services.replay.store import ReplayStore
 from services.replay.synthetic import synthetic_episode
 
 PAPER_WIDTH = 1.0

@@ -23,8 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.batch import TensorBatch
 from common.config import LearnerConfig
-from services.replay.store import TensorBatch
 
 
 def td_target(

@@ -14,6 +14,13 @@
   restart resumes from it: the update count carries on (gspl_learner_updates_total and
   target_syncs_total start from the saved counts) and the first publish is the saved
   version plus one.
+- The run record (``run_record``): a poller thread asks replay for its RunStatus every
+  ``STATUS_EVERY_S``; the loop appends metrics lines to ``runs/<run>/metrics.jsonl`` and
+  starts a greedy evaluation in a thread at every ``eval.every_env_steps``. Once replay
+  answers ``finished`` (the env-step budget is spent and its updates are drawn) the loop
+  publishes the final weights, evaluates them, checkpoints, writes ``finished.json`` and
+  returns True, and the process exits.
+- The network is built after ``torch.manual_seed(run.seed)``, as in ``gspl train``.
 """
 
 from __future__ import annotations
@@ -27,18 +34,28 @@ from typing import Any
 import torch
 import zenoh
 
+from common.batch import Batch, batch_from_arrays, batch_to_tensors
 from common.bus import Keys
 from common.config import Config, config_to_dict
 from common.goal_graph import GoalGraph
 from common.metrics import LearnerMetrics
 from common.model import QNetwork
-from common.wire import SampleBatch, SampleRequest, WeightsMessage, WireError, decode, encode
+from common.run_dir import RunDir
+from common.wire import (
+    RunStatus,
+    SampleBatch,
+    SampleRequest,
+    WeightsMessage,
+    WireError,
+    decode,
+    encode,
+)
 from services.learner.checkpoint import load_checkpoint, save_checkpoint
 from services.learner.ddqn import DDQNLearner
-from services.learner.run_dir import RunDir
-from services.replay.batch_codec import batch_from_arrays
-from services.replay.store import Batch, batch_to_tensors
+from services.learner.run_record import Evaluate, RunRecorder
 
+STATUS_EVERY_S = 1.0
+"""Period of the replay status query behind the run record."""
 IN_FLIGHT = 3
 """Sample requests kept in flight (one fetcher thread each)."""
 SAMPLE_TIMEOUT_S = 2.0
@@ -47,7 +64,7 @@ MIN_BACKOFF_S, MAX_BACKOFF_S = 0.02, 1.0
 """Retry delays of a fetcher after a refusal or no answer."""
 RATE_WINDOW_S = 2.0
 """Window of the updates/s gauge."""
-REFUSALS = frozenset({"not_ready", "rate_limited", "busy"})
+REFUSALS = frozenset({"not_ready", "rate_limited", "busy", "finished"})
 
 
 class LearnerService:
@@ -60,11 +77,16 @@ class LearnerService:
         graph: GoalGraph,
         metrics: LearnerMetrics,
         device: torch.device,
+        evaluate: Evaluate | None = None,
     ) -> None:
         self.cfg, self.run_dir, self.metrics, self.device = cfg, run, metrics, device
         self.keys = Keys(run.name)
         self.state_size = graph.state_size
+        torch.manual_seed(cfg.run.seed)
         self.learner = DDQNLearner(QNetwork(graph.state_size, cfg.model.width), cfg.learner, device)
+        self.recorder = RunRecorder(cfg, run, evaluate, metrics, background=True)
+        self.status: RunStatus | None = None
+        self._finished = threading.Event()
         self.version = -1  # version of the last published weights
         if run.latest_checkpoint.exists():
             self._resume()
@@ -170,6 +192,8 @@ class LearnerService:
                 outcome = "error"
             if isinstance(outcome, str):
                 self.metrics.sample_refused.labels(reason=outcome).inc()
+                if outcome == "finished":
+                    self._finished.set()
                 self._stop.wait(backoff)
                 backoff = min(2 * backoff, MAX_BACKOFF_S)
                 continue
@@ -181,6 +205,21 @@ class LearnerService:
                 except queue.Full:
                     continue
 
+    def _poll_status(self, session: zenoh.Session) -> None:
+        while not self._stop.is_set():
+            try:
+                for reply in session.get(self.keys.replay_status, timeout=SAMPLE_TIMEOUT_S):
+                    if reply.ok is None:
+                        continue
+                    try:
+                        self.status = decode(reply.ok.payload.to_bytes(), 1 << 20, RunStatus)
+                    except WireError:
+                        self.metrics.malformed.inc()
+            except zenoh.ZError:
+                if self._stop.is_set():
+                    return
+            self._stop.wait(STATUS_EVERY_S)
+
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self, session: zenoh.Session) -> None:
         """Publish the current weights, then declare the latest-weights queryable and the
@@ -191,6 +230,11 @@ class LearnerService:
             session.declare_queryable(self.keys.weights_latest, self._on_weights_query)
         )
         self._declared.append(session.liveliness().declare_token(self.keys.alive("learner", 0)))
+        poller = threading.Thread(
+            target=self._poll_status, args=(session,), name="learner-status", daemon=True
+        )
+        poller.start()
+        self._threads.append(poller)
         for i in range(IN_FLIGHT):
             thread = threading.Thread(
                 target=self._fetch_loop, args=(session,), name=f"learner-fetch-{i}", daemon=True
@@ -198,11 +242,13 @@ class LearnerService:
             thread.start()
             self._threads.append(thread)
 
-    def run(self, stop: threading.Event) -> None:
-        """Update until ``stop`` is set, then write a checkpoint."""
+    def run(self, stop: threading.Event) -> bool:
+        """Update until ``stop`` is set or the run is finished, then checkpoint; True when
+        the run finished (its summary is in ``finished.json``)."""
         every = self.cfg.learner.publish_every_updates
         last_ckpt = time.monotonic()
         window_start, window_updates = time.monotonic(), self.learner.updates
+        finished = False
         while not stop.is_set():
             try:
                 batch = self._batches.get(timeout=0.2)
@@ -211,11 +257,18 @@ class LearnerService:
             if batch is not None:
                 syncs = self.learner.target_syncs
                 info = self.learner.update(batch_to_tensors(batch, self.device))
+                self.recorder.add_loss(float(info["loss"]))
                 self.metrics.updates.inc()
                 self.metrics.loss.set(float(info["loss"]))
                 self.metrics.target_syncs.inc(self.learner.target_syncs - syncs)
                 if self.learner.updates % every == 0:
                     self.publish()
+            elif self._finished.is_set() and self._batches.empty():
+                finished = True
+                break
+            status = self.status
+            if status is not None:
+                self.recorder.tick(status, self.learner)
             now = time.monotonic()
             if now - window_start >= RATE_WINDOW_S:
                 rate = (self.learner.updates - window_updates) / (now - window_start)
@@ -224,7 +277,25 @@ class LearnerService:
             if now - last_ckpt >= self.cfg.learner.checkpoint_every_s:
                 self.checkpoint()
                 last_ckpt = now
+        if finished:
+            self.publish()
+            self.checkpoint()
+            status = self._final_status()
+            self.recorder.finish(status, self.learner)
         self.checkpoint()
+        return finished
+
+    def _final_status(self) -> RunStatus:
+        """A status read after the run finished (the poller's figures may lag by a period)."""
+        deadline = time.monotonic() + 3 * STATUS_EVERY_S + SAMPLE_TIMEOUT_S
+        while time.monotonic() < deadline:
+            status = self.status
+            if status is not None and status.finished:
+                return status
+            time.sleep(0.1)
+        if self.status is None:
+            raise RuntimeError("the run finished but replay never reported its status")
+        return self.status
 
     def close(self) -> None:
         """Stop the fetchers and undeclare everything (the caller closes the session)."""

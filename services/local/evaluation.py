@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -11,10 +12,14 @@ import torch
 from common.config import Config, config_from_dict
 from common.goal_graph import GoalGraph
 from common.model import QNetwork
+from common.run_dir import RunDir
 from services.actor.env import BlockEnv
 from services.actor.episode_loop import EpisodeOutcome, PolicyInput
-from services.actor.evaluate import GoalResult, evaluate
+from services.actor.evaluate import GoalResult, evaluate, summary, write_report
 from services.actor.policy import Policy
+
+EVAL_SEED_OFFSET = 500
+"""Evaluation simulators are seeded ``run.seed * 1000 + EVAL_SEED_OFFSET + i``."""
 
 
 def policy_from_checkpoint(path: Path, device: torch.device) -> tuple[QNetwork, Config]:
@@ -53,3 +58,33 @@ def greedy_evaluation(
     return evaluate(
         envs, graph, goals, trials, choose, cfg.run.method, cfg.policy.subgoal_max_steps, on_episode
     )
+
+
+def run_evaluator(
+    cfg: Config, graph: GoalGraph, run: RunDir, device: torch.device
+) -> Callable[[QNetwork, int], dict[str, Any]]:
+    """The periodic evaluation of a run (both runners): greedy on the end goals of Λ_h,
+    ``eval.trials`` each, on simulators of its own; writes ``eval/`` (and a copy per step
+    under ``eval/steps/``) and returns the ``eval/*`` figures of the metrics record."""
+    goals = graph.end_goals(cfg.run.max_height)
+    envs: list[BlockEnv] = []
+
+    def run_eval(model: QNetwork, env_steps: int) -> dict[str, Any]:
+        if not envs:
+            seed = cfg.run.seed * 1000 + EVAL_SEED_OFFSET
+            envs.extend(
+                BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(cfg.env.num_envs)
+            )
+        results = greedy_evaluation(model, graph, cfg, goals, cfg.eval.trials, envs, device)
+        meta = {"run": cfg.run.name, "env_steps": env_steps, "trials": cfg.eval.trials}
+        write_report(results, meta, run.path / "eval")
+        write_report(results, meta, run.path / "eval" / "steps" / str(env_steps))
+        figures = summary(results)
+        return {
+            "eval/success": round(figures["success"], 4),
+            "eval/progress": round(figures["progress"], 4),
+            "eval/worst_goal": figures["worst_goal"],
+            "eval/per_goal": {r.name: r.success_rate for r in results},
+        }
+
+    return run_eval

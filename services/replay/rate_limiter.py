@@ -6,23 +6,25 @@ a sampled batch of n transitions adds n to the sampled count. With
 - ``spi`` the target sampled transitions per inserted transition
   (``replay.samples_per_insert`` = batch_size * updates_per_env_step when derived),
 - ``min_size`` the steps that must be stored before any sampling (``learning_starts``),
-- ``tol`` the allowed relative deviation (``replay.spi_tolerance``),
 - ``I`` = inserted steps beyond the minimum size, ``max(0, inserted - min_size)``,
 - ``S`` = transitions sampled so far,
 
 the rule is:
 
 - a sample of n transitions is allowed iff ``inserted >= min_size`` and
-  ``S + n <= spi * I * (1 + tol) + max(sample_slack, n)`` (``sample_slack`` is the
-  batch size, so the learner can always draw one batch as soon as the minimum is met);
-- an insert is allowed iff ``S >= spi * I * (1 - tol) - spi * insert_slack`` (always
-  true below the minimum size, where I = 0), so actors may run ``insert_slack`` steps
-  beyond the ratio before they are slowed.
+  ``S + n <= spi * I + max(sample_slack, n)`` (``sample_slack`` is the batch size, so
+  the learner can draw one batch as soon as the minimum is met);
+- an insert is allowed iff ``S >= spi * (I - insert_slack)``, so actors may run
+  ``insert_slack`` steps ahead of the learner before they are slowed.
+
+The error buffer is absolute, as in Reverb: ``S`` stays within ``spi * insert_slack``
+below and ``sample_slack`` above ``spi * I`` whichever side is the bottleneck, so the
+measured ratio ``S / I`` converges to ``spi``. (A band relative to ``I`` would let the
+ratio settle anywhere in it: the slower side then sits at its edge for good.)
 
 Neither side can block the other for good: when inserting is refused,
-``S < spi * I * (1 - tol) <= spi * I * (1 + tol)`` so a batch can be sampled; when a
-batch is refused, ``S > spi * I * (1 + tol) >= spi * I * (1 - tol) - spi * insert_slack``
-so an episode can be inserted. A tolerance of 1 or more never slows the actors.
+``S < spi * I - spi * insert_slack <= spi * I`` so a batch can be sampled; when a batch is
+refused, ``S > spi * I >= spi * (I - insert_slack)`` so an episode can be inserted.
 """
 
 from __future__ import annotations
@@ -47,7 +49,6 @@ class SampleToInsertRatio:
         self,
         spi: float,
         min_size: int,
-        tolerance: float,
         sample_slack: int,
         insert_slack: int,
     ) -> None:
@@ -55,15 +56,12 @@ class SampleToInsertRatio:
             raise ValueError(f"samples_per_insert must be > 0, got {spi}")
         if min_size < 0:
             raise ValueError(f"min_size must be >= 0, got {min_size}")
-        if tolerance < 0:
-            raise ValueError(f"spi tolerance must be >= 0, got {tolerance}")
         if sample_slack < 1:
             raise ValueError(f"sample_slack must be >= 1, got {sample_slack}")
         if insert_slack < 0:
             raise ValueError(f"insert_slack must be >= 0, got {insert_slack}")
         self.spi = spi
         self.min_size = min_size
-        self.tolerance = tolerance
         self.sample_slack = sample_slack
         self.insert_slack = insert_slack
         self.inserted = 0
@@ -76,8 +74,7 @@ class SampleToInsertRatio:
 
     def can_insert(self) -> bool:
         """True when actors may insert another episode."""
-        low = self.spi * self.beyond_min * (1 - self.tolerance) - self.spi * self.insert_slack
-        return self.sampled >= low
+        return self.sampled >= self.spi * (self.beyond_min - self.insert_slack)
 
     def can_sample(self, n: int) -> bool:
         """True when a batch of ``n`` transitions may be sampled."""
@@ -85,7 +82,7 @@ class SampleToInsertRatio:
             raise ValueError(f"a sample must hold >= 1 transition, got {n}")
         if self.inserted < self.min_size:
             return False
-        high = self.spi * self.beyond_min * (1 + self.tolerance) + max(self.sample_slack, n)
+        high = self.spi * self.beyond_min + max(self.sample_slack, n)
         return self.sampled + n <= high
 
     def insert(self, steps: int) -> None:

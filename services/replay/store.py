@@ -15,9 +15,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
-from common.episode import HEIGHTMAP_MAX_M, IN_HAND_MAX_M, Episode, dequantize
+from common.batch import Batch
+from common.episode import HEIGHTMAP_SIZE, Episode
 from common.goal_graph import AbstractState, GoalGraph
 from services.replay.priorities import StepPriorities
 
@@ -45,61 +45,6 @@ def labeller(method: str) -> Labeller:
     except KeyError:
         known = ", ".join(sorted(LABELLERS))
         raise ValueError(f"no labeller for method {method!r} (known: {known})") from None
-
-
-@dataclass
-class Batch:
-    """Sampled transitions as numpy arrays (B = batch size); images stay uint8."""
-
-    heightmap: np.ndarray  # uint8 (B, 90, 90)
-    in_hand: np.ndarray  # uint8 (B, 24, 24)
-    holding: np.ndarray  # bool (B,)
-    state_goal: np.ndarray  # float32 (B, 2*state_size): encode_pair(state_t, label)
-    action: np.ndarray  # int64 (B, 2) pixel (x, y)
-    reward: np.ndarray  # float32 (B,) the bit R: state_{t+1} reached the label
-    next_heightmap: np.ndarray
-    next_in_hand: np.ndarray
-    next_holding: np.ndarray
-    next_state_goal: np.ndarray  # encode_pair(state_{t+1}, label)
-
-
-@dataclass
-class TensorBatch:
-    """A batch on a device: images (B, 1, H, W) float32 in metres, the rest as in Batch."""
-
-    heightmap: torch.Tensor
-    in_hand: torch.Tensor
-    holding: torch.Tensor
-    state_goal: torch.Tensor
-    action: torch.Tensor
-    reward: torch.Tensor
-    next_heightmap: torch.Tensor
-    next_in_hand: torch.Tensor
-    next_holding: torch.Tensor
-    next_state_goal: torch.Tensor
-
-
-def batch_to_tensors(batch: Batch, device: torch.device) -> TensorBatch:
-    """Dequantize the images to metres and move every array to ``device``."""
-
-    def image(a: np.ndarray, max_m: float) -> torch.Tensor:
-        return torch.from_numpy(dequantize(a, max_m)).unsqueeze(1).to(device)
-
-    def plain(a: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(a).to(device)
-
-    return TensorBatch(
-        heightmap=image(batch.heightmap, HEIGHTMAP_MAX_M),
-        in_hand=image(batch.in_hand, IN_HAND_MAX_M),
-        holding=plain(batch.holding),
-        state_goal=plain(batch.state_goal),
-        action=plain(batch.action),
-        reward=plain(batch.reward),
-        next_heightmap=image(batch.next_heightmap, HEIGHTMAP_MAX_M),
-        next_in_hand=image(batch.next_in_hand, IN_HAND_MAX_M),
-        next_holding=plain(batch.next_holding),
-        next_state_goal=plain(batch.next_state_goal),
-    )
 
 
 @dataclass
@@ -142,7 +87,10 @@ class ReplayStore:
         return len(self._episodes)
 
     def add(self, episode: Episode) -> None:
-        """Store a validated episode of at least one step, evicting the oldest when full."""
+        """Store a validated episode of at least one step, evicting the oldest when full.
+        Every value later used as an index or a pixel is checked first: structures,
+        subgoals and the end goal inside the graph, action pixels inside the heightmap
+        (dtypes, shapes and bools are checked by ``Episode.validate`` and the wire)."""
         episode.validate()
         if episode.num_steps < 1:
             raise ValueError("episode has no steps: nothing to learn from")
@@ -152,6 +100,12 @@ class ReplayStore:
                 raise ValueError(f"episode field {name!r} holds a structure outside the graph")
         if not 0 <= episode.end_goal < len(self.graph):
             raise ValueError(f"episode end_goal {episode.end_goal} is outside the graph")
+        actions = episode.actions
+        if actions.min() < 0 or actions.max() >= HEIGHTMAP_SIZE:
+            raise ValueError(
+                f"episode actions hold a pixel outside 0..{HEIGHTMAP_SIZE - 1} "
+                f"(range {actions.min()}..{actions.max()})"
+            )
         slot = self._next
         if self.priorities is not None:
             self.priorities.store(slot, episode.num_steps)

@@ -41,6 +41,11 @@ class RunDir:
         return self.checkpoints / "latest.pt"
 
     @property
+    def finished(self) -> Path:
+        """The summary a run writes when it has spent its env-step budget."""
+        return self.path / "finished.json"
+
+    @property
     def replay(self) -> Path:
         """Folder of append-only replay segments."""
         return self.path / "replay"

@@ -1,0 +1,131 @@
+"""A sampled batch: the record replay hands the learner, on a device and on the wire.
+
+``Batch`` holds numpy arrays (images uint8), ``TensorBatch`` the same on a torch device
+(images in metres). On the wire a Batch travels as the named arrays of a SampleBatch
+message; the receiving side checks every name, dtype and shape and the value ranges the
+learner indexes with (actions inside the heightmap, reward bits 0/1, finite encodings),
+so a forged batch is refused with a message naming the field instead of failing in an
+update.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+from common.episode import HEIGHTMAP_MAX_M, HEIGHTMAP_SIZE, IN_HAND_MAX_M, IN_HAND_SIZE, dequantize
+
+
+@dataclass
+class Batch:
+    """Sampled transitions as numpy arrays (B = batch size); images stay uint8."""
+
+    heightmap: np.ndarray  # uint8 (B, 90, 90)
+    in_hand: np.ndarray  # uint8 (B, 24, 24)
+    holding: np.ndarray  # bool (B,)
+    state_goal: np.ndarray  # float32 (B, 2*state_size): encode_pair(state_t, label)
+    action: np.ndarray  # int64 (B, 2) pixel (x, y)
+    reward: np.ndarray  # float32 (B,) the bit R: state_{t+1} reached the label
+    next_heightmap: np.ndarray
+    next_in_hand: np.ndarray
+    next_holding: np.ndarray
+    next_state_goal: np.ndarray  # encode_pair(state_{t+1}, label)
+
+
+@dataclass
+class TensorBatch:
+    """A batch on a device: images (B, 1, H, W) float32 in metres, the rest as in Batch."""
+
+    heightmap: torch.Tensor
+    in_hand: torch.Tensor
+    holding: torch.Tensor
+    state_goal: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    next_heightmap: torch.Tensor
+    next_in_hand: torch.Tensor
+    next_holding: torch.Tensor
+    next_state_goal: torch.Tensor
+
+
+def batch_to_tensors(batch: Batch, device: torch.device) -> TensorBatch:
+    """Dequantize the images to metres and move every array to ``device``."""
+
+    def image(a: np.ndarray, max_m: float) -> torch.Tensor:
+        return torch.from_numpy(dequantize(a, max_m)).unsqueeze(1).to(device)
+
+    def plain(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(a).to(device)
+
+    return TensorBatch(
+        heightmap=image(batch.heightmap, HEIGHTMAP_MAX_M),
+        in_hand=image(batch.in_hand, IN_HAND_MAX_M),
+        holding=plain(batch.holding),
+        state_goal=plain(batch.state_goal),
+        action=plain(batch.action),
+        reward=plain(batch.reward),
+        next_heightmap=image(batch.next_heightmap, HEIGHTMAP_MAX_M),
+        next_in_hand=image(batch.next_in_hand, IN_HAND_MAX_M),
+        next_holding=plain(batch.next_holding),
+        next_state_goal=plain(batch.next_state_goal),
+    )
+
+
+BATCH_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(Batch))
+
+
+def _spec(state_size: int) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
+    """dtype and trailing shape of every field."""
+    hm = (np.dtype(np.uint8), (HEIGHTMAP_SIZE, HEIGHTMAP_SIZE))
+    ih = (np.dtype(np.uint8), (IN_HAND_SIZE, IN_HAND_SIZE))
+    flag = (np.dtype(np.bool_), ())
+    sg = (np.dtype(np.float32), (2 * state_size,))
+    return {
+        "heightmap": hm,
+        "in_hand": ih,
+        "holding": flag,
+        "state_goal": sg,
+        "action": (np.dtype(np.int64), (2,)),
+        "reward": (np.dtype(np.float32), ()),
+        "next_heightmap": hm,
+        "next_in_hand": ih,
+        "next_holding": flag,
+        "next_state_goal": sg,
+    }
+
+
+def batch_to_arrays(batch: Batch) -> dict[str, np.ndarray]:
+    """The arrays of a Batch by field name (no copies)."""
+    return {name: getattr(batch, name) for name in BATCH_FIELDS}
+
+
+def batch_from_arrays(arrays: dict[str, np.ndarray], state_size: int) -> Batch:
+    """A Batch from a SampleBatch's arrays; raises ValueError naming the first bad field."""
+    missing = [name for name in BATCH_FIELDS if name not in arrays]
+    if missing:
+        raise ValueError(f"batch lacks array {missing[0]!r}")
+    extra = sorted(set(arrays) - set(BATCH_FIELDS))
+    if extra:
+        raise ValueError(f"batch holds unknown array {extra[0]!r}")
+    size = arrays["reward"].shape[0] if arrays["reward"].ndim == 1 else -1
+    if size < 1:
+        raise ValueError(
+            f"batch 'reward' must have shape (B,) with B >= 1, got {arrays['reward'].shape}"
+        )
+    for name, (dtype, trailing) in _spec(state_size).items():
+        arr = arrays[name]
+        if arr.dtype != dtype:
+            raise ValueError(f"batch {name!r} has dtype {arr.dtype}, expected {dtype}")
+        if arr.shape != (size, *trailing):
+            raise ValueError(f"batch {name!r} has shape {arr.shape}, expected {(size, *trailing)}")
+    action = arrays["action"]
+    if action.min() < 0 or action.max() >= HEIGHTMAP_SIZE:
+        raise ValueError(f"batch 'action' holds a pixel outside 0..{HEIGHTMAP_SIZE - 1}")
+    if not np.isin(arrays["reward"], (0.0, 1.0)).all():
+        raise ValueError("batch 'reward' holds values other than 0 and 1")
+    for name in ("state_goal", "next_state_goal"):
+        if not np.isfinite(arrays[name]).all():
+            raise ValueError(f"batch {name!r} holds non-finite values")
+    return Batch(**{name: arrays[name] for name in BATCH_FIELDS})

@@ -1,0 +1,180 @@
+"""The run record both runners keep in ``runs/<name>/``: metrics lines, periodic greedy
+evaluations, and the summary written when the run finishes.
+
+``RunRecorder.tick`` is called by the learner's loop with replay's RunStatus; it appends
+a metrics record every ``LOG_EVERY_STEPS`` of the run's env steps (CleanRL-style names,
+see ``common.metrics.JSONL_TO_PROMETHEUS``) and starts a greedy evaluation each time the
+run passes a multiple of ``eval.every_env_steps``. Evaluation runs on a snapshot of the
+online weights, in a thread (``background=True``, the cluster: updates go on meanwhile)
+or inline (the single-process trainer, which steps everything in turn). The evaluation
+itself is injected (``Evaluate``) by the runner, since it needs the simulator, a layer
+above the learner.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from torch import nn
+
+from common.config import Config
+from common.metrics import LearnerMetrics
+from common.run_dir import RunDir
+from common.schedule import epsilon_schedule
+from common.wire import RunStatus
+from services.learner.ddqn import DDQNLearner
+
+LOG_EVERY_STEPS = 250
+"""Run env steps between metrics records."""
+
+Evaluate = Callable[[nn.Module, int], dict[str, Any]]
+"""Greedy evaluation of a network at a run's env steps: writes ``eval/`` and returns the
+``eval/*`` figures (``eval/success``, ``eval/progress``, ``eval/worst_goal``,
+``eval/per_goal``)."""
+
+
+class RunRecorder:
+    """Writes the metrics, evaluations and final summary of one run."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        run: RunDir,
+        evaluate: Evaluate | None,
+        metrics: LearnerMetrics | None = None,
+        background: bool = False,
+    ) -> None:
+        self.cfg, self.run, self.evaluate = cfg, run, evaluate
+        self.metrics, self.background = metrics, background
+        self.started = time.monotonic()
+        self.last_log_steps = -1
+        self.start_steps: int | None = None
+        every = cfg.eval.every_env_steps
+        self.eval_every = every
+        self.next_eval: int | None = None
+        self.losses: list[float] = []
+        self.last_eval: dict[str, Any] = {}
+        self._eval_thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+
+    def add_loss(self, loss: float) -> None:
+        """Remember one update's TD loss for the next record's mean."""
+        self.losses.append(loss)
+
+    def tick(self, status: RunStatus, learner: DDQNLearner) -> dict[str, Any] | None:
+        """Log and evaluate when due; returns the record written, if any."""
+        steps = status.env_steps
+        if self.start_steps is None:
+            self.start_steps = steps
+            self.last_log_steps = steps
+            every = self.eval_every
+            self.next_eval = (steps // every + 1) * every if every else None
+        if self.metrics is not None:
+            self.metrics.run_env_steps.set(steps)
+        record = None
+        if steps - self.last_log_steps >= LOG_EVERY_STEPS:
+            record = self.log(status, learner)
+        if self.next_eval is not None and steps >= self.next_eval and not status.finished:
+            while self.next_eval <= steps:
+                self.next_eval += self.eval_every
+            self.start_eval(learner.online, steps)
+        return record
+
+    def log(self, status: RunStatus, learner: DDQNLearner) -> dict[str, Any]:
+        """Append one metrics record now."""
+        elapsed = max(time.monotonic() - self.started, 1e-9)
+        start = self.start_steps if self.start_steps is not None else status.env_steps
+        record = {
+            "env_steps": status.env_steps,
+            "episodes": status.episodes,
+            "updates": learner.updates,
+            "target_syncs": learner.target_syncs,
+            "replay_episodes": status.stored_episodes,
+            "charts/epsilon": round(epsilon_schedule(self.cfg)(status.env_steps), 4),
+            "charts/SPS": round((status.env_steps - start) / elapsed, 2),
+            "charts/updates_per_env_step": round(
+                learner.updates / max(status.env_steps - self.cfg.learner.learning_starts, 1), 4
+            ),
+            "charts/success_rate": _fraction(status.recent_success),
+            "charts/progress": _fraction(status.recent_progress),
+            "losses/td_loss": round(sum(self.losses) / len(self.losses), 6)
+            if self.losses
+            else None,
+            "goals/attempts": dict(status.goal_attempts),
+            "goals/successes": dict(status.goal_successes),
+            "subgoals/attempts": dict(status.subgoal_attempts),
+            "subgoals/successes": dict(status.subgoal_successes),
+        }
+        self.losses.clear()
+        self.last_log_steps = status.env_steps
+        self.run.log(record)
+        return record
+
+    # -- evaluation ---------------------------------------------------------------------------
+    def start_eval(self, model: nn.Module, env_steps: int) -> None:
+        """Evaluate a snapshot of ``model`` at ``env_steps`` (skipped if one still runs)."""
+        if self.evaluate is None:
+            return
+        if self._eval_thread is not None and self._eval_thread.is_alive():
+            return
+        snapshot = copy.deepcopy(model).cpu().requires_grad_(False)
+        if not self.background:
+            self._evaluate(snapshot, env_steps)
+            return
+        self._eval_thread = threading.Thread(
+            target=self._evaluate, args=(snapshot, env_steps), name="run-eval", daemon=True
+        )
+        self._eval_thread.start()
+
+    def wait_eval(self) -> None:
+        """Wait for a running evaluation to finish."""
+        if self._eval_thread is not None:
+            self._eval_thread.join()
+
+    def _evaluate(self, model: nn.Module, env_steps: int) -> dict[str, Any]:
+        assert self.evaluate is not None
+        figures = self.evaluate(model, env_steps)
+        with self._lock:
+            self.last_eval = {"env_steps": env_steps, **figures}
+        self.run.log({"event": "eval", "env_steps": env_steps, **figures})
+        if self.metrics is not None:
+            self.metrics.eval_env_steps.set(env_steps)
+            self.metrics.eval_success.labels(goal="all").set(figures["eval/success"])
+            for goal, rate in figures["eval/per_goal"].items():
+                self.metrics.eval_success.labels(goal=goal).set(rate)
+        return figures
+
+    # -- the end ------------------------------------------------------------------------------
+    def finish(self, status: RunStatus, learner: DDQNLearner) -> dict[str, Any]:
+        """The last record, a final evaluation and ``finished.json``; returns the summary."""
+        self.log(status, learner)
+        self.wait_eval()
+        final = (
+            self._evaluate(copy.deepcopy(learner.online).cpu(), status.env_steps)
+            if self.evaluate is not None
+            else {}
+        )
+        summary = {
+            "run": self.cfg.run.name,
+            "seed": self.cfg.run.seed,
+            "env_steps": status.env_steps,
+            "episodes": status.episodes,
+            "updates": learner.updates,
+            "updates_per_env_step": round(
+                learner.updates / max(status.env_steps - self.cfg.learner.learning_starts, 1), 4
+            ),
+            "wall_s": round(time.monotonic() - self.started, 1),
+            **final,
+        }
+        self.run.log({"event": "finished", **summary})
+        self.run.finished.write_text(json.dumps(summary, indent=2) + "\n")
+        return summary
+
+
+def _fraction(value: float) -> float | None:
+    return None if value < 0 else round(value, 4)

@@ -1,0 +1,233 @@
+"""The replay core: store, rate limiter, resend recognition, segments, restore and run
+totals of one run, without transport. Thread-safe (one lock); ``gspl train`` calls it
+directly and the replay service is a thin Zenoh shell around it.
+
+Insert protocol (``insert``): an episode is stored, appended to its segment file and
+counted in the run totals, or refused with a status the actor acts on (see
+``common.wire.INSERT_STATUSES``): ``rate_limited`` while the learner is behind the
+samples-per-insert ratio, ``finished`` once the run's env-step budget is spent. An
+episode already stored (a resend after a lost confirmation) is answered ``duplicate``
+and not stored twice. Every reply carries the run's env steps so far, from which actors
+take their epsilon. Sampling (``sample``) raises ``Refused`` with the reason.
+
+Restart: ``restore_step`` brings back the episodes of the segment files written before
+this core opened its own (validated as inserts are), and the run totals come back from
+``totals.json``, written with every segment sync; restored steps fill the limiter's
+minimum size but grant no sampling credit (see ``rate_limiter``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+from pathlib import Path
+
+from common.batch import Batch
+from common.config import Config
+from common.episode import max_episode_steps
+from common.goal_graph import GoalGraph
+from common.run_totals import RunTotals
+from common.wire import EpisodeMessage, InsertReply, RunStatus, encode
+from services.replay.dedup import RecentEpisodes, episode_digest, payload_digest
+from services.replay.priorities import StepPriorities
+from services.replay.rate_limiter import SampleToInsertRatio
+from services.replay.segments import ReadStats, SegmentWriter, read_segments
+from services.replay.store import PrioritizedSample, ReplayStore
+
+DEDUP_WINDOW = 65_536
+"""Most recent stored episodes whose resends are recognised."""
+TOTALS_FILE = "totals.json"
+RETRY_AFTER_S = 0.1
+"""What a rate-limited actor is told to wait before sending again."""
+
+
+class Refused(Exception):
+    """A sample request answered with a reason instead of data."""
+
+    def __init__(self, reason: str, malformed: bool = False) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.malformed = malformed
+
+
+def insert_slack_steps(cfg: Config) -> int:
+    """Steps actors may run ahead of the ratio: two of the longest episodes per actor."""
+    longest = max_episode_steps(cfg.policy.subgoal_max_steps, cfg.run.max_height)
+    return 2 * longest * cfg.cluster.actors
+
+
+def step_priorities(cfg: Config) -> StepPriorities | None:
+    """Prioritized replay's step priorities when ``replay.priority_exponent`` > 0."""
+    alpha = cfg.replay.priority_exponent
+    if alpha <= 0:
+        return None
+    longest = max_episode_steps(cfg.policy.subgoal_max_steps, cfg.run.max_height)
+    return StepPriorities(cfg.replay.capacity_episodes, longest, alpha)
+
+
+class ReplayCore:
+    """Everything replay does for one run, in ``folder`` (``runs/<name>/replay``)."""
+
+    def __init__(self, cfg: Config, graph: GoalGraph, folder: Path) -> None:
+        self.cfg, self.graph, self.folder = cfg, graph, folder
+        self.max_bytes = cfg.cluster.max_message_bytes
+        self.budget = cfg.run.env_steps
+        self.store = ReplayStore(
+            cfg.replay.capacity_episodes,
+            graph,
+            cfg.run.method,
+            seed=cfg.run.seed,
+            priorities=step_priorities(cfg),
+        )
+        self.limiter = SampleToInsertRatio(
+            spi=cfg.replay.samples_per_insert,
+            min_size=cfg.learner.learning_starts,
+            sample_slack=cfg.learner.batch_size,
+            insert_slack=insert_slack_steps(cfg),
+        )
+        self.lock = threading.Lock()
+        self.recent = RecentEpisodes(DEDUP_WINDOW)
+        self.restore_stats = ReadStats()
+        self.restored = 0
+        self.duplicates = 0
+        folder.mkdir(parents=True, exist_ok=True)
+        self.totals = self._read_totals()
+        # The restore generator lists the segment files on its first step: take that step
+        # before the writer opens its new file, so only the files of earlier runs are read.
+        self._restore_iter = read_segments(folder, self.max_bytes, self.restore_stats)
+        self._restore_next = next(self._restore_iter, None)
+        self.segments = SegmentWriter(folder)
+
+    # -- inserting ----------------------------------------------------------------------------
+    def insert(self, message: EpisodeMessage) -> InsertReply:
+        """Store one episode per the insert protocol. Raises ValueError naming what is wrong
+        with an episode the store refuses (nothing is then stored or written)."""
+        payload = encode(message)  # one encoding for the digest and the segment record
+        digest = payload_digest(payload)
+        with self.lock:
+            if digest in self.recent:
+                self.duplicates += 1
+                return self._reply("duplicate")
+            if self.finished:
+                return self._reply("finished")
+            if not self.limiter.can_insert():
+                return self._reply("rate_limited", retry_after_s=RETRY_AFTER_S)
+            self.store.add(message.episode)
+            self.segments.append_encoded(payload)
+            self.recent.remember(digest)
+            self.limiter.insert(message.episode.num_steps)
+            self.totals.count(message, self.graph.name)
+            return self._reply("stored")
+
+    def _reply(self, status: str, retry_after_s: float = 0.0) -> InsertReply:
+        return InsertReply(status, self.totals.env_steps, self.totals.episodes, retry_after_s)
+
+    @property
+    def finished(self) -> bool:
+        """True once the run's env-step budget has been inserted."""
+        return self.totals.env_steps >= self.budget
+
+    # -- sampling -----------------------------------------------------------------------------
+    def _check_sample(self, n: int) -> None:
+        if not self.store.can_sample(self.cfg.learner.learning_starts):
+            raise Refused("not_ready")
+        if not self.limiter.can_sample(n):
+            raise Refused("finished" if self.finished else "rate_limited")
+
+    def sample(self, n: int) -> Batch:
+        """A uniformly sampled batch of ``n`` transitions; raises Refused with the reason:
+        ``not_ready`` (fewer than learning_starts steps), ``rate_limited`` (the learner is
+        ahead of the ratio) or ``finished`` (the budget is spent and its updates drawn)."""
+        with self.lock:
+            self._check_sample(n)
+            batch = self.store.sample(n)
+            self.limiter.sample(n)
+            return batch
+
+    def sample_prioritized(self, n: int, beta: float) -> PrioritizedSample:
+        """As ``sample``, drawn by priority with importance exponent ``beta``."""
+        with self.lock:
+            self._check_sample(n)
+            sample = self.store.sample_prioritized(n, beta)
+            self.limiter.sample(n)
+            return sample
+
+    def update_priorities(self, sample: PrioritizedSample, td_errors) -> None:
+        """New priorities for the steps of a prioritized sample."""
+        with self.lock:
+            self.store.update_priorities(sample, td_errors)
+
+    # -- status -------------------------------------------------------------------------------
+    def status(self) -> RunStatus:
+        """The run totals and the fill, as a wire message."""
+        with self.lock:
+            t = self.totals
+            success, progress = t.mean_success(), t.mean_progress()
+            return RunStatus(
+                env_steps=t.env_steps,
+                episodes=t.episodes,
+                stored_episodes=len(self.store),
+                stored_steps=self.store.num_steps,
+                sampled=self.limiter.sampled,
+                finished=self.finished,
+                recent_success=-1.0 if success is None else success,
+                recent_progress=-1.0 if progress is None else progress,
+                goal_attempts=dict(t.goal_attempts),
+                goal_successes=dict(t.goal_successes),
+                subgoal_attempts=dict(t.subgoal_attempts),
+                subgoal_successes=dict(t.subgoal_successes),
+            )
+
+    # -- restore and persistence --------------------------------------------------------------
+    @property
+    def restoring(self) -> bool:
+        """True while segments of an earlier run are still to be read."""
+        return self._restore_next is not None
+
+    def restore_step(self, max_episodes: int) -> bool:
+        """Restore up to ``max_episodes`` stored episodes; True while more remain. Records
+        that fail the insert checks are counted as corrupt and skipped."""
+        pending: list[EpisodeMessage] = []
+        while self._restore_next is not None and len(pending) < max_episodes:
+            pending.append(self._restore_next)
+            self._restore_next = next(self._restore_iter, None)
+        with self.lock:
+            for message in pending:
+                try:
+                    self.store.add(message.episode)
+                except ValueError:
+                    self.restore_stats.corrupt += 1
+                    continue
+                self.recent.remember(episode_digest(message))
+                self.limiter.fill(message.episode.num_steps)
+                self.restored += 1
+        return self.restoring
+
+    def sync(self) -> None:
+        """Flush the segment to disk, drop segments beyond capacity, write the totals."""
+        with self.lock:
+            self.segments.sync()
+            self.segments.prune(self.cfg.replay.capacity_episodes)
+            self._write_totals()
+
+    def close(self) -> None:
+        """Sync and close the open segment."""
+        self.sync()
+        with self.lock:
+            self.segments.close()
+
+    def _read_totals(self) -> RunTotals:
+        path = self.folder / TOTALS_FILE
+        if not path.exists():
+            return RunTotals()
+        try:
+            return RunTotals.from_dict(json.loads(path.read_text(encoding="utf-8")))
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{path}: unreadable run totals: {exc}") from None
+
+    def _write_totals(self) -> None:
+        path = self.folder / TOTALS_FILE
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.totals.to_dict()), encoding="utf-8")
+        os.replace(tmp, path)

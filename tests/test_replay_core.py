@@ -1,0 +1,141 @@
+"""The replay core without transport: the insert protocol, the env-step budget, run totals
+(counted from stored episodes, kept across a restart), refusals that leave nothing on disk,
+and restore with the insert checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.config import load_config
+from common.goal_graph import default_graph
+from common.run_totals import RunTotals, subgoal_results
+from common.wire import EpisodeMessage, InsertReply
+from services.actor.actor_loop import ActorLoop
+from services.replay.core import Refused, ReplayCore
+from services.replay.segments import SegmentWriter
+from services.replay.synthetic import synthetic_episode
+
+GRAPH = default_graph()
+
+
+def config(**sets: object):
+    base = {"run.env_steps": 64, "learner.learning_starts": 16, "learner.batch_size": 4}
+    return load_config("smoke", overrides=[f"{k}={v}" for k, v in (base | sets).items()])
+
+
+def message(rng: np.random.Generator, index: int, steps: int = 8) -> EpisodeMessage:
+    return EpisodeMessage(synthetic_episode(rng, GRAPH, steps), 0, 0, 0, 0, index, 0.5)
+
+
+def test_inserts_count_the_run_and_stop_at_the_budget(tmp_path):
+    core = ReplayCore(config(), GRAPH, tmp_path)
+    rng = np.random.default_rng(0)
+    replies = []
+    for i in range(20):
+        replies.append(core.insert(message(rng, i)))
+        while True:  # a learner keeping up: the limiter never holds the actor back
+            try:
+                core.sample(4)
+            except Refused:
+                break
+    statuses = [r.status for r in replies]
+    assert statuses[:8] == ["stored"] * 8 and set(statuses[8:]) == {"finished"}
+    assert replies[7] == InsertReply("stored", 64, 8, 0.0)
+    assert core.finished and core.totals.env_steps == 64
+    with pytest.raises(Refused, match="finished"):
+        core.sample(4)
+    # 0.4 updates of 4 per env step beyond the first 16: 12.8 samples per insert
+    assert core.limiter.sampled == pytest.approx(1.6 * 48, abs=4)
+    status = core.status()
+    assert (status.env_steps, status.episodes, status.finished) == (64, 8, True)
+    assert status.recent_progress == 0.5
+    assert sum(status.goal_attempts.values()) == 8
+
+
+def test_refusals_and_duplicates(tmp_path):
+    core = ReplayCore(config(**{"run.env_steps": 10_000}), GRAPH, tmp_path)
+    rng = np.random.default_rng(1)
+    with pytest.raises(Refused, match="not_ready"):
+        core.sample(4)
+    first = message(rng, 0)
+    assert core.insert(first).status == "stored"
+    assert core.insert(first) == InsertReply("duplicate", 8, 1, 0.0)
+    stored = [core.insert(message(rng, i)).status for i in range(1, 20)]
+    # no learner: 16 steps to start + 20 of insert slack (2 actors x 2 x 5) beyond it
+    assert stored.count("stored") == 4 and stored[4] == "rate_limited"
+    assert core.insert(message(rng, 30)).retry_after_s > 0
+    core.sample(4)
+    with pytest.raises(Refused, match="rate_limited"):
+        for _ in range(100):
+            core.sample(4)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "words"),
+    [
+        ("actions", 90, "pixel outside"),
+        ("actions", -1, "pixel outside"),
+        ("structures", len(GRAPH), "structure outside"),
+        ("subgoals", -3, "structure outside"),
+    ],
+)
+def test_hostile_episodes_are_refused_and_never_stored(tmp_path, field, value, words):
+    core = ReplayCore(config(), GRAPH, tmp_path)
+    bad = message(np.random.default_rng(2), 0)
+    getattr(bad.episode, field)[0] = value
+    with pytest.raises(ValueError, match=words):
+        core.insert(bad)
+    core.close()
+    assert len(core.store) == 0 and core.totals.episodes == 0
+    restarted = ReplayCore(config(), GRAPH, tmp_path)
+    assert not restarted.restore_step(100) and restarted.restored == 0
+
+
+def test_restart_resumes_totals_and_restore_applies_the_insert_checks(tmp_path):
+    cfg = config(**{"run.env_steps": 10_000})
+    core = ReplayCore(cfg, GRAPH, tmp_path)
+    rng = np.random.default_rng(3)
+    for i in range(3):
+        assert core.insert(message(rng, i)).status == "stored"
+    before = core.status()
+    core.close()
+    # A broken writer left an episode with an out-of-range action on disk.
+    poisoned = message(rng, 9)
+    poisoned.episode.actions[0] = (500, -1)
+    writer = SegmentWriter(tmp_path)
+    writer.append(poisoned)
+    writer.close()
+    again = ReplayCore(cfg, GRAPH, tmp_path)
+    while again.restore_step(2):
+        pass
+    assert again.restored == 3 and again.restore_stats.corrupt == 1
+    after = again.status()
+    assert (after.env_steps, after.episodes, after.goal_attempts) == (
+        before.env_steps,
+        before.episodes,
+        before.goal_attempts,
+    )
+
+
+def test_totals_file_is_checked(tmp_path):
+    (tmp_path / "totals.json").write_text('{"env_steps": -4}')
+    with pytest.raises(ValueError, match="totals.json.*env_steps"):
+        ReplayCore(config(), GRAPH, tmp_path)
+
+
+def test_subgoal_results_read_back_match_the_episode_loop():
+    """Run totals count subgoals from the stored episode; on real episodes that gives the
+    episode loop's own (subgoal, reached) record."""
+    loop = ActorLoop(load_config("smoke", overrides=["env.num_envs=2"]), actor_id=0)
+    try:
+        seen = 0
+        while seen < 12:
+            for item in loop.step()[1]:
+                assert subgoal_results(item.message) == item.outcome.subgoal_results
+                seen += 1
+    finally:
+        loop.close()
+    totals = RunTotals()
+    totals.count(item.message, GRAPH.name)
+    assert RunTotals.from_dict(totals.to_dict()) == totals
