@@ -68,6 +68,16 @@ class ReplayMetrics:
         self.run_episodes = Gauge(
             "gspl_replay_run_episodes", "Episodes of the whole run stored so far", registry=r
         )
+        self.recent_success = Gauge(
+            "gspl_replay_recent_success",
+            "End-goal success over the last 100 stored episodes",
+            registry=r,
+        )
+        self.recent_progress = Gauge(
+            "gspl_replay_recent_progress",
+            "End-goal progress over the last 100 stored episodes",
+            registry=r,
+        )
         self.run_goal_attempts = Gauge(
             "gspl_replay_run_goal_attempts",
             "Attempts at a goal over the whole run, by kind subgoal|end_goal",
@@ -122,11 +132,27 @@ class LearnerMetrics:
             ["goal"],
             registry=r,
         )
+        self.eval_progress = Gauge(
+            "gspl_eval_progress", "Mean greedy progress of the latest evaluation", registry=r
+        )
         self.eval_env_steps = Gauge(
             "gspl_eval_env_steps", "Run env steps at the latest evaluation", registry=r
         )
         self.run_env_steps = Gauge(
             "gspl_learner_run_env_steps", "Run env steps as replay last reported them", registry=r
+        )
+        self.run_env_steps_per_s = Gauge(
+            "gspl_learner_run_env_steps_per_s",
+            "Run env steps per second since the learner started",
+            registry=r,
+        )
+        self.updates_per_env_step = Gauge(
+            "gspl_learner_updates_per_env_step",
+            "Optimizer updates per run env step beyond learning_starts (the measured ratio)",
+            registry=r,
+        )
+        self.epsilon = Gauge(
+            "gspl_learner_epsilon", "Exploration rate at the run's env steps", registry=r
         )
 
 
@@ -174,6 +200,33 @@ class ActorMetrics:
             raise ValueError(f"goal kind must be one of {GOAL_KINDS}, got {kind!r}")
         self.goal_attempts.labels(goal=goal, kind=kind).inc()
         self.goal_successes.labels(goal=goal, kind=kind).inc(int(success))
+
+
+JSONL_TO_PROMETHEUS: dict[str, str] = {
+    "env_steps": "gspl_replay_run_env_steps",
+    "episodes": "gspl_replay_run_episodes",
+    "updates": "gspl_learner_updates_total",
+    "target_syncs": "gspl_learner_target_syncs_total",
+    "replay_episodes": "gspl_replay_episodes",
+    "charts/epsilon": "gspl_learner_epsilon",
+    "charts/SPS": "gspl_learner_run_env_steps_per_s",
+    "charts/updates_per_env_step": "gspl_learner_updates_per_env_step",
+    "charts/success_rate": "gspl_replay_recent_success",
+    "charts/progress": "gspl_replay_recent_progress",
+    "losses/td_loss": "gspl_learner_loss",
+    "goals/attempts": 'gspl_replay_run_goal_attempts{kind="end_goal"}',
+    "goals/successes": 'gspl_replay_run_goal_successes{kind="end_goal"}',
+    "subgoals/attempts": 'gspl_replay_run_goal_attempts{kind="subgoal"}',
+    "subgoals/successes": 'gspl_replay_run_goal_successes{kind="subgoal"}',
+    "eval/success": 'gspl_eval_success{goal="all"}',
+    "eval/progress": "gspl_eval_progress",
+    "eval/worst_goal": "gspl_eval_success (the goal label of the lowest value)",
+    "eval/per_goal": "gspl_eval_success",
+    "eval/env_steps": "gspl_eval_env_steps",
+}
+"""Each name of a run's ``metrics.jsonl`` record and the Prometheus series that shows the
+same figure live (``losses/td_loss`` is a mean over the record's updates, the gauge the
+last update's loss; ``eval/env_steps`` is the ``env_steps`` of an ``eval`` record)."""
 
 
 class PlannerMetrics:

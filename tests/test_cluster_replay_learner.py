@@ -21,9 +21,10 @@ import pytest
 import torch
 import zenoh
 
+from common.batch import batch_from_arrays
 from common.bus import Keys, open_session
 from common.config import ClusterConfig, load_config
-from common.goal_graph import default_graph
+from common.goal_graph import AbstractState, default_graph
 from common.metrics import scrape
 from common.wire import (
     EpisodeMessage,
@@ -390,3 +391,41 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
     assert serve.alive() and learner.alive()
     assert status(cluster, keys).stored_episodes == 1
     assert serve.stop() == 0 and learner.stop() == 0
+
+
+def test_sampled_rewards_equal_the_rewards_of_the_stored_episodes(cluster: Cluster):
+    """Through the replay process and the wire, as the learner receives them: every sampled
+    transition is found in the episodes sent, and its reward bit and state-goal encoding
+    are the ones recomputed from that episode (label: the subgoal pursued at that step)."""
+    keys = Keys("rewards")
+    cluster.start(["replay"], "rewards", [*FAST_LEARNER, "learner.batch_size=8"])
+    rng = np.random.default_rng(5)
+    sent = [episode_message(rng, i) for i in range(7)]
+    for message in sent:
+        assert insert(cluster, keys, message).status == "stored"
+    index = {}
+    for message in sent:
+        e = message.episode
+        for t in range(e.num_steps):
+            key = (e.heightmaps[t].tobytes(), e.heightmaps[t + 1].tobytes(), tuple(e.actions[t]))
+            index[key] = (e, t)
+    positives = rows = 0
+    for request_id in range(5):  # 3.2 samples per step x 16 steps beyond the start, + 8
+        ok, body = cluster.query_one(keys.sample, encode(SampleRequest(request_id, 8)))
+        assert ok, body
+        batch = batch_from_arrays(decode(body, expect=SampleBatch).arrays, GRAPH.state_size)
+        for i in range(batch.reward.shape[0]):
+            key = (
+                batch.heightmap[i].tobytes(),
+                batch.next_heightmap[i].tobytes(),
+                tuple(int(a) for a in batch.action[i]),
+            )
+            episode, t = index[key]
+            goal = int(episode.subgoals[t])
+            assert batch.reward[i] == float(episode.reached(episode.subgoals)[t])
+            state = AbstractState(int(episode.structures[t]), bool(episode.flags[t]))
+            assert np.array_equal(batch.state_goal[i], GRAPH.encode_pair(state, goal))
+            assert batch.holding[i] == episode.holding[t]
+            positives += int(batch.reward[i])
+            rows += 1
+    assert rows == 40 and 0 < positives < rows

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from services.learner.bench import run_learner_bench
+from services.local.learner_bench import run_learner_bench
 
 
 def test_bench_reports_every_width_at_every_precision() -> None:

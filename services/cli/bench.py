@@ -24,7 +24,7 @@ def learner(
     """DDQN update rate (batch 32) and action latency at the paper and CPU widths."""
     # Imported here so other `gspl` commands do not pay torch's import time.
     from common.model import torch_device
-    from services.learner.bench import run_learner_bench
+    from services.local.learner_bench import run_learner_bench
 
     try:
         result = run_learner_bench(
@@ -73,13 +73,14 @@ def cluster(
     actors: int = typer.Option(2, "--actors", min=1, help="Actor processes in both phases."),
     seconds: float = typer.Option(20.0, "--seconds", min=1.0, help="Measured window per phase."),
     spi: float = typer.Option(
-        0.01, "--spi", min=0.0, help="Replay samples per insert; 0 = the config's (learner-paced)."
+        0.0, "--spi", min=0.0, help="Replay samples per insert; 0 = the config's real ratio."
     ),
     preset: PresetOption = "smoke",
     config_file: ConfigFileOption = None,
     overrides: OverridesOption = None,
 ) -> None:
-    """Env steps/s through the cluster vs the same actors without transport, and more."""
+    """The cluster vs `gspl train`'s loop at the real update ratio (env steps/s and updates
+    per env step, measured against configured), and vs actors without transport."""
     from services.cli.config_cmd import resolve_config
     from services.cluster.bench import run_cluster_bench
     from services.cluster.processes import LaunchSpec, next_free_port
@@ -89,6 +90,8 @@ def cluster(
         f"cluster.actors={actors}",
         f"cluster.zenoh_listen=tcp/127.0.0.1:{next_free_port(17447, set())}",
         *([f"replay.samples_per_insert={spi}"] if spi > 0 else []),
+        "run.env_steps=1000000000",  # the bench measures a window, not a whole run
+        "eval.every_env_steps=0",
         *(overrides or []),
     ]
     cfg = resolve_config(preset, config_file, sets)

@@ -1,20 +1,20 @@
-"""``gspl bench cluster``: env steps/s through the cluster against the same actors without
-transport, with replay's insert rate, the learner's sample latency and wire bytes.
+"""``gspl bench cluster``: the cluster against the same components in one process, at the
+run's real samples-per-insert ratio, and the cost of transport alone.
 
-1. Local: N processes each run ``ActorLoop`` (the actor's own loop, a local randomly
-   initialised policy, no Zenoh) for ``seconds`` after a common start; every finished
-   episode is still encoded, which gives the bytes per transition on the wire.
-2. Cluster: replay, learner and N actors under the ``gspl up`` supervisor in a
-   temporary runs folder, on free ports. Once every actor is stepping and replay has
-   stored an episode, counters are scraped, then again ``seconds`` later.
+1. In process: ``LocalTrainer`` (actor 0, the replay core and the learner in lock-step,
+   what ``gspl train`` runs) for ``seconds`` once its learner has started: env steps/s
+   and the measured updates per env step.
+2. Cluster: replay, learner and N actors under the ``gspl up`` supervisor in a temporary
+   runs folder, on free ports. Once every actor is stepping and the learner updating,
+   counters are scraped, then again ``seconds`` later: env steps/s (replay's run count),
+   updates per env step, insert rate, sample latency.
+3. Actors only: N processes each run ``ActorLoop`` (no Zenoh, no learner) for
+   ``seconds``; every finished episode is still encoded, which gives the bytes per
+   transition on the wire. Cluster over actors-only is the cost of transport and
+   learning on the same cores.
 
-By default the replay ratio is set to ``samples_per_insert = 0.01`` (``--spi``), so the
-rate limiter keeps the learner nearly idle and never holds the actors back: the figure is
-the cost of transport, replay and supervision. ``--spi 0`` keeps the run's configured
-ratio; on a small CPU machine the learner's update speed then paces the actors. Measured
-on 2 busy cores (other jobs running), smoke preset, 2 actors, 15-20 s windows: ratio 1.0
-and 1.17 at spi 0.01 (the spread is the noise), 0.52 at spi 1, 0.29 at the preset's 12.8
-(learner at 0.15 updates/s); about 240 bytes per transition on the wire.
+``--spi`` sets ``replay.samples_per_insert`` (0, the default, keeps the configured
+ratio: on a small CPU machine the learner's update speed then paces everything).
 Sample latency quantiles are interpolated within the learner's histogram buckets over
 the window, as Prometheus' ``histogram_quantile`` does; ``sample_latency_count`` says how
 many batches they rest on (few at the default ``--spi``, none gives null).
@@ -35,7 +35,6 @@ from services.cluster.dashboard import labelled, scrape_pages
 from services.cluster.processes import LaunchSpec, next_free_port
 from services.cluster.supervisor import Supervisor
 
-TARGET_RATIO = 0.9
 WARMUP_TIMEOUT_S = 180.0
 LATENCY = "gspl_learner_sample_latency_seconds_bucket"
 
@@ -63,6 +62,40 @@ def _local_worker(cfg: Config, actor_id: int, seconds: float, start: Any, result
             transitions += item.message.episode.num_steps
     results.put((steps, time.perf_counter() - began, wire_bytes, transitions))
     loop.close()
+
+
+def run_in_process(cfg: Config, seconds: float, root: Path) -> dict[str, float]:
+    """``gspl train``'s loop for ``seconds`` once its learner has started updating."""
+    from common.run_dir import RunDir
+    from services.local.trainer import LocalTrainer
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    saved = os.dup(1)
+    os.dup2(devnull, 1)  # PyBullet prints its build time on stdout: keep the JSON clean
+    try:
+        trainer = LocalTrainer(cfg, RunDir("bench-in-process", root))
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+    try:
+        deadline = time.monotonic() + WARMUP_TIMEOUT_S
+        while trainer.learner.updates == 0:
+            trainer.round()
+            if time.monotonic() > deadline:
+                raise TimeoutError("cluster bench: the in-process learner never started")
+        steps0, updates0, t0 = trainer.status().env_steps, trainer.learner.updates, time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            trainer.round()
+        elapsed = time.monotonic() - t0
+        steps = trainer.status().env_steps - steps0
+        updates = trainer.learner.updates - updates0
+    finally:
+        trainer.close()
+    return {
+        "env_steps_per_s": steps / elapsed,
+        "updates_per_env_step": updates / steps if steps else float("nan"),
+    }
 
 
 def run_local(cfg: Config, actors: int, seconds: float) -> dict[str, float]:
@@ -148,8 +181,8 @@ def run_cluster(
         def stepping() -> bool:
             pages = _cluster_pages(sup)
             acting = [p for p in pages["actor"] if p.get("gspl_actor_env_steps_total", 0) > 0]
-            stored = _total(pages["replay"], "gspl_replay_inserts_total")
-            return len(acting) == actors and stored > 0
+            updating = _total(pages["learner"], "gspl_learner_updates_total")
+            return len(acting) == actors and updating > 0
 
         _wait_until(sup, stepping, WARMUP_TIMEOUT_S, "stepping actors")
         before, t0 = _cluster_pages(sup), time.monotonic()
@@ -167,12 +200,15 @@ def run_cluster(
     new = _buckets(after["learner"][0]) if after["learner"] else {}
     window = [(le, count - old.get(le, 0.0)) for le, count in new.items()]
     limited = 'gspl_replay_rate_limited_total{side="insert"}'
+    run_steps = rate("replay", "gspl_replay_run_env_steps")
+    updates = rate("learner", "gspl_learner_updates_total")
     return {
-        "env_steps_per_s": rate("actor", "gspl_actor_env_steps_total"),
+        "env_steps_per_s": run_steps,
+        "updates_per_env_step": updates / run_steps if run_steps else None,
         "replay_inserts_per_s": rate("replay", "gspl_replay_inserts_total"),
         "replay_inserted_steps_per_s": rate("replay", "gspl_replay_inserted_steps_total"),
         "replay_rate_limited_inserts_per_s": rate("replay", limited),
-        "learner_updates_per_s": rate("learner", "gspl_learner_updates_total"),
+        "learner_updates_per_s": updates,
         "sample_latency_p50_s": histogram_quantile(0.5, window),
         "sample_latency_p99_s": histogram_quantile(0.99, window),
         "sample_latency_count": max((count for _, count in window), default=0.0),
@@ -182,28 +218,43 @@ def run_cluster(
 def run_cluster_bench(
     cfg: Config, spec: LaunchSpec, actors: int, seconds: float, log: Callable[[str], None]
 ) -> dict[str, Any]:
-    """Both phases and their ratio, as one JSON-ready dict."""
+    """The three phases and their ratios, as one JSON-ready dict."""
     if actors < 1 or seconds <= 0:
         raise ValueError(f"need --actors >= 1 and --seconds > 0, got {actors} and {seconds}")
-    log(f"local: {actors} actors without transport for {seconds:.0f} s")
-    local = run_local(cfg, actors, seconds)
-    log(f"cluster: replay, learner and {actors} actors for {seconds:.0f} s")
     with tempfile.TemporaryDirectory(prefix="gspl-bench-") as tmp:
         root = Path(tmp)
+        log(f"in process: gspl train's loop for {seconds:.0f} s")
+        in_process = run_in_process(cfg, seconds, root)
+        log(f"cluster: replay, learner and {actors} actors for {seconds:.0f} s")
         spec = LaunchSpec(spec.run, spec.preset, spec.config_file, spec.overrides, root)
         run_path = root / spec.run
         run_path.mkdir(parents=True)
         cluster = run_cluster(spec, cfg, actors, seconds, run_path)
+    log(f"actors only: {actors} actors without transport or learner for {seconds:.0f} s")
+    local = run_local(cfg, actors, seconds)
     cluster_sps = cluster.pop("env_steps_per_s") or 0.0
+    configured = cfg.learner.updates_per_env_step
     return {
         "actors": actors,
         "seconds": seconds,
         "samples_per_insert": cfg.replay.samples_per_insert,
-        "local_env_steps_per_s": round(local["env_steps_per_s"], 2),
+        "configured_updates_per_env_step": round(
+            cfg.replay.samples_per_insert / cfg.learner.batch_size, 4
+        )
+        if cfg.replay.samples_per_insert
+        else configured,
         "cluster_env_steps_per_s": round(cluster_sps, 2),
-        "ratio": round(cluster_sps / local["env_steps_per_s"], 3),
-        "target_ratio": TARGET_RATIO,
+        "cluster_updates_per_env_step": _round(cluster.pop("updates_per_env_step")),
+        "in_process_env_steps_per_s": round(in_process["env_steps_per_s"], 2),
+        "in_process_updates_per_env_step": _round(in_process["updates_per_env_step"]),
+        "cluster_over_in_process": round(cluster_sps / in_process["env_steps_per_s"], 3),
+        "actors_only_env_steps_per_s": round(local["env_steps_per_s"], 2),
+        "cluster_over_actors_only": round(cluster_sps / local["env_steps_per_s"], 3),
         "bytes_per_transition": round(local["bytes_per_transition"], 1),
-        **{k: (round(v, 4) if v is not None else None) for k, v in cluster.items()},
+        **{k: _round(v) for k, v in cluster.items()},
         "cpus": os.cpu_count(),
     }
+
+
+def _round(value: float | None) -> float | None:
+    return None if value is None else round(value, 4)

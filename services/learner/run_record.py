@@ -76,6 +76,9 @@ class RunRecorder:
             self.next_eval = (steps // every + 1) * every if every else None
         if self.metrics is not None:
             self.metrics.run_env_steps.set(steps)
+            self.metrics.epsilon.set(epsilon_schedule(self.cfg)(steps))
+            self.metrics.updates_per_env_step.set(self._ratio(learner, steps))
+            self.metrics.run_env_steps_per_s.set(self._sps(steps))
         record = None
         if steps - self.last_log_steps >= LOG_EVERY_STEPS:
             record = self.log(status, learner)
@@ -85,10 +88,15 @@ class RunRecorder:
             self.start_eval(learner.online, steps)
         return record
 
+    def _sps(self, env_steps: int) -> float:
+        start = self.start_steps if self.start_steps is not None else env_steps
+        return (env_steps - start) / max(time.monotonic() - self.started, 1e-9)
+
+    def _ratio(self, learner: DDQNLearner, env_steps: int) -> float:
+        return learner.updates / max(env_steps - self.cfg.learner.learning_starts, 1)
+
     def log(self, status: RunStatus, learner: DDQNLearner) -> dict[str, Any]:
         """Append one metrics record now."""
-        elapsed = max(time.monotonic() - self.started, 1e-9)
-        start = self.start_steps if self.start_steps is not None else status.env_steps
         record = {
             "env_steps": status.env_steps,
             "episodes": status.episodes,
@@ -96,10 +104,8 @@ class RunRecorder:
             "target_syncs": learner.target_syncs,
             "replay_episodes": status.stored_episodes,
             "charts/epsilon": round(epsilon_schedule(self.cfg)(status.env_steps), 4),
-            "charts/SPS": round((status.env_steps - start) / elapsed, 2),
-            "charts/updates_per_env_step": round(
-                learner.updates / max(status.env_steps - self.cfg.learner.learning_starts, 1), 4
-            ),
+            "charts/SPS": round(self._sps(status.env_steps), 2),
+            "charts/updates_per_env_step": round(self._ratio(learner, status.env_steps), 4),
             "charts/success_rate": _fraction(status.recent_success),
             "charts/progress": _fraction(status.recent_progress),
             "losses/td_loss": round(sum(self.losses) / len(self.losses), 6)
@@ -145,6 +151,7 @@ class RunRecorder:
         if self.metrics is not None:
             self.metrics.eval_env_steps.set(env_steps)
             self.metrics.eval_success.labels(goal="all").set(figures["eval/success"])
+            self.metrics.eval_progress.set(figures["eval/progress"])
             for goal, rate in figures["eval/per_goal"].items():
                 self.metrics.eval_success.labels(goal=goal).set(rate)
         return figures
@@ -165,9 +172,7 @@ class RunRecorder:
             "env_steps": status.env_steps,
             "episodes": status.episodes,
             "updates": learner.updates,
-            "updates_per_env_step": round(
-                learner.updates / max(status.env_steps - self.cfg.learner.learning_starts, 1), 4
-            ),
+            "updates_per_env_step": round(self._ratio(learner, status.env_steps), 4),
             "wall_s": round(time.monotonic() - self.started, 1),
             **final,
         }

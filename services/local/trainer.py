@@ -146,12 +146,7 @@ class LocalTrainer:
         checkpoint and write ``finished.json``. Returns the run's summary."""
         last_ckpt = time.monotonic()
         while True:
-            _, finished = self.actor.step()
-            self._pending.extend(item.message for item in finished)
-            self._insert_pending()
-            done = self._learn()
-            self._insert_pending()
-            record = self.recorder.tick(self.status(), self.learner)
+            done, record = self.round()
             if record is not None and on_log is not None:
                 on_log(record)
             if done:
@@ -165,6 +160,16 @@ class LocalTrainer:
         if on_log is not None:
             on_log({**summary, "final": True})
         return summary
+
+    def round(self) -> tuple[bool, dict[str, Any] | None]:
+        """One action in every simulator, its episodes inserted, the updates they allow and
+        the run record's tick: (the run is finished, the metrics record written if any)."""
+        _, finished = self.actor.step()
+        self._pending.extend(item.message for item in finished)
+        self._insert_pending()
+        done = self._learn()
+        self._insert_pending()
+        return done, self.recorder.tick(self.status(), self.learner)
 
     def status(self) -> RunStatus:
         """Replay's run totals now."""

@@ -121,6 +121,10 @@ class ReplayService:
         self.metrics.samples_per_insert.set(core.limiter.samples_per_insert())
         self.metrics.run_env_steps.set(core.totals.env_steps)
         self.metrics.run_episodes.set(core.totals.episodes)
+        success, progress = core.totals.mean_success(), core.totals.mean_progress()
+        if success is not None and progress is not None:
+            self.metrics.recent_success.set(success)
+            self.metrics.recent_progress.set(progress)
 
     # -- restore and maintenance ---------------------------------------------------------------
     def _restore(self) -> None:

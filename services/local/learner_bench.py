@@ -6,6 +6,9 @@ same learner on one pre-made batch; the two are interleaved so machine load hits
 alike. Their rate ratio says whether replay and conversion cost anything (target >= 0.9).
 Each width is measured at both learner precisions (fp32, bf16 autocast); the action
 latency (the policy's fp32 forward pass) once per width.
+
+It sits in the runner layer, not in services/learner, because it wires the replay store,
+the actor's policy and the learner together (tests/test_layers.py).
 """
 
 from __future__ import annotations
