@@ -51,12 +51,13 @@ class Keys:
 
     @property
     def weights(self) -> str:
-        """The learner puts each new WeightsMessage here."""
+        """The learner puts each new WeightsMessage here, signed with the run's key
+        (``run_secret``); actors drop anything else."""
         return f"{self.root}/learner/weights"
 
     @property
     def weights_latest(self) -> str:
-        """Queryable of the learner answering with the latest WeightsMessage."""
+        """Queryable of the learner answering with the latest WeightsMessage, signed."""
         return f"{self.root}/learner/weights/latest"
 
     def stats(self, actor_id: int) -> str:

@@ -19,6 +19,8 @@ PORT_TRIES = 100
 
 GOAL_KINDS = ("subgoal", "end_goal")
 """Values of the ``kind`` label of the per-goal actor counters."""
+WEIGHTS_REJECT_REASONS = ("malformed", "unauthenticated", "stale_version", "shape", "non_finite")
+"""Values of the ``reason`` label of gspl_actor_weights_rejected (``weights_inbox``)."""
 
 
 class ReplayMetrics:
@@ -183,7 +185,7 @@ class ActorMetrics:
         )
         self.policy_lag = Gauge(
             "gspl_actor_policy_lag",
-            "Latest weights version seen minus the version acted with",
+            "Newest accepted (authenticated, valid) weights version minus the version acted with",
             registry=r,
         )
         self.buffered_episodes = Gauge(
@@ -192,6 +194,14 @@ class ActorMetrics:
         self.malformed = Counter(
             "gspl_actor_malformed_messages", "Messages that failed to decode", registry=r
         )
+        self.weights_rejected = Counter(
+            "gspl_actor_weights_rejected",
+            "Weights payloads dropped, by reason: " + "|".join(WEIGHTS_REJECT_REASONS),
+            ["reason"],
+            registry=r,
+        )
+        for reason in WEIGHTS_REJECT_REASONS:
+            self.weights_rejected.labels(reason=reason)
 
     def goal_attempt(self, goal: str, kind: str, success: bool) -> None:
         """Count one attempt at ``goal`` (kind "subgoal" or "end_goal") and its outcome; the

@@ -13,12 +13,17 @@ class RunDir:
     """Paths and writers of one run."""
 
     def __init__(self, name: str, root: Path | str = "runs") -> None:
-        if not name or "/" in name or name.startswith("."):
-            raise ValueError(f"run name must be a plain folder name, got {name!r}")
+        self.check_name(name)
         self.name = name
         self.path = Path(root) / name
         self.path.mkdir(parents=True, exist_ok=True)
         self.checkpoints.mkdir(exist_ok=True)
+
+    @staticmethod
+    def check_name(name: str) -> None:
+        """Raise ValueError unless ``name`` is a plain folder name."""
+        if not name or "/" in name or name.startswith("."):
+            raise ValueError(f"run name must be a plain folder name, got {name!r}")
 
     @property
     def config(self) -> Path:

@@ -14,6 +14,12 @@
 # viewer) has the gspl dashboard provisioned. Settings: GSPL_RUN (default compose),
 # GSPL_PRESET (default cpu), ZENOH_VERSION (default 1.10.2, the version of the Python
 # binding the project pins).
+#
+# Weights integrity: the one-shot `secret` service makes the run's secret
+# (/data/runs/<run>/secret.key, mode 0600, on the shared `runs` volume) before the others
+# start; the learner signs its weights with it and actors apply only signed weights. An actor
+# without that volume (another host) takes the same secret as a Docker secret file named by
+# GSPL_RUN_SECRET_FILE instead.
 
 x-gspl: &gspl
   image: gspl:latest
@@ -25,13 +31,25 @@ x-gspl: &gspl
   volumes:
     - runs:/data/runs
   depends_on:
-    - zenohd
+    zenohd:
+      condition: service_started
+    secret:
+      condition: service_completed_successfully
 
 services:
   zenohd:
     image: eclipse/zenoh:${ZENOH_VERSION:-1.10.2}
     command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
     restart: unless-stopped
+
+  secret:
+    <<: *gspl
+    command:
+      - secret
+      - --run=${GSPL_RUN:-compose}
+      - --root=/data/runs
+    restart: "no"
+    depends_on: []
 
   replay:
     <<: *gspl
@@ -60,6 +78,7 @@ services:
       - --id=auto
       - --run=${GSPL_RUN:-compose}
       - --preset=${GSPL_PRESET:-cpu}
+      - --root=/data/runs
       - --metrics-port=9100
       - --set=cluster.zenoh_router=tcp/zenohd:7447
     deploy:

@@ -1,6 +1,7 @@
 """Actor faults in a cluster started by ``gspl up``: kill -9 of an actor while training, and
-malformed bytes on the weights key. Then ``gspl scale`` retires the actor and ``gspl down``
-stops the rest."""
+hostile payloads on the weights key (junk, unsigned or forged NaN weights, NaN weights and an
+old version signed with the run's key), which the actor rejects by reason and never acts
+with. Then ``gspl scale`` retires the actor and ``gspl down`` stops the rest."""
 
 from __future__ import annotations
 
@@ -12,11 +13,14 @@ from pathlib import Path
 from typing import TypeVar
 
 import cluster_testing as ct
+import numpy as np
 import pytest
+import zenoh
 
 from common.bus import Keys, open_session
 from common.config import ClusterConfig
-from common.wire import StatsMessage, encode
+from common.run_secret import RunKey
+from common.wire import StatsMessage, WeightsMessage, decode, encode
 from services.cluster.cluster_file import ClusterState, ProcessRecord, read_cluster
 
 pytestmark = pytest.mark.timeout(170)
@@ -67,7 +71,7 @@ def _at_least(url: str, name: str, floor: float) -> float | None:
     return value if value is not None and value >= floor else None
 
 
-def test_killed_actor_rejoins_and_malformed_weights_are_counted(tmp_path: Path) -> None:
+def test_killed_actor_rejoins_and_hostile_weights_are_rejected(tmp_path: Path) -> None:
     zenoh = f"tcp/127.0.0.1:{ct.free_port()}"
     up = [
         *("up", "--run", RUN, "--actors", "1", "--preset", "smoke", "--no-tui"),
@@ -79,7 +83,7 @@ def test_killed_actor_rejoins_and_malformed_weights_are_counted(tmp_path: Path) 
         try:
             cluster = Cluster(tmp_path, start("up", ct.gspl(*up)), zenoh)
             _kill_actor(cluster)
-            _malformed_weights(cluster)
+            _hostile_weights(cluster)
             _scale_to_zero(cluster)
             _down(cluster)
         finally:
@@ -113,28 +117,62 @@ def _kill_actor(c: Cluster) -> None:
     )
 
 
-def _malformed_weights(c: Cluster) -> None:
+FORGED_VERSION = 1_000_027
+
+
+def _latest_weights(session: zenoh.Session, keys: Keys, key: RunKey) -> WeightsMessage | None:
+    for reply in session.get(keys.weights_latest, timeout=5.0):
+        if reply.ok is not None:
+            return decode(key.verify(reply.ok.payload.to_bytes()), expect=WeightsMessage)
+    return None
+
+
+def _hostile_weights(c: Cluster) -> None:
     actor = c.ready("actor")
     assert actor is not None
-    steps = ct.metric(actor.metrics_url, "gspl_actor_env_steps_total")
+    url = actor.metrics_url
+    steps = ct.metric(url, "gspl_actor_env_steps_total")
     assert steps is not None
     keys = Keys(RUN)
-    stats = encode(StatsMessage(0, 0, 0, 0, 0.0, 0.0, {}, {}))
+    key = RunKey.load(RUN, c.root, environ={})  # made by `gspl up`
     session = open_session(ClusterConfig(zenoh_listen=c.zenoh), {"test"})
     try:
+        genuine = c.wait("the latest weights", lambda: _latest_weights(session, keys, key))
+        poisoned = {name: np.full_like(arr, np.nan) for name, arr in genuine.tensors.items()}
+        forged = encode(WeightsMessage(FORGED_VERSION, 0, poisoned))
+        expected = {  # payload -> the reason it is rejected for
+            b"\x93not weights": "unauthenticated",  # junk
+            encode(StatsMessage(0, 0, 0, 0, 0.0, 0.0, {}, {})): "unauthenticated",  # unsigned
+            forged: "unauthenticated",  # unsigned NaN weights
+            RunKey(RUN, bytes(32)).sign(forged): "unauthenticated",  # another key
+            key.sign(forged): "non_finite",
+            key.sign(encode(WeightsMessage(0, 0, genuine.tensors))): "stale_version",
+            key.sign(b"\x93not weights"): "malformed",
+        }
+        wanted = {reason: list(expected.values()).count(reason) for reason in expected.values()}
 
-        def counted() -> float | None:
-            session.put(keys.weights, b"\x93not weights")  # not msgpack
-            session.put(keys.weights, stats)  # valid msgpack, wrong kind
-            return _at_least(actor.metrics_url, "gspl_actor_malformed_messages_total", 2)
+        def counted() -> bool:
+            for payload in expected:
+                session.put(keys.weights, payload)
+            return all(
+                _at_least(url, f'gspl_actor_weights_rejected_total{{reason="{reason}"}}', n)
+                for reason, n in wanted.items()
+            )
 
-        c.wait("malformed weights counted", counted, 30.0)
+        c.wait("hostile weights rejected by reason", counted, 30.0)
     finally:
         session.close()
+    assert _at_least(url, "gspl_actor_malformed_messages_total", 1)
+    version = ct.metric(url, "gspl_actor_policy_version")
+    assert version is not None and 1 <= version < FORGED_VERSION
+    lag = ct.metric(url, "gspl_actor_policy_lag")  # against accepted weights only
+    assert lag is not None and lag < 1000
+    assert "rejected weights" in (c.tmp / actor.log).read_text()
     c.wait(
-        "actor stepping after malformed weights",
-        lambda: _at_least(actor.metrics_url, "gspl_actor_env_steps_total", steps + 1),
+        "actor stepping after hostile weights",
+        lambda: _at_least(url, "gspl_actor_env_steps_total", steps + 1),
     )
+    assert ct.metric(url, "gspl_actor_policy_version") < FORGED_VERSION
     state = read_cluster(c.root / RUN)
     assert _one(state, "actor").pid == actor.pid and _one(state, "actor").restarts == 1
     assert _one(state, "learner").restarts == 0 and _one(state, "replay").restarts == 0

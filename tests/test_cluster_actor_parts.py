@@ -11,6 +11,7 @@ import pytest
 from common.config import load_config
 from common.goal_graph import default_graph
 from common.model import QNetwork
+from common.run_secret import RunKey
 from common.wire import InsertReply, StatsMessage, WeightsMessage, encode
 from services.actor.actor_loop import ActorLoop, actor_seeds
 from services.actor.outbox import (
@@ -138,30 +139,42 @@ def test_sender_retries_until_stored_in_order() -> None:
     assert seen == ["unanswered", "refused", "stored", "bad_reply", "rejected", "stored"]
 
 
+KEY = RunKey("parts", bytes(range(32)))
+
+
 def _weights(version: int, width: float = 0.125) -> bytes:
     net = QNetwork(default_graph().state_size, width)
-    return encode(WeightsMessage.from_state_dict(net.state_dict(), version, version * 10))
+    return KEY.sign(encode(WeightsMessage.from_state_dict(net.state_dict(), version, version * 10)))
 
 
 def test_weights_inbox_keeps_only_newer_valid_weights() -> None:
     net = QNetwork(default_graph().state_size, 0.125)
     shapes = {k: tuple(v.shape) for k, v in net.state_dict().items()}
-    problems: list[str] = []
-    inbox = WeightsInbox(shapes, 64 * 1024 * 1024, problems.append)
+    problems: list[tuple[str, str]] = []
+    inbox = WeightsInbox(shapes, 64 * 1024 * 1024, KEY, lambda *p: problems.append(p))
     assert inbox.take() is None and inbox.newest_version == -1
     assert inbox.offer(_weights(3)) and inbox.newest_version == 3
-    assert not inbox.offer(_weights(2)) and not inbox.offer(_weights(3))
+    assert not inbox.offer(_weights(3)) and not problems  # the same again: dropped, not counted
+    assert not inbox.offer(_weights(2)) and problems.pop()[0] == "stale_version"
     assert inbox.offer(_weights(5))
     taken = inbox.take()
     assert taken is not None and (taken.version, taken.updates) == (5, 50)
     assert inbox.take() is None
     assert not inbox.offer(b"\x00\x01junk")
     assert not inbox.offer(encode(StatsMessage(0, 0, 0, 0, 0.0, 0.0, {}, {})))
+    assert not inbox.offer(KEY.sign(encode(StatsMessage(0, 0, 0, 0, 0.0, 0.0, {}, {}))))
     assert not inbox.offer(_weights(9, width=0.25))
-    assert len(problems) == 3 and "expected kind 'weights'" in problems[1]
-    assert "the network needs" in problems[2] and inbox.newest_version == 5
-    small = WeightsInbox(shapes, 1000, problems.append)
-    assert not small.offer(_weights(1)) and "max_bytes" in problems[3]
+    assert [reason for reason, _ in problems] == [
+        "unauthenticated",
+        "unauthenticated",
+        "malformed",
+        "shape",
+    ]
+    assert "expected kind 'weights'" in problems[2][1]
+    assert "the network needs" in problems[3][1] and inbox.newest_version == 5
+    small = WeightsInbox(shapes, 1000, KEY, lambda *p: problems.append(p))
+    assert not small.offer(_weights(1)) and problems[4][0] == "malformed"
+    assert "exceeds 1000" in problems[4][1]
 
 
 def test_sender_stops_after_finished() -> None:

@@ -26,6 +26,7 @@ from common.bus import Keys, open_session
 from common.config import ClusterConfig, load_config
 from common.goal_graph import AbstractState, default_graph
 from common.metrics import scrape
+from common.run_secret import RunKey, create_secret, load_secret
 from common.wire import (
     EpisodeMessage,
     InsertReply,
@@ -134,6 +135,7 @@ class Cluster:
         self._session: zenoh.Session | None = None
 
     def start(self, command: list[str], run: str, sets: list[str] = ()) -> Service:
+        create_secret(self.root / run)  # as `gspl up` does; the learner signs with it
         args = [
             *command,
             "--run",
@@ -153,6 +155,11 @@ class Cluster:
         self.services.append(service)
         service.wait_ready()
         return service
+
+    def weights(self, run: str, body: bytes) -> WeightsMessage:
+        """A weights payload of run ``run``'s learner, its signature checked."""
+        key = RunKey(run, load_secret(self.root / run, environ={}))
+        return decode(key.verify(body), expect=WeightsMessage)
 
     @property
     def session(self) -> zenoh.Session:
@@ -288,8 +295,9 @@ def test_learner_resumes_from_its_checkpoint_with_updates_and_version(cluster: C
     replay = cluster.start(["replay"], "resume", [*FAST_LEARNER, "learner.learning_starts=9999"])
     learner = cluster.start(["learner"], "resume", FAST_LEARNER)
     ok, body = cluster.query_one(keys.weights_latest)
-    message = decode(body, expect=WeightsMessage)
-    assert ok and (message.version, message.updates) == (version + 1, updates)
+    assert ok, body
+    message = cluster.weights("resume", body)
+    assert (message.version, message.updates) == (version + 1, updates)
     assert learner.metric("gspl_learner_updates_total") == updates
     assert learner.metric("gspl_learner_weights_version") == version + 1
     assert replay.stop() == 0
@@ -302,7 +310,7 @@ def test_learner_resumes_from_its_checkpoint_with_updates_and_version(cluster: C
         lambda: learner.metric("gspl_learner_updates_total") > updates, 60.0, "a resumed update"
     )
     ok, body = cluster.query_one(keys.weights_latest)
-    assert ok and decode(body, expect=WeightsMessage).version > version + 1
+    assert ok and cluster.weights("resume", body).version > version + 1
 
 
 def bad_episode_message(rng: np.random.Generator) -> bytes:
@@ -386,7 +394,7 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
         ok, body = cluster.query_one(fake.weights_latest, payload)
         assert not ok and body.startswith(b"malformed weights query")
     ok, body = cluster.query_one(fake.weights_latest)
-    assert ok and decode(body, expect=WeightsMessage).version == 0
+    assert ok and cluster.weights("fake", body).version == 0
     assert learner.metric("gspl_learner_updates_total") == 0
     assert serve.alive() and learner.alive()
     assert status(cluster, keys).stored_episodes == 1

@@ -13,6 +13,7 @@ import cluster_testing as ct
 import pytest
 
 from common.metrics import scrape
+from common.run_secret import create_secret
 
 pytestmark = pytest.mark.timeout(150)
 STARTUP_S = 60.0
@@ -30,6 +31,7 @@ def test_serve_and_actor_train_together(tmp_path: Path) -> None:
         "--set",
         "learner.publish_every_updates=2",
     ]
+    create_secret(tmp_path / "runs" / "smoke")  # as `gspl up` does
     with ct.processes(tmp_path) as start:
         serve = start(
             "serve",
@@ -45,7 +47,11 @@ def test_serve_and_actor_train_together(tmp_path: Path) -> None:
             ),
         )
         actor = start(
-            "actor", ct.gspl("actor", "--id", "0", *flags, "--metrics-port", str(ct.free_port()))
+            "actor",
+            ct.gspl(
+                *("actor", "--id", "0", *flags, "--metrics-port", str(ct.free_port())),
+                *("--root", str(tmp_path / "runs")),
+            ),
         )
 
         def logs() -> str:

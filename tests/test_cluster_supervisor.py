@@ -165,7 +165,8 @@ def test_launch_spec_command_lines() -> None:
     ]
     assert spec.argv("actor", 2, 9102) == [
         *("py", "-m", "services.cli.main", "actor", "--run", "r", "--id", "2"),
-        *("--preset", "cpu", "--config", "/c.toml", "--set", "a.b=1", "--metrics-port", "9102"),
+        *("--preset", "cpu", "--config", "/c.toml", "--set", "a.b=1", "--root", "/runs"),
+        *("--metrics-port", "9102"),
     ]
     with pytest.raises(ValueError, match="unknown role 'planer'"):
         spec.argv("planer", 0, 1)

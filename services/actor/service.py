@@ -1,18 +1,20 @@
 """The actor process: Algorithm 1 in PyBullet, weights from the learner, episodes to replay.
 
-Start-up: metrics server, Zenoh session (opened here, in the process that uses it, after
-any fork), liveliness token ``keys.alive("actor", id)``, the simulators, a subscriber on
-``keys.weights``; then it queries ``keys.weights_latest`` until the learner answers and
-acts only once it has weights. Acting: ``ActorLoop`` (the same loop ``gspl bench cluster``
-runs without transport) with one torch thread; newer weights are swapped in between
-actions; each finished episode goes through the insert protocol (``outbox``), at most one
-per simulator unconfirmed, the loop waiting while the buffer is full; every insert reply
-carries the run's env steps, which set the actor's epsilon. Once replay answers
-``finished`` (the run's budget is spent) the actor stops acting and idles until told to
-stop. A
-StatsMessage goes on ``keys.stats(id)`` every ``STATS_EVERY_S``. Stopping (the stop event,
-set by SIGTERM/SIGINT in the CLI) gives the sender ``DRAIN_S`` to empty the buffer, then
-closes the session and the simulators. Seeds and the epsilon rule: ``actor_loop``.
+Start-up: metrics server, Zenoh session (opened here, in the process that uses it, after any
+fork), liveliness token ``keys.alive("actor", id)``, the simulators, a subscriber on
+``keys.weights``; then it queries ``keys.weights_latest`` until the learner answers and acts
+only once it has weights. Weights from either source pass the same checks
+(``weights_inbox``: signed with the run's key, newer than any accepted, fitting the network,
+finite); each rejection counts in gspl_actor_weights_rejected_total by reason. Acting:
+``ActorLoop`` (the same loop ``gspl bench cluster`` runs without transport) with one torch
+thread; newer weights are swapped in between actions; each finished episode goes through the
+insert protocol (``outbox``), at most one per simulator unconfirmed, the loop waiting while
+the buffer is full; every insert reply carries the run's env steps, which set the actor's
+epsilon. Once replay answers ``finished`` (the run's budget is spent) the actor stops acting
+and idles until told to stop. A StatsMessage goes on ``keys.stats(id)`` every
+``STATS_EVERY_S``. Stopping (the stop event, set by SIGTERM/SIGINT in the CLI) gives the
+sender ``DRAIN_S`` to empty the buffer, then closes the session and the simulators. Seeds
+and the epsilon rule: ``actor_loop``.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from prometheus_client import CollectorRegistry
 from common.bus import Keys, open_session
 from common.config import Config
 from common.metrics import ActorMetrics, start_metrics_server
+from common.run_secret import RunKey
 from common.wire import StatsMessage, encode
 from services.actor.actor_loop import ActorLoop, Finished
 from services.actor.outbox import (
@@ -47,7 +50,7 @@ WEIGHTS_RETRY_S = 0.5
 INSERT_TIMEOUT_S = 5.0
 DRAIN_S = 3.0
 MALFORMED_LOGGED = 5
-"""Malformed messages logged one by one; after that every hundredth."""
+"""Malformed messages (and rejected weights) logged one by one; after that every hundredth."""
 
 
 def _log(message: str) -> None:
@@ -57,10 +60,14 @@ def _log(message: str) -> None:
 class ActorService:
     """One actor of a run; ``run`` blocks until ``stop`` is set."""
 
-    def __init__(self, cfg: Config, actor_id: int, metrics_port: int | None = None) -> None:
+    def __init__(
+        self, cfg: Config, actor_id: int, key: RunKey, metrics_port: int | None = None
+    ) -> None:
         if actor_id < 0:
             raise ValueError(f"actor id must be >= 0, got {actor_id}")
-        self.cfg, self.actor_id = cfg, actor_id
+        if key.run != cfg.run.name:
+            raise ValueError(f"the key is run {key.run!r}'s, not {cfg.run.name!r}'s")
+        self.cfg, self.actor_id, self.key = cfg, actor_id, key
         self.metrics_port = cfg.cluster.metrics_port if metrics_port is None else metrics_port
         self.keys = Keys(cfg.run.name)
         self.registry = CollectorRegistry()
@@ -69,6 +76,7 @@ class ActorService:
         self.goal_attempts: Counter[str] = Counter()
         self.goal_successes: Counter[str] = Counter()
         self.malformed_count = 0
+        self.rejected_count = 0
         self.metrics.policy_version.set(-1)  # no weights yet
 
     def run(self, stop: threading.Event) -> None:
@@ -89,7 +97,7 @@ class ActorService:
         keys, cluster = self.keys, self.cfg.cluster
         token = session.liveliness().declare_token(keys.alive("actor", self.actor_id))
         shapes = {name: tuple(t.shape) for name, t in loop.model.state_dict().items()}
-        inbox = WeightsInbox(shapes, cluster.max_message_bytes, self._malformed)
+        inbox = WeightsInbox(shapes, cluster.max_message_bytes, self.key, self._rejected)
         subscriber = session.declare_subscriber(
             keys.weights, lambda sample: inbox.offer(sample.payload.to_bytes())
         )
@@ -143,6 +151,19 @@ class ActorService:
         self.malformed_count += 1
         if self.malformed_count <= MALFORMED_LOGGED or self.malformed_count % 100 == 0:
             _log(f"gspl actor {self.actor_id}: malformed message #{self.malformed_count}: {reason}")
+
+    def _rejected(self, reason: str, detail: str) -> None:
+        """Count weights the inbox dropped; undecodable ones are also malformed messages."""
+        self.metrics.weights_rejected.labels(reason=reason).inc()
+        if reason == "malformed":
+            self._malformed(detail)
+            return
+        self.rejected_count += 1
+        if self.rejected_count <= MALFORMED_LOGGED or self.rejected_count % 100 == 0:
+            _log(
+                f"gspl actor {self.actor_id}: rejected weights #{self.rejected_count} "
+                f"({reason}): {detail}"
+            )
 
     # -- acting -------------------------------------------------------------------------------
     def _act(

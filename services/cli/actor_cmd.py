@@ -1,10 +1,16 @@
-"""`gspl actor --id N`: one actor process of a distributed run."""
+"""`gspl actor --id N`: one actor process of a distributed run.
+
+It loads the run's secret first (``runs/<name>/secret.key`` under ``--root``, or the file
+``GSPL_RUN_SECRET_FILE`` names) and applies only weights the learner signed with it; without
+a secret it exits with status 2 before any work.
+"""
 
 from __future__ import annotations
 
 import os
 import socket
 import zlib
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -15,6 +21,7 @@ from services.cli.config_cmd import (
     PresetOption,
     resolve_config,
 )
+from services.cli.services_cmd import RootOption, load_run_key
 from services.cli.signals import stop_on_signals
 
 ACTOR_ID_ENV = "GSPL_ACTOR_ID"
@@ -53,6 +60,7 @@ def actor(
         int | None,
         typer.Option("--metrics-port", help="First /metrics port tried (default cluster's)."),
     ] = None,
+    root: RootOption = Path("runs"),
 ) -> None:
     """Run one actor: PyBullet episodes with the learner's weights, sent to replay."""
     try:
@@ -63,7 +71,8 @@ def actor(
     cfg = resolve_config(
         preset, config_file, [f"run.name={run}", *(overrides or [])], distributed=True
     )
+    key = load_run_key(cfg.run.name, root)
     stop = stop_on_signals()
     from services.actor.service import ActorService
 
-    ActorService(cfg, ident, metrics_port).run(stop)
+    ActorService(cfg, ident, key, metrics_port).run(stop)

@@ -1,8 +1,14 @@
-"""`gspl up`, `gspl down`, `gspl scale`: a whole distributed run on this machine."""
+"""`gspl up`, `gspl down`, `gspl scale`: a whole distributed run on this machine; `gspl secret`:
+the run's secret for services started one by one.
+
+`gspl up` makes the run's secret (``runs/<name>/secret.key``, see ``common.run_secret``)
+before it starts any process, and passes ``--root`` to every child, so the learner and the
+actors load the same one."""
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import sys
@@ -95,6 +101,7 @@ def up(
     from rich.console import Console
 
     from common.run_dir import RunDir
+    from common.run_secret import SecretError, ensure_secret
     from services.cluster.cluster_file import read_cluster
     from services.cluster.processes import LaunchSpec
     from services.cluster.supervisor import Supervisor
@@ -118,6 +125,10 @@ def up(
         current = None
     if current is not None and _is_gspl_process(current.supervisor_pid):
         raise _fail(f"run {run!r} is already up (supervisor pid {current.supervisor_pid})")
+    try:
+        ensure_secret(run_dir.path)
+    except SecretError as exc:
+        raise _fail(str(exc)) from None
     spec = LaunchSpec(
         run=run,
         preset=preset,
@@ -149,7 +160,8 @@ def up(
     log(f"run {run!r}: {count} actors, preset {preset}, cluster file {run_dir.path}/cluster.json")
     run_cluster(sup, cfg.replay.capacity_episodes, stop, tui=not no_tui, console=console, echo=echo)
     if sup.finished:
-        _say(run_dir.finished.read_text(encoding="utf-8").strip(), sys.stdout)
+        summary = json.loads(run_dir.finished.read_text(encoding="utf-8"))
+        _say(json.dumps(summary), sys.stdout)
     log("stopped")
 
 
@@ -203,3 +215,19 @@ def scale(
             return
         time.sleep(0.2)
     raise _fail(f"the supervisor did not take the request within {SCALE_WAIT_S:.0f} s")
+
+
+def secret(
+    run: RunOption = "local",
+    root: RootOption = Path("runs"),
+) -> None:
+    """Make the run's secret (runs/<name>/secret.key, mode 0600) if absent and print its path:
+    `gspl learner`, `gspl serve` and `gspl actor` need it; `gspl up` makes it itself."""
+    from common.run_dir import RunDir
+    from common.run_secret import SecretError, create_secret
+
+    try:
+        path = create_secret(RunDir(run, root).path)
+    except (SecretError, ValueError, OSError) as exc:
+        raise _fail(str(exc)) from None
+    typer.echo(str(path))

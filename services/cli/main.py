@@ -6,7 +6,7 @@ import typer
 
 from services.cli.actor_cmd import actor
 from services.cli.bench import bench_app
-from services.cli.cluster_cmd import down, scale, up
+from services.cli.cluster_cmd import down, scale, secret, up
 from services.cli.config_cmd import config_app
 from services.cli.graph import graph_app
 from services.cli.services_cmd import learner, planner, replay, serve
@@ -33,6 +33,7 @@ app.command("serve")(serve)
 app.command("up")(up)
 app.command("down")(down)
 app.command("scale")(scale)
+app.command("secret")(secret)
 
 
 if __name__ == "__main__":

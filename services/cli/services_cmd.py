@@ -1,5 +1,8 @@
 """`gspl replay`, `gspl learner`, `gspl planner` and `gspl serve --roles ...`: service processes.
 
+A process with the learner role first loads the run's secret (``runs/<name>/secret.key``
+under ``--root``, or the file ``GSPL_RUN_SECRET_FILE`` names; see ``common.run_secret``) to
+sign the weights it publishes, and exits with status 2 before any work when there is none.
 Each process opens one Zenoh session for all its roles, serves one /metrics port, prints
 one line on stderr when ready (``gspl <command> ready: role=... pid=... metrics=<url>
 zenoh=<endpoint>``) and stops cleanly on SIGINT/SIGTERM: the learner checkpoints, every
@@ -15,6 +18,7 @@ from typing import Annotated
 
 import typer
 
+from common.run_secret import RunKey, SecretError
 from services.cli.config_cmd import (
     ConfigFileOption,
     OverridesOption,
@@ -35,6 +39,18 @@ RootOption = Annotated[Path, typer.Option("--root", help="Folder of runs.")]
 
 def _log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
+
+
+def load_run_key(run: str, root: Path) -> RunKey:
+    """The run's signing key; a missing or unusable secret ends the command (status 2)."""
+    from common.run_dir import RunDir
+
+    try:
+        RunDir.check_name(run)
+        return RunKey.load(run, root)
+    except (SecretError, ValueError) as e:
+        _log(f"error: {e}")
+        raise typer.Exit(2) from None
 
 
 def parse_roles(text: str) -> list[str]:
@@ -60,6 +76,7 @@ def serve_roles(
     cfg = resolve_config(
         preset, config_file, [f"run.name={run}", *(overrides or [])], distributed=True
     )
+    key = load_run_key(cfg.run.name, root) if "learner" in roles else None
     stop = stop_on_signals()
 
     import torch
@@ -93,8 +110,9 @@ def serve_roles(
         if "learner" in roles:
             device = torch_device(cfg.run.device)
             evaluate = run_evaluator(cfg, graph, run_dir, torch.device("cpu"))
+            assert key is not None
             learner = LearnerService(
-                cfg, run_dir, graph, LearnerMetrics(registry), device, evaluate
+                cfg, run_dir, graph, LearnerMetrics(registry), device, evaluate, key=key
             )
     except (ValueError, OSError) as e:
         if replay is not None:

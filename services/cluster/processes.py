@@ -1,10 +1,11 @@
 """Child processes of a cluster: their command lines, logs, ports and lifecycle.
 
 Every child is ``python -m services.cli.main <role> --run NAME <config flags>
---metrics-port P`` (actors add ``--id N``, replay and learner ``--root``), in its own
-process group so a Ctrl-C in the terminal reaches only the supervisor, which then stops
-the children in order, and started through ``guard`` so that they get SIGTERM should the
-supervisor die without stopping them. Its stdout and stderr are appended to
+--metrics-port P`` (actors add ``--id N``; all get ``--root`` when the spec has one: replay
+and learner write ``runs/<name>/`` there, and every role reads the run's secret from it), in
+its own process group so a Ctrl-C in the terminal reaches only the supervisor, which then
+stops the children in order, and started through ``guard`` so that they get SIGTERM should
+the supervisor die without stopping them. Its stdout and stderr are appended to
 ``runs/<name>/logs/<role>-<id>.log``; the metrics URL is read from the ready line every
 service prints (``... metrics=<url> ...``), since a service takes the next free port
 when its first one is busy.
@@ -35,7 +36,7 @@ class LaunchSpec:
     preset: str | None = None
     config_file: Path | None = None
     overrides: tuple[str, ...] = ()
-    root: Path | None = None  # runs folder of replay and learner (they write runs/<name>/)
+    root: Path | None = None  # runs folder (runs/<name>/: the run's files and its secret)
     python: str = sys.executable
 
     def argv(self, role: str, ident: int, metrics_port: int) -> list[str]:
@@ -51,7 +52,7 @@ class LaunchSpec:
             args += ["--config", str(self.config_file)]
         for override in self.overrides:
             args += ["--set", override]
-        if self.root is not None and role != "actor":
+        if self.root is not None:
             args += ["--root", str(self.root)]
         return [*args, "--metrics-port", str(metrics_port)]
 

@@ -9,7 +9,9 @@ ones are the highest ids, stopped with SIGTERM and not restarted. Stopping: acto
 (so they can flush their episodes), then the learner (it checkpoints), then replay, each
 group SIGTERMed and given ``STOP_TIMEOUT_S`` before SIGKILL. The end: once the learner
 exits 0 having written ``finished.json`` (the run spent its env-step budget and was
-evaluated), ``finished`` is set and nothing is restarted.
+evaluated), ``finished`` is set and nothing is restarted. Before the first process starts,
+the run's secret is made if absent (``run_secret.ensure_secret``): the learner signs its
+weights with it and the actors check them.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from common.run_secret import ensure_secret
 from services.cluster.cluster_file import (
     ClusterState,
     read_scale,
@@ -72,7 +75,9 @@ class Supervisor:
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
-        """Start replay, the learner and the actors (dropping files a killed run left)."""
+        """Make the run's secret if absent, then start replay, the learner and the actors
+        (dropping files a killed run left); raises SecretError for an unusable secret."""
+        ensure_secret(self.run_path)
         remove_cluster(self.run_path)
         (self.run_path / FINISHED_FILE).unlink(missing_ok=True)
         now = time.monotonic()

@@ -8,7 +8,9 @@
 - The update loop (the caller's thread, ``run``) applies ``DDQNLearner.update`` and every
   ``publish_every_updates`` updates puts the weights as a WeightsMessage on
   ``keys.weights``; the latest encoded message is served on ``keys.weights_latest``.
-  Version 0 is the initial network, published at start; each publish adds one.
+  Version 0 is the initial network, published at start; each publish adds one. Every
+  payload is the encoded message signed with the run's key (``run_secret``): actors apply
+  only weights that carry this signature.
 - Checkpoints (``runs/<run>/checkpoints/latest.pt``, extra: weights version, config,
   state size) are written every ``checkpoint_every_s`` and when the loop stops. A
   restart resumes from it: the update count carries on (gspl_learner_updates_total and
@@ -41,6 +43,7 @@ from common.goal_graph import GoalGraph
 from common.metrics import LearnerMetrics
 from common.model import QNetwork
 from common.run_dir import RunDir
+from common.run_secret import RunKey
 from common.wire import (
     RunStatus,
     SampleBatch,
@@ -78,8 +81,13 @@ class LearnerService:
         metrics: LearnerMetrics,
         device: torch.device,
         evaluate: Evaluate | None = None,
+        *,
+        key: RunKey,
     ) -> None:
+        if key.run != run.name:
+            raise ValueError(f"the key is run {key.run!r}'s, not {run.name!r}'s")
         self.cfg, self.run_dir, self.metrics, self.device = cfg, run, metrics, device
+        self.key = key
         self.keys = Keys(run.name)
         self.state_size = graph.state_size
         torch.manual_seed(cfg.run.seed)
@@ -131,12 +139,13 @@ class LearnerService:
 
     # -- weights -------------------------------------------------------------------------------
     def publish(self) -> None:
-        """Publish the online weights as the next version and keep them as the latest."""
+        """Publish the online weights, signed, as the next version and keep them as the
+        latest."""
         self.version += 1
         message = WeightsMessage.from_state_dict(
             self.learner.online.state_dict(), self.version, self.learner.updates
         )
-        data = encode(message)
+        data = self.key.sign(encode(message))
         with self._latest_lock:
             self._latest = data
         if self._publisher is not None:
