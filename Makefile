@@ -6,6 +6,8 @@ STAMP   := $(VENV)/.installed
 RUN     ?= local
 ACTORS  ?= 2
 PRESET  ?= cpu
+SEED    ?= 0
+UP_FLAGS ?=
 
 .PHONY: install test lint smoke up down bench clean
 
@@ -25,10 +27,11 @@ lint: install
 smoke: install
 	$(PY) -m pytest tests/test_cluster_smoke.py
 
-# The whole distributed run on this machine (embedded Zenoh peers, no router or Docker);
-# Ctrl-C or `make down` stops it.
+# The whole distributed run on this machine (embedded Zenoh peers, no router or Docker):
+# it stops by itself at the preset's env-step budget after a final evaluation; Ctrl-C or
+# `make down` stops it earlier. UP_FLAGS=--no-tui prints a line every few seconds instead.
 up: install
-	$(GSPL) up --run $(RUN) --actors $(ACTORS) --preset $(PRESET)
+	$(GSPL) up --run $(RUN) --actors $(ACTORS) --preset $(PRESET) --seed $(SEED) $(UP_FLAGS)
 
 down: install
 	$(GSPL) down --run $(RUN)
