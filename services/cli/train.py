@@ -55,8 +55,13 @@ def train(
         cfg = resolve_config(preset, config_file, sets)
     run_dir = RunDir(run, root)  # only once the config is known to be good
     from services.cli.train_progress import run_training
+    from services.local.trainer import LocalTrainer
 
-    summary = run_training(cfg, run_dir, resume)
+    try:
+        trainer = LocalTrainer(cfg, run_dir, resume)
+    except (ValueError, FileNotFoundError) as exc:  # a bad checkpoint, config or replay
+        raise _fail(str(exc)) from None
+    summary = run_training(trainer)
     typer.echo(json.dumps(summary), err=True)
 
 

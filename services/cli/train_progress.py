@@ -8,11 +8,9 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from common.config import Config
 from common.goal_graph import default_graph
 from common.goal_sets import parse_goal_set
 from common.model import torch_device
-from common.run_dir import RunDir
 from services.actor.env import BlockEnv
 from services.actor.evaluate import markdown_table, results_json, write_report
 from services.local.evaluation import greedy_evaluation, policy_from_checkpoint
@@ -37,10 +35,10 @@ def _fmt(value: Any, pattern: str) -> str:
     return "-" if value is None else pattern.format(value)
 
 
-def run_training(cfg: Config, run_dir: RunDir, resume: bool) -> dict:
+def run_training(trainer: LocalTrainer) -> dict:
     """Train with a live progress bar (the run ends with its greedy evaluation); returns the
-    run's summary (also in ``finished.json``)."""
-    trainer = LocalTrainer(cfg, run_dir, resume)
+    run's summary (also in ``finished.json``). Closes the trainer."""
+    cfg, run_dir = trainer.cfg, trainer.run
     try:
         with _bar(f"train {cfg.run.name}") as bar:
             task = bar.add_task(

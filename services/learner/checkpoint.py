@@ -96,6 +96,31 @@ def save_checkpoint(
         raise
 
 
+PARTS = ("format", "learner", "rng", "generators", "extra")
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """The contents of a gspl checkpoint (tensors and plain values only). Raises
+    FileNotFoundError for a missing file and ValueError naming the file for anything that
+    is not a gspl checkpoint of this format (corrupt, truncated, another format)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a file that is not its own
+        raise ValueError(
+            f"{path}: not a gspl checkpoint (cannot be read: {type(exc).__name__})"
+        ) from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT_VERSION:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise ValueError(f"{path}: not a gspl checkpoint of format {FORMAT_VERSION} ({found!r})")
+    missing = [part for part in PARTS if part not in payload]
+    if missing:
+        raise ValueError(f"{path}: not a gspl checkpoint (no {missing[0]!r})")
+    return payload
+
+
 def load_checkpoint(
     path: str | Path,
     learner: DDQNLearner,
@@ -103,15 +128,15 @@ def load_checkpoint(
 ) -> dict[str, Any]:
     """Restore a checkpoint into ``learner``, the global RNGs and ``generators`` (in place);
     returns ``extra``. Raises ValueError naming a wrong format or a missing generator."""
-    payload = torch.load(Path(path), map_location="cpu", weights_only=True)
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT_VERSION:
-        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
-        raise ValueError(f"{path}: checkpoint format {found!r}, expected {FORMAT_VERSION}")
+    payload = read_checkpoint(path)
     saved = payload["generators"]
     for name in generators or {}:
         if name not in saved:
             raise ValueError(f"{path}: checkpoint holds no state for generator {name!r}")
-    learner.load_state_dict(payload["learner"])
+    try:
+        learner.load_state_dict(payload["learner"])
+    except (KeyError, RuntimeError, TypeError) as exc:
+        raise ValueError(f"{path}: the checkpoint's networks do not fit this run: {exc}") from None
     _restore_rng(payload["rng"])
     for name, g in (generators or {}).items():
         g.bit_generator.state = saved[name]

@@ -17,6 +17,7 @@ from services.actor.env import BlockEnv
 from services.actor.episode_loop import EpisodeOutcome, PolicyInput
 from services.actor.evaluate import GoalResult, evaluate, summary, write_report
 from services.actor.policy import Policy
+from services.learner.checkpoint import read_checkpoint
 
 EVAL_SEED_OFFSET = 500
 """Evaluation simulators are seeded ``run.seed * 1000 + EVAL_SEED_OFFSET + i``."""
@@ -24,9 +25,7 @@ EVAL_SEED_OFFSET = 500
 
 def policy_from_checkpoint(path: Path, device: torch.device) -> tuple[QNetwork, Config]:
     """The online network and run config saved in a trainer checkpoint (weights only)."""
-    if not path.exists():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    payload = torch.load(path, map_location="cpu", weights_only=True)
+    payload = read_checkpoint(path)
     try:
         cfg = config_from_dict(payload["extra"]["config"])
         weights = payload["learner"]["online"]
@@ -34,7 +33,10 @@ def policy_from_checkpoint(path: Path, device: torch.device) -> tuple[QNetwork, 
     except (KeyError, TypeError) as exc:
         raise ValueError(f"{path}: not a gspl trainer checkpoint (missing {exc})") from None
     model = QNetwork(state_size, cfg.model.width)
-    model.load_state_dict(weights)
+    try:
+        model.load_state_dict(weights)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"{path}: the checkpoint's network does not fit: {exc}") from None
     return model.to(device).eval(), cfg
 
 
