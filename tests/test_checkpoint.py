@@ -90,5 +90,5 @@ def test_bad_extra_and_bad_files_are_named(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="'replay'"):
         load_checkpoint(path, learner, {"replay": np.random.default_rng(0)})
     torch.save({"format": 99}, tmp_path / "old.pt")
-    with pytest.raises(ValueError, match="format 99"):
+    with pytest.raises(ValueError, match="not a gspl checkpoint of format 1 .99."):
         load_checkpoint(tmp_path / "old.pt", learner)
