@@ -72,7 +72,7 @@ class LearnerConfig:
     grad_clamp: float = 1.0  # element-wise gradient clamp
     precision: str = "fp32"  # fp32 | bf16 (autocast forward passes; weights and Adam stay fp32)
     learning_starts: int = 320  # env steps before the first update
-    publish_every_updates: int = 50  # weights broadcast period (distributed)
+    publish_every_updates: int = 50  # updates between the weights actors act with
     checkpoint_every_s: float = 300.0
 
 
@@ -165,7 +165,13 @@ def load_config(
         values[section][key] = _coerce(_parse_text(raw, _type_of(dotted), dotted), dotted)
     cfg = _build(values)
     validate(cfg)
-    return resolve_derived(cfg)
+    resolved = resolve_derived(cfg)
+    if resolved.learner.learning_starts >= resolved.run.env_steps:
+        raise ConfigError(
+            f"learner.learning_starts: must be below run.env_steps "
+            f"({resolved.run.env_steps!r}), got {resolved.learner.learning_starts!r}"
+        )
+    return resolved
 
 
 def config_from_dict(d: Mapping[str, Any]) -> Config:

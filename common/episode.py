@@ -5,8 +5,7 @@ the in-hand image over 0..IN_HAND_MAX_M metres. An episode of T steps holds T+1
 observations (the first after reset, one after each action) with the abstract state
 of each, and T actions with the subgoal pursued at each step. Rewards are not
 stored: they follow from the abstract state reached and whatever goal the step is
-labelled with (the subgoal for the method, the end goal for UVFA, or a relabelled
-goal), see ``reached``.
+labelled with (the subgoal for the method, the end goal for UVFA), see ``reached``.
 """
 
 from __future__ import annotations

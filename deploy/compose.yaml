@@ -63,6 +63,7 @@ services:
 
   learner:
     <<: *gspl
+    restart: on-failure  # it exits 0 once the run's budget is spent and evaluated
     command:
       - learner
       - --run=${GSPL_RUN:-compose}

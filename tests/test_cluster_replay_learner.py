@@ -148,6 +148,8 @@ class Cluster:
             str(free_port()),
             "--set",
             f"cluster.zenoh_listen={self.endpoint}",
+            "--set",
+            "run.max_height=2",  # the synthetic episodes have 8 steps: (m + 1) * H = 10
         ]
         for s in sets:
             args += ["--set", s]
@@ -221,32 +223,32 @@ def status(cluster: Cluster, keys: Keys) -> RunStatus:
 
 
 def test_replay_limits_inserts_and_restores_its_episodes_after_a_restart(cluster: Cluster):
-    cfg = load_config("smoke")
-    # The limiter's numbers for the smoke preset: spi 32 * 0.4, learning_starts 40 steps
-    # and an insert slack of 2 longest episodes (5 steps) per actor (2).
+    cfg = load_config("smoke", overrides=["run.max_height=2"])
+    # The limiter's numbers for the smoke preset at H = 2: spi 32 * 0.4, learning_starts
+    # 40 steps and an insert slack of 2 longest episodes (10 steps) per actor (2).
     assert cfg.replay.samples_per_insert == 12.8
     assert cfg.learner.learning_starts == 40
-    assert insert_slack_steps(cfg) == 20
-    # Without a learner S = 0, so an insert goes while 0 >= 12.8 * (I - 20), i.e. while
-    # I <= 20 steps beyond the first 40: eight 8-step episodes (I = 16 before the eighth),
-    # and the ninth (I = 24) is refused.
+    assert insert_slack_steps(cfg) == 40
+    # Without a learner S = 0, so an insert goes while 0 >= 12.8 * (I - 40), i.e. while
+    # I <= 40 steps beyond the first 40: eleven 8-step episodes (I = 40 before the
+    # eleventh), and the twelfth (I = 48) is refused.
     keys = Keys("restore")
     replay = cluster.start(["replay"], "restore")
     rng = np.random.default_rng(0)
-    sent = [episode_message(rng, i) for i in range(8)]
+    sent = [episode_message(rng, i) for i in range(11)]
     for i, message in enumerate(sent):
         assert insert(cluster, keys, message) == InsertReply("stored", 8 * (i + 1), i + 1, 0.0)
-    refused = insert(cluster, keys, episode_message(rng, 8))
+    refused = insert(cluster, keys, episode_message(rng, 11))
     assert refused.status == "rate_limited" and refused.retry_after_s > 0
-    assert refused.env_steps == 64
+    assert refused.env_steps == 88
     # A resend (its confirmation lost) is confirmed again but not stored twice, even
     # while the limiter holds new inserts back.
-    assert insert(cluster, keys, sent[3]) == InsertReply("duplicate", 64, 8, 0.0)
+    assert insert(cluster, keys, sent[3]) == InsertReply("duplicate", 88, 11, 0.0)
     before = status(cluster, keys)
-    assert (before.stored_episodes, before.stored_steps, before.episodes) == (8, 64, 8)
-    assert before.env_steps == 64 and not before.finished
+    assert (before.stored_episodes, before.stored_steps, before.episodes) == (11, 88, 11)
+    assert before.env_steps == 88 and not before.finished
     assert replay.metric('gspl_replay_rate_limited_total{side="insert"}') == 1
-    assert replay.metric("gspl_replay_inserts_total") == 8
+    assert replay.metric("gspl_replay_inserts_total") == 11
     assert replay.metric("gspl_replay_duplicate_episodes_total") == 1
     assert replay.stop() == 0
 
@@ -254,22 +256,22 @@ def test_replay_limits_inserts_and_restores_its_episodes_after_a_restart(cluster
     wait_until(
         lambda: (
             replay.metric("gspl_replay_restoring") == 0
-            and replay.metric("gspl_replay_restored_episodes") == 8
+            and replay.metric("gspl_replay_restored_episodes") == 11
         ),
         30.0,
         "the restore",
     )
     after = status(cluster, keys)
-    assert (after.stored_episodes, after.stored_steps) == (8, 64)
+    assert (after.stored_episodes, after.stored_steps) == (11, 88)
     # The run totals come back too: a restarted replay resumes the run's count.
-    assert (after.env_steps, after.episodes) == (64, 8)
+    assert (after.env_steps, after.episodes) == (88, 11)
     assert after.goal_attempts == before.goal_attempts
-    assert replay.metric("gspl_replay_episodes") == 8
-    assert replay.metric("gspl_replay_run_env_steps") == 64
+    assert replay.metric("gspl_replay_episodes") == 11
+    assert replay.metric("gspl_replay_run_env_steps") == 88
     # Restored episodes are recognised too: a resend racing the restart is not stored.
     assert insert(cluster, keys, sent[0]).status == "duplicate"
     # Restored steps only fill the minimum size, so inserting goes on at once.
-    assert insert(cluster, keys, episode_message(rng, 12)) == InsertReply("stored", 72, 9, 0.0)
+    assert insert(cluster, keys, episode_message(rng, 12)) == InsertReply("stored", 96, 12, 0.0)
 
 
 def test_learner_resumes_from_its_checkpoint_with_updates_and_version(cluster: Cluster):
@@ -292,7 +294,7 @@ def test_learner_resumes_from_its_checkpoint_with_updates_and_version(cluster: C
 
     # A replay that is never ready to sample keeps the resumed learner from updating, so
     # its state is exactly the checkpoint's.
-    replay = cluster.start(["replay"], "resume", [*FAST_LEARNER, "learner.learning_starts=9999"])
+    replay = cluster.start(["replay"], "resume", [*FAST_LEARNER, "learner.learning_starts=399"])
     learner = cluster.start(["learner"], "resume", FAST_LEARNER)
     ok, body = cluster.query_one(keys.weights_latest)
     assert ok, body

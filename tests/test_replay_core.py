@@ -20,7 +20,12 @@ GRAPH = default_graph()
 
 
 def config(**sets: object):
-    base = {"run.env_steps": 64, "learner.learning_starts": 16, "learner.batch_size": 4}
+    base = {
+        "run.env_steps": 64,
+        "run.max_height": 2,  # episodes of up to 10 steps
+        "learner.learning_starts": 16,
+        "learner.batch_size": 4,
+    }
     return load_config("smoke", overrides=[f"{k}={v}" for k, v in (base | sets).items()])
 
 
@@ -62,8 +67,8 @@ def test_refusals_and_duplicates(tmp_path):
     assert core.insert(first).status == "stored"
     assert core.insert(first) == InsertReply("duplicate", 8, 1, 0.0)
     stored = [core.insert(message(rng, i)).status for i in range(1, 20)]
-    # no learner: 16 steps to start + 20 of insert slack (2 actors x 2 x 5) beyond it
-    assert stored.count("stored") == 4 and stored[4] == "rate_limited"
+    # no learner: 16 steps to start + 40 of insert slack (2 actors x 2 x 10) beyond it
+    assert stored.count("stored") == 7 and stored[7] == "rate_limited"
     assert core.insert(message(rng, 30)).retry_after_s > 0
     core.sample(4)
     with pytest.raises(Refused, match="rate_limited"):
@@ -118,10 +123,11 @@ def test_restart_resumes_totals_and_restore_applies_the_insert_checks(tmp_path):
     )
 
 
-def test_totals_file_is_checked(tmp_path):
+def test_a_bad_totals_file_is_named_and_the_totals_recounted(tmp_path):
     (tmp_path / "totals.json").write_text('{"env_steps": -4}')
-    with pytest.raises(ValueError, match="totals.json.*env_steps"):
-        ReplayCore(config(), GRAPH, tmp_path)
+    core = ReplayCore(config(), GRAPH, tmp_path)
+    assert "totals.json: unreadable run totals" in core.totals_note
+    assert "env_steps" in core.totals_note and core.totals.env_steps == 0
 
 
 def test_subgoal_results_read_back_match_the_episode_loop():
@@ -139,3 +145,33 @@ def test_subgoal_results_read_back_match_the_episode_loop():
     totals = RunTotals()
     totals.count(item.message, GRAPH.name)
     assert RunTotals.from_dict(totals.to_dict()) == totals
+
+
+def test_an_episode_longer_than_the_run_allows_is_refused(tmp_path):
+    core = ReplayCore(config(), GRAPH, tmp_path)
+    long = message(np.random.default_rng(4), 0, steps=11)  # (m + 1) * H = 10
+    with pytest.raises(ValueError, match="11 steps; an episode of this run has at most 10"):
+        core.insert(long)
+    assert core.totals.env_steps == 0
+
+
+def test_a_budget_below_learning_starts_is_refused():
+    with pytest.raises(ValueError, match="learning_starts: must be below run.env_steps"):
+        load_config("smoke", overrides=["run.env_steps=30"])
+
+
+def test_inserts_wait_while_an_earlier_run_is_restored(tmp_path):
+    cfg = config(**{"run.env_steps": 10_000})
+    core = ReplayCore(cfg, GRAPH, tmp_path)
+    rng = np.random.default_rng(6)
+    sent = [message(rng, i) for i in range(3)]
+    for m in sent:
+        core.insert(m)
+    core.close()
+    (tmp_path / "totals.json").unlink()  # an older replay folder: totals are recounted
+    again = ReplayCore(cfg, GRAPH, tmp_path)
+    assert again.insert(sent[0]).status == "busy"  # not yet known: it would be stored twice
+    while again.restore_step(1):
+        pass
+    assert again.insert(sent[0]).status == "duplicate"
+    assert (again.totals.env_steps, again.totals.episodes) == (24, 3)

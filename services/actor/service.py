@@ -33,7 +33,7 @@ from common.bus import Keys, open_session
 from common.config import Config
 from common.metrics import ActorMetrics, start_metrics_server
 from common.run_secret import RunKey
-from common.wire import StatsMessage, encode
+from common.wire import RunStatus, StatsMessage, WireError, decode, encode
 from services.actor.actor_loop import ActorLoop, Finished
 from services.actor.outbox import (
     InsertResult,
@@ -45,6 +45,8 @@ from services.actor.outbox import (
 from services.actor.weights_inbox import WeightsInbox
 
 STATS_EVERY_S = 2.0
+MAX_STATUS_BYTES = 1 << 20
+"""Largest replay status reply accepted."""
 WEIGHTS_QUERY_TIMEOUT_S = 2.0
 WEIGHTS_RETRY_S = 0.5
 INSERT_TIMEOUT_S = 5.0
@@ -111,7 +113,11 @@ class ActorService:
         )
         try:
             if self._await_weights(session, inbox, loop, stop):
-                _log(f"gspl actor {self.actor_id}: acting with weights version {loop.version}")
+                self._await_run_steps(session, loop, stop)
+                _log(
+                    f"gspl actor {self.actor_id}: acting with weights version {loop.version} "
+                    f"at run step {loop.run_steps()} (epsilon {loop.epsilon():.3f})"
+                )
                 sender.start()
                 self._act(session, loop, inbox, stop, sender.finished)
                 if not self.outbox.wait_empty(DRAIN_S):
@@ -137,6 +143,24 @@ class ActorService:
                 return True
             stop.wait(WEIGHTS_RETRY_S)
         return False
+
+    def _await_run_steps(
+        self, session: zenoh.Session, loop: ActorLoop, stop: threading.Event
+    ) -> None:
+        """Take the run's env steps from replay's status before the first action, so a
+        late or restarted actor starts at the run's epsilon (inserts keep it current)."""
+        while not stop.is_set():
+            for reply in session.get(self.keys.replay_status, timeout=WEIGHTS_QUERY_TIMEOUT_S):
+                if reply.ok is None:
+                    continue
+                try:
+                    status = decode(reply.ok.payload.to_bytes(), MAX_STATUS_BYTES, RunStatus)
+                except WireError as exc:
+                    self._malformed(str(exc))
+                    continue
+                loop.observe_run_steps(status.env_steps)
+                return
+            stop.wait(WEIGHTS_RETRY_S)
 
     def _apply(self, inbox: WeightsInbox, loop: ActorLoop) -> bool:
         msg = inbox.take()

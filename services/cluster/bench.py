@@ -17,7 +17,7 @@ run's real samples-per-insert ratio, and the cost of transport alone.
 ratio: on a small CPU machine the learner's update speed then paces everything).
 Sample latency quantiles are interpolated within the learner's histogram buckets over
 the window, as Prometheus' ``histogram_quantile`` does; ``sample_latency_count`` says how
-many batches they rest on (few at the default ``--spi``, none gives null).
+many batches they rest on (none gives null).
 """
 
 from __future__ import annotations
@@ -184,7 +184,7 @@ def run_cluster(
             updating = _total(pages["learner"], "gspl_learner_updates_total")
             return len(acting) == actors and updating > 0
 
-        _wait_until(sup, stepping, WARMUP_TIMEOUT_S, "stepping actors")
+        _wait_until(sup, stepping, WARMUP_TIMEOUT_S, "stepping actors and learner")
         before, t0 = _cluster_pages(sup), time.monotonic()
         while time.monotonic() - t0 < seconds:
             sup.tick()
@@ -233,16 +233,13 @@ def run_cluster_bench(
     log(f"actors only: {actors} actors without transport or learner for {seconds:.0f} s")
     local = run_local(cfg, actors, seconds)
     cluster_sps = cluster.pop("env_steps_per_s") or 0.0
-    configured = cfg.learner.updates_per_env_step
     return {
         "actors": actors,
         "seconds": seconds,
         "samples_per_insert": cfg.replay.samples_per_insert,
         "configured_updates_per_env_step": round(
             cfg.replay.samples_per_insert / cfg.learner.batch_size, 4
-        )
-        if cfg.replay.samples_per_insert
-        else configured,
+        ),
         "cluster_env_steps_per_s": round(cluster_sps, 2),
         "cluster_updates_per_env_step": _round(cluster.pop("updates_per_env_step")),
         "in_process_env_steps_per_s": round(in_process["env_steps_per_s"], 2),

@@ -79,7 +79,7 @@ class Supervisor:
         (dropping files a killed run left); raises SecretError for an unusable secret."""
         ensure_secret(self.run_path)
         remove_cluster(self.run_path)
-        (self.run_path / FINISHED_FILE).unlink(missing_ok=True)
+        self.started = time.time()
         now = time.monotonic()
         for role in ("replay", "learner"):
             self._launch(role, 0, now)
@@ -175,7 +175,7 @@ class Supervisor:
             return
         if code is None or child.proc is None:
             return
-        if child.role == "learner" and code == 0 and (self.run_path / FINISHED_FILE).exists():
+        if child.role == "learner" and code == 0 and self._finished_since_start():
             child.proc = None
             self.finished = True
             self._dirty = True
@@ -188,6 +188,14 @@ class Supervisor:
         child.proc = None
         self._dirty = True
         self.log(f"{child.name} exited ({code}) after {ran:.1f} s; restart in {delay:.0f} s")
+
+    def _finished_since_start(self) -> bool:
+        """True when this cluster's learner wrote ``finished.json`` (an older one, from a
+        run that is being continued, is kept until the new one replaces it)."""
+        try:
+            return (self.run_path / FINISHED_FILE).stat().st_mtime >= self.started - 1.0
+        except FileNotFoundError:
+            return False
 
     def _follow_scale(self, now: float) -> None:
         wanted = read_scale(self.run_path)

@@ -5,8 +5,10 @@ evaluations, and the summary written when the run finishes.
 a metrics record every ``LOG_EVERY_STEPS`` of the run's env steps (CleanRL-style names,
 see ``common.metrics.JSONL_TO_PROMETHEUS``) and starts a greedy evaluation each time the
 run passes a multiple of ``eval.every_env_steps``. Evaluation runs on a snapshot of the
-online weights, in a thread (``background=True``, the cluster: updates go on meanwhile)
-or inline (the single-process trainer, which steps everything in turn). The evaluation
+online weights, in a thread (``background=True``, the cluster: updates go on meanwhile,
+sharing the cores, so acting slows a little while it runs) or inline (the single-process
+trainer, which steps everything in turn). An evaluation due while the previous one still
+runs is skipped and logged as an ``eval_skipped`` event. The evaluation
 itself is injected (``Evaluate``) by the runner, since it needs the simulator, a layer
 above the learner.
 """
@@ -58,9 +60,7 @@ class RunRecorder:
         self.eval_every = every
         self.next_eval: int | None = None
         self.losses: list[float] = []
-        self.last_eval: dict[str, Any] = {}
         self._eval_thread: threading.Thread | None = None
-        self._lock = threading.Lock()
 
     def add_loss(self, loss: float) -> None:
         """Remember one update's TD loss for the next record's mean."""
@@ -127,6 +127,13 @@ class RunRecorder:
         if self.evaluate is None:
             return
         if self._eval_thread is not None and self._eval_thread.is_alive():
+            self.run.log(
+                {
+                    "event": "eval_skipped",
+                    "env_steps": env_steps,
+                    "reason": "the previous evaluation is still running",
+                }
+            )
             return
         snapshot = copy.deepcopy(model).cpu().requires_grad_(False)
         if not self.background:
@@ -145,8 +152,6 @@ class RunRecorder:
     def _evaluate(self, model: nn.Module, env_steps: int) -> dict[str, Any]:
         assert self.evaluate is not None
         figures = self.evaluate(model, env_steps)
-        with self._lock:
-            self.last_eval = {"env_steps": env_steps, **figures}
         self.run.log({"event": "eval", "env_steps": env_steps, **figures})
         if self.metrics is not None:
             self.metrics.eval_env_steps.set(env_steps)

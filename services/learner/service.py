@@ -14,20 +14,22 @@
 - Checkpoints (``runs/<run>/checkpoints/latest.pt``, extra: weights version, config,
   state size) are written every ``checkpoint_every_s`` and when the loop stops. A
   restart resumes from it: the update count carries on (gspl_learner_updates_total and
-  target_syncs_total start from the saved counts) and the first publish is the saved
-  version plus one.
+  target_syncs_total start from the saved counts) and the first publish is one past the
+  last version published (``weights_version`` in the run folder, written at every
+  publish), so actors, which accept only newer versions, take it at once.
 - The run record (``run_record``): a poller thread asks replay for its RunStatus every
   ``STATUS_EVERY_S``; the loop appends metrics lines to ``runs/<run>/metrics.jsonl`` and
   starts a greedy evaluation in a thread at every ``eval.every_env_steps``. Once replay
   answers ``finished`` (the env-step budget is spent and its updates are drawn) the loop
-  publishes the final weights, evaluates them, checkpoints, writes ``finished.json`` and
-  returns True, and the process exits.
+  publishes the final weights, checkpoints, writes the last metrics record, evaluates
+  the final weights, writes ``finished.json`` and returns True; the process exits 0.
 - The network is built after ``torch.manual_seed(run.seed)``, as in ``gspl train``.
 """
 
 from __future__ import annotations
 
 import itertools
+import os
 import queue
 import threading
 import time
@@ -57,6 +59,8 @@ from services.learner.checkpoint import load_checkpoint, save_checkpoint
 from services.learner.ddqn import DDQNLearner
 from services.learner.run_record import Evaluate, RunRecorder
 
+VERSION_FILE = "weights_version"
+"""The last published weights version, in the run folder (a restart goes on from it)."""
 STATUS_EVERY_S = 1.0
 """Period of the replay status query behind the run record."""
 IN_FLIGHT = 3
@@ -98,7 +102,9 @@ class LearnerService:
         self.version = -1  # version of the last published weights
         if run.latest_checkpoint.exists():
             self._resume()
-        self.resumed_updates = self.learner.updates
+        # A learner killed after its last checkpoint may have published later versions;
+        # actors accept only newer ones, so the sequence goes on from the last published.
+        self.version = max(self.version, self._last_published())
         self.metrics.updates.inc(self.learner.updates)
         self.metrics.target_syncs.inc(self.learner.target_syncs)
         self._batches: queue.Queue[Batch] = queue.Queue(IN_FLIGHT)
@@ -127,6 +133,19 @@ class LearnerService:
             )
         self.version = int(extra["weights_version"])
 
+    def _last_published(self) -> int:
+        path = self.run_dir.path / VERSION_FILE
+        try:
+            return int(path.read_text(encoding="ascii"))
+        except (FileNotFoundError, ValueError):
+            return -1
+
+    def _record_published(self) -> None:
+        path = self.run_dir.path / VERSION_FILE
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(str(self.version), encoding="ascii")
+        os.replace(tmp, path)
+
     def checkpoint(self) -> None:
         """Write ``latest.pt`` with the weights version and the config."""
         extra = {
@@ -146,6 +165,7 @@ class LearnerService:
             self.learner.online.state_dict(), self.version, self.learner.updates
         )
         data = self.key.sign(encode(message))
+        self._record_published()
         with self._latest_lock:
             self._latest = data
         if self._publisher is not None:
@@ -289,9 +309,9 @@ class LearnerService:
         if finished:
             self.publish()
             self.checkpoint()
-            status = self._final_status()
-            self.recorder.finish(status, self.learner)
-        self.checkpoint()
+            self.recorder.finish(self._final_status(), self.learner)
+        else:
+            self.checkpoint()
         return finished
 
     def _final_status(self) -> RunStatus:

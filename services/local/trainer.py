@@ -73,8 +73,7 @@ class LocalTrainer:
         self._pending: deque[EpisodeMessage] = deque()
         if resume:
             self._resume()
-        else:
-            run.config.write_text(dump_toml(cfg))
+        run.config.write_text(dump_toml(cfg))  # a resume may have changed the budget
         self._publish()
 
     # -- resume and checkpoints ---------------------------------------------------------------
@@ -176,6 +175,10 @@ class LocalTrainer:
         return self.replay.status()
 
     def close(self) -> None:
-        """Close the simulators and the replay segment."""
-        self.replay.close()
-        self.actor.close()
+        """Checkpoint (so learner and replay agree after an interrupt), then close the
+        simulators and the replay segment."""
+        try:
+            self.checkpoint()
+        finally:
+            self.replay.close()
+            self.actor.close()

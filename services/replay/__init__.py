@@ -1,1 +1,1 @@
-"""Replay: episode store, sampling, relabelling, rate limiting."""
+"""Replay: episode store, sampling and goal labels, rate limiting, segments, run totals."""

@@ -2,18 +2,25 @@
 totals of one run, without transport. Thread-safe (one lock); ``gspl train`` calls it
 directly and the replay service is a thin Zenoh shell around it.
 
-Insert protocol (``insert``): an episode is stored, appended to its segment file and
-counted in the run totals, or refused with a status the actor acts on (see
-``common.wire.INSERT_STATUSES``): ``rate_limited`` while the learner is behind the
-samples-per-insert ratio, ``finished`` once the run's env-step budget is spent. An
-episode already stored (a resend after a lost confirmation) is answered ``duplicate``
-and not stored twice. Every reply carries the run's env steps so far, from which actors
-take their epsilon. Sampling (``sample``) raises ``Refused`` with the reason.
+Insert protocol (``insert``): an episode is checked (every index and pixel, and at most
+the (m+1)*H steps an episode can have), appended to its segment file, then stored and
+counted in the run totals; or refused with a status the actor acts on (see
+``common.wire.INSERT_STATUSES``): ``busy`` while an earlier run's segments are being
+restored, ``rate_limited`` while the learner is behind the samples-per-insert ratio,
+``finished`` once the run's env-step budget is spent. An episode already stored (a
+resend after a lost confirmation) is answered ``duplicate`` and not stored twice. Every
+reply carries the run's env steps so far, from which actors take their epsilon.
+Sampling (``sample``) raises ``Refused`` with the reason.
 
 Restart: ``restore_step`` brings back the episodes of the segment files written before
-this core opened its own (validated as inserts are), and the run totals come back from
-``totals.json``, written with every segment sync; restored steps fill the limiter's
-minimum size but grant no sampling credit (see ``rate_limiter``).
+this core opened its own (checked as inserts are); inserts wait until it is done, so a
+resend racing the restart is recognised and restored episodes never evict fresh ones.
+The run totals come back from ``totals.json``, rewritten after every stored episode
+(fsynced with the segments on ``sync``); a crash between the segment write and the
+totals write leaves that one episode uncounted. Without a readable ``totals.json`` the
+totals are recounted from the restored episodes, a lower bound once old segments have
+been pruned (``totals_note`` says so). Restored steps fill the limiter's minimum size
+but grant no sampling credit (see ``rate_limiter``).
 """
 
 from __future__ import annotations
@@ -40,6 +47,8 @@ DEDUP_WINDOW = 65_536
 TOTALS_FILE = "totals.json"
 RETRY_AFTER_S = 0.1
 """What a rate-limited actor is told to wait before sending again."""
+RESTORING_RETRY_S = 0.5
+"""What an actor is told to wait while segments are being restored."""
 
 
 class Refused(Exception):
@@ -90,9 +99,10 @@ class ReplayCore:
         self.recent = RecentEpisodes(DEDUP_WINDOW)
         self.restore_stats = ReadStats()
         self.restored = 0
-        self.duplicates = 0
+        self.longest = max_episode_steps(cfg.policy.subgoal_max_steps, cfg.run.max_height)
         folder.mkdir(parents=True, exist_ok=True)
-        self.totals = self._read_totals()
+        self.totals_note = ""
+        self.totals, self._recount = self._read_totals()
         # The restore generator lists the segment files on its first step: take that step
         # before the writer opens its new file, so only the files of earlier runs are read.
         self._restore_iter = read_segments(folder, self.max_bytes, self.restore_stats)
@@ -106,19 +116,30 @@ class ReplayCore:
         payload = encode(message)  # one encoding for the digest and the segment record
         digest = payload_digest(payload)
         with self.lock:
+            if self.restoring:
+                return self._reply("busy", retry_after_s=RESTORING_RETRY_S)
             if digest in self.recent:
-                self.duplicates += 1
                 return self._reply("duplicate")
             if self.finished:
                 return self._reply("finished")
             if not self.limiter.can_insert():
                 return self._reply("rate_limited", retry_after_s=RETRY_AFTER_S)
+            self._check(message)
+            self.segments.append_encoded(payload)  # on a failed write nothing is stored
             self.store.add(message.episode)
-            self.segments.append_encoded(payload)
             self.recent.remember(digest)
             self.limiter.insert(message.episode.num_steps)
             self.totals.count(message, self.graph.name)
+            self._write_totals()
             return self._reply("stored")
+
+    def _check(self, message: EpisodeMessage) -> None:
+        steps = message.episode.num_steps
+        if steps > self.longest:
+            raise ValueError(
+                f"episode has {steps} steps; an episode of this run has at most {self.longest}"
+            )
+        self.store.check(message.episode)
 
     def _reply(self, status: str, retry_after_s: float = 0.0) -> InsertReply:
         return InsertReply(status, self.totals.env_steps, self.totals.episodes, retry_after_s)
@@ -130,10 +151,12 @@ class ReplayCore:
 
     # -- sampling -----------------------------------------------------------------------------
     def _check_sample(self, n: int) -> None:
-        if not self.store.can_sample(self.cfg.learner.learning_starts):
-            raise Refused("not_ready")
-        if not self.limiter.can_sample(n):
-            raise Refused("finished" if self.finished else "rate_limited")
+        ready = self.store.can_sample(self.cfg.learner.learning_starts)
+        if ready and self.limiter.can_sample(n):
+            return
+        if self.finished:
+            raise Refused("finished")
+        raise Refused("rate_limited" if ready else "not_ready")
 
     def sample(self, n: int) -> Batch:
         """A uniformly sampled batch of ``n`` transitions; raises Refused with the reason:
@@ -195,21 +218,35 @@ class ReplayCore:
         with self.lock:
             for message in pending:
                 try:
-                    self.store.add(message.episode)
+                    self._check(message)
                 except ValueError:
                     self.restore_stats.corrupt += 1
                     continue
+                self.store.add(message.episode)
                 self.recent.remember(episode_digest(message))
                 self.limiter.fill(message.episode.num_steps)
+                if self._recount:
+                    self.totals.count(message, self.graph.name)
                 self.restored += 1
+            if self._restore_next is None and self._recount:
+                self._recount = False
+                self._write_totals()
         return self.restoring
 
+    def abandon_restore(self) -> None:
+        """Stop restoring (after an unreadable segment): serve what was restored."""
+        with self.lock:
+            self._restore_next = None
+            if self._recount:
+                self._recount = False
+                self._write_totals()
+
     def sync(self) -> None:
-        """Flush the segment to disk, drop segments beyond capacity, write the totals."""
+        """Flush the segment and the totals to disk; drop segments beyond capacity."""
         with self.lock:
             self.segments.sync()
             self.segments.prune(self.cfg.replay.capacity_episodes)
-            self._write_totals()
+            self._write_totals(durable=True)
 
     def close(self) -> None:
         """Sync and close the open segment."""
@@ -217,17 +254,26 @@ class ReplayCore:
         with self.lock:
             self.segments.close()
 
-    def _read_totals(self) -> RunTotals:
+    def _read_totals(self) -> tuple[RunTotals, bool]:
+        """The saved totals, or empty ones to recount from the restored episodes (True)."""
         path = self.folder / TOTALS_FILE
         if not path.exists():
-            return RunTotals()
+            return RunTotals(), True
         try:
-            return RunTotals.from_dict(json.loads(path.read_text(encoding="utf-8")))
+            return RunTotals.from_dict(json.loads(path.read_text(encoding="utf-8"))), False
         except (OSError, ValueError) as exc:
-            raise ValueError(f"{path}: unreadable run totals: {exc}") from None
+            self.totals_note = (
+                f"{path}: unreadable run totals ({exc}); recounting them from the stored "
+                "episodes, which misses any pruned from disk"
+            )
+            return RunTotals(), True
 
-    def _write_totals(self) -> None:
+    def _write_totals(self, durable: bool = False) -> None:
         path = self.folder / TOTALS_FILE
         tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.totals.to_dict()), encoding="utf-8")
+        with tmp.open("w", encoding="utf-8") as fh:
+            json.dump(self.totals.to_dict(), fh)
+            if durable:
+                fh.flush()
+                os.fsync(fh.fileno())
         os.replace(tmp, path)

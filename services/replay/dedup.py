@@ -4,7 +4,7 @@ A resend carries the same episode, so the digest of its canonical encoding ident
 it; actor ids and episode counters do not, since a restarted actor starts its counters
 again. The replay service keeps the digests of the most recent episodes it stored
 (restored ones included, for a resend that races a replay restart) and answers a
-repeat as stored without storing it twice.
+repeat ``duplicate`` (a confirmation) without storing it twice.
 """
 
 from __future__ import annotations

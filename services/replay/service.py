@@ -1,20 +1,22 @@
 """The replay service: the replay core (``services.replay.core``) behind Zenoh queryables.
 
-Bindings (all under ``gspl/<run>/replay/``):
+Bindings (all under ``gspl/<run>/replay/``; ``Batch`` is ``common.batch.Batch``):
 
 - ``episodes`` (queryable): an encoded EpisodeMessage in, an encoded InsertReply out
   (stored, duplicate, rate_limited, busy when the ingest queue is full, finished once the
   run's env-step budget is spent), or a reply_err ``malformed ...`` naming the decoding or
   validation error (counted and dropped).
 - ``sample`` (queryable): an encoded SampleRequest in, an encoded SampleBatch out (its
-  arrays are the fields of ``services.replay.store.Batch``), or a reply_err with the
+  arrays are the fields of ``Batch``), or a reply_err with the
   refusal: ``not_ready``, ``rate_limited``, ``finished``, ``busy``.
-- ``status`` (queryable): an encoded RunStatus (run totals, fill, budget).
+- ``status`` (queryable): an encoded RunStatus (run totals, fill, finished or not).
 
-Queries are handed from Zenoh's callback threads to one worker per queue, so slow disk
-writes never stall the Zenoh runtime. On start the episodes in ``runs/<run>/replay/`` are
-restored in chunks by a background thread while new inserts are already served; a
-maintenance thread syncs segments and the run totals every ``MAINTAIN_EVERY_S``.
+Inserts and samples are handed from Zenoh's callback threads to one worker per queue, so
+disk writes never stall the Zenoh runtime (a status query takes the core's lock only
+briefly, but waits out a segment fsync in progress). On start the episodes in
+``runs/<run>/replay/`` are restored in chunks by a background thread (inserts are
+answered ``busy`` meanwhile, sampling goes on); a maintenance thread syncs segments and
+the run totals every ``MAINTAIN_EVERY_S``.
 """
 
 from __future__ import annotations
@@ -64,6 +66,8 @@ class ReplayService:
         self.keys = Keys(run.name)
         self.max_bytes = cfg.cluster.max_message_bytes
         self.core = ReplayCore(cfg, graph, run.replay)
+        if self.core.totals_note:
+            print(f"gspl replay: {self.core.totals_note}", file=sys.stderr, flush=True)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._queues: dict[str, queue.Queue[zenoh.Query | None]] = {}
@@ -128,12 +132,18 @@ class ReplayService:
 
     # -- restore and maintenance ---------------------------------------------------------------
     def _restore(self) -> None:
-        while not self._stop.is_set() and self.core.restore_step(RESTORE_CHUNK):
-            self.metrics.restored_episodes.set(self.core.restored)
-            self._update_gauges()
+        try:
+            while not self._stop.is_set() and self.core.restore_step(RESTORE_CHUNK):
+                self.metrics.restored_episodes.set(self.core.restored)
+                self._update_gauges()
+        except Exception:  # an unreadable segment must not leave replay "restoring" for good
+            traceback.print_exc(file=sys.stderr)
+            print("gspl replay: restore stopped early; serving what was restored", file=sys.stderr)
+            self.core.abandon_restore()
         self.metrics.restored_episodes.set(self.core.restored)
         self.metrics.restoring.set(0)
         self._update_gauges()
+        self._goal_gauges()
 
     def _maintain(self) -> None:
         while not self._stop.wait(MAINTAIN_EVERY_S):

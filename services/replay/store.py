@@ -86,11 +86,11 @@ class ReplayStore:
     def __len__(self) -> int:
         return len(self._episodes)
 
-    def add(self, episode: Episode) -> None:
-        """Store a validated episode of at least one step, evicting the oldest when full.
-        Every value later used as an index or a pixel is checked first: structures,
-        subgoals and the end goal inside the graph, action pixels inside the heightmap
-        (dtypes, shapes and bools are checked by ``Episode.validate`` and the wire)."""
+    def check(self, episode: Episode) -> None:
+        """Raise ValueError naming the first value of ``episode`` the store would refuse:
+        every value later used as an index or a pixel (structures, subgoals and the end
+        goal inside the graph, action pixels inside the heightmap; dtypes, shapes and bools
+        are checked by ``Episode.validate`` and the wire)."""
         episode.validate()
         if episode.num_steps < 1:
             raise ValueError("episode has no steps: nothing to learn from")
@@ -106,6 +106,10 @@ class ReplayStore:
                 f"episode actions hold a pixel outside 0..{HEIGHTMAP_SIZE - 1} "
                 f"(range {actions.min()}..{actions.max()})"
             )
+
+    def add(self, episode: Episode) -> None:
+        """Store an episode (``check``ed first), evicting the oldest when full."""
+        self.check(episode)
         slot = self._next
         if self.priorities is not None:
             self.priorities.store(slot, episode.num_steps)
