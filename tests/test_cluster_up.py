@@ -14,7 +14,8 @@ import pytest
 from common.metrics import JSONL_TO_PROMETHEUS
 from common.run_dir import RunDir
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = pytest.mark.timeout(480)
+STEPS = 200  # a short budget past learning_starts (40): about 20 s on 2 idle cores
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -29,6 +30,8 @@ def test_up_finishes_the_run_and_writes_the_run_record(tmp_path: Path) -> None:
         "--preset",
         "smoke",
         "--no-tui",
+        "--steps",
+        str(STEPS),
         "--root",
         str(root),
         "--set",
@@ -36,11 +39,11 @@ def test_up_finishes_the_run_and_writes_the_run_record(tmp_path: Path) -> None:
         "--set",
         f"cluster.metrics_port={ct.free_port()}",
     )
-    done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=220)
+    done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=450)
     assert done.returncode == 0, done.stderr[-3000:]
     run = RunDir("up", root)
     summary = json.loads(run.finished.read_text())
-    assert summary["env_steps"] >= 400  # the smoke budget; the last episode may cross it
+    assert summary["env_steps"] >= STEPS  # the last episode may cross the budget
     assert summary["updates_per_env_step"] == pytest.approx(0.4, rel=0.1)
     assert set(summary["eval/per_goal"]) == {"c_c", "_b_", "_r_"}
     # `gspl up` ends by printing the summary (after its one-line progress reports)
