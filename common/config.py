@@ -92,6 +92,7 @@ class EvalConfig:
 
     trials: int = 10  # per goal
     every_env_steps: int = 0  # 0 = only at the end
+    policy: str = "greedy"  # greedy (argmax) | final (training's eps-0 policy: Q-map noise)
 
 
 @dataclass
@@ -475,6 +476,7 @@ _RULES: dict[str, Rule] = {
     "replay.samples_per_insert": _at_least(0),
     "eval.trials": _positive,
     "eval.every_env_steps": _at_least(0),
+    "eval.policy": _one_of("greedy", "final"),
     "cluster.actors": _positive,
     "cluster.zenoh_listen": _endpoint,
     "cluster.zenoh_router": lambda v: None if v == "" else _endpoint(v),

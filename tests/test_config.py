@@ -226,6 +226,7 @@ def test_malformed_override_suggests_the_dotted_key() -> None:
         ("policy.eps_start=1.5", "policy.eps_start"),
         ("policy.random_pixel_prob=-0.1", "policy.random_pixel_prob"),
         ("run.method=her", "run.method"),
+        ("eval.policy=noisy", "eval.policy"),
         ("replay.priority_exponent=2", "replay.priority_exponent"),
         ("replay.capacity_episodes=0", "replay.capacity_episodes"),
         ("learner.lr=0", "learner.lr"),

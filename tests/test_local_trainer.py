@@ -166,3 +166,14 @@ def test_prioritized_replay_trains_and_moves_priorities(tmp_path):
         assert len(chances) > 1  # sampled steps left the shared top priority
     finally:
         trainer.close()
+
+
+def test_eval_cli_takes_the_evaluation_policy(trained, tmp_path):
+    root, _, _ = trained
+    ckpt = str(RunDir("t", root).latest_checkpoint)
+    args = ["eval", "--checkpoint", ckpt, "--goals", "_b_", "--trials", "1", "--envs", "1"]
+    final = CliRunner().invoke(app, [*args, "--json", "--policy", "final", "--out", str(tmp_path)])
+    assert final.exit_code == 0, final.output
+    assert json.loads(final.stdout)["policy"] == "final"
+    bad = CliRunner().invoke(app, [*args, "--policy", "noisy", "--out", str(tmp_path)])
+    assert bad.exit_code == 2 and "--policy must be greedy or final" in bad.stderr

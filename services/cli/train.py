@@ -76,6 +76,10 @@ def evaluate(
     trials: Annotated[int, typer.Option("--trials", min=1, help="Episodes per goal.")] = 10,
     envs: Annotated[int, typer.Option("--envs", min=1, help="Simulators stepped in turn.")] = 2,
     seed: Annotated[int, typer.Option("--seed", help="Simulator seed.")] = 1234,
+    policy: Annotated[
+        str | None,
+        typer.Option("--policy", help="greedy (argmax) | final (eps-0 training policy)."),
+    ] = None,
     device: Annotated[str, typer.Option("--device", help="auto | cpu | cuda.")] = "auto",
     out: Annotated[
         Path | None, typer.Option("--out", help="Report folder (default: beside the checkpoint).")
@@ -89,7 +93,7 @@ def evaluate(
 
     try:
         doc, md = run_evaluation(
-            checkpoint, max_height, goals, trials, envs, seed, device, out, quiet=as_json
+            checkpoint, max_height, goals, trials, envs, seed, device, out, as_json, policy
         )
     except (ValueError, FileNotFoundError) as exc:
         raise _fail(str(exc)) from None

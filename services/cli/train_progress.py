@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -76,11 +77,17 @@ def run_evaluation(
     device_name: str,
     out: Path | None,
     quiet: bool,
+    policy: str | None = None,
 ) -> tuple[dict[str, Any], str]:
-    """Evaluate a checkpoint; saves eval.json and eval.md and returns (JSON doc, markdown)."""
+    """Evaluate a checkpoint with ``policy`` (default: its run's ``eval.policy``); saves
+    eval.json and eval.md and returns (JSON doc, markdown)."""
     graph = default_graph()
     device = torch_device(device_name)
     model, cfg = policy_from_checkpoint(checkpoint, device)
+    if policy is not None:
+        if policy not in ("greedy", "final"):
+            raise ValueError(f"--policy must be greedy or final, got {policy!r}")
+        cfg = replace(cfg, eval=replace(cfg.eval, policy=policy))
     goals = graph.end_goals(max_height) if max_height is not None else None
     if goals is None:
         goals = parse_goal_set(graph, goal_set or "")
@@ -94,6 +101,11 @@ def run_evaluation(
     finally:
         for env in envs:
             env.close()
-    meta = {"checkpoint": str(checkpoint), "trials": trials, "seed": seed}
+    meta = {
+        "checkpoint": str(checkpoint),
+        "trials": trials,
+        "seed": seed,
+        "policy": cfg.eval.policy,
+    }
     write_report(results, meta, out or checkpoint.parent.parent / "eval")
     return results_json(results, meta), markdown_table(results)

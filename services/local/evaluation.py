@@ -50,12 +50,15 @@ def greedy_evaluation(
     device: torch.device,
     on_episode: Callable[[EpisodeOutcome], None] | None = None,
 ) -> list[GoalResult]:
-    """Run the greedy policy (no exploration noise) over ``goals``, ``trials`` episodes each."""
+    """Run the evaluation policy over ``goals``, ``trials`` episodes each: ``eval.policy``
+    greedy is the pure argmax; final is the policy training ends with (epsilon 0: Gaussian
+    noise of std ``policy.noise_std_end`` on the Q-map, no random pixels)."""
     policy = Policy(model, graph, device, cfg.policy)
     rng = np.random.default_rng([cfg.run.seed, 99])
+    eps = None if cfg.eval.policy == "greedy" else 0.0
 
     def choose(inputs: Sequence[PolicyInput]) -> list[tuple[int, int]]:
-        return policy.choose(inputs, None, rng)
+        return policy.choose(inputs, eps, rng)
 
     return evaluate(
         envs, graph, goals, trials, choose, cfg.run.method, cfg.policy.subgoal_max_steps, on_episode
@@ -78,7 +81,12 @@ def run_evaluator(
                 BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(cfg.env.num_envs)
             )
         results = greedy_evaluation(model, graph, cfg, goals, cfg.eval.trials, envs, device)
-        meta = {"run": cfg.run.name, "env_steps": env_steps, "trials": cfg.eval.trials}
+        meta = {
+            "run": cfg.run.name,
+            "env_steps": env_steps,
+            "trials": cfg.eval.trials,
+            "policy": cfg.eval.policy,
+        }
         write_report(results, meta, run.path / "eval")
         write_report(results, meta, run.path / "eval" / "steps" / str(env_steps))
         figures = summary(results)
