@@ -125,6 +125,41 @@ class InsertReply:
             raise ValueError(f"retry_after_s must be finite and >= 0, got {self.retry_after_s}")
 
 
+REFUSAL_REASONS = (
+    "malformed",
+    "bad_request",
+    "not_ready",
+    "rate_limited",
+    "busy",
+    "finished",
+    "internal",
+)
+"""Why a query got no data: it could not be decoded or validated (counted, dropped); it
+asked for too much; replay holds too few steps, the learner is ahead of the ratio, a
+queue is full (ask again later); the run's budget is spent; a failure on the serving
+side (for an insert: send the episode again)."""
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """The error reply of any queryable: a reason from ``REFUSAL_REASONS`` and a detail."""
+
+    KIND: ClassVar[str] = "refusal"
+
+    reason: str
+    detail: str
+
+    @classmethod
+    def of(cls, reason: str, detail: str = "") -> Refusal:
+        """A refusal whose detail is cut to ``MAX_STR_LEN`` characters."""
+        return cls(reason, detail[:MAX_STR_LEN])
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first inconsistent field."""
+        if self.reason not in REFUSAL_REASONS:
+            raise ValueError(f"reason must be one of {REFUSAL_REASONS}, got {self.reason!r}")
+
+
 @dataclass(frozen=True)
 class RunStatus:
     """Replay's run totals (counted from every inserted episode) and fill, for the learner's
@@ -269,6 +304,7 @@ Message = (
     | SampleBatch
     | InsertReply
     | RunStatus
+    | Refusal
 )
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.KIND: cls
@@ -280,6 +316,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         SampleBatch,
         InsertReply,
         RunStatus,
+        Refusal,
     )
 }
 """Message classes by their ``kind``."""

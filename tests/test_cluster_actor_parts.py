@@ -12,7 +12,7 @@ from common.config import load_config
 from common.goal_graph import default_graph
 from common.model import QNetwork
 from common.run_secret import RunKey
-from common.wire import InsertReply, StatsMessage, WeightsMessage, encode
+from common.wire import InsertReply, Refusal, StatsMessage, WeightsMessage, encode
 from services.actor.actor_loop import ActorLoop, actor_seeds
 from services.actor.outbox import (
     RATE_LIMIT_MAX_WAIT_S,
@@ -88,8 +88,10 @@ def test_off_protocol_insert_replies_are_bad_replies(payload: bytes) -> None:
 
 def test_insert_errors_and_non_json() -> None:
     assert parse_insert_reply(b"\xff{").status == "bad_reply"
-    assert parse_insert_error("malformed episode: bad shape").status == "rejected"
-    internal = parse_insert_error("internal error: OSError: disk full")
+    malformed = encode(Refusal.of("malformed", "malformed episode: bad shape"))
+    assert parse_insert_error(malformed).status == "rejected"
+    assert parse_insert_error(b"malformed, as text").status == "unanswered"
+    internal = parse_insert_error(encode(Refusal.of("internal", "OSError: disk full")))
     assert internal.status == "unanswered" and "disk full" in internal.detail
 
 

@@ -30,6 +30,7 @@ from common.run_secret import RunKey, create_secret, load_secret
 from common.wire import (
     EpisodeMessage,
     InsertReply,
+    Refusal,
     RunStatus,
     SampleBatch,
     SampleRequest,
@@ -340,11 +341,14 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
     ]
     for payload in episodes:
         ok, body = cluster.query_one(keys.episodes, payload)
-        assert not ok and body.startswith(b"malformed episode"), body
+        assert not ok, body
+        refusal = decode(body, expect=Refusal)
+        assert refusal.reason == "malformed" and refusal.detail.startswith("malformed episode")
     samples = [*noise, encode(episode_message(rng, 0)), encode(SampleRequest(3, 5000))]
     for payload in samples:
         ok, body = cluster.query_one(keys.sample, payload)
-        assert not ok and (b"malformed" in body or body.startswith(b"bad_request")), body
+        assert not ok, body
+        assert decode(body, expect=Refusal).reason in ("malformed", "bad_request"), body
     wait_until(
         lambda: (
             serve.metric("gspl_replay_malformed_messages_total") == len(episodes) + len(samples)
@@ -394,7 +398,7 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
         queryable.undeclare()
     for payload in noise:
         ok, body = cluster.query_one(fake.weights_latest, payload)
-        assert not ok and body.startswith(b"malformed weights query")
+        assert not ok and decode(body, expect=Refusal).detail.startswith("malformed weights query")
     ok, body = cluster.query_one(fake.weights_latest)
     assert ok and cluster.weights("fake", body).version == 0
     assert learner.metric("gspl_learner_updates_total") == 0

@@ -24,6 +24,7 @@ from common.wire import (
     WIRE_VERSION,
     EpisodeMessage,
     InsertReply,
+    Refusal,
     RunStatus,
     SampleBatch,
     SampleRequest,
@@ -131,6 +132,7 @@ def samples() -> list[Any]:
             subgoal_attempts={"c__": 100, "c_c": 60},
             subgoal_successes={"c__": 60, "c_c": 25},
         ),
+        Refusal(reason="not_ready", detail="fewer than learning_starts steps"),
     ]
 
 
@@ -422,7 +424,7 @@ def test_missing_field_is_named(which: int, name: str) -> None:
 @pytest.mark.parametrize(("which", "name"), FIELDS)
 def test_wrong_field_type_is_named(which: int, name: str) -> None:
     body = unpacked(samples()[which])
-    body[name] = "x"
+    body[name] = 3 if isinstance(body[name], str) else "x"
     raises(repack(body), name)
 
 
@@ -602,6 +604,7 @@ def test_wire_layout_is_a_flat_versioned_map() -> None:
         "sample_batch",
         "insert_reply",
         "run_status",
+        "refusal",
     }
 
 

@@ -6,8 +6,9 @@ the payload of a query on ``keys.episodes``; replay answers with an encoded Inse
 ``stored`` and ``duplicate`` (a resend of a stored episode) confirm it; ``rate_limited``
 and ``busy`` ask for the same episode again after ``retry_after_s``; ``finished`` means
 the run's env-step budget is spent, so the episode is dropped and the actor stops. An
-error reply ``malformed ...`` rejects the episode for good; any other error reply (an
-internal error such as a failed disk write) or no answer means a resend with backoff.
+error reply holding a Refusal ``malformed`` rejects the episode for good; any other error
+reply (an internal error such as a failed disk write) or no answer means a resend with
+backoff.
 Delivery is at least once: an episode leaves the buffer only when replay confirms,
 rejects or finishes it.
 
@@ -26,7 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
-from common.wire import InsertReply, WireError, decode
+from common.wire import InsertReply, Refusal, WireError, decode
 
 RETRY_MIN_S = 0.1
 RETRY_MAX_S = 2.0
@@ -66,12 +67,18 @@ def parse_insert_reply(payload: bytes) -> InsertResult:
     return InsertResult("refused", wait, reply.status, run_env_steps=steps)
 
 
-def parse_insert_error(text: str) -> InsertResult:
-    """Interpret an error reply: ``malformed ...`` rejects the episode for good, anything
-    else (an internal error) asks for a resend."""
-    if text.startswith("malformed"):
-        return InsertResult("rejected", detail=text)
-    return InsertResult("unanswered", detail=text)
+def parse_insert_error(payload: bytes) -> InsertResult:
+    """Interpret an error reply (a Refusal): ``malformed`` rejects the episode for good;
+    anything else (an internal error, a full queue) asks for a resend, as does an error
+    reply that is not a Refusal."""
+    try:
+        refusal = decode(payload, MAX_REPLY_BYTES, expect=Refusal)
+    except WireError as exc:
+        return InsertResult("unanswered", detail=f"bad error reply: {exc}")
+    detail = f"{refusal.reason}: {refusal.detail}"
+    return InsertResult(
+        "rejected" if refusal.reason == "malformed" else "unanswered", detail=detail
+    )
 
 
 class Outbox:

@@ -138,7 +138,9 @@ class ActorService:
                 if reply.ok is not None:
                     inbox.offer(reply.ok.payload.to_bytes())
                 else:
-                    self._malformed(reply.err.payload.to_bytes().decode(errors="replace"))
+                    self._malformed(
+                        f"weights query refused: {reply.err.payload.to_bytes()[:200]!r}"
+                    )
             if self._apply(inbox, loop):
                 return True
             stop.wait(WEIGHTS_RETRY_S)
@@ -248,7 +250,7 @@ class ActorService:
         for reply in replies:
             if reply.ok is not None:
                 return parse_insert_reply(reply.ok.payload.to_bytes())
-            return parse_insert_error(reply.err.payload.to_bytes().decode(errors="replace"))
+            return parse_insert_error(reply.err.payload.to_bytes())
         return InsertResult("unanswered")
 
     def _on_insert(self, loop: ActorLoop, result: InsertResult) -> None:

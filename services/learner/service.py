@@ -47,6 +47,7 @@ from common.model import QNetwork
 from common.run_dir import RunDir
 from common.run_secret import RunKey
 from common.wire import (
+    Refusal,
     RunStatus,
     SampleBatch,
     SampleRequest,
@@ -72,6 +73,8 @@ MIN_BACKOFF_S, MAX_BACKOFF_S = 0.02, 1.0
 RATE_WINDOW_S = 2.0
 """Window of the updates/s gauge."""
 REFUSALS = frozenset({"not_ready", "rate_limited", "busy", "finished"})
+"""Refusals after which a fetcher asks again later (any other counts as an error)."""
+MAX_REFUSAL_BYTES = 4096
 
 
 class LearnerService:
@@ -176,7 +179,8 @@ class LearnerService:
         with query:
             if query.payload is not None and len(query.payload) > 0:
                 self.metrics.malformed.inc()
-                query.reply_err("malformed weights query: weights_latest takes no payload")
+                detail = "malformed weights query: weights_latest takes no payload"
+                query.reply_err(encode(Refusal.of("malformed", detail)))
                 return
             with self._latest_lock:
                 data = self._latest
@@ -191,8 +195,13 @@ class LearnerService:
         outcome: Batch | str = "no_reply"
         for reply in session.get(self.keys.sample, payload=request, timeout=SAMPLE_TIMEOUT_S):
             if reply.err is not None:
-                reason = reply.err.payload.to_bytes()[:64].decode("utf-8", "replace")
-                outcome = reason if reason in REFUSALS else "error"
+                try:
+                    refusal = decode(reply.err.payload.to_bytes(), MAX_REFUSAL_BYTES, Refusal)
+                except WireError:
+                    self.metrics.malformed.inc()
+                    outcome = "malformed"
+                    continue
+                outcome = refusal.reason if refusal.reason in REFUSALS else "error"
                 continue
             try:
                 message = decode(

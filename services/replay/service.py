@@ -4,11 +4,11 @@ Bindings (all under ``gspl/<run>/replay/``; ``Batch`` is ``common.batch.Batch``)
 
 - ``episodes`` (queryable): an encoded EpisodeMessage in, an encoded InsertReply out
   (stored, duplicate, rate_limited, busy when the ingest queue is full, finished once the
-  run's env-step budget is spent), or a reply_err ``malformed ...`` naming the decoding or
-  validation error (counted and dropped).
+  run's env-step budget is spent), or an error reply holding a Refusal ``malformed`` whose
+  detail names the decoding or validation error (counted and dropped).
 - ``sample`` (queryable): an encoded SampleRequest in, an encoded SampleBatch out (its
-  arrays are the fields of ``Batch``), or a reply_err with the
-  refusal: ``not_ready``, ``rate_limited``, ``finished``, ``busy``.
+  arrays are the fields of ``Batch``), or an error reply holding a Refusal:
+  ``not_ready``, ``rate_limited``, ``finished``, ``busy``, ``malformed``, ``bad_request``.
 - ``status`` (queryable): an encoded RunStatus (run totals, fill, finished or not).
 
 Inserts and samples are handed from Zenoh's callback threads to one worker per queue, so
@@ -39,6 +39,7 @@ from common.run_dir import RunDir
 from common.wire import (
     EpisodeMessage,
     InsertReply,
+    Refusal,
     SampleBatch,
     SampleRequest,
     WireError,
@@ -181,7 +182,7 @@ class ReplayService:
                         busy = InsertReply("busy", totals.env_steps, totals.episodes, BUSY_RETRY_S)
                         query.reply(key, encode(busy))
                     else:
-                        query.reply_err("busy")
+                        query.reply_err(encode(Refusal.of("busy")))
 
         return on_query
 
@@ -194,7 +195,7 @@ class ReplayService:
                     handle(query)
                 except Exception as e:  # a failed write must not end the service
                     traceback.print_exc(file=sys.stderr)
-                    query.reply_err(f"internal error: {type(e).__name__}: {e}")
+                    query.reply_err(encode(Refusal.of("internal", f"{type(e).__name__}: {e}")))
 
     def _payload(self, query: zenoh.Query) -> bytes:
         payload = query.payload
@@ -206,7 +207,7 @@ class ReplayService:
             reply = self.insert(message)
         except (WireError, ValueError) as e:
             self.metrics.malformed.inc()
-            query.reply_err(f"malformed episode: {e}")
+            query.reply_err(encode(Refusal.of("malformed", f"malformed episode: {e}")))
             return
         query.reply(self.keys.episodes, encode(reply))
 
@@ -216,12 +217,13 @@ class ReplayService:
             batch = self.sample(request)
         except WireError as e:
             self.metrics.malformed.inc()
-            query.reply_err(f"malformed sample request: {e}")
+            query.reply_err(encode(Refusal.of("malformed", f"malformed sample request: {e}")))
             return
         except Refused as e:
             if e.malformed:
                 self.metrics.malformed.inc()
-            query.reply_err(e.reason)
+            reason, _, detail = e.reason.partition(": ")
+            query.reply_err(encode(Refusal.of(reason, detail)))
             return
         query.reply(self.keys.sample, encode(batch))
 
