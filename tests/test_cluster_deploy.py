@@ -39,6 +39,7 @@ def test_dashboard_queries_exported_metrics() -> None:
     for panel in ("env steps/s", "replay fill", "loss", "updates/s", "policy lag", "actors alive"):
         assert panel in titles
     assert "success rate per end goal" in titles and "restarts" in titles
+    assert "greedy evaluation per end goal" in titles and "updates per env step" in titles
     ids = [panel["id"] for panel in dashboard["panels"]]
     assert len(ids) == len(set(ids))
 
