@@ -96,8 +96,10 @@ def up(
     ] = False,
     root: RootOption = Path("runs"),
 ) -> None:
-    """Launch replay, learner and N actors; supervise, restart and show them until the
-    run's env-step budget is spent (then evaluated) or Ctrl-C."""
+    """Launch replay, learner and N actors; supervise them until the budget is spent.
+
+    The run stops by itself after its final evaluation at run.env_steps (or --steps), or
+    earlier on Ctrl-C; crashed actors are restarted."""
     from rich.console import Console
 
     from common.run_dir import RunDir
@@ -221,7 +223,8 @@ def secret(
     run: RunOption = "local",
     root: RootOption = Path("runs"),
 ) -> None:
-    """Make the run's secret (runs/<name>/secret.key, mode 0600) if absent and print its path:
+    """Make the run's secret (runs/<name>/secret.key, mode 0600) if absent; print its path.
+
     `gspl learner`, `gspl serve` and `gspl actor` need it; `gspl up` makes it itself."""
     from common.run_dir import RunDir
     from common.run_secret import SecretError, create_secret

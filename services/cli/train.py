@@ -34,7 +34,7 @@ def train(
     resume: Annotated[bool, typer.Option("--resume", help="Continue runs/<name>/.")] = False,
     root: Annotated[Path, typer.Option("--root", help="Folder of runs.")] = Path("runs"),
 ) -> None:
-    """Train in one process: several simulators stepped in turn, DDQN on the UNet."""
+    """Train in one process: the cluster's actor 0, replay core and learner in turn."""
     from common.run_dir import RunDir
 
     flags = {
@@ -86,7 +86,7 @@ def evaluate(
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the JSON report only.")] = False,
 ) -> None:
-    """Run a checkpoint greedily over a goal set and report per-goal success and progress."""
+    """Evaluate a checkpoint over a goal set: per-goal success and progress."""
     if (max_height is None) == (goals is None):
         raise _fail("give exactly one of --max-height H or --goals SET")
     from services.cli.train_progress import run_evaluation
