@@ -52,6 +52,7 @@ class RunRecorder:
         background: bool = False,
     ) -> None:
         self.cfg, self.run, self.evaluate = cfg, run, evaluate
+        self.epsilon = epsilon_schedule(cfg)
         self.metrics, self.background = metrics, background
         self.started = time.monotonic()
         self.last_log_steps = -1
@@ -76,7 +77,7 @@ class RunRecorder:
             self.next_eval = (steps // every + 1) * every if every else None
         if self.metrics is not None:
             self.metrics.run_env_steps.set(steps)
-            self.metrics.epsilon.set(epsilon_schedule(self.cfg)(steps))
+            self.metrics.epsilon.set(self.epsilon(steps))
             self.metrics.updates_per_env_step.set(self._ratio(learner, steps))
             self.metrics.run_env_steps_per_s.set(self._sps(steps))
         record = None
@@ -103,7 +104,7 @@ class RunRecorder:
             "updates": learner.updates,
             "target_syncs": learner.target_syncs,
             "replay_episodes": status.stored_episodes,
-            "charts/epsilon": round(epsilon_schedule(self.cfg)(status.env_steps), 4),
+            "charts/epsilon": round(self.epsilon(status.env_steps), 4),
             "charts/SPS": round(self._sps(status.env_steps), 2),
             "charts/updates_per_env_step": round(self._ratio(learner, status.env_steps), 4),
             "charts/success_rate": _fraction(status.recent_success),

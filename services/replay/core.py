@@ -52,12 +52,12 @@ RESTORING_RETRY_S = 0.5
 
 
 class Refused(Exception):
-    """A sample request answered with a reason instead of data."""
+    """A sample request answered with a reason (``common.wire.REFUSAL_REASONS``) and a
+    detail instead of data; ``malformed`` requests are also counted as such."""
 
-    def __init__(self, reason: str, malformed: bool = False) -> None:
-        super().__init__(reason)
-        self.reason = reason
-        self.malformed = malformed
+    def __init__(self, reason: str, detail: str = "", malformed: bool = False) -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason, self.detail, self.malformed = reason, detail, malformed
 
 
 def insert_slack_steps(cfg: Config) -> int:

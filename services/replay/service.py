@@ -96,7 +96,8 @@ class ReplayService:
         """One batch for a request; raises Refused with the protocol's reason."""
         n = request.batch_size
         if n > MAX_SAMPLE_BATCH:
-            raise Refused(f"bad_request: batch_size {n} exceeds {MAX_SAMPLE_BATCH}", True)
+            detail = f"batch_size {n} exceeds {MAX_SAMPLE_BATCH}"
+            raise Refused("bad_request", detail, malformed=True)
         try:
             batch = self.core.sample(n)
         except Refused as e:
@@ -222,8 +223,7 @@ class ReplayService:
         except Refused as e:
             if e.malformed:
                 self.metrics.malformed.inc()
-            reason, _, detail = e.reason.partition(": ")
-            query.reply_err(encode(Refusal.of(reason, detail)))
+            query.reply_err(encode(Refusal.of(e.reason, e.detail)))
             return
         query.reply(self.keys.sample, encode(batch))
 
