@@ -1,57 +1,68 @@
 """The abstraction function: true block poses -> (structure index, clutter flag).
 
-Rules (PAPER.md, with the decisions this module takes; distances in metres):
+The rules are the reference implementation's (PAPER.md, "Exact abstraction rules of
+the reference"). b = 0.03 m is the block size; every distance is 2-D, in xy; a
+block's xy box is the bounding box of its vertices.
 
-- Only blocks whose xy bounding box overlaps the platform's (by more than ``TOL``
-  on both axes) count; every other block is supply and is ignored.
-- A counted block must lie on the platform: its xy bounding box inside the
-  platform's (``TOL`` allowed); otherwise it is over the edge and dirties its layer.
-- Layer of a block = round((z - 0.015 - 0.01) / 0.03) with z its centre height
-  (clamped at 0 for blocks leaning below the platform top).
-- A block is tilted when its upright axis is more than ``TILT_MAX`` (0.2 rad) from
-  vertical (any face up for a cube, a long side down for a brick, the base down for
-  roofs, either end down for a cylinder); it is rotated when its yaw (modulo its
-  symmetry: 90 deg for cubes, 180 deg for bricks and roofs, none for cylinders) is
-  ``YAW_MAX`` (0.4 rad) or more. Either dirties its layer.
-- Across the platform (x) a block only has to stay inside it, as in the reference;
-  the side and centre rules below are along the platform (y).
-- One cube (or cylinder) is left (smaller y, ``c__``) or right (``__c``) by the sign
-  of its y offset from the centre y = -0.075, which must be at least 1.5 cm. A
-  brick or roof must be within 1.5 cm of the centre in y. Two cubes are 3.3..6.75 cm
-  apart, one on each side of the centre. Above a two-cube layer, each cube within
-  7.5 mm (xy) of a cube below.
-- Three or more blocks in a layer, mixed kinds, two blocks of a kind that does not
-  pair, a kind without a layer in the graph's alphabet, an empty layer below a full
-  one, or a stack the graph does not contain: the layer is dirty.
+- Platform: a block whose xy box lies inside the platform's is on the platform.
+  A block whose box overlaps the platform shrunk by 0.25b (7.5 mm) on every side
+  but is not inside it is over the edge: it sets the flag and is left out of the
+  layers. Every other block is supply and is ignored (``touches_platform`` is the
+  overlap test).
+- Layer of a block on the platform = round((z - 0.5b - 0.01) / b), z its centre
+  height (Python's round; a negative layer, which only a block sunk into the
+  platform could give, counts as layer 0).
+- Layers are read bottom up. Reading stops at the first layer that is empty, that
+  breaks a rule below (the layer is flagged and not read), or after a layer that is
+  not buildable (a single cube, a roof; ``c_c``, ``_b_`` and ``y_y`` are buildable,
+  as the graph's alphabet says) or that reaches the height limit. Any block above
+  the last layer read sets the flag.
+- Height limit: ``max_height`` when given, else the graph's ``max_height`` (its
+  tallest structure; 5 for the paper's graph).
+- The footprint (x, y, yaw) starts as the platform centre with yaw 0. Only layer 0
+  replaces it: a brick or roof by its own centre and yaw (the yaw of its long axis,
+  taken modulo a half turn since the block is symmetric under one; upright blocks
+  give their Euler yaw), a valid pair by the mean of the two centres with yaw
+  -atan(dx/dy) of their offset (dx, dy).
+- One cube (or cylinder): left (``c__``) when its offset from the footprint centre
+  along the footprint's y axis (-sin yaw, cos yaw) is negative, else right
+  (``__c``). At layer 0 any position counts; above a brick its centre must be at
+  least 0.5b from the brick's centre; above a pair, within 0.25b of one of the two.
+- Two cubes (or cylinders): 1.1b < distance < 2.25b and |atan(dx/dy)| < 0.4 rad for
+  their offset (dx, dy); above a pair, each within 0.25b of a block of that pair.
+- A brick or roof (either roof): within 0.5b of the footprint centre (always true
+  at layer 0, where it sets the footprint).
+- Anything else flags its layer: three or more blocks, two kinds, two blocks of a
+  kind that does not pair, a kind without a layer in the graph's alphabet.
+- There is no tilt, toppling or per-block yaw test: a tilted block is read by its
+  centre and xy box like any other.
 
-The result's structure is the longest clean prefix of layers, bottom up (the whole
-stack when nothing is dirty); the flag is set when any layer is dirty. Progress
-counts the blocks of that prefix, so a cluttered platform still credits the clean
-layers below the clutter.
+The structure is the layers read; the flag is set by a flagged layer, a block over
+the edge or a block above the last layer read. ``Reading.reason`` says why in words.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from common.goal_graph import PAIRED_BLOCKS, AbstractState, GoalGraph, StructureError
+from common.goal_graph import PAIRED_BLOCKS, AbstractState, GoalGraph
 from services.actor import geometry as g
 
-TOL = 0.001
-CENTRE_TOL = 0.015
-SIDE_MIN = 0.015
-PAIR_DISTANCE = (0.033, 0.0675)
-STACK_TOL = 0.0075
-TILT_MAX = 0.2
-YAW_MAX = 0.4
+B = g.LAYER_HEIGHT  # block size b
+EDGE_MARGIN = 0.25 * B  # the platform shrunk by this much decides what counts
+STACK_TOL = 0.25 * B  # a cube above a pair: within this of a cube below
+CENTRE_TOL = 0.5 * B  # brick/roof to the footprint; single cube away from a brick's centre
+PAIR_DISTANCE = (1.1 * B, 2.25 * B)  # exclusive bounds
+PAIR_ANGLE_MAX = 0.4  # rad, exclusive
 
 
 @dataclass(frozen=True)
 class Reading:
-    """The abstraction of a scene: its abstract state, clean layer names and why it is flagged."""
+    """The abstraction of a scene: its abstract state, the layers read and why it is flagged."""
 
     state: AbstractState
     layers: tuple[str, ...]
@@ -59,10 +70,15 @@ class Reading:
 
 
 @dataclass(frozen=True)
-class _Placed:
-    kind: str
+class _Frame:
+    """The reference's footprint: a centre (x, y) and a yaw."""
+
     xy: np.ndarray
-    problem: str
+    yaw: float
+
+    @property
+    def y_axis(self) -> np.ndarray:
+        return np.array([-math.sin(self.yaw), math.cos(self.yaw)])
 
 
 def footprint(pose: g.BlockPose) -> tuple[float, float, float, float]:
@@ -72,58 +88,40 @@ def footprint(pose: g.BlockPose) -> tuple[float, float, float, float]:
 
 
 def touches_platform(pose: g.BlockPose) -> bool:
-    """True when the block's xy bounding box overlaps the platform's by more than TOL."""
-    x0, x1, y0, y1 = footprint(pose)
-    ox = min(x1, g.PLATFORM_X[1]) - max(x0, g.PLATFORM_X[0])
-    oy = min(y1, g.PLATFORM_Y[1]) - max(y0, g.PLATFORM_Y[0])
-    return ox > TOL and oy > TOL
-
-
-def _inside_platform(pose: g.BlockPose) -> bool:
+    """True when the block counts for the abstraction: its xy box overlaps the platform
+    shrunk by ``EDGE_MARGIN`` on every side."""
     x0, x1, y0, y1 = footprint(pose)
     return (
-        x0 >= g.PLATFORM_X[0] - TOL
-        and x1 <= g.PLATFORM_X[1] + TOL
-        and y0 >= g.PLATFORM_Y[0] - TOL
-        and y1 <= g.PLATFORM_Y[1] + TOL
+        x0 < g.PLATFORM_X[1] - EDGE_MARGIN
+        and x1 > g.PLATFORM_X[0] + EDGE_MARGIN
+        and y0 < g.PLATFORM_Y[1] - EDGE_MARGIN
+        and y1 > g.PLATFORM_Y[0] + EDGE_MARGIN
     )
 
 
-def _wrap(angle: float, period: float) -> float:
-    return (angle + period / 2) % period - period / 2
+def on_platform(pose: g.BlockPose) -> bool:
+    """True when the block's xy box lies inside the platform's."""
+    x0, x1, y0, y1 = footprint(pose)
+    return (
+        x0 >= g.PLATFORM_X[0]
+        and x1 <= g.PLATFORM_X[1]
+        and y0 >= g.PLATFORM_Y[0]
+        and y1 <= g.PLATFORM_Y[1]
+    )
 
 
-def tilt_and_yaw(kind: str, rotation: np.ndarray) -> tuple[bool, float]:
-    """(tilted, |yaw error|) of a block under the rules of this module."""
-    up = rotation[2]  # z component of each body axis
-    cos_max, sin_max = np.cos(TILT_MAX), np.sin(TILT_MAX)
-    if kind == "cube":
-        tilted = np.abs(up).max() < cos_max
-        axis = int(np.argmin(np.abs(up)))
-        yaw = _wrap(np.arctan2(rotation[1, axis], rotation[0, axis]), np.pi / 2)
-    elif kind == "cylinder":
-        tilted, yaw = abs(up[2]) < cos_max, 0.0
-    else:
-        if kind == "brick":
-            tilted = abs(up[1]) > sin_max or max(abs(up[0]), abs(up[2])) < cos_max
-        else:
-            tilted = up[2] < cos_max
-        yaw = _wrap(np.arctan2(rotation[1, 1], rotation[0, 1]) - np.pi / 2, np.pi)
-    return bool(tilted), abs(float(yaw))
+def pair_angle(offset: np.ndarray) -> float:
+    """atan(dx/dy) of a pair's offset (dx, dy): 0 for a pair along y (pi/2 when dy = 0)."""
+    dx, dy = float(offset[0]), float(offset[1])
+    return math.atan(dx / dy) if dy != 0.0 else math.pi / 2
 
 
-def _placed(pose: g.BlockPose) -> _Placed:
-    xy = np.asarray(pose.position[:2], dtype=float)
-    tilted, yaw = tilt_and_yaw(pose.kind, pose.rotation)
-    if not _inside_platform(pose):
-        problem = f"{pose.kind} over the platform edge"
-    elif tilted:
-        problem = f"{pose.kind} tilted"
-    elif yaw >= YAW_MAX:
-        problem = f"{pose.kind} rotated {yaw:.2f} rad"
-    else:
-        problem = ""
-    return _Placed(pose.kind, xy, problem)
+def block_yaw(pose: g.BlockPose) -> float:
+    """Yaw of a block's long (body y) axis, in [-pi/2, pi/2): its Euler yaw when upright,
+    taken modulo a half turn."""
+    axis = pose.rotation[:, 1]
+    yaw = math.atan2(-float(axis[0]), float(axis[1]))
+    return (yaw + math.pi / 2) % math.pi - math.pi / 2
 
 
 class _Alphabet:
@@ -135,86 +133,119 @@ class _Alphabet:
             left, right = name[0] != "_", name[-1] != "_"
             side = "both" if left and right else "left" if left else "right" if right else "centre"
             self.names[(layer.block, side)] = name
-        self.pair_layers = {n for (_, side), n in self.names.items() if side == "both"}
+
+
+def _dist(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a - b))
 
 
 def _classify(
-    blocks: list[_Placed], below: list[_Placed], below_name: str | None, alphabet: _Alphabet
-) -> tuple[str | None, str]:
-    """(layer name, '') or (None, why the layer is dirty)."""
-    kinds = {b.kind for b in blocks}
-    if len(kinds) > 1:
-        return None, f"mixed kinds {sorted(kinds)} in one layer"
-    kind = blocks[0].kind
+    k: int, blocks: list[g.BlockPose], below: list[g.BlockPose], frame: _Frame, alphabet: _Alphabet
+) -> tuple[str | None, str, _Frame]:
+    """(layer name, '', footprint) or (None, why the layer is flagged, footprint)."""
+    kinds = sorted({b.kind for b in blocks})
     if len(blocks) > 2:
-        return None, f"{len(blocks)} blocks in one layer"
-    centre_y = g.PLATFORM_CENTER[1]
+        return None, f"{len(blocks)} blocks in one layer", frame
+    if len(kinds) > 1:
+        return None, f"two kinds ({', '.join(kinds)}) in one layer", frame
+    kind = kinds[0]
+    xy = [np.asarray(b.position[:2], dtype=float) for b in blocks]
+    below_xy = [np.asarray(b.position[:2], dtype=float) for b in below]
     if kind in PAIRED_BLOCKS:
-        if below_name in alphabet.pair_layers:
-            for b in blocks:
-                gap = min(float(np.linalg.norm(b.xy - s.xy)) for s in below)
-                if gap > STACK_TOL:
-                    return None, f"{kind} {gap:.4f} m from the block below"
         if len(blocks) == 1:
-            dy = float(blocks[0].xy[1] - centre_y)
-            if abs(dy) < SIDE_MIN:
-                return None, f"single {kind} {abs(dy):.3f} m from the centre (needs {SIDE_MIN})"
-            side = "left" if dy < 0 else "right"
+            if len(below_xy) == 2:
+                gap = min(_dist(xy[0], s) for s in below_xy)
+                if gap > STACK_TOL:
+                    return None, f"{kind} {gap * 1000:.1f} mm from the pair below (max 7.5)", frame
+            elif len(below_xy) == 1:
+                off = _dist(xy[0], below_xy[0])
+                if off < CENTRE_TOL:
+                    why = f"{kind} {off * 1000:.1f} mm from the centre of the block below (min 15)"
+                    return None, why, frame
+            side = "left" if float(np.dot(xy[0] - frame.xy, frame.y_axis)) < 0 else "right"
         else:
-            a, b = sorted(blocks, key=lambda p: float(p.xy[1]))
-            dist = float(np.linalg.norm(a.xy - b.xy))
-            if not PAIR_DISTANCE[0] <= dist <= PAIR_DISTANCE[1]:
-                return None, f"two {kind}s {dist:.4f} m apart (needs {PAIR_DISTANCE})"
-            if not a.xy[1] < centre_y < b.xy[1]:
-                return None, f"two {kind}s on one side of the centre"
+            offset = xy[1] - xy[0]
+            dist = float(np.linalg.norm(offset))
+            if not PAIR_DISTANCE[0] < dist < PAIR_DISTANCE[1]:
+                return None, f"two {kind}s {dist * 1000:.1f} mm apart (needs 33..67.5)", frame
+            angle = pair_angle(offset)
+            if not abs(angle) < PAIR_ANGLE_MAX:
+                return None, f"two {kind}s at {abs(angle):.2f} rad to y (max 0.4)", frame
+            if len(below_xy) == 2:
+                for p in xy:
+                    gap = min(_dist(p, s) for s in below_xy)
+                    if gap > STACK_TOL:
+                        why = f"{kind} {gap * 1000:.1f} mm from the pair below (max 7.5)"
+                        return None, why, frame
+            if k == 0:
+                frame = _Frame((xy[0] + xy[1]) / 2, -angle)
             side = "both"
     else:
         if len(blocks) > 1:
-            return None, f"{len(blocks)} {kind}s in one layer"
-        dy = abs(float(blocks[0].xy[1] - centre_y))
-        if dy >= CENTRE_TOL:
-            return None, f"{kind} {dy:.3f} m off the centre (needs < {CENTRE_TOL})"
+            return None, f"two {kind}s in one layer", frame
+        if k == 0:
+            frame = _Frame(xy[0], block_yaw(blocks[0]))
+        else:
+            off = _dist(xy[0], frame.xy)
+            if off > CENTRE_TOL:
+                return None, f"{kind} {off * 1000:.1f} mm from the footprint (max 15)", frame
         side = "centre"
     name = alphabet.names.get((kind, side))
     if name is None:
-        return None, f"no layer for {kind} ({side}) in this graph"
-    return name, ""
+        return None, f"no layer for {kind} ({side}) in this graph", frame
+    return name, "", frame
 
 
-def read_structure(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> Reading:
-    """The abstraction of ``poses`` (the held block excluded) with the reason for a flag."""
-    layers: dict[int, list[_Placed]] = {}
+def read_structure(
+    graph: GoalGraph, poses: Sequence[g.BlockPose], max_height: int | None = None
+) -> Reading:
+    """The abstraction of ``poses`` (the held block excluded) with the reason for a flag;
+    ``max_height`` is the height limit (default: the graph's)."""
+    limit = graph.max_height if max_height is None else max_height
+    if not 1 <= limit <= graph.max_height:
+        raise ValueError(f"max_height must be in 1..{graph.max_height}, got {limit}")
+    layers: dict[int, list[g.BlockPose]] = {}
+    edge: list[g.BlockPose] = []
     for pose in poses:
-        if touches_platform(pose):
-            layer = max(0, g.layer_of(float(pose.position[2])))
-            layers.setdefault(layer, []).append(_placed(pose))
+        if not touches_platform(pose):
+            continue
+        if not on_platform(pose):
+            edge.append(pose)
+            continue
+        layers.setdefault(max(0, g.layer_of(float(pose.position[2]))), []).append(pose)
     alphabet = _Alphabet(graph)
+    frame = _Frame(np.array(g.PLATFORM_CENTER, dtype=float), 0.0)
     names: list[str] = []
-    reason = ""
-    for k in range(max(layers, default=-1) + 1):
+    reasons: list[str] = []
+    stop = f"the height limit is {limit}"
+    for k in range(limit):
         blocks = layers.get(k, [])
         if not blocks:
-            reason = f"layer {k + 1} is empty under layer {k + 2}"
+            stop = f"layer {k + 1} is empty"
             break
-        problems = [b.problem for b in blocks if b.problem]
-        if problems:
-            reason = f"layer {k + 1}: {problems[0]}"
-            break
-        below = layers.get(k - 1, [])
-        name, why = _classify(blocks, below, names[-1] if names else None, alphabet)
+        name, why, frame = _classify(k, blocks, layers.get(k - 1, []), frame, alphabet)
         if name is None:
-            reason = f"layer {k + 1}: {why}"
-            break
-        try:
-            graph.index(tuple(names + [name]))
-        except StructureError as exc:
-            reason = f"layer {k + 1}: {exc}"
+            reasons.append(f"layer {k + 1}: {why}")
             break
         names.append(name)
-    state = AbstractState(graph.index(tuple(names)), bool(reason))
-    return Reading(state, tuple(names), reason)
+        if not graph.layers[name].buildable:
+            stop = f"{name} in layer {k + 1} is not buildable"
+            break
+    if not reasons:
+        above = sorted((k, p.kind) for k, ps in layers.items() if k >= len(names) for p in ps)
+        if above:
+            k, kind = above[0]
+            more = f" and {len(above) - 1} more" if len(above) > 1 else ""
+            reasons.append(f"{kind} in layer {k + 1}{more} above the layers read ({stop})")
+    if edge:
+        more = f" and {len(edge) - 1} more" if len(edge) > 1 else ""
+        reasons.append(f"{edge[0].kind}{more} over the platform edge")
+    state = AbstractState(graph.index(tuple(names)), bool(reasons))
+    return Reading(state, tuple(names), "; ".join(reasons))
 
 
-def abstract_state(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> AbstractState:
+def abstract_state(
+    graph: GoalGraph, poses: Sequence[g.BlockPose], max_height: int | None = None
+) -> AbstractState:
     """(structure index, flag) of ``poses`` under the rules of this module."""
-    return read_structure(graph, poses).state
+    return read_structure(graph, poses, max_height).state
