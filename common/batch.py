@@ -15,7 +15,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from common.episode import HEIGHTMAP_MAX_M, HEIGHTMAP_SIZE, IN_HAND_MAX_M, IN_HAND_SIZE, dequantize
+from common.episode import HEIGHTMAP_SIZE, IN_HAND_MAX_M, IN_HAND_SIZE, dequantize
 
 
 @dataclass
@@ -50,8 +50,9 @@ class TensorBatch:
     next_state_goal: torch.Tensor
 
 
-def batch_to_tensors(batch: Batch, device: torch.device) -> TensorBatch:
-    """Dequantize the images to metres and move every array to ``device``."""
+def batch_to_tensors(batch: Batch, device: torch.device, heightmap_max_m: float) -> TensorBatch:
+    """Dequantize the images to metres (heightmaps stored over 0..``heightmap_max_m``) and
+    move every array to ``device``."""
 
     def image(a: np.ndarray, max_m: float) -> torch.Tensor:
         return torch.from_numpy(dequantize(a, max_m)).unsqueeze(1).to(device)
@@ -60,13 +61,13 @@ def batch_to_tensors(batch: Batch, device: torch.device) -> TensorBatch:
         return torch.from_numpy(a).to(device)
 
     return TensorBatch(
-        heightmap=image(batch.heightmap, HEIGHTMAP_MAX_M),
+        heightmap=image(batch.heightmap, heightmap_max_m),
         in_hand=image(batch.in_hand, IN_HAND_MAX_M),
         holding=plain(batch.holding),
         state_goal=plain(batch.state_goal),
         action=plain(batch.action),
         reward=plain(batch.reward),
-        next_heightmap=image(batch.next_heightmap, HEIGHTMAP_MAX_M),
+        next_heightmap=image(batch.next_heightmap, heightmap_max_m),
         next_in_hand=image(batch.next_in_hand, IN_HAND_MAX_M),
         next_holding=plain(batch.next_holding),
         next_state_goal=plain(batch.next_state_goal),

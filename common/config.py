@@ -15,6 +15,11 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from common.episode import reference_heightmap_max_m
+
+INITIALISATIONS = ("xavier", "torch")
+"""``model.init`` choices, as ``common.model`` implements them."""
+
 
 @dataclass
 class RunConfig:
@@ -58,6 +63,8 @@ class ModelConfig:
     """The UNet Q-network."""
 
     width: float = 1.0  # channel multiplier; 1.0 is the paper's ~10.3 M parameters
+    heightmap_max_m: float = 0.0  # top of the heightmap's range; 0 = 0.01 + 0.03 * max_height
+    init: str = "xavier"  # xavier: Xavier-normal convs (the reference) | torch: PyTorch's default
 
 
 @dataclass
@@ -204,13 +211,16 @@ def resolve_derived(cfg: Config) -> Config:
     - run.env_steps 0 -> 50_000 * run.max_height (the paper's budget per unit of height)
     - policy.eps_anneal_steps 0 -> run.env_steps (epsilon anneals over the whole run)
     - replay.samples_per_insert 0 -> learner.batch_size * learner.updates_per_env_step
+    - model.heightmap_max_m 0 -> the reference's range for run.max_height
     """
     env_steps = cfg.run.env_steps or 50_000 * cfg.run.max_height
     anneal = cfg.policy.eps_anneal_steps or env_steps
     spi = cfg.replay.samples_per_insert or cfg.learner.batch_size * cfg.learner.updates_per_env_step
+    heightmap_max_m = cfg.model.heightmap_max_m or reference_heightmap_max_m(cfg.run.max_height)
     return replace(
         cfg,
         run=replace(cfg.run, env_steps=env_steps),
+        model=replace(cfg.model, heightmap_max_m=heightmap_max_m),
         policy=replace(cfg.policy, eps_anneal_steps=anneal),
         replay=replace(cfg.replay, samples_per_insert=float(spi)),
     )
@@ -460,6 +470,8 @@ _RULES: dict[str, Rule] = {
     "policy.random_pixel_prob": _PROBABILITY,
     "policy.subgoal_max_steps": _positive,
     "model.width": _positive,
+    "model.heightmap_max_m": _at_least(0),
+    "model.init": _one_of(*INITIALISATIONS),
     "learner.batch_size": _positive,
     "learner.lr": _positive,
     "learner.gamma": _PROBABILITY,

@@ -1,11 +1,13 @@
 """Observations and episodes: the records actors produce and replay stores.
 
-Images travel and are stored as uint8: the heightmap over 0..HEIGHTMAP_MAX_M metres,
-the in-hand image over 0..IN_HAND_MAX_M metres. An episode of T steps holds T+1
-observations (the first after reset, one after each action) with the abstract state
-of each, and T actions with the subgoal pursued at each step. Rewards are not
-stored: they follow from the abstract state reached and whatever goal the step is
-labelled with (the subgoal for the method, the end goal for UVFA), see ``reached``.
+Images travel and are stored as uint8: the heightmap over 0..``model.heightmap_max_m``
+metres (by default the reference's range for the run's max height,
+``reference_heightmap_max_m``), the in-hand image over 0..IN_HAND_MAX_M metres. An
+episode of T steps holds T+1 observations (the first after reset, one after each
+action) with the abstract state of each, and T actions with the subgoal pursued at
+each step. Rewards are not stored: they follow from the abstract state reached and
+whatever goal the step is labelled with (the subgoal for the method, the end goal for
+UVFA), see ``reached``.
 """
 
 from __future__ import annotations
@@ -16,8 +18,17 @@ import numpy as np
 
 HEIGHTMAP_SIZE = 90
 IN_HAND_SIZE = 24
-HEIGHTMAP_MAX_M = 0.16
 IN_HAND_MAX_M = 0.03
+PLATFORM_TOP_M = 0.01
+BLOCK_SIZE_M = 0.03
+
+
+def reference_heightmap_max_m(max_height: int) -> float:
+    """The reference's heightmap range for goals of ``max_height`` layers: the platform
+    top plus one block per layer (0.04 m at height 1, 0.16 m at height 5)."""
+    if max_height < 1:
+        raise ValueError(f"max_height must be >= 1, got {max_height}")
+    return PLATFORM_TOP_M + BLOCK_SIZE_M * max_height
 
 
 def max_episode_steps(subgoal_max_steps: int, max_height: int) -> int:

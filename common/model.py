@@ -2,18 +2,33 @@
 
 Inputs are the 90x90 heightmap and the 24x24 in-hand image in metres (float), the
 concatenated current/goal abstract-state encoding (``GoalGraph.encode_pair``) and the
-holding flag. The network scales the images itself to 0..1 by fixed constants
-(``HEIGHTMAP_SCALE_M``, ``IN_HAND_SCALE_M``, the ranges images are stored over), so every
-caller passes metres and nothing else normalises.
+holding flag. The network scales the images itself to 0..1 by the ranges they are stored
+over (``heightmap_max_m``, given at construction, and ``IN_HAND_MAX_M``), so every caller
+passes metres and nothing else normalises.
 
-Layout at width 1 (channels@pixels): heightmap encoder 32@90, 64@45, 128@22; the
-state+goal MLP (2*state_size -> 256 -> 32) broadcast and concatenated at 22x22; then
-256@11 and 512@5. The in-hand encoder (a valid 3x3 convolution, then 32@22, 64@11,
-256@5) and a second MLP (-> 64, broadcast) join the 512@5 map. A bilinear decoder with
-skip connections climbs back to 32@90, and two 1x1 heads give the pick map (channel 0)
-and the place map (channel 1); the holding flag selects the head. Residual blocks,
-ReLU, no normalisation layers and no biases. Weights and activations are kept
-channels-last, which makes the CPU convolutions about a quarter faster.
+Layout at width 1 (channels@pixels; "res a->b" is a residual block), which follows the
+reference implementation and has 10,293,218 parameters for the 157-entry state:
+
+- heightmap encoder: 3x3 conv 1->32 + ReLU, res 32->32 (@90); max-pool, res 32->64
+  (@45); max-pool, res 64->128 (@22); concatenate 32 channels of the first state+goal
+  MLP (2*state_size -> 256 -> 32, broadcast); max-pool, res 160->256 (@11); max-pool,
+  res 256->512 and a 1x1 conv 512->256 (@5).
+- in-hand encoder: 3x3 convs 1->64 (stride 2, pad 1; 24 -> 12), 64->128 (stride 2, no
+  pad; -> 5), 128->256 (pad 1), each followed by a ReLU.
+- bottleneck @5: heightmap 256 + in-hand 256 + the second MLP's 64 (2*state_size ->
+  256 -> 64, broadcast), res 576->256.
+- decoder: each step concatenates the encoder's skip map with the bilinearly upsampled
+  lower map: res 512->256 and 1x1 ->128 (@11), res 256->128 and 1x1 ->64 (@22; the skip
+  is the 128-channel map before the goal channels), res 128->64 and 1x1 ->32 (@45), res
+  64->32 (@90); then two 1x1 heads 32->1, the pick map (channel 0) and the place map
+  (channel 1); the holding flag selects the head.
+
+A residual block is 3x3 conv, ReLU, 3x3 conv, plus the input (or its 1x1 projection when
+the channel count changes), then ReLU. Both MLPs end in a ReLU. The first heightmap conv,
+the in-hand convs, the MLPs and the heads have biases; the UNet body has none, and there
+are no normalisation layers. Every conv weight is Xavier-normal and every conv bias zero;
+the Linear layers keep PyTorch's default initialisation (as the reference does). Weights
+and activations are kept channels-last, which makes the CPU convolutions faster.
 
 Pixel indexing follows the heightmap array: ``qmap[b, px, py]`` is the value of acting
 at heightmap pixel ``[px, py]`` (px along x, py along y).
@@ -26,10 +41,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from common.episode import HEIGHTMAP_MAX_M, HEIGHTMAP_SIZE, IN_HAND_MAX_M, IN_HAND_SIZE
+from common.config import INITIALISATIONS, ModelConfig
+from common.episode import HEIGHTMAP_SIZE, IN_HAND_MAX_M, IN_HAND_SIZE
 
-HEIGHTMAP_SCALE_M = HEIGHTMAP_MAX_M
-IN_HAND_SCALE_M = IN_HAND_MAX_M
 PICK_HEAD, PLACE_HEAD = 0, 1
 
 
@@ -46,18 +60,22 @@ def torch_device(name: str) -> torch.device:
     raise ValueError(f"unknown device {name!r} (expected auto, cpu, cuda or cuda:N)")
 
 
-def _conv3(cin: int, cout: int, padding: int = 1) -> nn.Conv2d:
-    return nn.Conv2d(cin, cout, 3, padding=padding, bias=False)
+def _conv3(cin: int, cout: int) -> nn.Conv2d:
+    return nn.Conv2d(cin, cout, 3, padding=1, bias=False)
+
+
+def _conv1(cin: int, cout: int) -> nn.Conv2d:
+    return nn.Conv2d(cin, cout, 1, bias=False)
 
 
 class ResidualBlock(nn.Module):
-    """Two 3x3 convolutions with a ReLU between and an identity (or 1x1) shortcut."""
+    """3x3 conv, ReLU, 3x3 conv, plus an identity (or bias-free 1x1) shortcut, then ReLU."""
 
     def __init__(self, cin: int, cout: int) -> None:
         super().__init__()
         self.conv1 = _conv3(cin, cout)
         self.conv2 = _conv3(cout, cout)
-        self.shortcut = nn.Identity() if cin == cout else nn.Conv2d(cin, cout, 1, bias=False)
+        self.shortcut = nn.Identity() if cin == cout else _conv1(cin, cout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out = self.conv2(F.relu(self.conv1(x)))
@@ -65,12 +83,7 @@ class ResidualBlock(nn.Module):
 
 
 def _mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Linear(cin, hidden, bias=False),
-        nn.ReLU(),
-        nn.Linear(hidden, cout, bias=False),
-        nn.ReLU(),
-    )
+    return nn.Sequential(nn.Linear(cin, hidden), nn.ReLU(), nn.Linear(hidden, cout), nn.ReLU())
 
 
 def _broadcast(features: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -78,46 +91,86 @@ def _broadcast(features: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return features[:, :, None, None].expand(-1, -1, like.shape[2], like.shape[3])
 
 
-def _up(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    return F.interpolate(x, size=like.shape[2:], mode="bilinear", align_corners=False)
+def _up_cat(skip: torch.Tensor, lower: torch.Tensor) -> torch.Tensor:
+    """The skip map and the lower map upsampled (bilinear) to its size, along channels."""
+    up = F.interpolate(lower, size=skip.shape[2:], mode="bilinear", align_corners=False)
+    return torch.cat([skip, up], dim=1)
+
+
+def _initialise(model: nn.Module, init: str) -> None:
+    """``xavier``: Xavier-normal weights and zero biases for every conv, as the reference;
+    ``torch``: PyTorch's defaults everywhere. Linear layers keep the default either way."""
+    if init not in INITIALISATIONS:
+        raise ValueError(f"init must be one of {INITIALISATIONS}, got {init!r}")
+    if init == "torch":
+        return
+    for m in model.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.xavier_normal_(m.weight)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
 
 
 class QNetwork(nn.Module):
-    """UNet Q-network; ``width`` multiplies every channel count (rounded, at least 4)."""
+    """UNet Q-network; ``width`` multiplies every channel count and MLP hidden size
+    (rounded, at least 4), ``heightmap_max_m`` is the top of the heightmap's range and
+    ``init`` the initialisation (``INITIALISATIONS``); see ``Config.model``."""
 
-    def __init__(self, state_size: int, width: float = 1.0) -> None:
+    @classmethod
+    def from_config(cls, state_size: int, model: ModelConfig) -> QNetwork:
+        """The network a run's resolved ``model`` section describes."""
+        return cls(state_size, model.width, model.heightmap_max_m, model.init)
+
+    def __init__(
+        self, state_size: int, width: float, heightmap_max_m: float, init: str = "xavier"
+    ) -> None:
         super().__init__()
         if state_size < 1:
             raise ValueError(f"state_size must be >= 1, got {state_size}")
         if width <= 0:
             raise ValueError(f"width must be > 0, got {width}")
+        if not heightmap_max_m > 0:
+            raise ValueError(f"heightmap_max_m must be > 0, got {heightmap_max_m}")
         self.state_size = state_size
         self.width = width
+        self.heightmap_max_m = heightmap_max_m
 
         def c(n: int) -> int:
             return max(4, round(n * width))
 
         c32, c64, c128, c256, c512 = c(32), c(64), c(128), c(256), c(512)
         sg_in = 2 * state_size
-        self.stem = _conv3(1, c32)
-        self.enc1 = ResidualBlock(c32, c32)
-        self.enc2 = ResidualBlock(c32, c64)
-        self.enc3 = ResidualBlock(c64, c128)
+        # Heightmap encoder.
+        self.stem = nn.Conv2d(1, c32, 3, padding=1)
+        self.enc1 = ResidualBlock(c32, c32)  # 90
+        self.enc2 = ResidualBlock(c32, c64)  # 45
+        self.enc3 = ResidualBlock(c64, c128)  # 22
         self.goal_mlp = _mlp(sg_in, c256, c32)
-        self.enc4 = ResidualBlock(c128 + c32, c256)
-        self.enc5 = ResidualBlock(c256, c512)
-
-        self.hand_stem = _conv3(1, c32, padding=0)
-        self.hand1 = ResidualBlock(c32, c32)
-        self.hand2 = ResidualBlock(c32, c64)
-        self.hand3 = ResidualBlock(c64, c256)
+        self.enc4 = ResidualBlock(c128 + c32, c256)  # 11
+        self.enc5 = ResidualBlock(c256, c512)  # 5
+        self.enc5_out = _conv1(c512, c256)
+        # In-hand encoder, 24 -> 12 -> 5 -> 5.
+        self.hand = nn.Sequential(
+            nn.Conv2d(1, c64, 3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(c64, c128, 3, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(c128, c256, 3, padding=1),
+            nn.ReLU(),
+        )
         self.hand_goal_mlp = _mlp(sg_in, c256, c64)
-
-        self.dec4 = ResidualBlock(c512 + c256 + c64 + c256, c256)
-        self.dec3 = ResidualBlock(c256 + c128 + c32, c128)
-        self.dec2 = ResidualBlock(c128 + c64, c64)
-        self.dec1 = ResidualBlock(c64 + c32, c32)
-        self.heads = nn.Conv2d(c32, 2, 1, bias=False)
+        self.bottom = ResidualBlock(c256 + c256 + c64, c256)  # 5
+        # Decoder: skip + upsampled lower map.
+        self.dec4 = ResidualBlock(c256 + c256, c256)  # 11
+        self.dec4_out = _conv1(c256, c128)
+        self.dec3 = ResidualBlock(c128 + c128, c128)  # 22
+        self.dec3_out = _conv1(c128, c64)
+        self.dec2 = ResidualBlock(c64 + c64, c64)  # 45
+        self.dec2_out = _conv1(c64, c32)
+        self.dec1 = ResidualBlock(c32 + c32, c32)  # 90
+        self.pick_head = nn.Conv2d(c32, 1, 1)
+        self.place_head = nn.Conv2d(c32, 1, 1)
+        _initialise(self, init)
         self.to(memory_format=torch.channels_last)
 
     def q_maps(
@@ -125,25 +178,24 @@ class QNetwork(nn.Module):
     ) -> torch.Tensor:
         """Both heads, (B, 2, 90, 90): channel 0 the pick map, channel 1 the place map."""
         self._check_inputs(heightmap, in_hand, state_goal)
-        x = (heightmap / HEIGHTMAP_SCALE_M).contiguous(memory_format=torch.channels_last)
-        e1 = self.enc1(self.stem(x))  # 90
+        x = (heightmap / self.heightmap_max_m).clamp(0.0, 1.0)  # as stored: clipped to the range
+        x = x.contiguous(memory_format=torch.channels_last)
+        e1 = self.enc1(F.relu(self.stem(x)))  # 90
         e2 = self.enc2(F.max_pool2d(e1, 2))  # 45
         e3 = self.enc3(F.max_pool2d(e2, 2))  # 22
-        e3 = torch.cat([e3, _broadcast(self.goal_mlp(state_goal), e3)], dim=1)
-        e4 = self.enc4(F.max_pool2d(e3, 2))  # 11
-        e5 = self.enc5(F.max_pool2d(e4, 2))  # 5
+        e3g = torch.cat([e3, _broadcast(self.goal_mlp(state_goal), e3)], dim=1)
+        e4 = self.enc4(F.max_pool2d(e3g, 2))  # 11
+        e5 = self.enc5_out(self.enc5(F.max_pool2d(e4, 2)))  # 5
 
-        h = (in_hand / IN_HAND_SCALE_M).contiguous(memory_format=torch.channels_last)
-        h = self.hand1(self.hand_stem(h))  # 22
-        h = self.hand2(F.max_pool2d(h, 2))  # 11
-        h = self.hand3(F.max_pool2d(h, 2))  # 5
-        bottom = torch.cat([e5, h, _broadcast(self.hand_goal_mlp(state_goal), e5)], dim=1)
+        h = self.hand((in_hand / IN_HAND_MAX_M).contiguous(memory_format=torch.channels_last))
+        goal5 = _broadcast(self.hand_goal_mlp(state_goal), e5)
+        d = self.bottom(torch.cat([e5, h, goal5], dim=1))  # 5
 
-        d = self.dec4(torch.cat([_up(bottom, e4), e4], dim=1))  # 11
-        d = self.dec3(torch.cat([_up(d, e3), e3], dim=1))  # 22
-        d = self.dec2(torch.cat([_up(d, e2), e2], dim=1))  # 45
-        d = self.dec1(torch.cat([_up(d, e1), e1], dim=1))  # 90
-        return self.heads(d)
+        d = self.dec4_out(self.dec4(_up_cat(e4, d)))  # 11
+        d = self.dec3_out(self.dec3(_up_cat(e3, d)))  # 22
+        d = self.dec2_out(self.dec2(_up_cat(e2, d)))  # 45
+        d = self.dec1(_up_cat(e1, d))  # 90
+        return torch.cat([self.pick_head(d), self.place_head(d)], dim=1)
 
     def forward(
         self,

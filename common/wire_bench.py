@@ -18,12 +18,12 @@ from typing import Any
 import numpy as np
 
 from common.episode import (
-    HEIGHTMAP_MAX_M,
     HEIGHTMAP_SIZE,
     IN_HAND_MAX_M,
     IN_HAND_SIZE,
     Episode,
     quantize,
+    reference_heightmap_max_m,
 )
 from common.goal_graph import GoalGraph, default_graph
 from common.wire import EpisodeMessage, decode, encode
@@ -38,6 +38,7 @@ BLOCK_H = 0.03
 ROOF_H = 0.029
 CUBE_PAIR_OFFSET_M = 0.0225
 MISS_PROB = 0.15
+HEIGHTMAP_MAX_M = reference_heightmap_max_m(5)  # height-5 goals, as built below
 FOOTPRINTS = {"cube": (9, 9), "brick": (9, 27), "roof": (9, 25)}
 """Block footprint in pixels (along x, along y)."""
 TARGET_TRANSITIONS_PER_S = 20_000

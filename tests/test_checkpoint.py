@@ -34,11 +34,11 @@ def store_of(seed: int) -> ReplayStore:
 
 def learner_of(seed: int) -> DDQNLearner:
     torch.manual_seed(seed)
-    return DDQNLearner(QNetwork(GRAPH.state_size, width=0.125), CONFIG, CPU)
+    return DDQNLearner(QNetwork(GRAPH.state_size, 0.125, 0.16), CONFIG, CPU)
 
 
 def step(learner: DDQNLearner, store: ReplayStore) -> float:
-    return learner.update(batch_to_tensors(store.sample(8), CPU))["loss"]
+    return learner.update(batch_to_tensors(store.sample(8), CPU, 0.16))["loss"]
 
 
 def test_resume_gives_a_bit_identical_next_update(tmp_path: Path) -> None:

@@ -145,12 +145,12 @@ KEY = RunKey("parts", bytes(range(32)))
 
 
 def _weights(version: int, width: float = 0.125) -> bytes:
-    net = QNetwork(default_graph().state_size, width)
+    net = QNetwork(default_graph().state_size, width, 0.04)
     return KEY.sign(encode(WeightsMessage.from_state_dict(net.state_dict(), version, version * 10)))
 
 
 def test_weights_inbox_keeps_only_newer_valid_weights() -> None:
-    net = QNetwork(default_graph().state_size, 0.125)
+    net = QNetwork(default_graph().state_size, 0.125, 0.04)
     shapes = {k: tuple(v.shape) for k, v in net.state_dict().items()}
     problems: list[tuple[str, str]] = []
     inbox = WeightsInbox(shapes, 64 * 1024 * 1024, KEY, lambda *p: problems.append(p))
@@ -199,12 +199,13 @@ def test_actor_loop_episodes_and_epsilon_rule() -> None:
     twin = ActorLoop(cfg, actor_id=2)
     try:
         assert loop.version == -1 and loop.run_steps() == 0 and loop.epsilon() == 1.0
-        net = QNetwork(default_graph().state_size, cfg.model.width)
+        net = QNetwork(default_graph().state_size, cfg.model.width, cfg.model.heightmap_max_m)
         weights = WeightsMessage.from_state_dict(net.state_dict(), version=4, updates=100_000)
         loop.load(weights)
         twin.load(weights)
         assert loop.version == 4 and loop.run_steps() == 0
         loop.observe_run_steps(290)
+        twin.observe_run_steps(290)
         assert loop.run_steps() == 290 and loop.epsilon() == pytest.approx(1.0 - 0.29)
         finished = []
         while len(finished) < 2:

@@ -18,8 +18,8 @@ GRAPH = default_graph()
 CPU = torch.device("cpu")
 
 
-def small_model() -> QNetwork:
-    return QNetwork(GRAPH.state_size, width=0.125)
+def small_model(init: str = "xavier") -> QNetwork:
+    return QNetwork(GRAPH.state_size, 0.125, 0.16, init)
 
 
 def filled_store(seed: int = 0, episodes: int = 30) -> ReplayStore:
@@ -31,7 +31,7 @@ def filled_store(seed: int = 0, episodes: int = 30) -> ReplayStore:
 
 
 def batch(store: ReplayStore, size: int = 8) -> TensorBatch:
-    return batch_to_tensors(store.sample(size), CPU)
+    return batch_to_tensors(store.sample(size), CPU, 0.16)
 
 
 def test_reached_subgoal_gives_target_zero_whatever_q_next() -> None:
@@ -136,10 +136,12 @@ def test_bad_config_and_state_are_named() -> None:
         learner.load_state_dict(state)
 
 
+# The two fits below use PyTorch's initialisation: from the reference's Xavier-normal one
+# this noise-image problem takes hundreds of updates to leave its plateau (docs/results.md).
 def test_loss_falls_on_a_tiny_synthetic_problem() -> None:
     torch.manual_seed(0)
     config = LearnerConfig(lr=1e-3, target_update_period=1000)
-    learner = DDQNLearner(small_model(), config, CPU)
+    learner = DDQNLearner(small_model("torch"), config, CPU)
     store = filled_store(seed=1, episodes=20)
     losses = [learner.update(batch(store, 16))["loss"] for _ in range(60)]
     first, last = np.mean(losses[:10]), np.mean(losses[-10:])
@@ -161,7 +163,7 @@ def test_bf16_targets_stay_float32_and_track_the_fp32_ones() -> None:
 def test_bf16_updates_learn_the_tiny_problem_too() -> None:
     torch.manual_seed(0)
     config = LearnerConfig(lr=1e-3, precision="bf16")
-    learner = DDQNLearner(small_model(), config, CPU)
+    learner = DDQNLearner(small_model("torch"), config, CPU)
     store = filled_store(seed=1, episodes=20)
     losses = [learner.update(batch(store, 16))["loss"] for _ in range(60)]
     assert all(np.isfinite(losses))

@@ -58,7 +58,9 @@ def put(structure, flag=False):
 
 
 def run(env, goal, method="ours"):
-    ep = SubgoalEpisode(env, GRAPH, PLANNER, idx(goal), method=method, max_height=2)
+    ep = SubgoalEpisode(
+        env, GRAPH, PLANNER, idx(goal), method=method, max_height=2, heightmap_max_m=0.07
+    )
     inputs, outcome = [], None
     while outcome is None:
         inputs.append(ep.policy_input())
@@ -126,7 +128,9 @@ def test_episode_step_limit_is_m_plus_one_times_height():
 
 def test_unknown_method_is_rejected():
     with pytest.raises(ValueError, match="method must be one of"):
-        SubgoalEpisode(ScriptedEnv([]), GRAPH, PLANNER, idx("_b_"), method="her-ish")
+        SubgoalEpisode(
+            ScriptedEnv([]), GRAPH, PLANNER, idx("_b_"), method="her-ish", heightmap_max_m=0.04
+        )
 
 
 def test_end_goal_sampling_is_uniform_over_lambda():

@@ -5,9 +5,12 @@ ratio, checkpoints, evaluates, resumes where it stopped, is actor 0 of the clust
 from __future__ import annotations
 
 import json
+import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from common.config import load_config
@@ -15,6 +18,7 @@ from common.run_dir import RunDir
 from common.wire import WeightsMessage
 from services.actor.actor_loop import ActorLoop
 from services.cli.main import app
+from services.learner.checkpoint import read_checkpoint
 from services.local.trainer import LocalTrainer
 
 TINY = [
@@ -177,3 +181,36 @@ def test_eval_cli_takes_the_evaluation_policy(trained, tmp_path):
     assert json.loads(final.stdout)["policy"] == "final"
     bad = CliRunner().invoke(app, [*args, "--policy", "noisy", "--out", str(tmp_path)])
     assert bad.exit_code == 2 and "--policy must be greedy or final" in bad.stderr
+
+
+def test_the_checkpoint_records_the_heightmap_range(trained):
+    root, cfg, _ = trained
+    extra = read_checkpoint(RunDir("t", root).latest_checkpoint)["extra"]
+    assert cfg.run.max_height == 1
+    assert extra["config"]["model"]["heightmap_max_m"] == pytest.approx(0.04)
+
+
+def test_eval_refuses_goals_taller_than_the_heightmap_range(trained):
+    root, _, _ = trained
+    ckpt = str(RunDir("t", root).latest_checkpoint)
+    result = CliRunner().invoke(app, ["eval", "--checkpoint", ckpt, "--goals", "c_c,_b_"])
+    assert result.exit_code == 2
+    assert "heightmap range is 0..0.04 m" in result.stderr and "need 0..0.07 m" in result.stderr
+
+
+def test_eval_refuses_a_checkpoint_without_a_recorded_range(trained, tmp_path):
+    root, _, _ = trained
+    payload = read_checkpoint(RunDir("t", root).latest_checkpoint)
+    del payload["extra"]["config"]["model"]["heightmap_max_m"]
+    old = tmp_path / "old.pt"
+    torch.save(payload, old)
+    result = CliRunner().invoke(app, ["eval", "--checkpoint", str(old), "--max-height", "1"])
+    assert result.exit_code == 2 and "records no model.heightmap_max_m" in result.stderr
+
+
+def test_resume_refuses_another_heightmap_range(trained, tmp_path):
+    root, cfg, _ = trained
+    shutil.copytree(root / "t", tmp_path / "t")
+    other = replace(cfg, model=replace(cfg.model, heightmap_max_m=0.05))
+    with pytest.raises(ValueError, match="heightmap_max_m 0.04 does not match"):
+        LocalTrainer(other, RunDir("t", tmp_path), resume=True)

@@ -1,6 +1,9 @@
-"""The UNet Q-network: shapes, head selection, size, pixel indexing, weights by name."""
+"""The UNet Q-network: shapes, head selection, the reference layout and size, init,
+pixel indexing, weights by name."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
@@ -19,12 +22,13 @@ from common.model import (
 )
 
 STATE_SIZE = default_graph().state_size
-PAPER_PARAMETERS = 10.3e6
+REFERENCE_PARAMETERS = 10_293_218  # the reference network at width 1, 157-entry state
+HEIGHTMAP_MAX_M = 0.04  # the reference range at max height 1
 
 
 def inputs(batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
-    heightmap = torch.rand(batch, 1, 90, 90, generator=g) * 0.1
+    heightmap = torch.rand(batch, 1, 90, 90, generator=g) * HEIGHTMAP_MAX_M
     in_hand = torch.rand(batch, 1, 24, 24, generator=g) * 0.03
     state_goal = torch.zeros(batch, 2 * STATE_SIZE)
     state_goal[:, 0] = 1.0
@@ -35,7 +39,7 @@ def inputs(batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch
 @pytest.fixture(scope="module")
 def small() -> QNetwork:
     torch.manual_seed(0)
-    return QNetwork(STATE_SIZE, width=0.125).eval()
+    return QNetwork(STATE_SIZE, 0.125, HEIGHTMAP_MAX_M).eval()
 
 
 def test_shapes_and_head_selection(small: QNetwork) -> None:
@@ -52,26 +56,155 @@ def test_shapes_and_head_selection(small: QNetwork) -> None:
     assert not torch.equal(maps[1, PICK_HEAD], maps[1, PLACE_HEAD])
 
 
-def test_paper_width_parameter_count() -> None:
-    count = parameter_count(QNetwork(STATE_SIZE, width=1.0))
-    print(f"QNetwork width 1.0: {count} parameters")
-    assert abs(count - PAPER_PARAMETERS) / PAPER_PARAMETERS < 0.02
+@pytest.mark.parametrize("width", [1.0, 0.25])
+def test_shapes_at_full_and_quarter_width(width: float) -> None:
+    torch.manual_seed(0)
+    model = QNetwork(STATE_SIZE, width, HEIGHTMAP_MAX_M).eval()
+    hm, ih, sg = inputs(2)
+    with torch.no_grad():
+        maps = model.q_maps(hm, ih, sg)
+        q = model(hm, ih, sg, torch.tensor([True, False]))
+    assert maps.shape == (2, 2, 90, 90)
+    assert q.shape == (2, 90, 90)
+    assert torch.equal(q[0], maps[0, PLACE_HEAD]) and torch.equal(q[1], maps[1, PICK_HEAD])
+    assert torch.isfinite(maps).all()
 
 
-def test_no_bias_no_normalisation() -> None:
-    model = QNetwork(STATE_SIZE, width=0.25)
-    assert not [name for name, _ in model.named_parameters() if name.endswith("bias")]
+def test_reference_parameter_count() -> None:
+    assert STATE_SIZE == 157
+    assert parameter_count(QNetwork(STATE_SIZE, 1.0, HEIGHTMAP_MAX_M)) == REFERENCE_PARAMETERS
+
+
+def test_reference_layout_at_width_one() -> None:
+    """Channel counts and feature-map sizes of the reference network (see the docstring)."""
+    model = QNetwork(STATE_SIZE, 1.0, HEIGHTMAP_MAX_M).eval()
+    convs_in_out = {
+        "stem": (1, 32),
+        "enc1.conv1": (32, 32),
+        "enc2.conv1": (32, 64),
+        "enc3.conv1": (64, 128),
+        "enc4.conv1": (160, 256),
+        "enc5.conv1": (256, 512),
+        "enc5_out": (512, 256),
+        "hand.0": (1, 64),
+        "hand.2": (64, 128),
+        "hand.4": (128, 256),
+        "bottom.conv1": (576, 256),
+        "dec4.conv1": (512, 256),
+        "dec4_out": (256, 128),
+        "dec3.conv1": (256, 128),
+        "dec3_out": (128, 64),
+        "dec2.conv1": (128, 64),
+        "dec2_out": (64, 32),
+        "dec1.conv1": (64, 32),
+        "pick_head": (32, 1),
+        "place_head": (32, 1),
+    }
+    modules = dict(model.named_modules())
+    for name, (cin, cout) in convs_in_out.items():
+        assert (modules[name].in_channels, modules[name].out_channels) == (cin, cout), name
+    assert isinstance(model.enc1.shortcut, nn.Identity)
+    assert model.enc2.shortcut.kernel_size == (1, 1)
+    mlp_shapes = [
+        (m.in_features, m.out_features) for m in model.goal_mlp if isinstance(m, nn.Linear)
+    ]
+    assert mlp_shapes == [(314, 256), (256, 32)]
+    mlp_shapes = [
+        (m.in_features, m.out_features) for m in model.hand_goal_mlp if isinstance(m, nn.Linear)
+    ]
+    assert mlp_shapes == [(314, 256), (256, 64)]
+    assert isinstance(model.goal_mlp[-1], nn.ReLU) and isinstance(model.hand_goal_mlp[-1], nn.ReLU)
+
+    sizes: dict[str, tuple[int, ...]] = {}
+    hooks = [
+        modules[name].register_forward_hook(
+            lambda m, a, out, name=name: sizes.update({name: tuple(out.shape[1:])})
+        )
+        for name in ("enc1", "enc2", "enc3", "enc4", "enc5_out", "hand", "bottom", "dec4_out")
+        + ("dec3_out", "dec2_out", "dec1")
+    ]
+    hm, ih, sg = inputs(1)
+    with torch.no_grad():
+        model.q_maps(hm, ih, sg)
+    for hook in hooks:
+        hook.remove()
+    assert sizes == {
+        "enc1": (32, 90, 90),
+        "enc2": (64, 45, 45),
+        "enc3": (128, 22, 22),
+        "enc4": (256, 11, 11),
+        "enc5_out": (256, 5, 5),
+        "hand": (256, 5, 5),
+        "bottom": (256, 5, 5),
+        "dec4_out": (128, 11, 11),
+        "dec3_out": (64, 22, 22),
+        "dec2_out": (32, 45, 45),
+        "dec1": (32, 90, 90),
+    }
+
+
+def test_biases_only_outside_the_body_and_no_normalisation() -> None:
+    model = QNetwork(STATE_SIZE, 0.25, HEIGHTMAP_MAX_M)
+    with_bias = {name for name, m in model.named_modules() if getattr(m, "bias", None) is not None}
+    assert with_bias == {
+        "stem",
+        "hand.0",
+        "hand.2",
+        "hand.4",
+        "goal_mlp.0",
+        "goal_mlp.2",
+        "hand_goal_mlp.0",
+        "hand_goal_mlp.2",
+        "pick_head",
+        "place_head",
+    }
     norms = (nn.BatchNorm2d, nn.BatchNorm1d, nn.GroupNorm, nn.LayerNorm, nn.InstanceNorm2d)
     assert not [m for m in model.modules() if isinstance(m, norms)]
 
 
+def test_convs_are_xavier_normal_with_zero_biases() -> None:
+    torch.manual_seed(0)
+    model = QNetwork(STATE_SIZE, 1.0, HEIGHTMAP_MAX_M)
+    convs = [(n, m) for n, m in model.named_modules() if isinstance(m, nn.Conv2d)]
+    assert len(convs) == 39
+    for name, conv in convs:
+        w = conv.weight.detach()
+        k = w.shape[2] * w.shape[3]
+        expected = math.sqrt(2.0 / (w.shape[1] * k + w.shape[0] * k))
+        if w.numel() >= 1000:
+            assert abs(float(w.std()) / expected - 1) < 0.15, name
+            assert abs(float(w.mean())) < 0.2 * expected, name
+        if conv.bias is not None:
+            assert torch.equal(conv.bias, torch.zeros_like(conv.bias)), name
+
+
+def test_goal_mlps_end_in_relu(small: QNetwork) -> None:
+    sg = torch.randn(16, 2 * STATE_SIZE)
+    with torch.no_grad():
+        assert (small.goal_mlp(sg) >= 0).all() and (small.hand_goal_mlp(sg) >= 0).all()
+
+
+def test_torch_init_keeps_pytorchs_defaults() -> None:
+    """``model.init = "torch"``: convs keep kaiming-uniform(a=sqrt(5)), std 1/sqrt(3 fan_in)."""
+    torch.manual_seed(0)
+    net = QNetwork(STATE_SIZE, 1.0, HEIGHTMAP_MAX_M, "torch")
+    w = net.enc4.conv1.weight.detach()
+    fan_in = w.shape[1] * w.shape[2] * w.shape[3]
+    assert float(w.std()) == pytest.approx((3 * fan_in) ** -0.5, rel=0.05)
+    with pytest.raises(ValueError, match="init must be one of"):
+        QNetwork(STATE_SIZE, 0.125, HEIGHTMAP_MAX_M, "he")
+
+
 def test_width_scales_channels_with_a_floor_of_four() -> None:
-    assert QNetwork(STATE_SIZE, width=1.0).stem.out_channels == 32
-    assert QNetwork(STATE_SIZE, width=0.25).enc5.conv1.out_channels == 128
-    tiny = QNetwork(STATE_SIZE, width=0.01)
+    assert QNetwork(STATE_SIZE, 1.0, HEIGHTMAP_MAX_M).stem.out_channels == 32
+    quarter = QNetwork(STATE_SIZE, 0.25, HEIGHTMAP_MAX_M)
+    assert quarter.enc5.conv1.out_channels == 128
+    assert quarter.goal_mlp[0].out_features == 64  # MLP hidden sizes scale too
+    tiny = QNetwork(STATE_SIZE, 0.01, HEIGHTMAP_MAX_M)
     assert tiny.stem.out_channels == 4
     assert tiny.enc5.conv1.out_channels == 5  # round(512 * 0.01)
-    assert parameter_count(QNetwork(STATE_SIZE, 0.5)) < parameter_count(QNetwork(STATE_SIZE, 1.0))
+    half = parameter_count(QNetwork(STATE_SIZE, 0.5, HEIGHTMAP_MAX_M))
+    assert parameter_count(quarter) < half < REFERENCE_PARAMETERS
 
 
 def test_qmap_is_indexed_like_the_heightmap(small: QNetwork) -> None:
@@ -88,19 +221,43 @@ def test_qmap_is_indexed_like_the_heightmap(small: QNetwork) -> None:
 
 
 def test_images_are_normalised_inside_the_network(small: QNetwork) -> None:
-    """Metres in, 0..1 into the first convolutions: heightmap / 0.16 m, in-hand / 0.03 m."""
+    """Metres in, 0..1 into the first convolutions: heightmap / heightmap_max_m (0.04 m
+    here), in-hand / 0.03 m."""
     seen: dict[str, torch.Tensor] = {}
     hooks = [
         small.stem.register_forward_hook(lambda m, a, out: seen.update(stem=a[0])),
-        small.hand_stem.register_forward_hook(lambda m, a, out: seen.update(hand=a[0])),
+        small.hand.register_forward_hook(lambda m, a, out: seen.update(hand=a[0])),
     ]
     hm, ih, sg = inputs(1)
     with torch.no_grad():
-        small.q_maps(torch.full_like(hm, 0.08), torch.full_like(ih, 0.015), sg)
+        small.q_maps(torch.full_like(hm, 0.02), torch.full_like(ih, 0.015), sg)
     for hook in hooks:
         hook.remove()
     assert torch.allclose(seen["stem"], torch.full_like(hm, 0.5))
     assert torch.allclose(seen["hand"], torch.full_like(ih, 0.5))
+
+
+def test_heights_above_the_range_are_clipped_as_in_storage(small: QNetwork) -> None:
+    """Acting sees what training sees: replay stores heightmaps clipped to 0..heightmap_max_m,
+    so the network clips metres the same way."""
+    hm, ih, sg = inputs(1)
+    tall = hm.clone()
+    tall[0, 0, 40:50, 40:50] = 0.07  # a second layer, above the 0.04 m range
+    at_top = hm.clone()
+    at_top[0, 0, 40:50, 40:50] = 0.04
+    with torch.no_grad():
+        assert torch.equal(small.q_maps(tall, ih, sg), small.q_maps(at_top, ih, sg))
+        assert not torch.equal(small.q_maps(at_top, ih, sg), small.q_maps(hm, ih, sg))
+
+
+def test_the_range_sets_the_contrast() -> None:
+    """The same scene in a range four times as tall reads as a quarter of the contrast."""
+    torch.manual_seed(0)
+    near, far = QNetwork(STATE_SIZE, 0.125, 0.04), QNetwork(STATE_SIZE, 0.125, 0.16)
+    far.load_state_dict(near.state_dict())
+    hm, ih, sg = inputs(1)
+    with torch.no_grad():
+        assert torch.allclose(near.q_maps(hm / 4, ih, sg), far.q_maps(hm, ih, sg), atol=1e-6)
 
 
 @pytest.mark.parametrize(
@@ -125,9 +282,11 @@ def test_holding_shape_is_checked(small: QNetwork) -> None:
 
 def test_bad_constructor_arguments() -> None:
     with pytest.raises(ValueError, match="width"):
-        QNetwork(STATE_SIZE, width=0.0)
+        QNetwork(STATE_SIZE, 0.0, HEIGHTMAP_MAX_M)
     with pytest.raises(ValueError, match="state_size"):
-        QNetwork(0)
+        QNetwork(0, 1.0, HEIGHTMAP_MAX_M)
+    with pytest.raises(ValueError, match="heightmap_max_m"):
+        QNetwork(STATE_SIZE, 1.0, 0.0)
 
 
 def test_torch_device(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -145,7 +304,7 @@ def test_torch_device(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_weights_round_trip_by_name(small: QNetwork) -> None:
     torch.manual_seed(1)
-    other = QNetwork(STATE_SIZE, width=0.125).eval()
+    other = QNetwork(STATE_SIZE, 0.125, HEIGHTMAP_MAX_M).eval()
     hm, ih, sg = inputs(2)
     with torch.no_grad():
         assert not torch.equal(other.q_maps(hm, ih, sg), small.q_maps(hm, ih, sg))
@@ -158,8 +317,8 @@ def test_weights_round_trip_by_name(small: QNetwork) -> None:
 def test_load_weights_names_what_is_wrong(small: QNetwork) -> None:
     weights = weights_to_numpy(small)
     missing = dict(weights)
-    del missing["heads.weight"]
-    with pytest.raises(ValueError, match="heads.weight"):
+    del missing["place_head.weight"]
+    with pytest.raises(ValueError, match="place_head.weight"):
         load_weights(small, missing)
     with pytest.raises(ValueError, match="'extra.weight'"):
         load_weights(small, {**weights, "extra.weight": np.zeros(1, np.float32)})

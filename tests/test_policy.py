@@ -106,7 +106,7 @@ def observation(seed: int, holding: bool) -> Observation:
 @pytest.fixture(scope="module")
 def policy() -> Policy:
     torch.manual_seed(0)
-    return Policy(QNetwork(GRAPH.state_size, width=0.125), GRAPH)
+    return Policy(QNetwork(GRAPH.state_size, 0.125, 0.04), GRAPH)
 
 
 def test_policy_batches_observations(policy: Policy) -> None:
@@ -132,4 +132,4 @@ def test_policy_checks_its_inputs(policy: Policy) -> None:
     with pytest.raises(ValueError, match="goals"):
         policy.q_maps([observation(0, False)], [AbstractState(0)], [])
     with pytest.raises(ValueError, match="state_size"):
-        Policy(QNetwork(GRAPH.extended().state_size, width=0.125), GRAPH)
+        Policy(QNetwork(GRAPH.extended().state_size, 0.125, 0.04), GRAPH)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from common.batch import batch_to_tensors
-from common.episode import HEIGHTMAP_MAX_M, IN_HAND_MAX_M, Episode, dequantize
+from common.episode import IN_HAND_MAX_M, Episode, dequantize
 from common.goal_graph import AbstractState, default_graph
 from services.replay.store import ReplayStore, labeller
 from services.replay.synthetic import synthetic_episode
@@ -174,12 +174,10 @@ def test_batch_to_tensors_dequantizes_to_metres() -> None:
     for _ in range(5):
         store.add(synthetic_episode(rng, GRAPH, 6))
     batch = store.sample(8)
-    t = batch_to_tensors(batch, torch.device("cpu"))
+    t = batch_to_tensors(batch, torch.device("cpu"), 0.07)
     assert t.heightmap.shape == (8, 1, 90, 90) and t.heightmap.dtype == torch.float32
     assert t.next_in_hand.shape == (8, 1, 24, 24)
-    np.testing.assert_array_equal(
-        t.heightmap[:, 0].numpy(), dequantize(batch.heightmap, HEIGHTMAP_MAX_M)
-    )
+    np.testing.assert_array_equal(t.heightmap[:, 0].numpy(), dequantize(batch.heightmap, 0.07))
     np.testing.assert_array_equal(
         t.next_in_hand[:, 0].numpy(), dequantize(batch.next_in_hand, IN_HAND_MAX_M)
     )

@@ -41,7 +41,7 @@ KEY = RunKey(RUN, bytes(range(32)))
 WRONG = RunKey(RUN, bytes(range(1, 33)))
 GRAPH = default_graph()
 CFG = load_config("smoke", overrides=[f"run.name={RUN}"])
-NET = QNetwork(GRAPH.state_size, CFG.model.width)
+NET = QNetwork(GRAPH.state_size, CFG.model.width, CFG.model.heightmap_max_m)
 SHAPES = {name: tuple(t.shape) for name, t in NET.state_dict().items()}
 
 
@@ -175,7 +175,7 @@ def test_forged_unsigned_nan_stale_and_misshaped_weights_are_rejected_by_reason(
     assert not inbox.offer(_signed(4, poison=float("nan")))
     assert not inbox.offer(_signed(4, poison=float("-inf")))
     assert not inbox.offer(_signed(2))  # a genuine but older version, replayed
-    other = QNetwork(GRAPH.state_size, CFG.model.width * 2)
+    other = QNetwork(GRAPH.state_size, CFG.model.width * 2, CFG.model.heightmap_max_m)
     wide = WeightsMessage.from_state_dict(other.state_dict(), 5, 50)
     assert not inbox.offer(KEY.sign(encode(wide)))
     assert not inbox.offer(KEY.sign(b"\x81\xa1v\x02"))  # signed, not a message

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.episode import HEIGHTMAP_MAX_M, quantize
+from common.episode import quantize
 from common.goal_graph import default_graph
 from common.wire import EpisodeMessage, decode, encode
 from common.wire_bench import (
+    HEIGHTMAP_MAX_M,
     PLATFORM_PX,
     PLATFORM_PY,
     Block,

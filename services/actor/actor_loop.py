@@ -72,7 +72,7 @@ class ActorLoop:
         self.cfg, self.actor_id = cfg, actor_id
         self.graph = graph or default_graph()
         self.seeds = actor_seeds(cfg.run.seed, actor_id, cfg.env.num_envs)
-        self.model = QNetwork(self.graph.state_size, cfg.model.width)
+        self.model = QNetwork.from_config(self.graph.state_size, cfg.model)
         self.model.requires_grad_(False)
         self.policy = Policy(self.model, self.graph, torch.device("cpu"), cfg.policy)
         self.planner = Planner(self.graph)

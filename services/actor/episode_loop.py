@@ -20,7 +20,6 @@ from typing import Protocol
 import numpy as np
 
 from common.episode import (
-    HEIGHTMAP_MAX_M,
     IN_HAND_MAX_M,
     Episode,
     Observation,
@@ -74,7 +73,8 @@ class EpisodeOutcome:
 class _Recorder:
     """Collects quantized observations and actions of one episode."""
 
-    def __init__(self) -> None:
+    def __init__(self, heightmap_max_m: float) -> None:
+        self.heightmap_max_m = heightmap_max_m
         self.heightmaps: list[np.ndarray] = []
         self.in_hands: list[np.ndarray] = []
         self.holding: list[bool] = []
@@ -85,7 +85,7 @@ class _Recorder:
         self.subgoals: list[int] = []
 
     def observe(self, obs: Observation, state: AbstractState, left: bool) -> None:
-        self.heightmaps.append(quantize(obs.heightmap, HEIGHTMAP_MAX_M))
+        self.heightmaps.append(quantize(obs.heightmap, self.heightmap_max_m))
         self.in_hands.append(quantize(obs.in_hand, IN_HAND_MAX_M))
         self.holding.append(bool(obs.holding))
         self.structures.append(state.structure)
@@ -118,7 +118,8 @@ def reached(state: AbstractState, goal: int, obs: Observation, left: bool) -> bo
 
 
 class SubgoalEpisode:
-    """One episode of Algorithm 1 on one environment."""
+    """One episode of Algorithm 1 on one environment; its record stores heightmaps over
+    0..``heightmap_max_m`` metres."""
 
     def __init__(
         self,
@@ -129,6 +130,8 @@ class SubgoalEpisode:
         method: str = "ours",
         subgoal_max_steps: int = 4,
         max_height: int = 5,
+        *,
+        heightmap_max_m: float,
     ) -> None:
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -136,7 +139,7 @@ class SubgoalEpisode:
         self.end_goal, self.method = end_goal, method
         self.subgoal_max_steps = subgoal_max_steps
         self.max_steps = max_episode_steps(subgoal_max_steps, max_height)
-        self._record = _Recorder()
+        self._record = _Recorder(heightmap_max_m)
         self._obs = env.reset(end_goal)
         self._state = env.abstract_state()
         self._record.observe(self._obs, self._state, env.left_workspace())

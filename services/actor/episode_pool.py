@@ -44,6 +44,7 @@ def training_episodes(
             cfg.run.method,
             cfg.policy.subgoal_max_steps,
             cfg.run.max_height,
+            heightmap_max_m=cfg.model.heightmap_max_m,
         )
 
     return start

@@ -44,8 +44,11 @@ def evaluate(
     method: str = "ours",
     subgoal_max_steps: int = 4,
     on_episode: Any = None,
+    *,
+    heightmap_max_m: float,
 ) -> list[GoalResult]:
-    """Run ``trials`` episodes per goal with ``choose`` (greedy for a real evaluation)."""
+    """Run ``trials`` episodes per goal with ``choose`` (greedy for a real evaluation);
+    episode records store heightmaps over 0..``heightmap_max_m`` metres."""
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
     planner = Planner(graph)
@@ -57,7 +60,14 @@ def evaluate(
         if not jobs:
             return None
         return SubgoalEpisode(
-            envs[i], graph, planner, jobs.pop(), method, subgoal_max_steps, max_height
+            envs[i],
+            graph,
+            planner,
+            jobs.pop(),
+            method,
+            subgoal_max_steps,
+            max_height,
+            heightmap_max_m=heightmap_max_m,
         )
 
     pool = EpisodePool(len(envs), start)

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from common.config import ModelConfig
 from services.learner.ddqn import DDQNLearner
 
 FORMAT_VERSION = 1
@@ -119,6 +120,24 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     if missing:
         raise ValueError(f"{path}: not a gspl checkpoint (no {missing[0]!r})")
     return payload
+
+
+def check_same_model(
+    path: str | Path, extra: Mapping[str, Any], state_size: int, model: ModelConfig
+) -> None:
+    """Raise ValueError naming the first of state size, ``model.width`` and
+    ``model.heightmap_max_m`` in which checkpoint ``extra`` differs from this run."""
+    saved = extra.get("config", {}).get("model", {})
+    pairs = (
+        ("state_size", extra.get("state_size"), state_size),
+        ("model.width", saved.get("width"), model.width),
+        ("model.heightmap_max_m", saved.get("heightmap_max_m"), model.heightmap_max_m),
+    )
+    for name, theirs, ours in pairs:
+        if theirs != ours:
+            raise ValueError(
+                f"{path}: checkpoint {name} {theirs!r} does not match {name} {ours!r} of this run"
+            )
 
 
 def load_checkpoint(

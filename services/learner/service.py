@@ -56,7 +56,7 @@ from common.wire import (
     decode,
     encode,
 )
-from services.learner.checkpoint import load_checkpoint, save_checkpoint
+from services.learner.checkpoint import check_same_model, load_checkpoint, save_checkpoint
 from services.learner.ddqn import DDQNLearner
 from services.learner.run_record import Evaluate, RunRecorder
 
@@ -98,7 +98,8 @@ class LearnerService:
         self.keys = Keys(run.name)
         self.state_size = graph.state_size
         torch.manual_seed(cfg.run.seed)
-        self.learner = DDQNLearner(QNetwork(graph.state_size, cfg.model.width), cfg.learner, device)
+        network = QNetwork.from_config(graph.state_size, cfg.model)
+        self.learner = DDQNLearner(network, cfg.learner, device)
         self.recorder = RunRecorder(cfg, run, evaluate, metrics, background=True)
         self.status: RunStatus | None = None
         self._finished = threading.Event()
@@ -123,17 +124,7 @@ class LearnerService:
     def _resume(self) -> None:
         path = self.run_dir.latest_checkpoint
         extra = load_checkpoint(path, self.learner)
-        if extra.get("state_size") != self.state_size:
-            raise ValueError(
-                f"{path}: checkpoint state_size {extra.get('state_size')!r} does not match the "
-                f"goal graph's {self.state_size}"
-            )
-        width = extra.get("config", {}).get("model", {}).get("width")
-        if width != self.cfg.model.width:
-            raise ValueError(
-                f"{path}: checkpoint model.width {width!r} does not match model.width "
-                f"{self.cfg.model.width!r} of this run"
-            )
+        check_same_model(path, extra, self.state_size, self.cfg.model)
         self.version = int(extra["weights_version"])
 
     def _last_published(self) -> int:
@@ -294,7 +285,9 @@ class LearnerService:
                 batch = None
             if batch is not None:
                 syncs = self.learner.target_syncs
-                info = self.learner.update(batch_to_tensors(batch, self.device))
+                info = self.learner.update(
+                    batch_to_tensors(batch, self.device, self.cfg.model.heightmap_max_m)
+                )
                 self.recorder.add_loss(float(info["loss"]))
                 self.metrics.updates.inc()
                 self.metrics.loss.set(float(info["loss"]))

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from common.config import Config, config_from_dict
+from common.episode import reference_heightmap_max_m
 from common.goal_graph import GoalGraph
 from common.model import QNetwork
 from common.run_dir import RunDir
@@ -32,7 +33,12 @@ def policy_from_checkpoint(path: Path, device: torch.device) -> tuple[QNetwork, 
         state_size = int(payload["extra"]["state_size"])
     except (KeyError, TypeError) as exc:
         raise ValueError(f"{path}: not a gspl trainer checkpoint (missing {exc})") from None
-    model = QNetwork(state_size, cfg.model.width)
+    if not cfg.model.heightmap_max_m > 0:
+        raise ValueError(
+            f"{path}: the checkpoint records no model.heightmap_max_m (it predates recorded "
+            "heightmap ranges); its inputs cannot be reproduced"
+        )
+    model = QNetwork.from_config(state_size, cfg.model)
     try:
         model.load_state_dict(weights)
     except (RuntimeError, TypeError) as exc:
@@ -60,9 +66,29 @@ def greedy_evaluation(
     def choose(inputs: Sequence[PolicyInput]) -> list[tuple[int, int]]:
         return policy.choose(inputs, eps, rng)
 
+    check_heightmap_range(model.heightmap_max_m, max(graph.height(g) for g in goals))
     return evaluate(
-        envs, graph, goals, trials, choose, cfg.run.method, cfg.policy.subgoal_max_steps, on_episode
+        envs,
+        graph,
+        goals,
+        trials,
+        choose,
+        cfg.run.method,
+        cfg.policy.subgoal_max_steps,
+        on_episode,
+        heightmap_max_m=model.heightmap_max_m,
     )
+
+
+def check_heightmap_range(heightmap_max_m: float, max_height: int) -> None:
+    """Raise ValueError when a network trained on heightmaps over 0..``heightmap_max_m``
+    cannot see goals of ``max_height`` layers (their top would be clipped)."""
+    needed = reference_heightmap_max_m(max_height)
+    if heightmap_max_m < needed - 1e-9:
+        raise ValueError(
+            f"the network's heightmap range is 0..{heightmap_max_m:g} m, but goals of height "
+            f"{max_height} need 0..{needed:g} m: their top layer would be clipped"
+        )
 
 
 def run_evaluator(

@@ -23,7 +23,7 @@ import torch
 
 from common.batch import batch_to_tensors
 from common.config import LearnerConfig
-from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE, Observation
+from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE, Observation, reference_heightmap_max_m
 from common.goal_graph import AbstractState, default_graph
 from common.model import QNetwork, parameter_count
 from services.actor.policy import Policy
@@ -34,6 +34,7 @@ from services.replay.synthetic import synthetic_episode
 PAPER_WIDTH = 1.0
 CPU_WIDTH = 0.25
 STORE_EPISODES = 200
+BENCH_HEIGHTMAP_MAX_M = reference_heightmap_max_m(5)  # the paper's full task; speed ignores it
 
 
 def _timed(fn: Callable[[], object], device: torch.device) -> float:
@@ -81,14 +82,14 @@ def bench_width(
     for _ in range(STORE_EPISODES):
         store.add(synthetic_episode(rng, graph, int(rng.integers(1, 26))))
     config = LearnerConfig(precision=precision)
-    learner = DDQNLearner(QNetwork(graph.state_size, width), config, device)
-    premade = batch_to_tensors(store.sample(batch_size), device)
+    learner = DDQNLearner(QNetwork(graph.state_size, width, BENCH_HEIGHTMAP_MAX_M), config, device)
+    premade = batch_to_tensors(store.sample(batch_size), device, BENCH_HEIGHTMAP_MAX_M)
 
     def bare() -> None:
         learner.update(premade)
 
     def full() -> None:
-        learner.update(batch_to_tensors(store.sample(batch_size), device))
+        learner.update(batch_to_tensors(store.sample(batch_size), device, BENCH_HEIGHTMAP_MAX_M))
 
     bare()
     full()
@@ -128,7 +129,9 @@ def run_learner_bench(
     graph = default_graph()
     rows = []
     for w in widths:
-        latency = _action_latency_ms(QNetwork(graph.state_size, w), dev, max(5, 2 * updates))
+        latency = _action_latency_ms(
+            QNetwork(graph.state_size, w, BENCH_HEIGHTMAP_MAX_M), dev, max(5, 2 * updates)
+        )
         for p in precisions:
             rows.append(
                 {

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.batch import batch_to_tensors
+from common.batch import Batch, TensorBatch, batch_to_tensors
 from common.config import Config, config_to_dict, dump_toml
 from common.goal_graph import GoalGraph, default_graph
 from common.model import QNetwork, torch_device
@@ -35,7 +35,7 @@ from common.run_dir import RunDir
 from common.schedule import LinearSchedule
 from common.wire import EpisodeMessage, RunStatus, WeightsMessage
 from services.actor.actor_loop import ActorLoop
-from services.learner.checkpoint import load_checkpoint, save_checkpoint
+from services.learner.checkpoint import check_same_model, load_checkpoint, save_checkpoint
 from services.learner.ddqn import DDQNLearner
 from services.learner.run_record import RunRecorder
 from services.local.evaluation import run_evaluator
@@ -56,7 +56,9 @@ class LocalTrainer:
         self.graph: GoalGraph = default_graph()
         torch.manual_seed(cfg.run.seed)  # the learner service seeds its network the same way
         self.learner = DDQNLearner(
-            QNetwork(self.graph.state_size, cfg.model.width), cfg.learner, self.device
+            QNetwork.from_config(self.graph.state_size, cfg.model),
+            cfg.learner,
+            self.device,
         )
         self.replay = ReplayCore(cfg, self.graph, run.replay)
         self.actor = ActorLoop(cfg, 0, self.graph)
@@ -82,6 +84,7 @@ class LocalTrainer:
         if not path.exists():
             raise FileNotFoundError(f"cannot resume: no checkpoint at {path}")
         extra = load_checkpoint(path, self.learner, generators=self.rngs)
+        check_same_model(path, extra, self.graph.state_size, self.cfg.model)
         self.version = int(extra.get("weights_version", -1))
         while self.replay.restore_step(RESTORE_CHUNK):
             pass
@@ -128,14 +131,17 @@ class LocalTrainer:
             if self.learner.updates % every == 0:
                 self._publish()
 
+    def _tensors(self, batch: Batch) -> TensorBatch:
+        return batch_to_tensors(batch, self.device, self.cfg.model.heightmap_max_m)
+
     def _update(self, size: int) -> dict[str, float | int]:
         if self.replay.store.priorities is None:
             batch = self.replay.sample(size)
-            return self.learner.update(batch_to_tensors(batch, self.device))
+            return self.learner.update(self._tensors(batch))
         beta = self.beta(self.replay.totals.env_steps)
         sample = self.replay.sample_prioritized(size, beta)
         weights = torch.from_numpy(sample.weights).to(self.device)
-        info = self.learner.update(batch_to_tensors(sample.batch, self.device), weights)
+        info = self.learner.update(self._tensors(sample.batch), weights)
         self.replay.update_priorities(sample, self.learner.last_td_errors.cpu().numpy())
         return info
 
