@@ -5,7 +5,11 @@ replay service (the hub of the data flow) listens on the run's seed endpoint
 (``cluster.zenoh_listen``, default ``tcp/127.0.0.1:7447``); every other process
 listens on an ephemeral loopback port and connects to the seed, and gossip lets the
 peers find each other, so a learner keeps reaching actors while replay restarts.
-With ``cluster.zenoh_router`` set, every process is a client of that router instead.
+With ``cluster.zenoh_router`` set, every process is a client of that router instead:
+it logs in with the user and password of the file ``GSPL_ZENOH_CREDENTIALS_FILE`` names
+(one line ``user:password``; the user is the process's role, which the router's access
+control is keyed by, see ``services.router.acl``), and a ``tls/`` router is checked
+against the CA certificate ``cluster.zenoh_tls_ca``.
 
 All keys live under ``gspl/<run>/``. Sessions must be opened after any fork.
 """
@@ -13,7 +17,10 @@ All keys live under ``gspl/<run>/``. Sessions must be opened after any fork.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
@@ -84,13 +91,66 @@ class Keys:
         return f"{self.root}/alive/**"
 
 
-def zenoh_config(cluster: ClusterConfig, roles: set[str] | frozenset[str]) -> zenoh.Config:
-    """The Zenoh configuration of a process playing ``roles``."""
+CREDENTIALS_ENV = "GSPL_ZENOH_CREDENTIALS_FILE"
+"""Environment variable naming the ``user:password`` file a router client logs in with."""
+_MAX_CREDENTIALS_FILE = 4096
+
+
+class CredentialsError(ValueError):
+    """The Zenoh credentials file is missing or malformed; the text names the file."""
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """A Zenoh user and password (never printed)."""
+
+    user: str
+    password: str = field(repr=False)
+
+
+def read_credentials(path: Path | str) -> Credentials:
+    """The ``user:password`` of the first line of ``path``; raises CredentialsError."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()[: _MAX_CREDENTIALS_FILE + 1]
+    except OSError as exc:
+        raise CredentialsError(f"{path}: cannot read the Zenoh credentials: {exc}") from None
+    line = data.decode("utf-8", errors="replace").splitlines()[0].strip() if data else ""
+    user, sep, password = line.partition(":")
+    if len(data) > _MAX_CREDENTIALS_FILE or not sep or not user or not password:
+        raise CredentialsError(f"{path}: Zenoh credentials must be one line 'user:password'")
+    return Credentials(user, password)
+
+
+def credentials_from_env(environ: Mapping[str, str] | None = None) -> Credentials | None:
+    """The credentials of the file ``GSPL_ZENOH_CREDENTIALS_FILE`` names, or None if unset."""
+    path = (os.environ if environ is None else environ).get(CREDENTIALS_ENV, "")
+    return read_credentials(path) if path else None
+
+
+def zenoh_config(
+    cluster: ClusterConfig,
+    roles: set[str] | frozenset[str],
+    credentials: Credentials | None = None,
+) -> zenoh.Config:
+    """The Zenoh configuration of a process playing ``roles``; ``credentials`` log in to the
+    router (they need ``cluster.zenoh_router``: peers on loopback do not authenticate)."""
     conf = zenoh.Config()
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if credentials is not None and not cluster.zenoh_router:
+        raise CredentialsError(
+            f"{CREDENTIALS_ENV} is set but cluster.zenoh_router is not: credentials log in "
+            "to a router, and peer mode has none"
+        )
     if cluster.zenoh_router:
         conf.insert_json5("mode", json.dumps("client"))
         conf.insert_json5("connect/endpoints", json.dumps([cluster.zenoh_router]))
+        if credentials is not None:
+            login = {"user": credentials.user, "password": credentials.password}
+            conf.insert_json5("transport/auth/usrpwd", json.dumps(login))
+        if cluster.zenoh_tls_ca:
+            tls = {"root_ca_certificate": cluster.zenoh_tls_ca}
+            conf.insert_json5("transport/link/tls", json.dumps(tls))
         return conf
     conf.insert_json5("mode", json.dumps("peer"))
     if roles & SEED_ROLES:
@@ -102,5 +162,6 @@ def zenoh_config(cluster: ClusterConfig, roles: set[str] | frozenset[str]) -> ze
 
 
 def open_session(cluster: ClusterConfig, roles: set[str] | frozenset[str]) -> zenoh.Session:
-    """Open a Zenoh session for a process playing ``roles`` (e.g. {"replay", "learner"})."""
-    return zenoh.open(zenoh_config(cluster, roles))
+    """Open a Zenoh session for a process playing ``roles`` (e.g. {"replay", "learner"}),
+    logging in with the credentials of ``GSPL_ZENOH_CREDENTIALS_FILE`` when it is set."""
+    return zenoh.open(zenoh_config(cluster, roles, credentials_from_env()))

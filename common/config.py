@@ -109,6 +109,7 @@ class ClusterConfig:
     actors: int = 2
     zenoh_listen: str = "tcp/127.0.0.1:7447"
     zenoh_router: str = ""  # a router endpoint when deployed; empty = peer mode
+    zenoh_tls_ca: str = ""  # CA certificate (PEM) a tls/ router endpoint is checked against
     metrics_port: int = 9100  # first port; each process takes the next free one
     max_message_bytes: int = 64 * 1024 * 1024
 
@@ -246,6 +247,13 @@ def validate(cfg: Config) -> None:
             problems.append(
                 f"policy.eps_end: must be <= policy.eps_start ({cfg.policy.eps_start!r}), "
                 f"got {cfg.policy.eps_end!r}"
+            )
+        tls_router = cfg.cluster.zenoh_router.startswith("tls/")
+        if tls_router != bool(cfg.cluster.zenoh_tls_ca):
+            problems.append(
+                "cluster.zenoh_tls_ca: a tls/ cluster.zenoh_router needs its CA certificate, "
+                "and the CA is used only with one "
+                f"(router {cfg.cluster.zenoh_router!r}, CA {cfg.cluster.zenoh_tls_ca!r})"
             )
         if cfg.env.max_settle_steps < cfg.env.settle_steps:
             problems.append(
@@ -492,6 +500,7 @@ _RULES: dict[str, Rule] = {
     "cluster.actors": _positive,
     "cluster.zenoh_listen": _endpoint,
     "cluster.zenoh_router": lambda v: None if v == "" else _endpoint(v),
+    "cluster.zenoh_tls_ca": lambda v: None,
     "cluster.metrics_port": _between(1, 65535),
     "cluster.max_message_bytes": _positive,
 }

@@ -168,6 +168,11 @@ class ActorMetrics:
             "gspl_actor_env_steps_per_s", "Recent environment steps per second", registry=r
         )
         self.episodes = Counter("gspl_actor_episodes", "Episodes finished", registry=r)
+        self.confirmed = Counter(
+            "gspl_actor_episodes_confirmed",
+            "Episodes replay confirmed it holds (stored now or a duplicate of a stored one)",
+            registry=r,
+        )
         self.goal_attempts = Counter(
             "gspl_actor_goal_attempts",
             "Attempts at a goal (structure name), by kind subgoal|end_goal",

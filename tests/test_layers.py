@@ -17,6 +17,7 @@ ALLOWED: dict[str, frozenset[str]] = {
     "services.actor": frozenset({"common", "services.planner"}),
     "services.replay": frozenset({"common"}),
     "services.learner": frozenset({"common"}),
+    "services.router": frozenset({"common"}),
     "services.local": frozenset(
         {"common", "services.planner", "services.actor", "services.replay", "services.learner"}
     ),
@@ -39,6 +40,7 @@ ALLOWED: dict[str, frozenset[str]] = {
             "services.learner",
             "services.local",
             "services.cluster",
+            "services.router",
         }
     ),
 }

@@ -256,7 +256,9 @@ class ActorService:
     def _on_insert(self, loop: ActorLoop, result: InsertResult) -> None:
         if result.run_env_steps >= 0:
             loop.observe_run_steps(result.run_env_steps)
-        if result.status == "bad_reply":
+        if result.status == "stored":
+            self.metrics.confirmed.inc()
+        elif result.status == "bad_reply":
             self._malformed(result.detail)
         elif result.status in ("rejected", "unanswered") and result.detail:
             _log(f"gspl actor {self.actor_id}: insert {result.status}: {result.detail}")

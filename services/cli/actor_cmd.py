@@ -72,7 +72,19 @@ def actor(
         preset, config_file, [f"run.name={run}", *(overrides or [])], distributed=True
     )
     key = load_run_key(cfg.run.name, root)
-    stop = stop_on_signals()
+    import zenoh
+
+    from common.bus import CredentialsError, credentials_from_env
     from services.actor.service import ActorService
 
-    ActorService(cfg, ident, key, metrics_port).run(stop)
+    try:
+        credentials_from_env()
+    except CredentialsError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    stop = stop_on_signals()
+    try:
+        ActorService(cfg, ident, key, metrics_port).run(stop)
+    except zenoh.ZError as exc:  # refused credentials, an unreachable router
+        typer.echo(f"error: cannot join the run over Zenoh: {exc}", err=True)
+        raise typer.Exit(2) from None

@@ -9,6 +9,7 @@ from services.cli.bench import bench_app
 from services.cli.cluster_cmd import down, scale, secret, up
 from services.cli.config_cmd import config_app
 from services.cli.graph import graph_app
+from services.cli.router_cmd import router
 from services.cli.services_cmd import learner, planner, replay, serve
 from services.cli.sim import sim_app
 from services.cli.train import evaluate, train
@@ -34,6 +35,7 @@ app.command("up")(up)
 app.command("down")(down)
 app.command("scale")(scale)
 app.command("secret")(secret)
+app.command("router")(router)
 
 
 if __name__ == "__main__":

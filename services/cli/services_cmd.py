@@ -129,7 +129,7 @@ def serve_roles(
     try:
         _, url = start_metrics_server(first_port, registry)
         session = open_session(cfg.cluster, set(roles))
-    except (OSError, zenoh.ZError) as e:
+    except (OSError, ValueError, zenoh.ZError) as e:
         for service in (replay, learner):
             if service is not None:
                 service.close()

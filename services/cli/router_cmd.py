@@ -1,0 +1,56 @@
+"""`gspl router`: the run's Zenoh router (TLS, credentials and access control when given)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from services.cli.services_cmd import RunOption
+from services.cli.signals import stop_on_signals
+
+
+def router(
+    run: RunOption = "local",
+    listen: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--listen", help="Endpoint to listen on; repeatable (default tcp/0.0.0.0:7447)."
+        ),
+    ] = None,
+    users: Annotated[
+        Path | None,
+        typer.Option("--users", help="Credentials file (user:password per line, users = roles)."),
+    ] = None,
+    tls_cert: Annotated[Path | None, typer.Option("--tls-cert", help="Certificate (PEM).")] = None,
+    tls_key: Annotated[Path | None, typer.Option("--tls-key", help="Private key (PEM).")] = None,
+) -> None:
+    """Serve as the run's Zenoh router until SIGINT/SIGTERM.
+
+    With --users only those users get in, each limited to what its role needs (replay
+    serves queries, the learner alone puts weights, actors insert and read weights)."""
+    import zenoh
+
+    from common.run_dir import RunDir
+    from services.router.service import RouterSettings, open_router
+
+    settings = RouterSettings(run, tuple(listen or ["tcp/0.0.0.0:7447"]), users, tls_cert, tls_key)
+    stop = stop_on_signals()
+    try:
+        RunDir.check_name(run)
+        session = open_router(settings)
+    except (ValueError, zenoh.ZError) as exc:
+        print(f"error: cannot start the router: {exc}", file=sys.stderr, flush=True)
+        raise typer.Exit(2) from None
+    access = "credentials and access control" if users else "open (no credentials)"
+    print(
+        f"gspl router ready: run={run} listen={','.join(settings.listen)} {access}",
+        file=sys.stderr,
+        flush=True,
+    )
+    try:
+        stop.wait()
+    finally:
+        session.close()

@@ -1,0 +1,1 @@
+"""Router: a Zenoh router for deployed runs, with the run's access control."""

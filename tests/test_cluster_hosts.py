@@ -1,0 +1,210 @@
+"""The deployed topology on simulated hosts: a `gspl router` with credentials and access
+control on this host, replay and learner on host 0, an actor on host 1 (network
+namespaces joined by veth links, see ``hosts_testing``).
+
+One cluster goes through, in order: training through the router; 50 ms of latency with
+1% loss on the actor's link (``latency_proxy``: slower, measured, not broken); a partition
+of the actor's host (the actor buffers within its bound and resumes, and every episode
+replay confirmed is stored); a router restart (everyone reconnects, training goes on);
+and an intruder: a wrong password is refused, and with the actor's own password its
+weights never reach the actor.
+The measured rates are printed as one JSON line (run with ``-s`` to see it).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from pathlib import Path
+
+import cluster_testing as ct
+import hosts_testing as ht
+import pytest
+import zenoh
+from latency_proxy import LatencyProxy
+
+from common.bus import Credentials, Keys, zenoh_config
+from common.config import ClusterConfig
+from common.metrics import scrape
+from common.run_secret import create_secret
+
+pytestmark = [
+    pytest.mark.timeout(420),
+    pytest.mark.skipif(bool(ht.available()), reason=ht.available() or "namespaces available"),
+]
+RUN = "hosts"
+STARTUP_S = 90.0
+PROGRESS_S = 90.0
+WINDOW_S = 12.0
+PARTITION_S = 8.0
+PASSWORDS = {"replay": "rp-1", "learner": "lp-2", "actor": "ap-3", "planner": "pp-4"}
+
+
+def _url(host: ht.Host | None, proc: ct.Proc) -> str | None:
+    url = ct.metrics_url(proc)
+    if url is None or host is None:
+        return url
+    return url.replace("127.0.0.1", host.address)
+
+
+def test_training_survives_latency_a_partition_and_a_router_restart(tmp_path: Path) -> None:
+    port = ct.free_port()
+    users = tmp_path / "users.txt"
+    users.write_text("".join(f"{u}:{p}\n" for u, p in PASSWORDS.items()))
+    for user, password in PASSWORDS.items():
+        (tmp_path / f"{user}.cred").write_text(f"{user}:{password}\n")
+    root = tmp_path / "runs"
+    create_secret(root / RUN)
+    router_argv = ct.gspl(
+        *("router", "--run", RUN, "--listen", f"tcp/0.0.0.0:{port}", "--users", str(users))
+    )
+
+    def service(host: ht.Host, role: str, router_port: int, *extra: str) -> list[str]:
+        argv = ct.gspl(
+            *(role, *extra, "--run", RUN, "--preset", "smoke", "--root", str(root)),
+            *("--set", f"cluster.zenoh_router=tcp/{host.gateway}:{router_port}"),
+            *("--set", "learner.publish_every_updates=2", "--set", "run.env_steps=100000"),
+            *("--metrics-port", "9300"),
+        )
+        return host.command(argv, {"GSPL_ZENOH_CREDENTIALS_FILE": str(tmp_path / f"{role}.cred")})
+
+    with ht.simulated_hosts(2) as (server, worker), ct.processes(tmp_path) as start:
+        router = start("router", router_argv)
+        ct.wait_for("router ready", lambda: "gspl router ready" in router.text(), STARTUP_S)
+        # The actor's link to the router runs through a relay that can add latency and loss.
+        link = LatencyProxy((worker.gateway, 0), ("127.0.0.1", port))
+        replay = start("replay", service(server, "replay", port))
+        learner = start("learner", service(server, "learner", port))
+        actor = start("actor", service(worker, "actor", link.port, "--id", "0"))
+        procs = {"router": router, "replay": replay, "learner": learner, "actor": actor}
+
+        def logs() -> str:
+            return "\n".join(f"--- {n}\n{p.text()[-1500:]}" for n, p in procs.items())
+
+        replay_url = ct.wait_for("replay ready", lambda: _url(server, replay), STARTUP_S, logs)
+        learner_url = ct.wait_for("learner ready", lambda: _url(server, learner), STARTUP_S, logs)
+        actor_url = ct.wait_for("actor ready", lambda: _url(worker, actor), STARTUP_S, logs)
+
+        def value(url: str, name: str) -> float:
+            return ct.metric(url, name) or 0.0
+
+        def grows(url: str, name: str, floor: float) -> float | None:
+            now = value(url, name)
+            return now if now > floor else None
+
+        def inserts() -> float:
+            return value(replay_url, "gspl_replay_inserts_total")
+
+        def rate() -> float:
+            before, t0 = inserts(), time.monotonic()
+            time.sleep(WINDOW_S)
+            return (inserts() - before) / (time.monotonic() - t0)
+
+        # 1. Training through the router.
+        ct.wait_for(
+            "learner updates",
+            lambda: grows(learner_url, "gspl_learner_updates_total", 2),
+            PROGRESS_S,
+            logs,
+        )
+        ct.wait_for(
+            "actor acts with new weights",
+            lambda: grows(actor_url, "gspl_actor_policy_version", 0),
+            PROGRESS_S,
+            logs,
+        )
+        # 2. 50 ms of latency and 1% loss on the actor's link: a probe with the actor's
+        # credentials times replay's status query over the same relay.
+        via_link = ClusterConfig(zenoh_router=f"tcp/{worker.gateway}:{link.port}")
+        probe = zenoh.open(
+            zenoh_config(via_link, {"actor"}, Credentials("actor", PASSWORDS["actor"]))
+        )
+
+        def round_trip_ms() -> float:
+            times = []
+            for _ in range(9):
+                t0 = time.monotonic()
+                assert any(r.ok is not None for r in probe.get(Keys(RUN).replay_status, timeout=5))
+                times.append(1000 * (time.monotonic() - t0))
+            return statistics.median(times)
+
+        try:
+            clean, clean_rtt = rate(), round_trip_ms()
+            link.delay_s, link.loss = 0.05, 0.01
+            slowed, slowed_rtt = rate(), round_trip_ms()
+            link.delay_s, link.loss = 0.0, 0.0
+        finally:
+            probe.close()
+        assert slowed > 0 and slowed_rtt > clean_rtt + 90, (clean_rtt, slowed_rtt, logs())
+        # 3. A partition of the actor's host.
+        worker.cut()
+        time.sleep(PARTITION_S)
+        during = value(actor_url, "gspl_actor_buffered_episodes")
+        assert during <= 1  # the smoke preset's outbox: one episode per simulator
+        worker.heal()
+        cut_at = inserts()
+        ct.wait_for(
+            "inserts resume after the partition",
+            lambda: grows(replay_url, "gspl_replay_inserts_total", cut_at),
+            PROGRESS_S,
+            logs,
+        )
+        # 4. A router restart.
+        assert router.stop() == 0
+        router = procs["router"] = start("router-2", router_argv)
+        ct.wait_for("router ready again", lambda: "gspl router ready" in router.text(), STARTUP_S)
+        restart_at = inserts()
+        ct.wait_for(
+            "inserts resume after the router restart",
+            lambda: grows(replay_url, "gspl_replay_inserts_total", restart_at),
+            PROGRESS_S,
+            logs,
+        )
+        updates_at = value(learner_url, "gspl_learner_updates_total")
+        ct.wait_for(
+            "updates resume",
+            lambda: grows(learner_url, "gspl_learner_updates_total", updates_at),
+            PROGRESS_S,
+            logs,
+        )
+        # 5. An intruder holding the actor's credentials.
+        cluster = ClusterConfig(zenoh_router=f"tcp/127.0.0.1:{port}")
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(zenoh_config(cluster, {"actor"}, Credentials("actor", "guessed")))
+        intruder = zenoh.open(
+            zenoh_config(cluster, {"actor"}, Credentials("actor", PASSWORDS["actor"]))
+        )
+        try:
+            keys = Keys(RUN)
+            for _ in range(5):
+                intruder.put(keys.weights, b"\x00" * 64)
+                time.sleep(0.2)
+            time.sleep(2.0)
+        finally:
+            intruder.close()
+        page = scrape(actor_url)
+        rejected = [v for k, v in page.items() if k.startswith("gspl_actor_weights_rejected_total")]
+        assert sum(rejected) == 0  # dropped by the router's access control, never delivered
+        assert value(actor_url, "gspl_actor_policy_version") <= value(
+            learner_url, "gspl_learner_weights_version"
+        )
+        # Every episode the actor saw confirmed is in replay.
+        confirmed = page["gspl_actor_episodes_confirmed_total"]
+        assert inserts() >= confirmed > 0
+        print(
+            json.dumps(
+                {
+                    "status_round_trip_ms_clean": round(clean_rtt, 1),
+                    "status_round_trip_ms_50ms_1pct_loss": round(slowed_rtt, 1),
+                    "inserts_per_s_clean": round(clean, 3),
+                    "inserts_per_s_50ms_1pct_loss": round(slowed, 3),
+                    "slowdown": round(1 - slowed / clean, 3) if clean else None,
+                    "buffered_during_partition": during,
+                    "replay_inserts": inserts(),
+                }
+            )
+        )
+        link.close()
+    text = "".join(p.text() for p in procs.values())
+    assert "Traceback" not in text, logs()
