@@ -1,4 +1,4 @@
-# gspl deployed with Docker Compose: a Zenoh router, replay, learner, N actors, Prometheus
+# gspl deployed with Docker Compose: a Zenoh router (gspl router), replay, learner, N actors, Prometheus
 # and Grafana. Run from the repository root:
 #
 #   docker compose -f deploy/compose.yaml up --build --scale actor=4
@@ -12,14 +12,17 @@
 # hand with GSPL_ACTOR_ID for reproducible seeds. Prometheus (http://localhost:9090)
 # finds the replicas through Docker's DNS; Grafana (http://localhost:3000, anonymous
 # viewer) has the gspl dashboard provisioned. Settings: GSPL_RUN (default compose),
-# GSPL_PRESET (default cpu), ZENOH_VERSION (default 1.10.2, the version of the Python
-# binding the project pins).
+# GSPL_PRESET (default cpu).
 #
-# Weights integrity: the one-shot `secret` service makes the run's secret
-# (/data/runs/<run>/secret.key, mode 0600, on the shared `runs` volume) before the others
-# start; the learner signs its weights with it and actors apply only signed weights. An actor
-# without that volume (another host) takes the same secret as a Docker secret file named by
-# GSPL_RUN_SECRET_FILE instead.
+# Security: run `sh deploy/make-secrets.sh` once first. It writes deploy/secrets/ (ignored
+# by git): a CA and the router's TLS certificate, one Zenoh password per role and the
+# run's signing secret; compose hands them to the services as Docker secrets. The router
+# (`gspl router`) accepts only TLS connections from those users and applies the run's
+# access control: only replay serves the episode and sample queries, only the learner
+# puts weights, actors may only insert episodes, read weights and report stats. The
+# learner signs its weights with the run secret and actors apply only signed weights.
+# Secret files are bind-mounted as they are: make them readable by uid 1000 (the image's
+# user), e.g. run make-secrets.sh as that user.
 
 x-gspl: &gspl
   image: gspl:latest
@@ -33,23 +36,19 @@ x-gspl: &gspl
   depends_on:
     zenohd:
       condition: service_started
-    secret:
-      condition: service_completed_successfully
 
 services:
   zenohd:
-    image: eclipse/zenoh:${ZENOH_VERSION:-1.10.2}
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
-    restart: unless-stopped
-
-  secret:
     <<: *gspl
+    depends_on: {}
     command:
-      - secret
+      - router
       - --run=${GSPL_RUN:-compose}
-      - --root=/data/runs
-    restart: "no"
-    depends_on: []
+      - --listen=tls/0.0.0.0:7447
+      - --users=/run/secrets/zenoh_users
+      - --tls-cert=/run/secrets/zenoh_router_cert
+      - --tls-key=/run/secrets/zenoh_router_key
+    secrets: [zenoh_users, zenoh_router_cert, zenoh_router_key]
 
   replay:
     <<: *gspl
@@ -59,7 +58,12 @@ services:
       - --preset=${GSPL_PRESET:-cpu}
       - --root=/data/runs
       - --metrics-port=9100
-      - --set=cluster.zenoh_router=tcp/zenohd:7447
+      - --set=cluster.zenoh_router=tls/zenohd:7447
+      - --set=cluster.zenoh_tls_ca=/run/secrets/zenoh_ca
+    environment:
+      GSPL_RUN_SECRET_FILE: /run/secrets/run_secret
+      GSPL_ZENOH_CREDENTIALS_FILE: /run/secrets/zenoh_replay
+    secrets: [run_secret, zenoh_ca, zenoh_replay]
 
   learner:
     <<: *gspl
@@ -70,7 +74,12 @@ services:
       - --preset=${GSPL_PRESET:-cpu}
       - --root=/data/runs
       - --metrics-port=9100
-      - --set=cluster.zenoh_router=tcp/zenohd:7447
+      - --set=cluster.zenoh_router=tls/zenohd:7447
+      - --set=cluster.zenoh_tls_ca=/run/secrets/zenoh_ca
+    environment:
+      GSPL_RUN_SECRET_FILE: /run/secrets/run_secret
+      GSPL_ZENOH_CREDENTIALS_FILE: /run/secrets/zenoh_learner
+    secrets: [run_secret, zenoh_ca, zenoh_learner]
 
   actor:
     <<: *gspl
@@ -81,7 +90,12 @@ services:
       - --preset=${GSPL_PRESET:-cpu}
       - --root=/data/runs
       - --metrics-port=9100
-      - --set=cluster.zenoh_router=tcp/zenohd:7447
+      - --set=cluster.zenoh_router=tls/zenohd:7447
+      - --set=cluster.zenoh_tls_ca=/run/secrets/zenoh_ca
+    environment:
+      GSPL_RUN_SECRET_FILE: /run/secrets/run_secret
+      GSPL_ZENOH_CREDENTIALS_FILE: /run/secrets/zenoh_actor
+    secrets: [run_secret, zenoh_ca, zenoh_actor]
     deploy:
       replicas: 2
 
@@ -110,3 +124,21 @@ services:
 
 volumes:
   runs:
+
+secrets:  # made by deploy/make-secrets.sh; never committed
+  run_secret:
+    file: ./secrets/secret.key
+  zenoh_ca:
+    file: ./secrets/ca.pem
+  zenoh_router_cert:
+    file: ./secrets/router.pem
+  zenoh_router_key:
+    file: ./secrets/router.key
+  zenoh_users:
+    file: ./secrets/users.txt
+  zenoh_replay:
+    file: ./secrets/replay.cred
+  zenoh_learner:
+    file: ./secrets/learner.cred
+  zenoh_actor:
+    file: ./secrets/actor.cred

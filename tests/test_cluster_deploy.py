@@ -1,11 +1,14 @@
-"""deploy/: the Grafana dashboard queries metrics the services export, and the provisioning
-and scrape files agree with it. (compose.yaml is checked with ``docker-compose config -q``;
-PyYAML is not a dependency, so no YAML is parsed here.)"""
+"""deploy/: the Grafana dashboard queries metrics the services export, the provisioning and
+scrape files agree with it, and compose runs the router with TLS and credentials.
+(``docker-compose config -q`` parses compose.yaml where it is installed; PyYAML is not a
+dependency, so the other checks read it as text.)"""
 
 from __future__ import annotations
 
 import json
 import re
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -59,7 +62,24 @@ def test_provisioning_and_scrape_jobs_match_the_dashboard() -> None:
     compose = (DEPLOY / "compose.yaml").read_text()
     for service in ("zenohd:", "replay:", "learner:", "actor:", "prometheus:", "grafana:"):
         assert f"\n  {service}" in compose
-    assert compose.count("--set=cluster.zenoh_router=tcp/zenohd:7447") == 3
+    assert compose.count("--set=cluster.zenoh_router=tls/zenohd:7447") == 3
+    assert compose.count("--set=cluster.zenoh_tls_ca=/run/secrets/zenoh_ca") == 3
+
+
+def test_compose_router_uses_tls_credentials_and_per_role_secrets() -> None:
+    compose = (DEPLOY / "compose.yaml").read_text()
+    router = compose[compose.index("\n  zenohd:") : compose.index("\n  replay:")]
+    for flag in ("- router", "--listen=tls/0.0.0.0:7447", "--users=/run/secrets/zenoh_users"):
+        assert flag in router
+    assert "--tls-cert=/run/secrets/zenoh_router_cert" in router
+    for role in ("replay", "learner", "actor"):
+        assert f"GSPL_ZENOH_CREDENTIALS_FILE: /run/secrets/zenoh_{role}" in compose
+        assert f"file: ./secrets/{role}.cred" in compose
+    script = (DEPLOY / "make-secrets.sh").read_text()
+    for made in ("ca.pem", "router.pem", "router.key", "users.txt", "secret.key"):
+        assert made in script and f"./secrets/{made}" in compose
+    ignored = (DEPLOY.parent / ".gitignore").read_text().split()
+    assert "deploy/secrets/" in ignored
 
 
 def test_histogram_quantile_interpolates_within_buckets() -> None:
@@ -72,3 +92,13 @@ def test_histogram_quantile_interpolates_within_buckets() -> None:
     assert histogram_quantile(0.5, []) is None
     with pytest.raises(ValueError, match="quantile"):
         histogram_quantile(1.5, buckets)
+
+
+@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="needs docker-compose")
+def test_compose_file_parses() -> None:
+    result = subprocess.run(
+        ["docker-compose", "-f", str(DEPLOY / "compose.yaml"), "config", "-q"],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 0, result.stderr
