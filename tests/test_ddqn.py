@@ -10,7 +10,7 @@ from common.batch import TensorBatch, batch_to_tensors
 from common.config import LearnerConfig
 from common.goal_graph import default_graph
 from common.model import QNetwork
-from services.learner.ddqn import DDQNLearner, td_target
+from services.learner.ddqn import PLAIN, DDQNLearner, UpdateOptions, td_target
 from services.replay.store import ReplayStore
 from services.replay.synthetic import synthetic_episode
 
@@ -169,3 +169,25 @@ def test_bf16_updates_learn_the_tiny_problem_too() -> None:
     assert all(np.isfinite(losses))
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
     assert all(p.dtype == torch.float32 for p in learner.online.parameters())
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_the_fast_update_is_the_plain_one(precision: str) -> None:
+    """Every default UpdateOption gives the plain update's loss, gradients and weights."""
+    torch.manual_seed(0)
+    config = LearnerConfig(precision=precision)
+    plain = DDQNLearner(small_model(), config, CPU, PLAIN)
+    fast = DDQNLearner(small_model(), config, CPU, UpdateOptions())
+    fast.online.load_state_dict(plain.online.state_dict())
+    fast.sync_target()
+    plain.sync_target()
+    store = filled_store()
+    for _ in range(3):
+        b = batch(store, 8)
+        a, f = plain.update(b), fast.update(b)
+        assert f["loss"] == pytest.approx(a["loss"], rel=1e-5, abs=1e-7)
+        for (name, p), q in zip(
+            plain.online.named_parameters(), fast.online.parameters(), strict=True
+        ):
+            assert torch.allclose(p.grad, q.grad, rtol=1e-4, atol=1e-7), name
+            assert torch.allclose(p, q, rtol=1e-5, atol=1e-6), name

@@ -18,6 +18,17 @@ def test_bench_reports_every_width_at_every_precision() -> None:
     # One fp32 policy latency per width, whatever the learner's precision.
     assert rows[(0.125, "bf16")]["action_latency_ms"] == rows[(0.125, "fp32")]["action_latency_ms"]
     assert rows[(0.125, "fp32")]["action_latency_ms"] > 0
+    options = {(o["width"], o["precision"]): o for o in result["options"]}
+    assert set(options) == set(rows)
+    for study in options.values():
+        assert set(study["updates_per_s"]) == {
+            "plain",
+            "inference_targets",
+            "foreach_clamp",
+            "fused_adam",
+            "default",
+        }
+        assert study["speedup_over_plain"]["plain"] == 1.0
 
 
 def test_bench_names_an_unknown_precision() -> None:

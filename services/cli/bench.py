@@ -20,8 +20,12 @@ def learner(
     precision: str = typer.Option(
         "fp32,bf16", "--precision", help="Comma-separated learner precisions: fp32, bf16."
     ),
+    compile_too: bool = typer.Option(
+        False, "--compile", help="Also time torch.compile (compiles for minutes on a CPU)."
+    ),
 ) -> None:
-    """DDQN update rate (batch 32) and action latency at the paper and CPU widths."""
+    """DDQN update rate (batch 32) and action latency at the paper and CPU widths, and the
+    speed-up of each update option over the plain update."""
     # Imported here so other `gspl` commands do not pay torch's import time.
     from common.model import torch_device
     from services.local.learner_bench import run_learner_bench
@@ -32,6 +36,7 @@ def learner(
             threads=threads,
             device=torch_device(device),
             precisions=[p.strip() for p in precision.split(",") if p.strip()],
+            compile_too=compile_too,
         )
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)

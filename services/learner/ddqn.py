@@ -10,6 +10,11 @@ one after every ``target_update_period`` optimizer steps.
 ``precision = "bf16"`` runs the three forward passes (and so the backward) under
 bfloat16 autocast; weights, Adam state, the TD target and the loss stay float32. On
 CPUs with AMX or AVX-512 BF16 this roughly halves the cost of an update.
+
+``UpdateOptions`` are ways of computing the same update faster (``PLAIN`` turns them
+all off, for ``gspl bench learner`` and the equivalence tests): the target passes under
+``torch.inference_mode``, one fused clamp over all gradients, Adam's fused kernel and
+``torch.compile`` of the network (off by default: see docs/results.md).
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import copy
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -44,6 +50,20 @@ def td_target(
 PRECISIONS = ("fp32", "bf16")
 
 
+@dataclass(frozen=True)
+class UpdateOptions:
+    """Faster ways to the same update; each can be switched off to measure it."""
+
+    inference_targets: bool = True  # target passes under inference_mode, not no_grad
+    foreach_clamp: bool = True  # one fused clamp over every gradient
+    fused_adam: bool = True  # Adam's fused kernel (CPU and CUDA)
+    compile: bool = False  # torch.compile the online and target networks
+
+
+PLAIN = UpdateOptions(inference_targets=False, foreach_clamp=False, fused_adam=False)
+"""The straightforward update: the reference the options are measured and tested against."""
+
+
 class DDQNLearner:
     """Online and target Q-networks with their Adam optimizer and update counters."""
 
@@ -52,6 +72,7 @@ class DDQNLearner:
         model: nn.Module | Callable[[], nn.Module],
         config: LearnerConfig,
         device: torch.device | None = None,
+        options: UpdateOptions = UpdateOptions(),
     ) -> None:
         if config.target_update_period < 1:
             raise ValueError(
@@ -61,12 +82,19 @@ class DDQNLearner:
             raise ValueError(f"grad_clamp must be > 0, got {config.grad_clamp}")
         if config.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {config.precision!r}")
-        self.config = config
+        self.config, self.options = config, options
         self.device = device or torch.device("cpu")
         online = model if isinstance(model, nn.Module) else model()
         self.online = online.to(self.device).train()
         self.target = copy.deepcopy(self.online).requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr)
+        self.optimizer = torch.optim.Adam(
+            self.online.parameters(), lr=config.lr, fused=options.fused_adam or None
+        )
+        self._online_fn: Callable[..., torch.Tensor] = self.online
+        self._target_fn: Callable[..., torch.Tensor] = self.target
+        if options.compile:
+            self._online_fn = torch.compile(self.online)
+            self._target_fn = torch.compile(self.target)
         self.updates = 0
         self.target_syncs = 0
         self.last_td_errors = torch.zeros(0)
@@ -78,14 +106,16 @@ class DDQNLearner:
 
     def targets(self, batch: TensorBatch) -> torch.Tensor:
         """TD targets (B,) of a batch, without gradients (float32 at any precision)."""
-        with torch.no_grad():
+        no_grad = torch.inference_mode if self.options.inference_targets else torch.no_grad
+        with no_grad():
             args = (batch.next_heightmap, batch.next_in_hand, batch.next_state_goal)
             with self._autocast():
-                next_online = self.online(*args, batch.next_holding)
-                next_target = self.target(*args, batch.next_holding)
-            return td_target(
+                next_online = self._online_fn(*args, batch.next_holding)
+                next_target = self._target_fn(*args, batch.next_holding)
+            target = td_target(
                 batch.reward, next_online.float(), next_target.float(), self.config.gamma
             )
+        return target.clone() if self.options.inference_targets else target
 
     def update(
         self, batch: TensorBatch, weights: torch.Tensor | None = None
@@ -95,7 +125,7 @@ class DDQNLearner:
         their weighted mean of squared TD errors. ``last_td_errors`` then holds |TD error|."""
         target = self.targets(batch)
         with self._autocast():
-            q = self.online(batch.heightmap, batch.in_hand, batch.state_goal, batch.holding)
+            q = self._online_fn(batch.heightmap, batch.in_hand, batch.state_goal, batch.holding)
         rows = torch.arange(q.shape[0], device=q.device)
         q_taken = q[rows, batch.action[:, 0], batch.action[:, 1]].float()
         if weights is None:
@@ -106,9 +136,12 @@ class DDQNLearner:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         clamp = self.config.grad_clamp
-        for p in self.online.parameters():
-            if p.grad is not None:
-                p.grad.clamp_(-clamp, clamp)
+        if self.options.foreach_clamp:
+            nn.utils.clip_grad_value_(self.online.parameters(), clamp, foreach=True)
+        else:
+            for p in self.online.parameters():
+                if p.grad is not None:
+                    p.grad.clamp_(-clamp, clamp)
         self.optimizer.step()
         self.updates += 1
         if self.updates % self.config.target_update_period == 0:

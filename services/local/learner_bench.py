@@ -5,7 +5,10 @@ For each width, the full update (sample from a filled ReplayStore of synthetic e
 same learner on one pre-made batch; the two are interleaved so machine load hits both
 alike. Their rate ratio says whether replay and conversion cost anything (target >= 0.9).
 Each width is measured at both learner precisions (fp32, bf16 autocast); the action
-latency (the policy's fp32 forward pass) once per width.
+latency (the policy's fp32 forward pass) once per width. The update options
+(``UpdateOptions``) are timed on a pre-made batch, interleaved: the plain update, each
+option alone on top of it, all default options together and, with ``compile``, those
+plus ``torch.compile``.
 
 It sits in the runner layer, not in services/learner, because it wires the replay store,
 the actor's policy and the learner together (tests/test_layers.py).
@@ -13,9 +16,11 @@ the actor's policy and the learner together (tests/test_layers.py).
 
 from __future__ import annotations
 
+import copy
 import statistics
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -27,7 +32,7 @@ from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE, Observation, reference_
 from common.goal_graph import AbstractState, default_graph
 from common.model import QNetwork, parameter_count
 from services.actor.policy import Policy
-from services.learner.ddqn import PRECISIONS, DDQNLearner
+from services.learner.ddqn import PLAIN, PRECISIONS, DDQNLearner, UpdateOptions
 from services.replay.store import ReplayStore
 from services.replay.synthetic import synthetic_episode
 
@@ -107,6 +112,59 @@ def bench_width(
     }
 
 
+def option_variants(compile_too: bool) -> dict[str, UpdateOptions]:
+    """The update variants the benchmark times, by name."""
+    variants = {
+        "plain": PLAIN,
+        "inference_targets": replace(PLAIN, inference_targets=True),
+        "foreach_clamp": replace(PLAIN, foreach_clamp=True),
+        "fused_adam": replace(PLAIN, fused_adam=True),
+        "default": UpdateOptions(),
+    }
+    if compile_too:
+        variants["default+compile"] = replace(UpdateOptions(), compile=True)
+    return variants
+
+
+def bench_options(
+    width: float,
+    updates: int,
+    device: torch.device,
+    precision: str,
+    compile_too: bool = False,
+    batch_size: int = 32,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Updates/s of each option variant (same weights, same batch), and each one's
+    speed-up over the plain update."""
+    graph = default_graph()
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    store = ReplayStore(STORE_EPISODES, graph, seed=seed)
+    for _ in range(STORE_EPISODES):
+        store.add(synthetic_episode(rng, graph, int(rng.integers(1, 26))))
+    premade = batch_to_tensors(store.sample(batch_size), device, BENCH_HEIGHTMAP_MAX_M)
+    network = QNetwork(graph.state_size, width, BENCH_HEIGHTMAP_MAX_M)
+    config = LearnerConfig(precision=precision)
+    learners = {
+        name: DDQNLearner(copy.deepcopy(network), config, device, options)
+        for name, options in option_variants(compile_too).items()
+    }
+    for learner in learners.values():
+        learner.update(premade)  # warm-up (and compilation)
+    seconds = dict.fromkeys(learners, 0.0)
+    for _ in range(updates):
+        for name, learner in learners.items():
+            seconds[name] += _timed(lambda learner=learner: learner.update(premade), device)
+    rates = {name: updates / s for name, s in seconds.items()}
+    return {
+        "width": width,
+        "precision": precision,
+        "updates_per_s": rates,
+        "speedup_over_plain": {name: r / rates["plain"] for name, r in rates.items()},
+    }
+
+
 def run_learner_bench(
     updates: int = 5,
     threads: int = 0,
@@ -114,6 +172,7 @@ def run_learner_bench(
     widths: Sequence[float] = (PAPER_WIDTH, CPU_WIDTH),
     batch_size: int = 32,
     precisions: Sequence[str] = PRECISIONS,
+    compile_too: bool = False,
 ) -> dict[str, Any]:
     """The whole benchmark as one JSON-ready dict."""
     if updates < 1:
@@ -127,7 +186,7 @@ def run_learner_bench(
         torch.set_num_threads(threads)
     dev = device or torch.device("cpu")
     graph = default_graph()
-    rows = []
+    rows, options = [], []
     for w in widths:
         latency = _action_latency_ms(
             QNetwork(graph.state_size, w, BENCH_HEIGHTMAP_MAX_M), dev, max(5, 2 * updates)
@@ -139,6 +198,7 @@ def run_learner_bench(
                     "action_latency_ms": latency,
                 }
             )
+            options.append(bench_options(w, updates, dev, p, compile_too, batch_size))
     return {
         "bench": "learner",
         "device": str(dev),
@@ -146,4 +206,5 @@ def run_learner_bench(
         "batch_size": batch_size,
         "updates": updates,
         "widths": rows,
+        "options": options,
     }
