@@ -29,7 +29,7 @@ import torch
 from common.batch import batch_to_tensors
 from common.config import LearnerConfig
 from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE, Observation, reference_heightmap_max_m
-from common.goal_graph import AbstractState, default_graph
+from common.goal_graph import AbstractState, GoalGraph, default_graph
 from common.model import QNetwork, parameter_count
 from services.actor.policy import Policy
 from services.learner.ddqn import PLAIN, PRECISIONS, DDQNLearner, UpdateOptions
@@ -71,6 +71,16 @@ def _action_latency_ms(model: QNetwork, device: torch.device, repeats: int) -> f
     return 1000.0 * statistics.median(_timed(act, device) for _ in range(repeats))
 
 
+def _filled_store(graph: GoalGraph, seed: int) -> ReplayStore:
+    """A replay store of synthetic episodes, after seeding torch (the network comes next)."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    store = ReplayStore(STORE_EPISODES, graph, seed=seed)
+    for _ in range(STORE_EPISODES):
+        store.add(synthetic_episode(rng, graph, int(rng.integers(1, 26))))
+    return store
+
+
 def bench_width(
     width: float,
     updates: int,
@@ -81,11 +91,7 @@ def bench_width(
 ) -> dict[str, Any]:
     """Update figures for one network width at one learner precision."""
     graph = default_graph()
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
-    store = ReplayStore(STORE_EPISODES, graph, seed=seed)
-    for _ in range(STORE_EPISODES):
-        store.add(synthetic_episode(rng, graph, int(rng.integers(1, 26))))
+    store = _filled_store(graph, seed)
     config = LearnerConfig(precision=precision)
     learner = DDQNLearner(QNetwork(graph.state_size, width, BENCH_HEIGHTMAP_MAX_M), config, device)
     premade = batch_to_tensors(store.sample(batch_size), device, BENCH_HEIGHTMAP_MAX_M)
@@ -138,11 +144,7 @@ def bench_options(
     """Updates/s of each option variant (same weights, same batch), and each one's
     speed-up over the plain update."""
     graph = default_graph()
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
-    store = ReplayStore(STORE_EPISODES, graph, seed=seed)
-    for _ in range(STORE_EPISODES):
-        store.add(synthetic_episode(rng, graph, int(rng.integers(1, 26))))
+    store = _filled_store(graph, seed)
     premade = batch_to_tensors(store.sample(batch_size), device, BENCH_HEIGHTMAP_MAX_M)
     network = QNetwork(graph.state_size, width, BENCH_HEIGHTMAP_MAX_M)
     config = LearnerConfig(precision=precision)
