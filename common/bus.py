@@ -112,11 +112,14 @@ def read_credentials(path: Path | str) -> Credentials:
     """The ``user:password`` of the first line of ``path``; raises CredentialsError."""
     path = Path(path)
     try:
-        data = path.read_bytes()[: _MAX_CREDENTIALS_FILE + 1]
+        if not path.is_file():
+            raise CredentialsError(f"{path}: the Zenoh credentials must be a regular file")
+        with path.open("rb") as f:
+            data = f.read(_MAX_CREDENTIALS_FILE + 1)
     except OSError as exc:
         raise CredentialsError(f"{path}: cannot read the Zenoh credentials: {exc}") from None
-    line = data.decode("utf-8", errors="replace").splitlines()[0].strip() if data else ""
-    user, sep, password = line.partition(":")
+    lines = data.decode("utf-8", errors="replace").strip().splitlines()
+    user, sep, password = lines[0].strip().partition(":") if len(lines) == 1 else ("", "", "")
     if len(data) > _MAX_CREDENTIALS_FILE or not sep or not user or not password:
         raise CredentialsError(f"{path}: Zenoh credentials must be one line 'user:password'")
     return Credentials(user, password)
@@ -141,6 +144,11 @@ def zenoh_config(
         raise CredentialsError(
             f"{CREDENTIALS_ENV} is set but cluster.zenoh_router is not: credentials log in "
             "to a router, and peer mode has none"
+        )
+    if credentials is not None and set(roles) != {credentials.user}:
+        raise CredentialsError(
+            f"the router's access control is per role: a process logging in as "
+            f"{credentials.user!r} must play that role alone, not {sorted(roles)}"
         )
     if cluster.zenoh_router:
         conf.insert_json5("mode", json.dumps("client"))

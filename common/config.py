@@ -175,6 +175,12 @@ def load_config(
     cfg = _build(values)
     validate(cfg)
     resolved = resolve_derived(cfg)
+    needed, got = reference_heightmap_max_m(resolved.run.max_height), resolved.model.heightmap_max_m
+    if got < needed - 1e-9:
+        raise ConfigError(
+            f"model.heightmap_max_m: goals of height {resolved.run.max_height} need at least "
+            f"{needed:g} m (their top layer would be clipped), got {got!r}"
+        )
     if resolved.learner.learning_starts >= resolved.run.env_steps:
         raise ConfigError(
             f"learner.learning_starts: must be below run.env_steps "

@@ -90,6 +90,8 @@ class EpisodeMessage:
     episode_index: int
     progress: float
     """Fraction of the end goal's blocks placed correctly at the end (0..1)."""
+    heightmap_max_m: float
+    """The range the heightmaps are stored over (``model.heightmap_max_m``)."""
 
     def validate(self) -> None:
         """Raise ValueError naming the first inconsistent field."""
@@ -97,6 +99,8 @@ class EpisodeMessage:
         _check_non_negative(self, "actor_id", "policy_version", "actor_env_steps", "episode_index")
         if not (math.isfinite(self.progress) and 0.0 <= self.progress <= 1.0):
             raise ValueError(f"progress must be in [0, 1], got {self.progress}")
+        if not (math.isfinite(self.heightmap_max_m) and self.heightmap_max_m > 0.0):
+            raise ValueError(f"heightmap_max_m must be > 0, got {self.heightmap_max_m}")
 
 
 INSERT_STATUSES = ("stored", "duplicate", "rate_limited", "busy", "finished")

@@ -287,6 +287,7 @@ def run_wire_bench(episodes: int, steps_per_episode: int, seed: int) -> dict[str
             actor_env_steps=(i + 1) * steps_per_episode,
             episode_index=i,
             progress=0.0,
+            heightmap_max_m=HEIGHTMAP_MAX_M,
         )
         for i in range(episodes)
     ]

@@ -41,6 +41,7 @@ services:
   zenohd:
     <<: *gspl
     depends_on: {}
+    volumes: []
     command:
       - router
       - --run=${GSPL_RUN:-compose}
@@ -61,9 +62,8 @@ services:
       - --set=cluster.zenoh_router=tls/zenohd:7447
       - --set=cluster.zenoh_tls_ca=/run/secrets/zenoh_ca
     environment:
-      GSPL_RUN_SECRET_FILE: /run/secrets/run_secret
       GSPL_ZENOH_CREDENTIALS_FILE: /run/secrets/zenoh_replay
-    secrets: [run_secret, zenoh_ca, zenoh_replay]
+    secrets: [zenoh_ca, zenoh_replay]  # replay verifies nothing signed: no run secret
 
   learner:
     <<: *gspl

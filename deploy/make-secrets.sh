@@ -1,35 +1,47 @@
 #!/bin/sh
-# Make the secrets of a deployed run: a CA and the router's TLS certificate, one Zenoh
-# password per role (the router's users.txt and each service's <role>.cred), and the run's
-# signing secret (secret.key). Nothing here is committed: the default folder,
-# deploy/secrets/, is ignored by git, and every file is mode 0600.
+# Make the secrets of a deployed run: the router's TLS certificate and the CA that signs
+# it, one Zenoh password per role (the router's users.txt and each service's <role>.cred),
+# and the run's signing secret (secret.key). Nothing here is committed: the default
+# folder, deploy/secrets/, is ignored by git, and every file is mode 0600. The CA's key
+# is deleted once the certificate is signed; run the script again for new secrets. The
+# certificates expire after 365 days.
 #
 #   sh deploy/make-secrets.sh [FOLDER] [ROUTER_HOST]     (defaults: deploy/secrets zenohd)
 #
-# An existing folder is left as it is, so a second run never replaces a secret in use.
+# ROUTER_HOST is the name or IP address clients reach the router by. An existing FOLDER
+# is left as it is, so a second run never replaces a secret in use; the secrets are made
+# in a temporary folder and moved into place only when all of them exist.
 set -eu
 out=${1:-deploy/secrets}
 host=${2:-zenohd}
-if [ -e "$out/users.txt" ]; then
-    echo "$out already holds secrets; remove it to make new ones" >&2
+if [ -e "$out" ]; then
+    echo "$out exists; remove it to make new secrets" >&2
     exit 0
 fi
 command -v openssl >/dev/null || { echo "make-secrets.sh needs openssl" >&2; exit 2; }
 umask 077
-mkdir -p "$out"
+mkdir -p "$(dirname "$out")"
+tmp=$(mktemp -d "$out.partial.XXXXXX")
+trap 'rm -rf "$tmp"' EXIT
+case $host in
+    *[!0-9.]*) san="DNS:$host" ;;
+    *) san="IP:$host" ;;
+esac
 openssl req -x509 -newkey rsa:2048 -nodes -days 365 -subj "/CN=gspl run CA" \
-    -keyout "$out/ca.key" -out "$out/ca.pem" 2>/dev/null
+    -keyout "$tmp/ca.key" -out "$tmp/ca.pem" 2>/dev/null
 openssl req -newkey rsa:2048 -nodes -subj "/CN=$host" \
-    -keyout "$out/router.key" -out "$out/router.csr" 2>/dev/null
-printf 'subjectAltName=DNS:%s,DNS:localhost,IP:127.0.0.1\n' "$host" > "$out/router.ext"
-openssl x509 -req -days 365 -in "$out/router.csr" -CA "$out/ca.pem" -CAkey "$out/ca.key" \
-    -CAcreateserial -extfile "$out/router.ext" -out "$out/router.pem" 2>/dev/null
-rm -f "$out/router.csr" "$out/router.ext" "$out/ca.srl"
-: > "$out/users.txt"
+    -keyout "$tmp/router.key" -out "$tmp/router.csr" 2>/dev/null
+printf 'subjectAltName=%s,DNS:localhost,IP:127.0.0.1\n' "$san" > "$tmp/router.ext"
+openssl x509 -req -days 365 -in "$tmp/router.csr" -CA "$tmp/ca.pem" -CAkey "$tmp/ca.key" \
+    -CAcreateserial -extfile "$tmp/router.ext" -out "$tmp/router.pem" 2>/dev/null
+rm -f "$tmp/ca.key" "$tmp/router.csr" "$tmp/router.ext" "$tmp/ca.srl"
+: > "$tmp/users.txt"
 for role in replay learner actor planner; do
     password=$(openssl rand -hex 24)
-    printf '%s:%s\n' "$role" "$password" >> "$out/users.txt"
-    printf '%s:%s\n' "$role" "$password" > "$out/$role.cred"
+    printf '%s:%s\n' "$role" "$password" >> "$tmp/users.txt"
+    printf '%s:%s\n' "$role" "$password" > "$tmp/$role.cred"
 done
-openssl rand 32 > "$out/secret.key"
+openssl rand 32 > "$tmp/secret.key"
+mv "$tmp" "$out"
+trap - EXIT
 echo "secrets in $out: ca.pem, router.pem/.key, users.txt, <role>.cred, secret.key" >&2

@@ -9,9 +9,12 @@ Needs root and ``ip``; ``available()`` says whether this machine can make them.
 
 from __future__ import annotations
 
+import functools
+import json
 import os
 import shutil
 import subprocess
+import sys
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -22,6 +25,7 @@ def _ip(*args: str) -> None:
     subprocess.run(["ip", *args], check=True, capture_output=True)
 
 
+@functools.cache
 def available() -> str:
     """'' when namespaces can be made here, else why not."""
     if os.geteuid() != 0:
@@ -58,6 +62,22 @@ class Host:
     def heal(self) -> None:
         """Bring the link back up."""
         _ip("link", "set", self.root_link, "up")
+
+
+def in_host(host: Host, url: str, name: str) -> float:
+    """One sample of a /metrics page read from inside ``host`` (0 when absent)."""
+    code = (
+        "import json, sys; from common.metrics import scrape; "
+        "print(json.dumps(scrape(sys.argv[1]).get(sys.argv[2], 0.0)))"
+    )
+    out = subprocess.run(
+        host.command([sys.executable, "-c", code, url, name]),
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    return float(json.loads(out.stdout))
 
 
 @contextmanager

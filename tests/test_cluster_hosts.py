@@ -133,15 +133,29 @@ def test_training_survives_latency_a_partition_and_a_router_restart(tmp_path: Pa
             clean, clean_rtt = rate(), round_trip_ms()
             link.delay_s, link.loss = 0.05, 0.01
             slowed, slowed_rtt = rate(), round_trip_ms()
+            slow_at = inserts()  # still inserting while slowed (however busy the machine)
+            ct.wait_for(
+                "inserts under latency",
+                lambda: grows(replay_url, "gspl_replay_inserts_total", slow_at),
+                PROGRESS_S,
+                logs,
+            )
             link.delay_s, link.loss = 0.0, 0.0
         finally:
             probe.close()
-        assert slowed > 0 and slowed_rtt > clean_rtt + 90, (clean_rtt, slowed_rtt, logs())
+        assert slowed_rtt > clean_rtt + 90, (clean_rtt, slowed_rtt, logs())
         # 3. A partition of the actor's host.
         worker.cut()
+        # The cut link carries no metrics either: read them on the host's own loopback.
+        local = actor_url.replace(worker.address, "127.0.0.1")
+        during = ct.wait_for(
+            "an episode buffered during the partition",
+            lambda: ht.in_host(worker, local, "gspl_actor_buffered_episodes") or None,
+            PROGRESS_S,
+            logs,
+        )
         time.sleep(PARTITION_S)
-        during = value(actor_url, "gspl_actor_buffered_episodes")
-        assert during <= 1  # the smoke preset's outbox: one episode per simulator
+        assert ht.in_host(worker, local, "gspl_actor_buffered_episodes") <= 1  # one per simulator
         worker.heal()
         cut_at = inserts()
         ct.wait_for(

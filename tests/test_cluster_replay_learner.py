@@ -208,7 +208,7 @@ def cluster(tmp_path: Path) -> Iterator[Cluster]:
 
 def episode_message(rng: np.random.Generator, index: int, steps: int = 8) -> EpisodeMessage:
     episode = synthetic_episode(rng, GRAPH, steps)
-    return EpisodeMessage(episode, 0, 0, 0, steps * (index + 1), index, 0.0)
+    return EpisodeMessage(episode, 0, 0, 0, steps * (index + 1), index, 0.0, 0.07)
 
 
 def insert(cluster: Cluster, keys: Keys, message: EpisodeMessage) -> InsertReply:

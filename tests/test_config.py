@@ -415,3 +415,12 @@ def test_cli_bad_input_exits_2_with_the_message(args: list[str], message: str) -
     assert result.exit_code == 2
     assert message in result.stderr
     assert result.stdout == ""
+
+
+def test_heightmap_range_is_derived_from_max_height_and_never_too_small() -> None:
+    assert load_config("cpu").model.heightmap_max_m == pytest.approx(0.04)
+    assert load_config("paper").model.heightmap_max_m == pytest.approx(0.16)
+    taller = load_config("cpu", overrides=["model.heightmap_max_m=0.1"])
+    assert taller.model.heightmap_max_m == 0.1
+    with pytest.raises(ConfigError, match="goals of height 2 need at least 0.07 m"):
+        load_config("smoke", overrides=["run.max_height=2", "model.heightmap_max_m=0.05"])

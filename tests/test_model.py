@@ -174,6 +174,9 @@ def test_convs_are_xavier_normal_with_zero_biases() -> None:
         if w.numel() >= 1000:
             assert abs(float(w.std()) / expected - 1) < 0.15, name
             assert abs(float(w.mean())) < 0.2 * expected, name
+        if w.numel() >= 100_000:  # normal, not uniform: ~4.6% of weights lie beyond 2 sigma
+            tail = float((w.abs() > 2 * expected).float().mean())
+            assert 0.035 < tail < 0.06, (name, tail)
         if conv.bias is not None:
             assert torch.equal(conv.bias, torch.zeros_like(conv.bias)), name
 

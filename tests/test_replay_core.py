@@ -4,6 +4,8 @@ and restore with the insert checks."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -30,7 +32,7 @@ def config(**sets: object):
 
 
 def message(rng: np.random.Generator, index: int, steps: int = 8) -> EpisodeMessage:
-    return EpisodeMessage(synthetic_episode(rng, GRAPH, steps), 0, 0, 0, 0, index, 0.5)
+    return EpisodeMessage(synthetic_episode(rng, GRAPH, steps), 0, 0, 0, 0, index, 0.5, 0.07)
 
 
 def test_inserts_count_the_run_and_stop_at_the_budget(tmp_path):
@@ -175,3 +177,12 @@ def test_inserts_wait_while_an_earlier_run_is_restored(tmp_path):
         pass
     assert again.insert(sent[0]).status == "duplicate"
     assert (again.totals.env_steps, again.totals.episodes) == (24, 3)
+
+
+def test_an_episode_stored_over_another_heightmap_range_is_refused(tmp_path):
+    core = ReplayCore(config(), GRAPH, tmp_path)
+    # an actor configured for another max height
+    msg = replace(message(np.random.default_rng(0), 0), heightmap_max_m=0.16)
+    with pytest.raises(ValueError, match=r"0\.\.0\.16 m; this run.s range is 0\.\.0\.07 m"):
+        core.insert(msg)
+    assert len(core.store) == 0 and core.totals.env_steps == 0

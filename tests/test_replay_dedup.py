@@ -15,7 +15,7 @@ GRAPH = default_graph()
 
 def message(seed: int, index: int = 0) -> EpisodeMessage:
     episode = synthetic_episode(np.random.default_rng(seed), GRAPH, 4)
-    return EpisodeMessage(episode, 1, 0, 7, 4 * (index + 1), index, 0.0)
+    return EpisodeMessage(episode, 1, 0, 7, 4 * (index + 1), index, 0.0, 0.16)
 
 
 def test_a_resend_has_the_digest_of_the_original_and_other_episodes_do_not():

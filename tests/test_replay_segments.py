@@ -21,6 +21,7 @@ def message(i: int) -> EpisodeMessage:
         actor_env_steps=3 * i,
         episode_index=i,
         progress=0.0,
+        heightmap_max_m=0.16,
     )
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import shutil
 import subprocess
-import threading
 import time
 from pathlib import Path
 
@@ -35,7 +34,7 @@ def client(
 ) -> zenoh.Session:
     cluster = ClusterConfig(zenoh_router=endpoint, zenoh_tls_ca=ca)
     creds = None if user is None else Credentials(user, password or PASSWORDS[user])
-    return zenoh.open(zenoh_config(cluster, {"client"}, creds))
+    return zenoh.open(zenoh_config(cluster, {user or "actor"}, creds))
 
 
 def wait_for(predicate, timeout: float = DELIVERY_S) -> bool:
@@ -65,7 +64,6 @@ def test_only_the_learner_may_put_weights(router):
         actor.declare_subscriber(KEYS.weights, lambda s: received.append(s.payload.to_bytes()))
         assert wait_for(lambda: (learner.put(KEYS.weights, b"learner") or True) and received)
         forger.put(KEYS.weights, b"forged by an actor")
-        forger.put(KEYS.weights_latest, b"forged by an actor")
         learner.put(KEYS.weights, b"learner again")
         assert wait_for(lambda: b"learner again" in received)
         assert b"forged by an actor" not in received
@@ -74,49 +72,61 @@ def test_only_the_learner_may_put_weights(router):
             s.close()
 
 
-def test_only_replay_serves_episode_inserts(router):
-    replay, impostor, actor = (
-        client(router, "replay"),
-        client(router, "learner"),
-        client(router, "actor"),
-    )
+def _answers(key: str, served: list[str], name: str):
+    def reply(query: zenoh.Query) -> None:
+        served.append(name)
+        query.reply(key, name.encode())
+
+    return reply
+
+
+def _replies(session: zenoh.Session, key: str) -> list[bytes]:
+    got = session.get(key, payload=b"request", timeout=1.0)
+    return [r.ok.payload.to_bytes() for r in got if r.ok is not None]
+
+
+@pytest.mark.parametrize(
+    ("key", "impostor", "asker"),
+    [(KEYS.episodes, "learner", "actor"), (KEYS.sample, "actor", "learner")],
+)
+def test_only_replay_serves_inserts_and_batches(router, key, impostor, asker):
+    """An impostor's queryable is never asked; replay's is."""
+    sessions = [client(router, "replay"), client(router, impostor), client(router, asker)]
     served: list[str] = []
-
-    def answer(name: str):
-        def reply(query: zenoh.Query) -> None:
-            served.append(name)
-            query.reply(KEYS.episodes, name.encode())
-
-        return reply
-
     try:
-        replay.declare_queryable(KEYS.episodes, answer("replay"))
-        impostor.declare_queryable(KEYS.episodes, answer("impostor"))
-
-        def replies() -> list[bytes]:
-            got = actor.get(KEYS.episodes, payload=b"episode", timeout=1.0)
-            return [r.ok.payload.to_bytes() for r in got if r.ok is not None]
-
-        assert wait_for(lambda: replies() == [b"replay"])
+        sessions[0].declare_queryable(key, _answers(key, served, "replay"))
+        sessions[1].declare_queryable(key, _answers(key, served, "impostor"))
+        assert wait_for(lambda: _replies(sessions[2], key) == [b"replay"])
+        for _ in range(5):  # keep asking after the impostor's declaration had time to spread
+            assert _replies(sessions[2], key) == [b"replay"]
         assert "impostor" not in served
     finally:
-        for s in (replay, impostor, actor):
+        for s in sessions:
             s.close()
 
 
-def test_an_actor_cannot_ask_for_batches(router):
-    replay, actor = client(router, "replay"), client(router, "actor")
-    asked = threading.Event()
+@pytest.mark.parametrize(
+    ("asker", "key"),
+    [
+        ("actor", KEYS.sample),  # batches are the learner's
+        ("learner", KEYS.episodes),  # inserts are the actors'
+        ("actor", f"{KEYS.root}/replay/**"),  # a wildcard reaches nothing either
+    ],
+)
+def test_a_role_cannot_ask_what_is_not_its_own(router, asker, key):
+    replay, learner = client(router, "replay"), client(router, "learner")
+    other = client(router, asker)
+    served: list[str] = []
     try:
-        replay.declare_queryable(
-            KEYS.sample, lambda q: (asked.set(), q.reply(KEYS.sample, b"batch"))
-        )
-        time.sleep(0.5)
-        got = list(actor.get(KEYS.sample, payload=b"give", timeout=1.0))
-        assert not any(r.ok is not None for r in got) and not asked.is_set()
+        for own in (KEYS.sample, KEYS.episodes):
+            replay.declare_queryable(own, _answers(own, served, "replay"))
+        # the positive control: the learner gets batches
+        assert wait_for(lambda: _replies(learner, KEYS.sample) == [b"replay"])
+        served.clear()
+        assert _replies(other, key) == [] and served == []
     finally:
-        replay.close()
-        actor.close()
+        for s in (replay, learner, other):
+            s.close()
 
 
 @pytest.mark.parametrize(
@@ -156,22 +166,31 @@ def test_bad_router_settings_are_named(tmp_path):
         read_credentials(creds)
     with pytest.raises(CredentialsError, match="cluster.zenoh_router is not"):
         zenoh_config(ClusterConfig(), {"actor"}, Credentials("actor", "pw"))
+    routed = ClusterConfig(zenoh_router="tcp/127.0.0.1:1")
+    with pytest.raises(CredentialsError, match="must play that role alone"):
+        zenoh_config(routed, {"replay", "learner"}, Credentials("replay", "pw"))
+    with pytest.raises(CredentialsError, match="must play that role alone"):
+        zenoh_config(routed, {"learner"}, Credentials("actor", "pw"))
+    creds.write_text("actor:pw\nlearner:pw\n")
+    with pytest.raises(CredentialsError, match="one line"):
+        read_credentials(creds)
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl to make certificates")
 def test_tls_router_is_checked_against_the_run_ca(tmp_path):
     script = Path(__file__).resolve().parent.parent / "deploy" / "make-secrets.sh"
-    subprocess.run(["sh", str(script), str(tmp_path), "localhost"], check=True, capture_output=True)
+    secrets = tmp_path / "secrets"
+    subprocess.run(["sh", str(script), str(secrets), "localhost"], check=True, capture_output=True)
     endpoint = f"tls/localhost:{free_port()}"
     settings = RouterSettings(
-        RUN, (endpoint,), tmp_path / "users.txt", tmp_path / "router.pem", tmp_path / "router.key"
+        RUN, (endpoint,), secrets / "users.txt", secrets / "router.pem", secrets / "router.key"
     )
     session = open_router(settings)
     try:
-        password = read_credentials(tmp_path / "actor.cred").password
-        ok = client(endpoint, "actor", password, ca=str(tmp_path / "ca.pem"))
+        password = read_credentials(secrets / "actor.cred").password
+        ok = client(endpoint, "actor", password, ca=str(secrets / "ca.pem"))
         ok.close()
         with pytest.raises(zenoh.ZError):  # a certificate that is not the run's CA
-            client(endpoint, "actor", password, ca=str(tmp_path / "router.pem"))
+            client(endpoint, "actor", password, ca=str(secrets / "router.pem"))
     finally:
         session.close()

@@ -127,13 +127,10 @@ def test_height_limit() -> None:
     six = read_structure(G, [*five, on("roof", layer=5)])
     assert six.state == state("_b_,_b_,_b_,_b_,_b_", True)
     assert "height limit is 5" in six.reason
-    # an explicit limit, and a graph of height 1
-    assert abstract_state(G, five[:3], max_height=2) == state("_b_,_b_", True)
-    assert abstract_state(G, five[:2], max_height=2) == state("_b_,_b_")
+    # a graph of height 1 stops after one layer
     low = GoalGraph(1)
+    assert abstract_state(low, five[:1]) == AbstractState(low.index("_b_"), False)
     assert abstract_state(low, five[:2]) == AbstractState(low.index("_b_"), True)
-    with pytest.raises(ValueError, match="max_height"):
-        read_structure(G, five, max_height=6)
 
 
 def test_reading_stops_after_a_layer_that_is_not_buildable() -> None:

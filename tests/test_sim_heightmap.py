@@ -109,3 +109,13 @@ def test_spawn_layout_keeps_gaps_and_stays_off_the_platform() -> None:
     assert np.array_equal(centres, again)
     with pytest.raises(LayoutError, match="no spawn layout"):
         spawn_layout(["brick"] * 40, np.random.default_rng(0), 0.02)
+
+
+def test_the_heightmap_range_matches_the_simulated_blocks() -> None:
+    """common.episode cannot import the simulator's geometry; its constants must agree."""
+    from common.episode import BLOCK_SIZE_M, PLATFORM_TOP_M, reference_heightmap_max_m
+
+    assert abs(g.PLATFORM_TOP - PLATFORM_TOP_M) < 1e-12
+    assert abs(g.LAYER_HEIGHT - BLOCK_SIZE_M) < 1e-12
+    top = g.block_pose("cube", g.PLATFORM_CENTER[0], g.PLATFORM_CENTER[1], g.PLATFORM_TOP + 0.015)
+    assert float(top.bounds[1][2]) == pytest.approx(reference_heightmap_max_m(1))

@@ -87,6 +87,7 @@ def episode_message(steps: int = 2, seed: int = 0) -> EpisodeMessage:
         actor_env_steps=1234,
         episode_index=9,
         progress=0.5,
+        heightmap_max_m=0.04,
     )
 
 
@@ -179,6 +180,7 @@ def episode_messages(draw: st.DrawFn) -> EpisodeMessage:
         actor_env_steps=draw(COUNT),
         episode_index=draw(COUNT),
         progress=draw(st.floats(0.0, 1.0)),
+        heightmap_max_m=draw(st.floats(0.001, 1.0)),
     )
 
 

@@ -67,7 +67,14 @@ def test_synthetic_episodes_are_deterministic_and_travel() -> None:
     b = synthetic_episode(np.random.default_rng(7), 10, graph)
     assert np.array_equal(a.heightmaps, b.heightmaps) and np.array_equal(a.actions, b.actions)
     msg = EpisodeMessage(
-        a, actor_id=0, policy_version=0, seed=7, actor_env_steps=10, episode_index=0, progress=1.0
+        a,
+        actor_id=0,
+        policy_version=0,
+        seed=7,
+        actor_env_steps=10,
+        episode_index=0,
+        progress=1.0,
+        heightmap_max_m=HEIGHTMAP_MAX_M,
     )
     assert np.array_equal(decode(encode(msg)).episode.in_hands, a.in_hands)
 

@@ -17,8 +17,9 @@ block's xy box is the bounding box of its vertices.
   not buildable (a single cube, a roof; ``c_c``, ``_b_`` and ``y_y`` are buildable,
   as the graph's alphabet says) or that reaches the height limit. Any block above
   the last layer read sets the flag.
-- Height limit: ``max_height`` when given, else the graph's ``max_height`` (its
-  tallest structure; 5 for the paper's graph).
+- Height limit: the graph's ``max_height`` (its tallest structure; 5 for the paper's
+  graph, whatever the run's ``run.max_height``: a structure taller than the run's goals
+  is read as it stands, which no goal of the run equals).
 - The footprint (x, y, yaw) starts as the platform centre with yaw 0. Only layer 0
   replaces it: a brick or roof by its own centre and yaw (the yaw of its long axis,
   taken modulo a half turn since the block is symmetric under one; upright blocks
@@ -196,14 +197,9 @@ def _classify(
     return name, "", frame
 
 
-def read_structure(
-    graph: GoalGraph, poses: Sequence[g.BlockPose], max_height: int | None = None
-) -> Reading:
-    """The abstraction of ``poses`` (the held block excluded) with the reason for a flag;
-    ``max_height`` is the height limit (default: the graph's)."""
-    limit = graph.max_height if max_height is None else max_height
-    if not 1 <= limit <= graph.max_height:
-        raise ValueError(f"max_height must be in 1..{graph.max_height}, got {limit}")
+def read_structure(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> Reading:
+    """The abstraction of ``poses`` (the held block excluded) with the reason for a flag."""
+    limit = graph.max_height
     layers: dict[int, list[g.BlockPose]] = {}
     edge: list[g.BlockPose] = []
     for pose in poses:
@@ -244,8 +240,6 @@ def read_structure(
     return Reading(state, tuple(names), "; ".join(reasons))
 
 
-def abstract_state(
-    graph: GoalGraph, poses: Sequence[g.BlockPose], max_height: int | None = None
-) -> AbstractState:
+def abstract_state(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> AbstractState:
     """(structure index, flag) of ``poses`` under the rules of this module."""
-    return read_structure(graph, poses, max_height).state
+    return read_structure(graph, poses).state

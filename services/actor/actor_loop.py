@@ -121,6 +121,7 @@ class ActorLoop:
                 actor_env_steps=self.env_steps,
                 episode_index=self.episodes,
                 progress=outcome.progress,
+                heightmap_max_m=self.cfg.model.heightmap_max_m,
             )
             self.episodes += 1
             finished.append(Finished(message, outcome))

@@ -26,6 +26,9 @@ def router(
     ] = None,
     tls_cert: Annotated[Path | None, typer.Option("--tls-cert", help="Certificate (PEM).")] = None,
     tls_key: Annotated[Path | None, typer.Option("--tls-key", help="Private key (PEM).")] = None,
+    insecure: Annotated[
+        bool, typer.Option("--insecure", help="Serve without --users: anyone may join.")
+    ] = False,
 ) -> None:
     """Serve as the run's Zenoh router until SIGINT/SIGTERM.
 
@@ -36,7 +39,21 @@ def router(
     from common.run_dir import RunDir
     from services.router.service import RouterSettings, open_router
 
+    if users is None and not insecure:
+        print(
+            "error: the router needs --users (credentials and access control); "
+            "--insecure serves an open router, for a trusted network only",
+            file=sys.stderr,
+            flush=True,
+        )
+        raise typer.Exit(2)
     settings = RouterSettings(run, tuple(listen or ["tcp/0.0.0.0:7447"]), users, tls_cert, tls_key)
+    if users is not None and tls_cert is None:
+        print(
+            "gspl router: warning: no TLS, passwords and data cross the network in clear",
+            file=sys.stderr,
+            flush=True,
+        )
     stop = stop_on_signals()
     try:
         RunDir.check_name(run)

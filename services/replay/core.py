@@ -26,6 +26,7 @@ but grant no sampling credit (see ``rate_limiter``).
 from __future__ import annotations
 
 import json
+import math
 import os
 import threading
 from pathlib import Path
@@ -134,6 +135,12 @@ class ReplayCore:
             return self._reply("stored")
 
     def _check(self, message: EpisodeMessage) -> None:
+        ours = self.cfg.model.heightmap_max_m
+        if not math.isclose(message.heightmap_max_m, ours, rel_tol=1e-9):
+            raise ValueError(
+                f"episode heightmaps are stored over 0..{message.heightmap_max_m:g} m; this "
+                f"run's range is 0..{ours:g} m (model.heightmap_max_m)"
+            )
         steps = message.episode.num_steps
         if steps > self.longest:
             raise ValueError(
