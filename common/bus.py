@@ -109,7 +109,7 @@ class Credentials:
 
 
 def read_credentials(path: Path | str) -> Credentials:
-    """The ``user:password`` of the first line of ``path``; raises CredentialsError."""
+    """The ``user:password`` that ``path`` holds (one line); raises CredentialsError."""
     path = Path(path)
     try:
         if not path.is_file():
