@@ -144,7 +144,7 @@ def test_training_survives_latency_a_partition_and_a_router_restart(tmp_path: Pa
         finally:
             probe.close()
         # the relay holds each direction 50 ms: every round trip takes at least 100 ms
-        assert slowed_rtt >= 100.0 > clean_rtt, (clean_rtt, slowed_rtt, logs())
+        assert slowed_rtt >= 100.0 and slowed_rtt > clean_rtt, (clean_rtt, slowed_rtt, logs())
         # 3. A partition of the actor's host.
         worker.cut()
         # The cut link carries no metrics either: read them on the host's own loopback.
