@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, get_type_hints
 
-from common.episode import reference_heightmap_max_m
+from common.episode import check_heightmap_range, reference_heightmap_max_m
 
 INITIALISATIONS = ("xavier", "torch")
 """``model.init`` choices, as ``common.model`` implements them."""
@@ -175,12 +175,10 @@ def load_config(
     cfg = _build(values)
     validate(cfg)
     resolved = resolve_derived(cfg)
-    needed, got = reference_heightmap_max_m(resolved.run.max_height), resolved.model.heightmap_max_m
-    if got < needed - 1e-9:
-        raise ConfigError(
-            f"model.heightmap_max_m: goals of height {resolved.run.max_height} need at least "
-            f"{needed:g} m (their top layer would be clipped), got {got!r}"
-        )
+    try:
+        check_heightmap_range(resolved.model.heightmap_max_m, resolved.run.max_height)
+    except ValueError as exc:
+        raise ConfigError(f"model.heightmap_max_m: {exc}") from None
     if resolved.learner.learning_starts >= resolved.run.env_steps:
         raise ConfigError(
             f"learner.learning_starts: must be below run.env_steps "

@@ -31,6 +31,17 @@ def reference_heightmap_max_m(max_height: int) -> float:
     return PLATFORM_TOP_M + BLOCK_SIZE_M * max_height
 
 
+def check_heightmap_range(heightmap_max_m: float, max_height: int) -> None:
+    """Raise ValueError when heightmaps over 0..``heightmap_max_m`` cannot show goals of
+    ``max_height`` layers (their top would be clipped)."""
+    needed = reference_heightmap_max_m(max_height)
+    if heightmap_max_m < needed - 1e-9:
+        raise ValueError(
+            f"the heightmap range is 0..{heightmap_max_m:g} m, but goals of height "
+            f"{max_height} need 0..{needed:g} m: their top layer would be clipped"
+        )
+
+
 def max_episode_steps(subgoal_max_steps: int, max_height: int) -> int:
     """The episode limit of PAPER.md: (m + 1) * H actions."""
     return (subgoal_max_steps + 1) * max_height

@@ -422,5 +422,8 @@ def test_heightmap_range_is_derived_from_max_height_and_never_too_small() -> Non
     assert load_config("paper").model.heightmap_max_m == pytest.approx(0.16)
     taller = load_config("cpu", overrides=["model.heightmap_max_m=0.1"])
     assert taller.model.heightmap_max_m == 0.1
-    with pytest.raises(ConfigError, match="goals of height 2 need at least 0.07 m"):
+    with pytest.raises(
+        ConfigError,
+        match=r"model.heightmap_max_m: .*0..0.05 m, but goals of height 2 need 0..0.07 m",
+    ):
         load_config("smoke", overrides=["run.max_height=2", "model.heightmap_max_m=0.05"])

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from common.config import Config, config_from_dict
-from common.episode import reference_heightmap_max_m
+from common.episode import check_heightmap_range
 from common.goal_graph import GoalGraph
 from common.model import QNetwork
 from common.run_dir import RunDir
@@ -78,17 +78,6 @@ def greedy_evaluation(
         on_episode,
         heightmap_max_m=model.heightmap_max_m,
     )
-
-
-def check_heightmap_range(heightmap_max_m: float, max_height: int) -> None:
-    """Raise ValueError when a network trained on heightmaps over 0..``heightmap_max_m``
-    cannot see goals of ``max_height`` layers (their top would be clipped)."""
-    needed = reference_heightmap_max_m(max_height)
-    if heightmap_max_m < needed - 1e-9:
-        raise ValueError(
-            f"the network's heightmap range is 0..{heightmap_max_m:g} m, but goals of height "
-            f"{max_height} need 0..{needed:g} m: their top layer would be clipped"
-        )
 
 
 def run_evaluator(
