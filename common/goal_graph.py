@@ -8,10 +8,20 @@ an empty layer gets a single-block layer, a single cube layer becomes ``c_c``. A
 new layer may only start on a buildable top (``_b_``, ``c_c``) and only below the
 height limit; a roof ends a stack.
 
+Novel objects (the reference's transfer alphabet), each named by a letter:
+
+- ``t``, the small roof, pairs like a cube: ``t__``, ``__t``, ``t_t``. Nothing stands
+  on a layer holding a small roof, so ``t_t`` is an end goal at any height (as a roof
+  is) and ``t__`` is never one (it is completed to ``t_t`` first).
+- ``y``, the cylinder, pairs like a cube and ``y_y`` is buildable: the next layer
+  stands on it as on ``c_c`` (the abstraction applies the cube-pair rules to it).
+
 Indices are stable: index 0 is the root, then structures sorted by height, then
-by their layers compared in alphabet order (``c__ < __c < c_c < _b_ < _r_``, the
-novel layers after them). An extended graph (novel objects) keeps every index of
-the graph it extends and appends its new structures in the same order.
+by their layers compared in alphabet order (``c__ < __c < c_c < _b_ < _r_``, a novel
+object's layers after them). An extended graph keeps every index of the graph it
+extends: it adds one novel object at a time, always in the order ``t`` then ``y``,
+appending the structures each one brings in that sort order. So the graph with
+``t,y`` keeps every index of the graph with ``t``, which keeps the base graph's.
 
 An abstract state is a structure index plus a clutter flag (set when the
 platform holds anything the alphabet cannot describe); its encoding is a one-hot
@@ -22,7 +32,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cache, cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -43,6 +53,7 @@ class LayerType:
     ``buildable`` whether a new layer may start on it, ``terminal`` whether it
     ends a stack, ``completes`` the single-block layers it is reached from,
     ``canonical`` False for layers the goals never use (a right cube alone).
+    A complete terminal layer is an end goal at any height.
     """
 
     name: str
@@ -59,7 +70,7 @@ class LayerType:
         return self.blocks == 2 or self.block not in PAIRED_BLOCKS
 
 
-PAIRED_BLOCKS = frozenset({"cube", "cylinder"})
+PAIRED_BLOCKS = frozenset({"cube", "cylinder", "small_roof"})
 
 BASE_LAYERS: tuple[LayerType, ...] = (
     LayerType("c__", "cube", 1),
@@ -68,12 +79,33 @@ BASE_LAYERS: tuple[LayerType, ...] = (
     LayerType("_b_", "brick", 1, buildable=True),
     LayerType("_r_", "roof", 1, terminal=True),
 )
-NOVEL_LAYERS: tuple[LayerType, ...] = (
-    LayerType("y__", "cylinder", 1),
-    LayerType("__y", "cylinder", 1, canonical=False),
-    LayerType("y_y", "cylinder", 2, buildable=True, completes=("y__", "__y")),
-    LayerType("_t_", "small_roof", 1, terminal=True),
-)
+NOVEL_OBJECTS: dict[str, tuple[LayerType, ...]] = {
+    "t": (
+        LayerType("t__", "small_roof", 1, terminal=True),
+        LayerType("__t", "small_roof", 1, terminal=True, canonical=False),
+        LayerType("t_t", "small_roof", 2, terminal=True, completes=("t__", "__t")),
+    ),
+    "y": (
+        LayerType("y__", "cylinder", 1),
+        LayerType("__y", "cylinder", 1, canonical=False),
+        LayerType("y_y", "cylinder", 2, buildable=True, completes=("y__", "__y")),
+    ),
+}
+"""The novel objects by letter, in the order an extension adds them."""
+_BASE_NAMES = frozenset(layer.name for layer in BASE_LAYERS)
+
+
+def parse_objects(objects: str | Iterable[str]) -> tuple[str, ...]:
+    """Novel object letters from ``"t,y"`` (or an iterable of letters), in extension order;
+    raises ValueError naming an unknown letter."""
+    items = objects.split(",") if isinstance(objects, str) else list(objects)
+    letters = {item.strip() for item in items} - {""}
+    unknown = sorted(letters - NOVEL_OBJECTS.keys())
+    if unknown:
+        known = ", ".join(f"{k} ({v[0].block})" for k, v in NOVEL_OBJECTS.items())
+        raise ValueError(f"unknown novel object {unknown[0]!r} (known: {known})")
+    return tuple(k for k in NOVEL_OBJECTS if k in letters)
+
 
 Structure = tuple[str, ...]
 
@@ -150,9 +182,21 @@ class GoalGraph:
             frontier = nxt
         return seen
 
-    def extended(self, layers: Iterable[LayerType] = NOVEL_LAYERS) -> GoalGraph:
-        """A graph over this alphabet plus ``layers``; every existing index keeps its meaning."""
-        return GoalGraph(self.max_height, tuple(self.layers.values()) + tuple(layers), _base=self)
+    def extended(self, objects: str | Iterable[str] = tuple(NOVEL_OBJECTS)) -> GoalGraph:
+        """This graph plus the novel ``objects`` (letters, e.g. ``"t,y"``; all by default),
+        added one at a time in ``NOVEL_OBJECTS`` order; every existing index keeps its
+        meaning. Objects the graph already has are skipped."""
+        graph = self
+        for letter in parse_objects(objects):
+            if letter not in graph.objects:
+                layers = tuple(graph.layers.values()) + NOVEL_OBJECTS[letter]
+                graph = GoalGraph(graph.max_height, layers, _base=graph)
+        return graph
+
+    @property
+    def objects(self) -> tuple[str, ...]:
+        """The novel objects in this graph's alphabet, by letter."""
+        return tuple(k for k, v in NOVEL_OBJECTS.items() if v[0].name in self.layers)
 
     # -- names --------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -191,9 +235,13 @@ class GoalGraph:
                 raise StructureError(f"{name!r}: layer {pos + 1} is empty (stray comma?)")
             if token not in self.layers:
                 known = ", ".join(self.layers)
+                novel = next(
+                    (k for k, v in NOVEL_OBJECTS.items() if token in {x.name for x in v}), ""
+                )
+                hint = f"; {token!r} needs the novel object {novel!r}" if novel else ""
                 raise StructureError(
                     f"{name!r}: unknown layer {token!r} at position {pos + 1}"
-                    f" (known layers: {known})"
+                    f" (known layers: {known}{hint})"
                 )
         if len(tokens) > self.max_height:
             raise StructureError(
@@ -242,14 +290,19 @@ class GoalGraph:
         s = self.structures[index]
         return bool(s) and all(self.layers[name].canonical for name in s)
 
+    def is_novel(self, index: int) -> bool:
+        """True when the structure holds a novel object."""
+        return any(name not in _BASE_NAMES for name in self.structures[index])
+
     def is_end_goal(self, index: int, max_height: int | None = None) -> bool:
-        """End goal of Λ_h: a full-height goal with a complete top, or any goal topped by a roof."""
+        """End goal of Λ_h: a goal with a complete top that is full-height or terminal
+        (a roof, two small roofs)."""
         h = self.max_height if max_height is None else max_height
         s = self.structures[index]
         if not self.is_goal(index) or len(s) > h:
             return False
         top = self.layers[s[-1]]
-        return top.terminal or (len(s) == h and top.complete)
+        return top.complete and (top.terminal or len(s) == h)
 
     def goals(self, max_height: int | None = None) -> list[int]:
         """All goals up to a height, in index order."""
@@ -323,6 +376,17 @@ class GoalGraph:
 def default_graph() -> GoalGraph:
     """The paper's graph: base alphabet, five layers."""
     return _DEFAULT
+
+
+def novel_graph(objects: str | Iterable[str] = tuple(NOVEL_OBJECTS)) -> GoalGraph:
+    """The paper's graph extended with novel ``objects`` (e.g. ``"t,y"``), built once per set;
+    raises ValueError naming an unknown letter."""
+    return _extended(parse_objects(objects))
+
+
+@cache
+def _extended(letters: tuple[str, ...]) -> GoalGraph:
+    return _DEFAULT.extended(letters)
 
 
 _DEFAULT = GoalGraph()

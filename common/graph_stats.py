@@ -10,6 +10,9 @@ from common.goal_graph import GoalGraph
 def graph_stats(graph: GoalGraph, max_height: int | None = None) -> dict[str, Any]:
     """Counts of structures, edges, goals and end goals up to ``max_height``.
 
+    ``objects`` names the graph's novel objects (empty for the paper's graph) and
+    ``novel_goals`` counts the goals that hold one.
+
     Path lengths are the optimal number of block placements from the empty platform,
     which equals the number of blocks of a structure since every edge adds one.
     """
@@ -22,16 +25,17 @@ def graph_stats(graph: GoalGraph, max_height: int | None = None) -> dict[str, An
     end_goals = graph.end_goals(h)
     lengths = [graph.num_blocks(i) for i in end_goals]
     heights = range(1, h + 1)
+    goals = graph.goals(h)
     return {
+        "objects": ",".join(graph.objects),
         "max_height": h,
         "structures": len(inside),
         "edges": len(edges),
-        "goals": len(graph.goals(h)),
+        "goals": len(goals),
+        "novel_goals": sum(graph.is_novel(i) for i in goals),
         "end_goals": len(end_goals),
         "state_size": graph.state_size,
-        "goals_by_height": [
-            sum(1 for i in graph.goals(h) if graph.height(i) == k) for k in heights
-        ],
+        "goals_by_height": [sum(1 for i in goals if graph.height(i) == k) for k in heights],
         "goals_by_max_height": [len(graph.goals(k)) for k in heights],
         "end_goals_by_max_height": [len(graph.end_goals(k)) for k in heights],
         "mean_path_length_end_goals": round(sum(lengths) / len(lengths), 2),

@@ -47,3 +47,29 @@ def test_show_draws_layers_top_first():
     lines = result.stdout.splitlines()
     assert lines[0].endswith("_r_") and lines[2].endswith("c_c")
     assert "blocks 4" in result.stdout
+
+
+def test_stats_with_novel_objects_and_an_unknown_letter():
+    both = json.loads(RUNNER.invoke(app, ["graph", "stats", "--json", "--objects", "t,y"]).stdout)
+    assert both["objects"] == "t,y"
+    assert (both["structures"], both["edges"], both["goals"], both["end_goals"]) == (
+        1332,
+        1694,
+        968,
+        485,
+    )
+    assert both["novel_goals"] == 968 - 124
+    only_y = RUNNER.invoke(app, ["graph", "stats", "--json", "--objects", "y", "-H", "3"])
+    assert json.loads(only_y.stdout)["end_goals_by_max_height"] == [4, 13, 40]
+    bad = RUNNER.invoke(app, ["graph", "stats", "--objects", "t,q"])
+    assert bad.exit_code == 2
+    assert "unknown novel object 'q'" in bad.stderr
+
+
+def test_plan_and_show_with_novel_objects():
+    result = RUNNER.invoke(app, ["graph", "plan", "___", "_b_,t_t", "--objects", "t"])
+    assert result.exit_code == 0, result.output
+    assert result.stdout.split() == ["_b_", "_b_,t__", "_b_,t_t"]
+    assert RUNNER.invoke(app, ["graph", "show", "y_y,t_t", "--novel"]).exit_code == 0
+    without = RUNNER.invoke(app, ["graph", "show", "y_y"])
+    assert without.exit_code == 2 and "needs the novel object 'y'" in without.stderr

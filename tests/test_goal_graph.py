@@ -89,6 +89,7 @@ def test_goals_exclude_root_and_right_cubes():
         ("c__,_b_", "not buildable"),
         ("_b_,_b_,_b_,_b_,_b_,_b_", "exceed the height limit of 5"),
         ("y_y", "unknown layer 'y_y'"),
+        ("c_c,t_t", "'t_t' needs the novel object 't'"),
     ],
 )
 def test_malformed_or_impossible_names_say_why(name, why):
@@ -137,14 +138,23 @@ def test_progress_counts_correct_blocks_bottom_up():
 
 def test_novel_extension_keeps_every_index():
     ext = GRAPH.extended()
+    assert ext.objects == ("t", "y") and GRAPH.objects == ()
     assert ext.structures[: len(GRAPH)] == GRAPH.structures
     assert len(ext) > len(GRAPH)
     new = ext.index("c_c,_b_,y_y,_b_,_r_")
     assert new >= len(GRAPH)
     kinds = ["cube", "cube", "brick", "cylinder", "cylinder", "brick", "roof"]
     assert ext.block_kinds(new) == kinds
-    assert ext.is_end_goal(ext.index("c_c,_t_"))
-    assert not ext.is_goal(ext.index("__y"))
+    assert ext.is_end_goal(ext.index("c_c,t_t"))
+    assert not ext.is_end_goal(ext.index("c_c,t__"))
+    assert not ext.is_goal(ext.index("__y")) and not ext.is_goal(ext.index("__t"))
     assert ext.index("c_c,_r_") == GRAPH.index("c_c,_r_")
+    # every base structure keeps its index, and t,y keeps every index of t alone
+    only_t = GRAPH.extended("t")
+    for i in range(len(GRAPH)):
+        assert only_t.index(GRAPH.structures[i]) == ext.index(GRAPH.structures[i]) == i
+    assert ext.structures[: len(only_t)] == only_t.structures
+    assert GRAPH.extended("y,t").structures == GRAPH.extended("t,y").structures
     # an extension of the extension keeps both generations of indices
     assert ext.extended(()).structures == ext.structures
+    assert only_t.extended("y").structures == ext.structures

@@ -260,8 +260,8 @@ def test_there_is_no_tilt_or_yaw_test() -> None:
 
 # -- novel objects, progress ----------------------------------------------------------------------
 def test_novel_objects_read_in_the_extended_graph_only() -> None:
-    blocks = [on("cylinder", -D), on("cylinder", D), on("small_roof", layer=1)]
-    assert abstract_state(NOVEL, blocks) == state("y_y,_t_", graph=NOVEL)
+    blocks = [on("cylinder", -D), on("cylinder", D), on("small_roof", -D, layer=1)]
+    assert abstract_state(NOVEL, blocks) == state("y_y,t__", graph=NOVEL)
     assert abstract_state(G, blocks) == FLAGGED_EMPTY
     close = [on("cylinder", -0.0164), on("cylinder", 0.0164)]
     assert abstract_state(NOVEL, close) == FLAGGED_EMPTY

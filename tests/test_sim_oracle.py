@@ -46,7 +46,7 @@ def test_oracle_builds_goals_and_agrees_with_the_abstraction(name: str) -> None:
 
 def test_oracle_builds_a_goal_with_novel_objects() -> None:
     graph = G.extended()
-    goal = graph.index("c_c,_b_,y_y,_b_,_t_")
+    goal = graph.index("c_c,_b_,y_y,_b_,t_t")
     with BlockEnv(graph, seed=4) as env:
         result = Oracle(env).run(goal)
     assert result.success and result.disagreements == 0
@@ -61,6 +61,18 @@ def test_cli_oracle_prints_one_json_document() -> None:
     assert doc["episodes"] == 4 and doc["overall_success"] == 1.0
     assert set(doc["per_goal"]) == {"_b_", "c_c,_r_"}
     assert doc["per_goal"]["c_c,_r_"]["steps"] == 12
+
+
+def test_cli_oracle_takes_novel_objects() -> None:
+    args = ["sim", "oracle", "--goals", "novel1", "--trials", "1", "--json"]
+    result = CliRunner().invoke(app, [*args, "--objects", "t"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert set(doc["per_goal"]) == {"t__", "t_t"} and doc["overall_success"] == 1.0
+    both = json.loads(CliRunner().invoke(app, [*args, "--novel"]).stdout)
+    assert set(both["per_goal"]) == {"t__", "t_t", "y__", "y_y"}
+    bad = CliRunner().invoke(app, [*args, "--objects", "z"])
+    assert bad.exit_code == 2 and "unknown novel object 'z'" in bad.stderr
 
 
 def test_cli_oracle_rejects_a_bad_goal_set() -> None:

@@ -14,9 +14,9 @@ block's xy box is the bounding box of its vertices.
   platform could give, counts as layer 0).
 - Layers are read bottom up. Reading stops at the first layer that is empty, that
   breaks a rule below (the layer is flagged and not read), or after a layer that is
-  not buildable (a single cube, a roof; ``c_c``, ``_b_`` and ``y_y`` are buildable,
-  as the graph's alphabet says) or that reaches the height limit. Any block above
-  the last layer read sets the flag.
+  not buildable (a single cube, a roof, any small-roof layer; ``c_c``, ``_b_`` and
+  ``y_y`` are buildable, as the graph's alphabet says) or that reaches the height
+  limit. Any block above the last layer read sets the flag.
 - Height limit: the graph's ``max_height`` (its tallest structure; 5 for the paper's
   graph, whatever the run's ``run.max_height``: a structure taller than the run's goals
   is read as it stands, which no goal of the run equals).
@@ -25,14 +25,21 @@ block's xy box is the bounding box of its vertices.
   taken modulo a half turn since the block is symmetric under one; upright blocks
   give their Euler yaw), a valid pair by the mean of the two centres with yaw
   -atan(dx/dy) of their offset (dx, dy).
-- One cube (or cylinder): left (``c__``) when its offset from the footprint centre
-  along the footprint's y axis (-sin yaw, cos yaw) is negative, else right
+- The novel small roof and cylinder are read exactly as cubes are (the reference's
+  rules for cubes apply to every paired kind): ``t__``/``__t``/``t_t`` and
+  ``y__``/``__y``/``y_y`` in place of ``c__``/``__c``/``c_c``. What a layer stands on
+  matters only through how many blocks it holds: a ``y_y`` pair supports the next
+  layer as a ``c_c`` pair does, and a pair at layer 0 sets the footprint whatever its
+  kind.
+- One cube (or other paired kind): left (``c__``) when its offset from the footprint
+  centre along the footprint's y axis (-sin yaw, cos yaw) is negative, else right
   (``__c``). At layer 0 any position counts; above a brick its centre must be at
   least 0.5b from the brick's centre; above a pair, within 0.25b of one of the two.
-- Two cubes (or cylinders): 1.1b < distance < 2.25b and |atan(dx/dy)| < 0.4 rad for
-  their offset (dx, dy); above a pair, each within 0.25b of a block of that pair.
-- A brick or roof (either roof): within 0.5b of the footprint centre (always true
-  at layer 0, where it sets the footprint).
+- Two cubes (or two of another paired kind): 1.1b < distance < 2.25b and
+  |atan(dx/dy)| < 0.4 rad for their offset (dx, dy); above a pair, each within 0.25b
+  of a block of that pair.
+- A brick or roof: within 0.5b of the footprint centre (always true at layer 0, where
+  it sets the footprint).
 - Anything else flags its layer: three or more blocks, two kinds, two blocks of a
   kind that does not pair, a kind without a layer in the graph's alphabet.
 - There is no tilt, toppling or per-block yaw test: a tilted block is read by its

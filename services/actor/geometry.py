@@ -16,9 +16,10 @@ Frames and conventions, used by every module of the domain:
   than a uniform prism, harmless at these sizes).
 
 Block sizes (x, y, z): cube 0.03 m; brick 0.03 x 0.09 x 0.03 (long axis along y); roof
-a triangular prism 0.03 x 0.084 x 0.029 with its ridge along y; the novel small roof
-the same prism 0.045 m long (it spans the two cubes of a ``c_c`` layer); the novel
-cylinder 0.03 across and 0.03 high, standing on an end.
+a triangular prism 0.03 x 0.084 x 0.029 with its ridge along y. The novel objects take
+a cube's place (``t__``, ``t_t``, ``y__``, ``y_y`` sit where ``c__``, ``c_c`` do): the
+small roof is the roof's prism cut to a cube's 0.03 m length (0.03 x 0.03 x 0.029,
+ridge along y), the cylinder 0.03 across and 0.03 high, standing on an end.
 
 Every block kind is a convex solid described by its vertices and its faces as
 half-spaces ``n . p <= d`` in the body frame; the heightmap, footprint and
@@ -132,7 +133,7 @@ SHAPES: dict[str, Shape] = {
     "cube": _box("cube", (0.03, 0.03, 0.03)),
     "brick": _box("brick", (0.03, 0.09, 0.03)),
     "roof": _prism("roof", (0.03, 0.084, 0.029)),
-    "small_roof": _prism("small_roof", (0.03, 0.045, 0.029)),
+    "small_roof": _prism("small_roof", (0.03, 0.03, 0.029)),
     "cylinder": _cylinder("cylinder", 0.015, 0.03),
 }
 

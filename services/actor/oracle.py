@@ -1,14 +1,15 @@
 """A scripted oracle that builds a goal from true poses through the policy's action interface.
 
-The oracle places the goal's blocks bottom up, left cube before right (the graph's
-canonical path). For each block it picks a free block of the needed kind (one not
-touching the platform, nearest to the platform centre) at the pixel nearest to its
-centre, then places it so that its centre lands on the target: the platform centre
-line at x = 0.595 for the bottom layer (centre y for a brick or roof, centre y -+
-0.0225 m for a left/right cube), and on the blocks actually below for upper layers
-(the midpoint of two cubes or a brick's centre for a centred block; the cube below,
-or the brick's centre -+ 0.0225 m, for a cube). The place pixel is the one nearest to
-target - held offset (the env reports the offset).
+The oracle places the goal's blocks bottom up, left block of a pair before right (the
+graph's canonical path). "Cube" below means any paired kind: cube, cylinder or small
+roof, which take the same places. For each block it picks a free block of the needed
+kind (one not touching the platform, nearest to the platform centre) at the pixel
+nearest to its centre, then places it so that its centre lands on the target: the
+platform centre line at x = 0.595 for the bottom layer (centre y for a brick or roof,
+centre y -+ 0.0225 m for a left/right cube), and on the blocks actually below for
+upper layers (the midpoint of two cubes or a brick's centre for a centred block; the
+cube below, or the brick's centre -+ 0.0225 m, for a cube). The place pixel is the one
+nearest to target - held offset (the env reports the offset).
 
 After every step it compares the abstraction with its intent (the structure it has
 built so far, unflagged) and counts disagreements. After a disagreement it carries

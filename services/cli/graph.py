@@ -7,24 +7,30 @@ import sys
 
 import typer
 
-from common.goal_graph import GoalGraph, StructureError, default_graph
+from common.goal_graph import NOVEL_OBJECTS, GoalGraph, StructureError, novel_graph
 from common.graph_stats import graph_stats
 from common.structure_art import draw
 from services.planner.search import NoPathError, Planner
 
 graph_app = typer.Typer(help="Inspect the goal graph and plan in it.", no_args_is_help=True)
 
-NOVEL_HELP = "Use the graph extended with the novel objects (small roof _t_, cylinder y)."
-
-
-def _graph(novel: bool) -> GoalGraph:
-    graph = default_graph()
-    return graph.extended() if novel else graph
+OBJECTS_HELP = "Extend the graph with novel objects, a comma list: t (small roof), y (cylinder)."
+NOVEL_HELP = "Extend the graph with every novel object (the same as --objects t,y)."
 
 
 def _fail(message: str) -> typer.Exit:
     typer.echo(f"error: {message}", err=True)
     return typer.Exit(2)
+
+
+def graph_for(objects: str | None, novel: bool = False) -> GoalGraph:
+    """The paper's graph, extended with ``objects`` (``"t,y"``) or, with ``novel``, with all;
+    exits with status 2 naming an unknown object letter."""
+    letters = (objects or "").split(",") + (list(NOVEL_OBJECTS) if novel else [])
+    try:
+        return novel_graph(letters)
+    except ValueError as exc:
+        raise _fail(str(exc)) from None
 
 
 def _index(graph: GoalGraph, name: str) -> int:
@@ -38,10 +44,12 @@ def _index(graph: GoalGraph, name: str) -> int:
 def stats(
     max_height: int = typer.Option(5, "--max-height", "-H", help="Restrict to this height."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+    objects: str | None = typer.Option(None, "--objects", help=OBJECTS_HELP),
 ) -> None:
     """Counts of structures, edges, goals and end goals."""
+    graph = graph_for(objects)
     try:
-        figures = graph_stats(default_graph(), max_height)
+        figures = graph_stats(graph, max_height)
     except ValueError as exc:
         raise _fail(str(exc)) from None
     if as_json:
@@ -56,10 +64,11 @@ def plan(
     start: str = typer.Argument(..., help="Current structure, e.g. ___ or c_c,_b_."),
     goal: str = typer.Argument(..., help="Goal structure, e.g. c_c,_b_,_r_."),
     as_json: bool = typer.Option(False, "--json", help="Print the subgoals as a JSON list."),
+    objects: str | None = typer.Option(None, "--objects", help=OBJECTS_HELP),
     novel: bool = typer.Option(False, "--novel", help=NOVEL_HELP),
 ) -> None:
     """Print the subgoal sequence from START to GOAL, one structure a line."""
-    graph = _graph(novel)
+    graph = graph_for(objects, novel)
     start_index, goal_index = _index(graph, start), _index(graph, goal)
     try:
         path = Planner(graph).plan(start_index, goal_index)
@@ -72,10 +81,11 @@ def plan(
 @graph_app.command("show")
 def show(
     name: str = typer.Argument(..., help="Structure name, e.g. c_c,_b_,_r_."),
+    objects: str | None = typer.Option(None, "--objects", help=OBJECTS_HELP),
     novel: bool = typer.Option(False, "--novel", help=NOVEL_HELP),
 ) -> None:
     """Draw a structure in the terminal."""
-    graph = _graph(novel)
+    graph = graph_for(objects, novel)
     index = _index(graph, name)
     kinds = ", ".join(graph.block_kinds(index)) or "none"
     typer.echo(draw(graph, index))
@@ -90,9 +100,10 @@ def list_structures(
     which: str = typer.Option("end-goals", help="all | goals | end-goals"),
     max_height: int = typer.Option(5, "--max-height", "-H", help="Restrict to this height."),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON list of {index, name}."),
+    objects: str | None = typer.Option(None, "--objects", help=OBJECTS_HELP),
 ) -> None:
     """List structures with their stable indices."""
-    graph = default_graph()
+    graph = graph_for(objects)
     if not 1 <= max_height <= graph.max_height:
         raise _fail(f"--max-height must be in 1..{graph.max_height}, got {max_height}")
     choices = {

@@ -9,13 +9,16 @@ from typing import Annotated
 
 import typer
 
-from common.goal_graph import GoalGraph, default_graph
+from common.goal_graph import GoalGraph
 from common.goal_sets import parse_goal_set
+from services.cli.graph import NOVEL_HELP, OBJECTS_HELP, graph_for
 
 sim_app = typer.Typer(help="The PyBullet block domain.", no_args_is_help=True)
 
-NOVEL_HELP = "Use the graph extended with the novel objects (small roof _t_, cylinder y)."
-GOALS_HELP = "all | h<N> | end<N> | structure names separated by ';' (e.g. 'c_c,_b_;_b_,_r_')."
+GOALS_HELP = (
+    "all | h<N> | end<N> | novel<N> | transfer | structure names separated by ';'"
+    " (e.g. 'c_c,_b_;_b_,_r_')."
+)
 
 
 def _fail(message: str) -> typer.Exit:
@@ -23,8 +26,8 @@ def _fail(message: str) -> typer.Exit:
     return typer.Exit(2)
 
 
-def _graph_and_goals(spec: str, novel: bool) -> tuple[GoalGraph, list[int]]:
-    graph = default_graph().extended() if novel else default_graph()
+def _graph_and_goals(spec: str, objects: str | None, novel: bool) -> tuple[GoalGraph, list[int]]:
+    graph = graph_for(objects, novel)
     try:
         return graph, parse_goal_set(graph, spec)
     except ValueError as exc:
@@ -38,6 +41,7 @@ def oracle(
     seed: int = typer.Option(0, "--seed", help="Environment seed."),
     max_steps: int = typer.Option(25, "--max-steps", min=1, help="Step limit per episode."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object only."),
+    objects: str | None = typer.Option(None, "--objects", help=OBJECTS_HELP),
     novel: bool = typer.Option(False, "--novel", help=NOVEL_HELP),
 ) -> None:
     """Build every goal of a set with the scripted oracle; per-goal and overall success."""
@@ -48,7 +52,7 @@ def oracle(
     from services.actor.env import BlockEnv
     from services.actor.oracle import Oracle
 
-    graph, indices = _graph_and_goals(goals, novel)
+    graph, indices = _graph_and_goals(goals, objects, novel)
     env = BlockEnv(graph, seed=seed)
     bot = Oracle(env)
     per_goal: dict[str, dict[str, float | int]] = {}
@@ -102,6 +106,7 @@ def snapshot(
     seed: int = typer.Option(0, "--seed", help="Environment seed."),
     width: int = typer.Option(480, "--width", min=16, help="Image width in pixels."),
     height: int = typer.Option(360, "--height", min=16, help="Image height in pixels."),
+    objects: str | None = typer.Option(None, "--objects", help=OBJECTS_HELP),
     novel: bool = typer.Option(False, "--novel", help=NOVEL_HELP),
 ) -> None:
     """Build a goal with the oracle and write an RGB picture of the scene."""
@@ -110,7 +115,7 @@ def snapshot(
     from services.actor.env import BlockEnv
     from services.actor.oracle import Oracle
 
-    graph, indices = _graph_and_goals(goal, novel)
+    graph, indices = _graph_and_goals(goal, objects, novel)
     if len(indices) != 1:
         raise _fail(f"snapshot takes one structure, got {len(indices)} in {goal!r}")
     index = indices[0]
