@@ -3,7 +3,7 @@
 ``Batch`` holds numpy arrays (images uint8), ``TensorBatch`` the same on a torch device
 (images in metres). On the wire a Batch travels as the named arrays of a SampleBatch
 message; the receiving side checks every name, dtype and shape and the value ranges the
-learner indexes with (actions inside the heightmap, reward bits 0/1, finite encodings),
+learner indexes with (actions inside the heightmap, finite bounded rewards, finite encodings),
 so a forged batch is refused with a message naming the field instead of failing in an
 update.
 """
@@ -17,6 +17,9 @@ import torch
 
 from common.episode import HEIGHTMAP_SIZE, IN_HAND_MAX_M, IN_HAND_SIZE, dequantize
 
+MAX_ABS_REWARD = 100.0
+"""The largest |reward| a batch may carry (the shaped reward's path index stays far below)."""
+
 
 @dataclass
 class Batch:
@@ -27,7 +30,8 @@ class Batch:
     holding: np.ndarray  # bool (B,)
     state_goal: np.ndarray  # float32 (B, 2*state_size): encode_pair(state_t, label)
     action: np.ndarray  # int64 (B, 2) pixel (x, y)
-    reward: np.ndarray  # float32 (B,) the bit R: state_{t+1} reached the label
+    reward: np.ndarray  # float32 (B,) the method's reward for step t towards the label
+    done: np.ndarray  # bool (B,) the label was reached: no bootstrapping from state_{t+1}
     next_heightmap: np.ndarray
     next_in_hand: np.ndarray
     next_holding: np.ndarray
@@ -44,6 +48,7 @@ class TensorBatch:
     state_goal: torch.Tensor
     action: torch.Tensor
     reward: torch.Tensor
+    done: torch.Tensor
     next_heightmap: torch.Tensor
     next_in_hand: torch.Tensor
     next_holding: torch.Tensor
@@ -67,6 +72,7 @@ def batch_to_tensors(batch: Batch, device: torch.device, heightmap_max_m: float)
         state_goal=plain(batch.state_goal),
         action=plain(batch.action),
         reward=plain(batch.reward),
+        done=plain(batch.done),
         next_heightmap=image(batch.next_heightmap, heightmap_max_m),
         next_in_hand=image(batch.next_in_hand, IN_HAND_MAX_M),
         next_holding=plain(batch.next_holding),
@@ -90,6 +96,7 @@ def _spec(state_size: int) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
         "state_goal": sg,
         "action": (np.dtype(np.int64), (2,)),
         "reward": (np.dtype(np.float32), ()),
+        "done": flag,
         "next_heightmap": hm,
         "next_in_hand": ih,
         "next_holding": flag,
@@ -124,8 +131,9 @@ def batch_from_arrays(arrays: dict[str, np.ndarray], state_size: int) -> Batch:
     action = arrays["action"]
     if action.min() < 0 or action.max() >= HEIGHTMAP_SIZE:
         raise ValueError(f"batch 'action' holds a pixel outside 0..{HEIGHTMAP_SIZE - 1}")
-    if not np.isin(arrays["reward"], (0.0, 1.0)).all():
-        raise ValueError("batch 'reward' holds values other than 0 and 1")
+    reward = arrays["reward"]
+    if not (np.isfinite(reward).all() and np.abs(reward).max() <= MAX_ABS_REWARD):
+        raise ValueError(f"batch 'reward' holds values outside -{MAX_ABS_REWARD}..{MAX_ABS_REWARD}")
     for name in ("state_goal", "next_state_goal"):
         if not np.isfinite(arrays[name]).all():
             raise ValueError(f"batch {name!r} holds non-finite values")

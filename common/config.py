@@ -20,6 +20,21 @@ from common.episode import check_heightmap_range, reference_heightmap_max_m
 INITIALISATIONS = ("xavier", "torch")
 """``model.init`` choices, as ``common.model`` implements them."""
 
+METHOD_DEFAULTS: dict[str, tuple[float, float]] = {
+    "ours": (1.0, 0.0),
+    "uvfa": (1.0, 0.0),
+    "her": (1.0, 0.4),
+    "neighbor": (1.0, 0.8),
+    "shaped": (0.9, 0.0),
+    "curriculum": (1.0, 0.0),
+}
+"""``run.method`` choices (``services.methods`` implements one module per name), each with
+the discount and relabelling probability it trains with when ``learner.gamma`` and
+``replay.relabel_prob`` are left at 0 (the paper's values)."""
+TRAIN_GOALS = ("end_goals", "all_goals")
+"""``run.train_goals``: training end goals drawn from Λ_h's end goals (the paper's text)
+or from every goal of height <= h (the reference's UVFA)."""
+
 
 @dataclass
 class RunConfig:
@@ -27,7 +42,8 @@ class RunConfig:
 
     name: str = "local"
     seed: int = 0
-    method: str = "ours"  # ours | uvfa
+    method: str = "ours"  # ours | uvfa | her | neighbor | shaped | curriculum
+    train_goals: str = "end_goals"  # end_goals: Λ_h's end goals | all_goals: every goal <= h
     max_height: int = 5  # Λ_h: end goals of max height h, 1..5
     env_steps: int = 250_000  # total environment steps; 0 = derived: 50_000 * max_height
     device: str = "auto"  # auto | cpu | cuda
@@ -73,7 +89,7 @@ class LearnerConfig:
 
     batch_size: int = 32
     lr: float = 1e-4
-    gamma: float = 1.0
+    gamma: float = 0.0  # 0 = the method's: 0.9 for shaped, else 1.0
     target_update_period: int = 1000  # optimizer steps between hard target copies
     updates_per_env_step: float = 0.4
     grad_clamp: float = 1.0  # element-wise gradient clamp
@@ -91,6 +107,7 @@ class ReplayConfig:
     samples_per_insert: float = 0.0  # 0 = derived: batch_size * updates_per_env_step
     priority_exponent: float = 0.0  # alpha of prioritized replay; 0 = uniform (the paper)
     importance_exponent: float = 0.4  # beta at the start, annealed to 1 over the run
+    relabel_prob: float = 0.0  # 0 = the method's: her 0.4, neighbor 0.8 (others never relabel)
 
 
 @dataclass
@@ -217,17 +234,24 @@ def resolve_derived(cfg: Config) -> Config:
     - policy.eps_anneal_steps 0 -> run.env_steps (epsilon anneals over the whole run)
     - replay.samples_per_insert 0 -> learner.batch_size * learner.updates_per_env_step
     - model.heightmap_max_m 0 -> the reference's range for run.max_height
+    - learner.gamma and replay.relabel_prob 0 -> the method's (``METHOD_DEFAULTS``)
     """
     env_steps = cfg.run.env_steps or 50_000 * cfg.run.max_height
     anneal = cfg.policy.eps_anneal_steps or env_steps
     spi = cfg.replay.samples_per_insert or cfg.learner.batch_size * cfg.learner.updates_per_env_step
     heightmap_max_m = cfg.model.heightmap_max_m or reference_heightmap_max_m(cfg.run.max_height)
+    gamma, relabel = METHOD_DEFAULTS[cfg.run.method]
     return replace(
         cfg,
         run=replace(cfg.run, env_steps=env_steps),
         model=replace(cfg.model, heightmap_max_m=heightmap_max_m),
         policy=replace(cfg.policy, eps_anneal_steps=anneal),
-        replay=replace(cfg.replay, samples_per_insert=float(spi)),
+        learner=replace(cfg.learner, gamma=cfg.learner.gamma or gamma),
+        replay=replace(
+            cfg.replay,
+            samples_per_insert=float(spi),
+            relabel_prob=cfg.replay.relabel_prob or relabel,
+        ),
     )
 
 
@@ -464,7 +488,8 @@ def _endpoint(v: str) -> str | None:
 _RULES: dict[str, Rule] = {
     "run.name": _run_name,
     "run.seed": _at_least(0),
-    "run.method": _one_of("ours", "uvfa"),
+    "run.method": _one_of(*METHOD_DEFAULTS),
+    "run.train_goals": _one_of(*TRAIN_GOALS),
     "run.max_height": _between(1, 5),
     "run.env_steps": _at_least(0),
     "run.device": _one_of("auto", "cpu", "cuda"),
@@ -498,6 +523,7 @@ _RULES: dict[str, Rule] = {
     "replay.priority_exponent": _PROBABILITY,
     "replay.importance_exponent": _PROBABILITY,
     "replay.samples_per_insert": _at_least(0),
+    "replay.relabel_prob": _PROBABILITY,
     "eval.trials": _positive,
     "eval.every_env_steps": _at_least(0),
     "eval.policy": _one_of("greedy", "final"),

@@ -409,8 +409,8 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
 
 def test_sampled_rewards_equal_the_rewards_of_the_stored_episodes(cluster: Cluster):
     """Through the replay process and the wire, as the learner receives them: every sampled
-    transition is found in the episodes sent, and its reward bit and state-goal encoding
-    are the ones recomputed from that episode (label: the subgoal pursued at that step)."""
+    transition is found in the episodes sent, and its reward, terminal flag and state-goal
+    encoding are the ones recomputed from that episode (label: the subgoal pursued then)."""
     keys = Keys("rewards")
     cluster.start(["replay"], "rewards", [*FAST_LEARNER, "learner.batch_size=8"])
     rng = np.random.default_rng(5)
@@ -436,10 +436,11 @@ def test_sampled_rewards_equal_the_rewards_of_the_stored_episodes(cluster: Clust
             )
             episode, t = index[key]
             goal = int(episode.subgoals[t])
-            assert batch.reward[i] == float(episode.reached(episode.subgoals)[t])
+            hit = bool(episode.reached(episode.subgoals)[t])
+            assert batch.reward[i] == float(hit) - 1.0 and batch.done[i] == hit
             state = AbstractState(int(episode.structures[t]), bool(episode.flags[t]))
             assert np.array_equal(batch.state_goal[i], GRAPH.encode_pair(state, goal))
             assert batch.holding[i] == episode.holding[t]
-            positives += int(batch.reward[i])
+            positives += int(batch.done[i])
             rows += 1
     assert rows == 40 and 0 < positives < rows

@@ -216,7 +216,7 @@ def test_malformed_override_suggests_the_dotted_key() -> None:
 @pytest.mark.parametrize(
     ("override", "key"),
     [
-        ("run.method=curriculum", "run.method"),
+        ("run.method=hindsight", "run.method"),
         ("run.device=tpu", "run.device"),
         ("run.max_height=0", "run.max_height"),
         ("run.max_height=6", "run.max_height"),
@@ -225,7 +225,7 @@ def test_malformed_override_suggests_the_dotted_key() -> None:
         ("run.name=", "run.name"),
         ("policy.eps_start=1.5", "policy.eps_start"),
         ("policy.random_pixel_prob=-0.1", "policy.random_pixel_prob"),
-        ("run.method=her", "run.method"),
+        ("run.method=random", "run.method"),
         ("eval.policy=noisy", "eval.policy"),
         ("replay.priority_exponent=2", "replay.priority_exponent"),
         ("replay.capacity_episodes=0", "replay.capacity_episodes"),

@@ -34,11 +34,13 @@ def batch(store: ReplayStore, size: int = 8) -> TensorBatch:
     return batch_to_tensors(store.sample(size), CPU, 0.16)
 
 
-def test_reached_subgoal_gives_target_zero_whatever_q_next() -> None:
-    reward = torch.ones(3)
+def test_terminal_steps_do_not_bootstrap_whatever_q_next() -> None:
     online = torch.randn(3, 90, 90) * 100
     target = torch.randn(3, 90, 90) * 100
-    assert torch.equal(td_target(reward, online, target, 1.0), torch.zeros(3))
+    reached = torch.ones(3, dtype=torch.bool)
+    assert torch.equal(td_target(torch.zeros(3), reached, online, target, 1.0), torch.zeros(3))
+    shaped = torch.tensor([3.0, 0.0, 7.0])
+    assert torch.equal(td_target(shaped, reached, online, target, 0.9), shaped)
 
 
 def test_not_reached_bootstraps_from_target_at_online_argmax() -> None:
@@ -49,22 +51,24 @@ def test_not_reached_bootstraps_from_target_at_online_argmax() -> None:
     target[0, 80, 80] = 9.0  # not the target's own best pixel.
     online[1, 60, 7] = 1.0
     target[1, 60, 7] = -4.0
-    reward = torch.zeros(2)
-    assert torch.equal(td_target(reward, online, target, 1.0), torch.tensor([-3.5, -5.0]))
-    assert torch.equal(td_target(reward, online, target, 0.5), torch.tensor([-2.25, -3.0]))
-    assert torch.equal(td_target(reward, online, target, 0.0), torch.tensor([-1.0, -1.0]))
-    mixed = td_target(torch.tensor([0.0, 1.0]), online, target, 1.0)
+    reward, going = torch.full((2,), -1.0), torch.zeros(2, dtype=torch.bool)
+    assert torch.equal(td_target(reward, going, online, target, 1.0), torch.tensor([-3.5, -5.0]))
+    assert torch.equal(td_target(reward, going, online, target, 0.5), torch.tensor([-2.25, -3.0]))
+    assert torch.equal(td_target(reward, going, online, target, 0.0), torch.tensor([-1.0, -1.0]))
+    mixed = td_target(torch.tensor([-1.0, 0.0]), torch.tensor([False, True]), online, target, 1.0)
     assert torch.equal(mixed, torch.tensor([-3.5, 0.0]))
+    shaped = td_target(torch.tensor([2.0, 0.0]), going, online, target, 0.9)
+    assert torch.allclose(shaped, torch.tensor([2.0 - 0.9 * 2.5, -0.9 * 4.0]))
 
 
 def test_learner_targets_use_the_next_holding_head_and_both_networks() -> None:
     torch.manual_seed(0)
-    learner = DDQNLearner(small_model, LearnerConfig(), CPU)
+    learner = DDQNLearner(small_model, LearnerConfig(gamma=1.0), CPU)
     with torch.no_grad():
         for p in learner.target.parameters():
             p.add_(0.05 * torch.randn_like(p))
     b = batch(filled_store(), 16)
-    b.reward = torch.zeros(16)
+    b.reward, b.done = torch.full((16,), -1.0), torch.zeros(16, dtype=torch.bool)
     assert b.next_holding.any() and not b.next_holding.all()
     with torch.no_grad():
         args = (b.next_heightmap, b.next_in_hand, b.next_state_goal)
@@ -73,14 +77,16 @@ def test_learner_targets_use_the_next_holding_head_and_both_networks() -> None:
         online = learner.online.q_maps(*args)[rows, head]
         target = learner.target.q_maps(*args)[rows, head]
     got = learner.targets(b)
-    assert torch.equal(got, td_target(b.reward, online, target, 1.0))
-    assert not torch.equal(got, td_target(b.reward, target, target, 1.0))
-    assert not torch.equal(got, td_target(b.reward, online, online, 1.0))
+    assert torch.equal(got, td_target(b.reward, b.done, online, target, 1.0))
+    assert not torch.equal(got, td_target(b.reward, b.done, target, target, 1.0))
+    assert not torch.equal(got, td_target(b.reward, b.done, online, online, 1.0))
 
 
 def test_target_syncs_exactly_every_period() -> None:
     torch.manual_seed(0)
-    learner = DDQNLearner(small_model(), LearnerConfig(target_update_period=3, lr=1e-3), CPU)
+    learner = DDQNLearner(
+        small_model(), LearnerConfig(gamma=1.0, target_update_period=3, lr=1e-3), CPU
+    )
     store = filled_store()
 
     def same() -> bool:
@@ -98,7 +104,7 @@ def test_target_syncs_exactly_every_period() -> None:
 def test_gradients_are_clamped_element_wise() -> None:
     torch.manual_seed(0)
     clamp = 1e-5
-    learner = DDQNLearner(small_model(), LearnerConfig(grad_clamp=clamp), CPU)
+    learner = DDQNLearner(small_model(), LearnerConfig(gamma=1.0, grad_clamp=clamp), CPU)
     before = [p.detach().clone() for p in learner.online.parameters()]
     learner.update(batch(filled_store()))
     grads = torch.cat([p.grad.flatten() for p in learner.online.parameters()])
@@ -110,7 +116,7 @@ def test_gradients_are_clamped_element_wise() -> None:
 
 def test_update_reports_loss_and_mean_q() -> None:
     torch.manual_seed(0)
-    learner = DDQNLearner(small_model(), LearnerConfig(), CPU)
+    learner = DDQNLearner(small_model(), LearnerConfig(gamma=1.0), CPU)
     b = batch(filled_store())
     with torch.no_grad():
         q = learner.online(b.heightmap, b.in_hand, b.state_goal, b.holding)
@@ -124,12 +130,12 @@ def test_update_reports_loss_and_mean_q() -> None:
 
 def test_bad_config_and_state_are_named() -> None:
     with pytest.raises(ValueError, match="target_update_period"):
-        DDQNLearner(small_model(), LearnerConfig(target_update_period=0), CPU)
+        DDQNLearner(small_model(), LearnerConfig(gamma=1.0, target_update_period=0), CPU)
     with pytest.raises(ValueError, match="grad_clamp"):
-        DDQNLearner(small_model(), LearnerConfig(grad_clamp=0.0), CPU)
+        DDQNLearner(small_model(), LearnerConfig(gamma=1.0, grad_clamp=0.0), CPU)
     with pytest.raises(ValueError, match="precision.*'fp16'"):
-        DDQNLearner(small_model(), LearnerConfig(precision="fp16"), CPU)
-    learner = DDQNLearner(small_model(), LearnerConfig(), CPU)
+        DDQNLearner(small_model(), LearnerConfig(gamma=1.0, precision="fp16"), CPU)
+    learner = DDQNLearner(small_model(), LearnerConfig(gamma=1.0), CPU)
     state = learner.state_dict()
     del state["optimizer"]
     with pytest.raises(ValueError, match="optimizer"):
@@ -140,7 +146,7 @@ def test_bad_config_and_state_are_named() -> None:
 # this noise-image problem takes hundreds of updates to leave its plateau (docs/results.md).
 def test_loss_falls_on_a_tiny_synthetic_problem() -> None:
     torch.manual_seed(0)
-    config = LearnerConfig(lr=1e-3, target_update_period=1000)
+    config = LearnerConfig(gamma=1.0, lr=1e-3, target_update_period=1000)
     learner = DDQNLearner(small_model("torch"), config, CPU)
     store = filled_store(seed=1, episodes=20)
     losses = [learner.update(batch(store, 16))["loss"] for _ in range(60)]
@@ -150,8 +156,8 @@ def test_loss_falls_on_a_tiny_synthetic_problem() -> None:
 
 def test_bf16_targets_stay_float32_and_track_the_fp32_ones() -> None:
     torch.manual_seed(0)
-    fp32 = DDQNLearner(small_model(), LearnerConfig(), CPU)
-    bf16 = DDQNLearner(small_model(), LearnerConfig(precision="bf16"), CPU)
+    fp32 = DDQNLearner(small_model(), LearnerConfig(gamma=1.0), CPU)
+    bf16 = DDQNLearner(small_model(), LearnerConfig(gamma=1.0, precision="bf16"), CPU)
     bf16.online.load_state_dict(fp32.online.state_dict())
     bf16.sync_target()
     b = batch(filled_store())
@@ -162,7 +168,7 @@ def test_bf16_targets_stay_float32_and_track_the_fp32_ones() -> None:
 
 def test_bf16_updates_learn_the_tiny_problem_too() -> None:
     torch.manual_seed(0)
-    config = LearnerConfig(lr=1e-3, precision="bf16")
+    config = LearnerConfig(gamma=1.0, lr=1e-3, precision="bf16")
     learner = DDQNLearner(small_model("torch"), config, CPU)
     store = filled_store(seed=1, episodes=20)
     losses = [learner.update(batch(store, 16))["loss"] for _ in range(60)]
@@ -175,7 +181,7 @@ def test_bf16_updates_learn_the_tiny_problem_too() -> None:
 def test_the_fast_update_is_the_plain_one(precision: str) -> None:
     """Every default UpdateOption gives the plain update's loss, gradients and weights."""
     torch.manual_seed(0)
-    config = LearnerConfig(precision=precision)
+    config = LearnerConfig(gamma=1.0, precision=precision)
     plain = DDQNLearner(small_model(), config, CPU, PLAIN)
     fast = DDQNLearner(small_model(), config, CPU, UpdateOptions())
     fast.online.load_state_dict(plain.online.state_dict())

@@ -7,7 +7,9 @@ import pytest
 
 from common.episode import Observation
 from common.goal_graph import AbstractState, default_graph
-from services.actor.episode_loop import SubgoalEpisode, sample_end_goal
+from services.actor.episode_loop import SubgoalEpisode
+from services.methods import acting_rule
+from services.methods.base import UniformGoals
 from services.planner.search import Planner
 
 GRAPH = default_graph()
@@ -59,7 +61,7 @@ def put(structure, flag=False):
 
 def run(env, goal, method="ours"):
     ep = SubgoalEpisode(
-        env, GRAPH, PLANNER, idx(goal), method=method, max_height=2, heightmap_max_m=0.07
+        env, GRAPH, PLANNER, idx(goal), acting_rule(method), max_height=2, heightmap_max_m=0.07
     )
     inputs, outcome = [], None
     while outcome is None:
@@ -127,16 +129,14 @@ def test_episode_step_limit_is_m_plus_one_times_height():
 
 
 def test_unknown_method_is_rejected():
-    with pytest.raises(ValueError, match="method must be one of"):
-        SubgoalEpisode(
-            ScriptedEnv([]), GRAPH, PLANNER, idx("_b_"), method="her-ish", heightmap_max_m=0.04
-        )
+    with pytest.raises(ValueError, match="unknown method 'her-ish'"):
+        acting_rule("her-ish")
 
 
 def test_end_goal_sampling_is_uniform_over_lambda():
-    rng = np.random.default_rng(0)
     support = GRAPH.end_goals(2)
-    draws = [sample_end_goal(rng, support) for _ in range(7000)]
+    goals = UniformGoals(support, np.random.default_rng(0))
+    draws = [goals.draw() for _ in range(7000)]
     counts = np.bincount([support.index(d) for d in draws], minlength=len(support))
     assert counts.min() > 850 and counts.max() < 1150
 
@@ -147,11 +147,16 @@ def test_training_episodes_draw_from_lambda_h_with_the_run_settings():
 
     cfg = load_config("smoke", overrides=["run.max_height=2", "policy.subgoal_max_steps=3"])
     envs = [ScriptedEnv([]), ScriptedEnv([])]
-    start = training_episodes(envs, GRAPH, PLANNER, cfg, np.random.default_rng(4))
+    ours = acting_rule("ours")
+    start = training_episodes(
+        envs, GRAPH, PLANNER, cfg, UniformGoals(GRAPH.end_goals(2), np.random.default_rng(4)), ours
+    )
     episodes = [start(i % 2) for i in range(40)]
     assert {e.end_goal for e in episodes} <= set(GRAPH.end_goals(2))
     assert len({e.end_goal for e in episodes}) > 3
     assert all(e.max_steps == (3 + 1) * 2 and e.subgoal_max_steps == 3 for e in episodes)
     assert envs[0].resets and len(envs[0].resets) == len(envs[1].resets) == 20
-    again = training_episodes(envs, GRAPH, PLANNER, cfg, np.random.default_rng(4))
+    again = training_episodes(
+        envs, GRAPH, PLANNER, cfg, UniformGoals(GRAPH.end_goals(2), np.random.default_rng(4)), ours
+    )
     assert [again(0).end_goal for _ in range(40)] == [e.end_goal for e in episodes]

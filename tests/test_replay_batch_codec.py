@@ -42,7 +42,9 @@ def test_round_trip_through_the_wire_is_exact():
         (lambda a: a.update(heightmap=a["heightmap"][:4]), r"'heightmap' has shape \(4, 90, 90\)"),
         (lambda a: a.update(reward=np.zeros((5, 1), np.float32)), "'reward' must have shape"),
         (lambda a: a["action"].__setitem__((0, 0), 90), "'action' holds a pixel outside"),
-        (lambda a: a["reward"].__setitem__(0, 0.5), "'reward' holds values other than 0 and 1"),
+        (lambda a: a["reward"].__setitem__(0, np.nan), "'reward' holds values outside"),
+        (lambda a: a["reward"].__setitem__(0, 1e6), "'reward' holds values outside"),
+        (lambda a: a.update(done=a["done"].astype(np.uint8)), "'done' has dtype uint8"),
         (lambda a: a["state_goal"].__setitem__((0, 0), np.nan), "'state_goal' holds non-finite"),
     ],
 )

@@ -9,7 +9,8 @@ import torch
 from common.batch import batch_to_tensors
 from common.episode import IN_HAND_MAX_M, Episode, dequantize
 from common.goal_graph import AbstractState, default_graph
-from services.replay.store import ReplayStore, labeller
+from services.methods import method_class
+from services.replay.store import ReplayStore
 from services.replay.synthetic import synthetic_episode
 
 GRAPH = default_graph()
@@ -114,7 +115,7 @@ def test_labels_and_rewards_by_method(
     method: str, end_goal: int, labels: list[int], rewards: list[int]
 ) -> None:
     episode = hand_made_episode(end_goal)
-    store = ReplayStore(1, GRAPH, method=method, seed=0)
+    store = ReplayStore(1, GRAPH, method_class(method)(GRAPH), seed=0)
     store.add(episode)
     store.rng = np.random.default_rng(7)
     slots, steps = store.sample_indices(200)
@@ -128,16 +129,14 @@ def test_labels_and_rewards_by_method(
         nxt, nxt_goal = GRAPH.decode_pair(batch.next_state_goal[i])
         assert nxt == AbstractState(int(episode.structures[t + 1]), bool(episode.flags[t + 1]))
         assert nxt_goal == goal
-        assert batch.reward[i] == rewards[t]
+        assert batch.reward[i] == rewards[t] - 1 and batch.done[i] == bool(rewards[t])
         assert batch.holding[i] == episode.holding[t]
         assert batch.next_holding[i] == episode.holding[t + 1]
 
 
 def test_unknown_method_and_bad_episodes_are_named() -> None:
-    with pytest.raises(ValueError, match="'her'"):
-        labeller("her")
-    with pytest.raises(ValueError, match="'her'"):
-        ReplayStore(5, GRAPH, method="her")
+    with pytest.raises(ValueError, match="unknown method 'hindsight'"):
+        method_class("hindsight")
     with pytest.raises(ValueError, match="capacity"):
         ReplayStore(0, GRAPH)
     store = ReplayStore(5, GRAPH)

@@ -34,6 +34,7 @@ from services.actor.env import BlockEnv
 from services.actor.episode_loop import EpisodeOutcome, PolicyInput
 from services.actor.episode_pool import EpisodePool, training_episodes
 from services.actor.policy import Policy
+from services.methods import build_method, training_goals
 from services.planner.search import Planner
 
 
@@ -78,6 +79,8 @@ class ActorLoop:
         self.planner = Planner(self.graph)
         self.schedule = epsilon_schedule(cfg)
         self.goal_rng = np.random.default_rng(self.seeds.goals)
+        self.method = build_method(self.graph, cfg)
+        self.goals = self.method.goal_sampler(training_goals(self.graph, cfg), self.goal_rng)
         self.policy_rng = np.random.default_rng(self.seeds.policy)
         self.version = -1
         self.env_steps = 0
@@ -107,12 +110,15 @@ class ActorLoop:
     def step(self) -> tuple[int, list[Finished]]:
         """One action in every environment: (env steps taken, episodes that finished)."""
         if self._pool is None:
-            start = training_episodes(self.envs, self.graph, self.planner, self.cfg, self.goal_rng)
+            start = training_episodes(
+                self.envs, self.graph, self.planner, self.cfg, self.goals, self.method.acting
+            )
             self._pool = EpisodePool(len(self.envs), start)
         steps, outcomes = self._pool.step(self._choose)
         self.env_steps += steps
         finished = []
         for outcome in outcomes:
+            self.goals.record(outcome.episode.end_goal, outcome.success)
             message = EpisodeMessage(
                 outcome.episode,
                 actor_id=self.actor_id,

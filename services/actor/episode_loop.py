@@ -6,10 +6,11 @@ not reached in time (or a block leaves the workspace) and in success when the en
 goal is reached. The loop is a small state machine (``policy_input`` then
 ``advance``) so that a trainer can batch the action choice of several environments.
 
-``method`` says what the policy is conditioned on: ``ours`` the current subgoal,
-``uvfa`` the end goal (no subgoal termination; the episode runs until the end goal
-or the step limit). Either way every step records the subgoal the planner proposes,
-so replay can label a step by subgoal or by end goal.
+The method's ``ActingRule`` says what the policy is conditioned on: the current subgoal
+(``ours``: a subgoal not reached in ``m`` steps fails the episode) or the end goal
+(UVFA and its kin: no subgoal termination; the episode runs until the end goal or the
+step limit). Either way every step records the subgoal the planner proposes, so
+replay can label a step by subgoal or by end goal.
 """
 
 from __future__ import annotations
@@ -27,9 +28,8 @@ from common.episode import (
     quantize,
 )
 from common.goal_graph import AbstractState, GoalGraph
+from services.methods import ActingRule
 from services.planner.search import NoPathError, Planner
-
-METHODS = ("ours", "uvfa")
 
 
 class Env(Protocol):
@@ -127,16 +127,14 @@ class SubgoalEpisode:
         graph: GoalGraph,
         planner: Planner,
         end_goal: int,
-        method: str = "ours",
+        acting: ActingRule,
         subgoal_max_steps: int = 4,
         max_height: int = 5,
         *,
         heightmap_max_m: float,
     ) -> None:
-        if method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         self.env, self.graph, self.planner = env, graph, planner
-        self.end_goal, self.method = end_goal, method
+        self.end_goal, self.acting = end_goal, acting
         self.subgoal_max_steps = subgoal_max_steps
         self.max_steps = max_episode_steps(subgoal_max_steps, max_height)
         self._record = _Recorder(heightmap_max_m)
@@ -154,7 +152,7 @@ class SubgoalEpisode:
 
     def policy_input(self) -> PolicyInput:
         """Inputs for the next action."""
-        goal = self._subgoal if self.method == "ours" else self.end_goal
+        goal = self._subgoal if self.acting.follows_subgoals else self.end_goal
         return PolicyInput(self._obs, self._state, goal)
 
     def advance(self, px: int, py: int) -> EpisodeOutcome | None:
@@ -176,10 +174,10 @@ class SubgoalEpisode:
         if subgoal_reached:
             self._results.append((self._subgoal, True))
             return self._next_subgoal()
-        if self.method == "ours" and self._subgoal_steps >= self.subgoal_max_steps:
+        if self.acting.subgoal_timeout_fails and self._subgoal_steps >= self.subgoal_max_steps:
             self._results.append((self._subgoal, False))
             return self._finish(False)
-        if self.method == "uvfa" and not self._obs.holding:
+        if not self.acting.follows_subgoals and not self._obs.holding:
             return self._replan()
         return None
 
@@ -191,7 +189,7 @@ class SubgoalEpisode:
         try:
             self._subgoal = self.planner.next_subgoal(self._state, self.end_goal)
         except NoPathError:
-            if self.method == "ours":
+            if self.acting.follows_subgoals:
                 return self._finish(False)
             self._subgoal = self.end_goal
         return None
@@ -203,8 +201,3 @@ class SubgoalEpisode:
             progress=self.env.progress(self.end_goal),
             subgoal_results=self._results,
         )
-
-
-def sample_end_goal(rng: np.random.Generator, end_goals: list[int]) -> int:
-    """Draw an end goal from Λ_h (uniform over its support)."""
-    return int(end_goals[int(rng.integers(len(end_goals)))])

@@ -4,17 +4,10 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-import numpy as np
-
 from common.config import Config
 from common.goal_graph import GoalGraph
-from services.actor.episode_loop import (
-    Env,
-    EpisodeOutcome,
-    PolicyInput,
-    SubgoalEpisode,
-    sample_end_goal,
-)
+from services.actor.episode_loop import Env, EpisodeOutcome, PolicyInput, SubgoalEpisode
+from services.methods import ActingRule, GoalSampler
 from services.planner.search import Planner
 
 Choose = Callable[[Sequence[PolicyInput]], Sequence[tuple[int, int]]]
@@ -29,19 +22,19 @@ def training_episodes(
     graph: GoalGraph,
     planner: Planner,
     cfg: Config,
-    goal_rng: np.random.Generator,
+    goals: GoalSampler,
+    acting: ActingRule,
 ) -> StartEpisode:
-    """Starts, on environment ``i``, an episode of the run's method towards an end goal
-    drawn from Λ_h (h = ``cfg.run.max_height``) with ``goal_rng``; never runs dry."""
-    end_goals = graph.end_goals(cfg.run.max_height)
+    """Starts, on environment ``i``, an episode acting by ``acting`` towards an end goal
+    drawn from ``goals``; never runs dry."""
 
     def start(i: int) -> SubgoalEpisode:
         return SubgoalEpisode(
             envs[i],
             graph,
             planner,
-            sample_end_goal(goal_rng, end_goals),
-            cfg.run.method,
+            goals.draw(),
+            acting,
             cfg.policy.subgoal_max_steps,
             cfg.run.max_height,
             heightmap_max_m=cfg.model.heightmap_max_m,

@@ -11,6 +11,7 @@ from typing import Any
 from common.goal_graph import GoalGraph
 from services.actor.episode_loop import Env, SubgoalEpisode
 from services.actor.episode_pool import Choose, EpisodePool
+from services.methods import ActingRule
 from services.planner.search import Planner
 
 
@@ -41,7 +42,7 @@ def evaluate(
     goals: Sequence[int],
     trials: int,
     choose: Choose,
-    method: str = "ours",
+    acting: ActingRule,
     subgoal_max_steps: int = 4,
     on_episode: Any = None,
     *,
@@ -64,7 +65,7 @@ def evaluate(
             graph,
             planner,
             jobs.pop(),
-            method,
+            acting,
             subgoal_max_steps,
             max_height,
             heightmap_max_m=heightmap_max_m,

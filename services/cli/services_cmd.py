@@ -90,7 +90,7 @@ def serve_roles(
     from common.model import torch_device
     from common.run_dir import RunDir
     from services.learner.service import LearnerService
-    from services.local.evaluation import run_evaluator
+    from services.local.evaluation import RunEvaluator
     from services.planner.search import Planner
     from services.planner.service import PlannerService
     from services.replay.service import ReplayService
@@ -109,7 +109,7 @@ def serve_roles(
             replay = ReplayService(cfg, run_dir, graph, ReplayMetrics(registry))
         if "learner" in roles:
             device = torch_device(cfg.run.device)
-            evaluate = run_evaluator(cfg, graph, run_dir, torch.device("cpu"))
+            evaluate = RunEvaluator(cfg, graph, run_dir, torch.device("cpu"))
             assert key is not None
             learner = LearnerService(
                 cfg, run_dir, graph, LearnerMetrics(registry), device, evaluate, key=key

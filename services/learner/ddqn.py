@@ -1,8 +1,9 @@
 """Double DQN on the Q-network: TD targets, the update step, hard target copies.
 
-Reward is -1 per step and 0 on reaching the labelled goal (the bit R ends the
-episode for that goal), so ``target = (R - 1) + gamma * Q_target(s', a*) * (1 - R)``
-with ``a* = argmax_a Q_online(s', a)`` over the head the next holding flag selects.
+Replay gives each step its method's reward r and terminal flag d (the paper's: r = -1
+per step and 0 on reaching the labelled goal, which ends the episode for that goal:
+r = R - 1, d = R), so ``target = r + gamma * Q_target(s', a*) * (1 - d)`` with
+``a* = argmax_a Q_online(s', a)`` over the head the next holding flag selects.
 The loss is the mean squared TD error; every gradient element is clamped to
 ``+-grad_clamp`` before the Adam step; the target network is a hard copy of the online
 one after every ``target_update_period`` optimizer steps.
@@ -35,16 +36,18 @@ from common.config import LearnerConfig
 
 def td_target(
     reward: torch.Tensor,
+    done: torch.Tensor,
     next_q_online: torch.Tensor,
     next_q_target: torch.Tensor,
     gamma: float,
 ) -> torch.Tensor:
-    """Double-DQN targets (B,) from reward bits (B,) and next-state Q-maps (B, H, W):
-    the action is the online map's argmax, its value is read from the target map."""
+    """Double-DQN targets (B,) from rewards (B,), terminal flags (B,) and next-state Q-maps
+    (B, H, W): the action is the online map's argmax, its value is read from the target
+    map, and a terminal step does not bootstrap."""
     b = reward.shape[0]
     best = next_q_online.reshape(b, -1).argmax(dim=1, keepdim=True)
     value = next_q_target.reshape(b, -1).gather(1, best).squeeze(1)
-    return (reward - 1.0) + gamma * value * (1.0 - reward)
+    return reward + gamma * value * (1.0 - done.float())
 
 
 PRECISIONS = ("fp32", "bf16")
@@ -77,6 +80,11 @@ class DDQNLearner:
         if config.target_update_period < 1:
             raise ValueError(
                 f"target_update_period must be >= 1, got {config.target_update_period}"
+            )
+        if not 0 < config.gamma <= 1:
+            raise ValueError(
+                f"gamma must be in (0, 1], got {config.gamma} (learner.gamma 0 stands for the "
+                "method's discount: resolve the config first)"
             )
         if config.grad_clamp <= 0:
             raise ValueError(f"grad_clamp must be > 0, got {config.grad_clamp}")
@@ -113,7 +121,11 @@ class DDQNLearner:
                 next_online = self._online_fn(*args, batch.next_holding)
                 next_target = self._target_fn(*args, batch.next_holding)
             target = td_target(
-                batch.reward, next_online.float(), next_target.float(), self.config.gamma
+                batch.reward,
+                batch.done,
+                next_online.float(),
+                next_target.float(),
+                self.config.gamma,
             )
         return target.clone() if self.options.inference_targets else target
 

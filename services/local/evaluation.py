@@ -19,6 +19,7 @@ from services.actor.episode_loop import EpisodeOutcome, PolicyInput
 from services.actor.evaluate import GoalResult, evaluate, summary, write_report
 from services.actor.policy import Policy
 from services.learner.checkpoint import read_checkpoint
+from services.methods import acting_rule
 
 EVAL_SEED_OFFSET = 500
 """Evaluation simulators are seeded ``run.seed * 1000 + EVAL_SEED_OFFSET + i``."""
@@ -73,37 +74,43 @@ def greedy_evaluation(
         goals,
         trials,
         choose,
-        cfg.run.method,
+        acting_rule(cfg.run.method),
         cfg.policy.subgoal_max_steps,
         on_episode,
         heightmap_max_m=model.heightmap_max_m,
     )
 
 
-def run_evaluator(
-    cfg: Config, graph: GoalGraph, run: RunDir, device: torch.device
-) -> Callable[[QNetwork, int], dict[str, Any]]:
+class RunEvaluator:
     """The periodic evaluation of a run (both runners): greedy on the end goals of Λ_h,
-    ``eval.trials`` each, on simulators of its own; writes ``eval/`` (and a copy per step
-    under ``eval/steps/``) and returns the ``eval/*`` figures of the metrics record."""
-    goals = graph.end_goals(cfg.run.max_height)
-    envs: list[BlockEnv] = []
+    ``eval.trials`` each, on simulators of its own (made at the first call, released by
+    ``close``); a call writes ``eval/`` (and a copy per step under ``eval/steps/``) and
+    returns the ``eval/*`` figures of the metrics record."""
 
-    def run_eval(model: QNetwork, env_steps: int) -> dict[str, Any]:
-        if not envs:
+    def __init__(self, cfg: Config, graph: GoalGraph, run: RunDir, device: torch.device) -> None:
+        self.cfg, self.graph, self.run, self.device = cfg, graph, run, device
+        self.goals = graph.end_goals(cfg.run.max_height)
+        self.envs: list[BlockEnv] = []
+
+    def __call__(self, model: QNetwork, env_steps: int) -> dict[str, Any]:
+        """Evaluate ``model`` at ``env_steps`` and write the reports."""
+        cfg = self.cfg
+        if not self.envs:
             seed = cfg.run.seed * 1000 + EVAL_SEED_OFFSET
-            envs.extend(
-                BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(cfg.env.num_envs)
+            self.envs.extend(
+                BlockEnv(self.graph, seed=seed + i, config=cfg.env) for i in range(cfg.env.num_envs)
             )
-        results = greedy_evaluation(model, graph, cfg, goals, cfg.eval.trials, envs, device)
+        results = greedy_evaluation(
+            model, self.graph, cfg, self.goals, cfg.eval.trials, self.envs, self.device
+        )
         meta = {
             "run": cfg.run.name,
             "env_steps": env_steps,
             "trials": cfg.eval.trials,
             "policy": cfg.eval.policy,
         }
-        write_report(results, meta, run.path / "eval")
-        write_report(results, meta, run.path / "eval" / "steps" / str(env_steps))
+        write_report(results, meta, self.run.path / "eval")
+        write_report(results, meta, self.run.path / "eval" / "steps" / str(env_steps))
         figures = summary(results)
         return {
             "eval/success": round(figures["success"], 4),
@@ -112,4 +119,8 @@ def run_evaluator(
             "eval/per_goal": {r.name: r.success_rate for r in results},
         }
 
-    return run_eval
+    def close(self) -> None:
+        """Release the evaluation simulators."""
+        for env in self.envs:
+            env.close()
+        self.envs.clear()

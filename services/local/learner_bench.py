@@ -92,7 +92,7 @@ def bench_width(
     """Update figures for one network width at one learner precision."""
     graph = default_graph()
     store = _filled_store(graph, seed)
-    config = LearnerConfig(precision=precision)
+    config = LearnerConfig(gamma=1.0, precision=precision)
     learner = DDQNLearner(QNetwork(graph.state_size, width, BENCH_HEIGHTMAP_MAX_M), config, device)
     premade = batch_to_tensors(store.sample(batch_size), device, BENCH_HEIGHTMAP_MAX_M)
 
@@ -147,7 +147,7 @@ def bench_options(
     store = _filled_store(graph, seed)
     premade = batch_to_tensors(store.sample(batch_size), device, BENCH_HEIGHTMAP_MAX_M)
     network = QNetwork(graph.state_size, width, BENCH_HEIGHTMAP_MAX_M)
-    config = LearnerConfig(precision=precision)
+    config = LearnerConfig(gamma=1.0, precision=precision)
     learners = {
         name: DDQNLearner(copy.deepcopy(network), config, device, options)
         for name, options in option_variants(compile_too).items()

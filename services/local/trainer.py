@@ -38,7 +38,7 @@ from services.actor.actor_loop import ActorLoop
 from services.learner.checkpoint import check_same_model, load_checkpoint, save_checkpoint
 from services.learner.ddqn import DDQNLearner
 from services.learner.run_record import RunRecorder
-from services.local.evaluation import run_evaluator
+from services.local.evaluation import RunEvaluator
 from services.replay.core import Refused, ReplayCore
 
 RESTORE_CHUNK = 256
@@ -62,9 +62,8 @@ class LocalTrainer:
         )
         self.replay = ReplayCore(cfg, self.graph, run.replay)
         self.actor = ActorLoop(cfg, 0, self.graph)
-        self.recorder = RunRecorder(
-            cfg, run, run_evaluator(cfg, self.graph, run, self.device), background=False
-        )
+        self.evaluator = RunEvaluator(cfg, self.graph, run, self.device)
+        self.recorder = RunRecorder(cfg, run, self.evaluator, background=False)
         self.beta = LinearSchedule(cfg.replay.importance_exponent, 1.0, cfg.run.env_steps)
         self.rngs = {
             "goals": self.actor.goal_rng,
@@ -188,3 +187,4 @@ class LocalTrainer:
         finally:
             self.replay.close()
             self.actor.close()
+            self.evaluator.close()

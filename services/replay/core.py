@@ -37,6 +37,7 @@ from common.episode import max_episode_steps
 from common.goal_graph import GoalGraph
 from common.run_totals import RunTotals
 from common.wire import EpisodeMessage, InsertReply, RunStatus, encode
+from services.methods import build_method
 from services.replay.dedup import RecentEpisodes, episode_digest, payload_digest
 from services.replay.priorities import StepPriorities
 from services.replay.rate_limiter import SampleToInsertRatio
@@ -86,7 +87,7 @@ class ReplayCore:
         self.store = ReplayStore(
             cfg.replay.capacity_episodes,
             graph,
-            cfg.run.method,
+            build_method(graph, cfg),
             seed=cfg.run.seed,
             priorities=step_priorities(cfg),
         )

@@ -2,16 +2,15 @@
 
 Sampling picks a stored episode uniformly, then one of its steps uniformly (the
 paper's rule); a store built with ``StepPriorities`` can instead draw steps by
-priority (``sample_prioritized``, with importance weights). The goal a
-step is trained towards comes from a ``Labeller`` chosen by the run's method (``ours``:
-the subgoal pursued at that step; ``uvfa``: the episode's end goal); relabelling
-strategies plug in as further labellers. The reward bit follows from the label through
-``Episode.reached``. Pure logic: no threads, no I/O.
+priority (``sample_prioritized``, with importance weights). The goal a step is trained
+towards and its reward come from the run's method (``services.methods``: ``label``, e.g.
+the subgoal pursued at that step for ``ours``, a relabelled goal for ``her``; ``reward``,
+the paper's -1 per step and 0 on reaching the label, or the shaped reward). Pure logic:
+no threads, no I/O.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,32 +18,9 @@ import numpy as np
 from common.batch import Batch
 from common.episode import HEIGHTMAP_SIZE, Episode
 from common.goal_graph import AbstractState, GoalGraph
+from services.methods import Method
+from services.methods.ours import Ours
 from services.replay.priorities import StepPriorities
-
-Labeller = Callable[[Episode, int, np.random.Generator], int]
-"""Goal structure index a sampled step ``t`` of an episode is trained towards."""
-
-
-def label_subgoal(episode: Episode, t: int, rng: np.random.Generator) -> int:
-    """Our method: the subgoal the planner gave at step t."""
-    return int(episode.subgoals[t])
-
-
-def label_end_goal(episode: Episode, t: int, rng: np.random.Generator) -> int:
-    """UVFA: the episode's end goal, no relabelling."""
-    return int(episode.end_goal)
-
-
-LABELLERS: dict[str, Labeller] = {"ours": label_subgoal, "uvfa": label_end_goal}
-
-
-def labeller(method: str) -> Labeller:
-    """The labeller of a method; raises ValueError naming an unknown one."""
-    try:
-        return LABELLERS[method]
-    except KeyError:
-        known = ", ".join(sorted(LABELLERS))
-        raise ValueError(f"no labeller for method {method!r} (known: {known})") from None
 
 
 @dataclass
@@ -58,13 +34,14 @@ class PrioritizedSample:
 
 
 class ReplayStore:
-    """At most ``capacity`` episodes; adding beyond it evicts the oldest."""
+    """At most ``capacity`` episodes; adding beyond it evicts the oldest. Steps are labelled
+    and rewarded by ``method`` (default: ours)."""
 
     def __init__(
         self,
         capacity: int,
         graph: GoalGraph,
-        method: str = "ours",
+        method: Method | None = None,
         seed: int = 0,
         priorities: StepPriorities | None = None,
     ) -> None:
@@ -75,7 +52,7 @@ class ReplayStore:
         self.capacity = capacity
         self.priorities = priorities
         self.graph = graph
-        self.label = labeller(method)
+        self.method = method or Ours(graph)
         self.rng = np.random.default_rng(seed)
         self._episodes: list[Episode] = []
         self._next = 0  # slot the next episode overwrites once full
@@ -163,7 +140,9 @@ class ReplayStore:
 
     def _batch(self, slots: np.ndarray, steps: np.ndarray) -> Batch:
         picked = [self._episodes[s] for s in slots]
-        labels = [self.label(e, int(t), self.rng) for e, t in zip(picked, steps, strict=True)]
+        labels = [
+            self.method.label(e, int(t), self.rng) for e, t in zip(picked, steps, strict=True)
+        ]
 
         def obs(t_of: np.ndarray, field: str) -> np.ndarray:
             return np.stack([getattr(e, field)[t] for e, t in zip(picked, t_of, strict=True)])
@@ -177,14 +156,17 @@ class ReplayStore:
             )
 
         nxt = steps + 1
-        reward = [e.reached(np.int16(g))[t] for e, t, g in zip(picked, steps, labels, strict=True)]
+        rewards = [
+            self.method.reward(e, int(t), g) for e, t, g in zip(picked, steps, labels, strict=True)
+        ]
         return Batch(
             heightmap=obs(steps, "heightmaps"),
             in_hand=obs(steps, "in_hands"),
             holding=obs(steps, "holding"),
             state_goal=pairs(steps),
             action=obs(steps, "actions").astype(np.int64),
-            reward=np.asarray(reward, dtype=np.float32),
+            reward=np.array([r for r, _ in rewards], dtype=np.float32),
+            done=np.array([d for _, d in rewards], dtype=np.bool_),
             next_heightmap=obs(nxt, "heightmaps"),
             next_in_hand=obs(nxt, "in_hands"),
             next_holding=obs(nxt, "holding"),

@@ -1,0 +1,109 @@
+"""What every training method defines: how its episodes act, which end goals it trains
+on, which goal replay trains each sampled step towards, and that step's reward.
+
+A method is one module holding one ``Method`` subclass; ``services.methods`` registers
+it by name (the names ``run.method`` accepts are ``common.config.METHOD_DEFAULTS``). The
+hooks are used identically by ``gspl train`` and the cluster: the actor loop draws end
+goals from ``goal_sampler`` and steps episodes under ``acting``; replay calls ``label``
+and ``reward`` for every sampled transition.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import ClassVar, Protocol
+
+import numpy as np
+
+from common.config import Config
+from common.episode import Episode
+from common.goal_graph import GoalGraph
+from services.planner.search import Planner
+
+
+@dataclass(frozen=True)
+class ActingRule:
+    """How an episode runs. ``follows_subgoals``: the policy is conditioned on the planner's
+    subgoal, and an unreachable end goal ends the episode (else on the end goal, the
+    subgoal only recorded). ``subgoal_timeout_fails``: a subgoal not reached within ``m``
+    steps ends the episode in failure (else the episode goes on to its step limit)."""
+
+    follows_subgoals: bool
+    subgoal_timeout_fails: bool
+
+
+SUBGOAL_ACTING = ActingRule(follows_subgoals=True, subgoal_timeout_fails=True)
+"""Algorithm 1 of the paper."""
+END_GOAL_ACTING = ActingRule(follows_subgoals=False, subgoal_timeout_fails=False)
+"""A goal-conditioned agent aimed at the end goal for the whole episode (UVFA and kin)."""
+
+
+class GoalSampler(Protocol):
+    """Draws the end goal of each training episode and hears how episodes ended."""
+
+    def draw(self) -> int: ...
+
+    def record(self, end_goal: int, success: bool) -> None: ...
+
+
+class UniformGoals:
+    """End goals uniformly from a fixed set (Λ_h)."""
+
+    def __init__(self, goals: Sequence[int], rng: np.random.Generator) -> None:
+        if not goals:
+            raise ValueError("no training goals to draw from")
+        self.goals, self.rng = list(goals), rng
+
+    def draw(self) -> int:
+        """One end goal."""
+        return int(self.goals[int(self.rng.integers(len(self.goals)))])
+
+    def record(self, end_goal: int, success: bool) -> None:
+        """A uniform draw learns nothing from outcomes."""
+
+
+def training_goals(graph: GoalGraph, cfg: Config) -> list[int]:
+    """The end goals training episodes are drawn from: Λ_h's end goals, or every goal of
+    height <= h when ``run.train_goals`` is ``all_goals``."""
+    h = cfg.run.max_height
+    return graph.goals(h) if cfg.run.train_goals == "all_goals" else graph.end_goals(h)
+
+
+def reached_at(episode: Episode, t: int, goal: int) -> bool:
+    """The reward condition R for step ``t`` towards ``goal``: the state after the step is
+    the goal, unflagged, with an empty hand and nothing out of the workspace."""
+    n = t + 1
+    return bool(
+        episode.structures[n] == goal
+        and not episode.flags[n]
+        and not episode.holding[n]
+        and not episode.left_workspace[n]
+    )
+
+
+class Method:
+    """The paper's defaults; a method overrides what it changes."""
+
+    name: ClassVar[str]
+    acting: ClassVar[ActingRule] = END_GOAL_ACTING
+
+    def __init__(self, graph: GoalGraph, relabel_prob: float = 0.0) -> None:
+        if not 0.0 <= relabel_prob <= 1.0:
+            raise ValueError(f"relabel_prob must be in 0..1, got {relabel_prob}")
+        self.graph, self.relabel_prob = graph, relabel_prob
+        self.planner = Planner(graph)
+
+    def goal_sampler(self, goals: Sequence[int], rng: np.random.Generator) -> GoalSampler:
+        """Draws training end goals from ``goals`` (``training_goals``)."""
+        return UniformGoals(goals, rng)
+
+    def label(self, episode: Episode, t: int, rng: np.random.Generator) -> int:
+        """The goal step ``t`` is trained towards: the episode's end goal."""
+        return int(episode.end_goal)
+
+    def reward(self, episode: Episode, t: int, goal: int) -> tuple[float, bool]:
+        """(reward, terminal) of step ``t`` towards ``goal``: -1 per step, 0 and terminal
+        on reaching it."""
+        hit = reached_at(episode, t, goal)
+        return float(hit) - 1.0, hit

@@ -1,0 +1,37 @@
+"""Shaped reward: UVFA (conditioned on the end goal, no relabelling) rewarded along the
+plan made at the episode's start, [s_1 .. s_N = end goal] from the first observed state:
+a step that leaves the state at s_i (unflagged, hand empty, nothing out of the
+workspace) earns +i, any other step 0; reaching s_N is terminal. Trained with gamma 0.9
+(``common.config.METHOD_DEFAULTS``)."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+from common.episode import Episode
+from common.goal_graph import AbstractState
+from services.methods.base import Method, reached_at
+from services.planner.search import NoPathError
+
+
+class Shaped(Method):
+    """Reward shaped by the index of the planned subgoal reached."""
+
+    name = "shaped"
+
+    def reward(self, episode: Episode, t: int, goal: int) -> tuple[float, bool]:
+        """(+i at the plan's i-th structure else 0, terminal at the goal)."""
+        start = AbstractState(int(episode.structures[0]), bool(episode.flags[0]))
+        path = self._plan(start, goal)
+        state = int(episode.structures[t + 1])
+        if state not in path or not reached_at(episode, t, state):
+            return 0.0, False
+        index = path.index(state) + 1
+        return float(index), index == len(path)
+
+    @lru_cache(maxsize=4096)  # noqa: B019 - one cache per method object, bounded
+    def _plan(self, start: AbstractState, goal: int) -> tuple[int, ...]:
+        try:
+            return tuple(self.planner.plan(start, goal))
+        except NoPathError:
+            return ()
