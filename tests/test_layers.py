@@ -14,24 +14,34 @@ import pytest
 ALLOWED: dict[str, frozenset[str]] = {
     "common": frozenset(),
     "services.planner": frozenset({"common"}),
-    "services.actor": frozenset({"common", "services.planner"}),
-    "services.replay": frozenset({"common"}),
+    "services.methods": frozenset({"common", "services.planner"}),
+    "services.actor": frozenset({"common", "services.planner", "services.methods"}),
+    "services.replay": frozenset({"common", "services.methods"}),
     "services.learner": frozenset({"common"}),
     "services.router": frozenset({"common"}),
     "services.local": frozenset(
-        {"common", "services.planner", "services.actor", "services.replay", "services.learner"}
+        {
+            "common",
+            "services.planner",
+            "services.methods",
+            "services.actor",
+            "services.replay",
+            "services.learner",
+        }
     ),
+    "services.report": frozenset({"common", "services.planner", "services.actor"}),
     "services.cluster": frozenset(
         {
             "common",
             "services.planner",
+            "services.methods",
             "services.actor",
             "services.replay",
             "services.learner",
             "services.local",
         }
     ),
-    "services.cli": frozenset(
+    "services.experiment": frozenset(
         {
             "common",
             "services.planner",
@@ -40,7 +50,21 @@ ALLOWED: dict[str, frozenset[str]] = {
             "services.learner",
             "services.local",
             "services.cluster",
+        }
+    ),
+    "services.cli": frozenset(
+        {
+            "common",
+            "services.planner",
+            "services.methods",
+            "services.actor",
+            "services.replay",
+            "services.learner",
+            "services.local",
+            "services.cluster",
+            "services.experiment",
             "services.router",
+            "services.report",
         }
     ),
 }

@@ -8,7 +8,9 @@ from services.cli.actor_cmd import actor
 from services.cli.bench import bench_app
 from services.cli.cluster_cmd import down, scale, secret, up
 from services.cli.config_cmd import config_app
+from services.cli.experiment_cmd import experiment
 from services.cli.graph import graph_app
+from services.cli.report_cmd import report
 from services.cli.router_cmd import router
 from services.cli.services_cmd import learner, planner, replay, serve
 from services.cli.sim import sim_app
@@ -36,6 +38,8 @@ app.command("down")(down)
 app.command("scale")(scale)
 app.command("secret")(secret)
 app.command("router")(router)
+app.command("experiment")(experiment)
+app.command("report")(report)
 
 
 if __name__ == "__main__":

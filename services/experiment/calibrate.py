@@ -1,0 +1,91 @@
+"""A short calibration on this machine: the rates a grid's cost is computed at.
+
+Learner updates/s come from the learner benchmark (``services.local.learner_bench``: a full
+update, replay sampling and tensor conversion included) for each distinct (width,
+precision, batch size, device) of the grid. Acting env steps/s come from the training's
+own acting code, ``ActorLoop.step`` (simulators, planner, batched policy forward pass),
+for each distinct acting key, run with the torch threads the runner gives it.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
+import torch
+
+from common.config import Config
+from common.model import torch_device
+from services.actor.actor_loop import ActorLoop
+from services.experiment.cost import Rates, acting_threads
+from services.experiment.grid import Experiment
+from services.local.learner_bench import bench_width
+
+
+@contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """Run with ``threads`` torch threads (0 = leave as is), then restore the count."""
+    before = torch.get_num_threads()
+    if threads > 0:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def learner_rate(cfg: Config, updates: int) -> float:
+    """Updates/s of ``cfg``'s learner, timed over ``updates`` full updates."""
+    with torch_threads(cfg.run.torch_threads):
+        row = bench_width(
+            cfg.model.width,
+            updates,
+            torch_device(cfg.run.device),
+            cfg.learner.batch_size,
+            precision=cfg.learner.precision,
+        )
+    return float(row["updates_per_s"])
+
+
+def acting_rate(cfg: Config, threads: int, steps: int) -> float:
+    """Env steps/s of actor 0 of ``cfg`` over at least ``steps`` env steps, after one
+    warm-up round (resets and the first forward pass)."""
+    with torch_threads(threads):
+        loop = ActorLoop(cfg, 0)
+        try:
+            loop.step()
+            taken, start = 0, time.perf_counter()
+            while taken < steps:
+                taken += loop.step()[0]
+            return taken / (time.perf_counter() - start)
+        finally:
+            loop.close()
+
+
+def calibrate(
+    experiment: Experiment,
+    known: Rates,
+    updates: int,
+    steps: int,
+    log: Callable[[str], None] = lambda _: None,
+) -> Rates:
+    """``known`` with the rates the grid lacks measured now."""
+    if updates < 1 or steps < 1:
+        raise ValueError(f"calibration needs >= 1 update and step, got {updates}, {steps}")
+    learner, acting = known.missing(experiment)
+    rates = Rates(dict(known.updates_per_s), dict(known.env_steps_per_s))
+    load, cores = os.getloadavg()[0], os.cpu_count() or 1
+    if (learner or acting) and load > cores / 2:
+        log(
+            f"warning: load average {load:.1f} on {cores} cores: other work shares the "
+            "machine, so the rates measured now are lower than a quiet machine's"
+        )
+    for key, cfg in learner.items():
+        log(f"calibrating the learner ({key}): {updates} updates")
+        rates.updates_per_s[key] = learner_rate(cfg, updates)
+    for key, cfg in acting.items():
+        log(f"calibrating acting ({key}): {steps} env steps")
+        rates.env_steps_per_s[key] = acting_rate(cfg, acting_threads(cfg, experiment.runner), steps)
+    return rates

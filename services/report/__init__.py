@@ -1,0 +1,1 @@
+"""`gspl report`: learning curves, per-goal tables and goal pictures from run folders."""
