@@ -184,20 +184,17 @@ def test_the_cli_refuses_a_bad_file_before_any_work(tmp_path):
 
 
 def test_the_paper_grid_has_every_method_height_and_seed_at_the_paper_budget():
-    accepted = [m for m in PAPER_METHODS if _accepts(m)]
-    select = [f"{m}-*" for m in accepted]
-    exp = load_experiment(EXPERIMENTS / "paper.toml", select)
+    exp = load_experiment(EXPERIMENTS / "paper.toml")
     assert (exp.name, exp.preset, exp.runner) == ("paper", "paper", "local")
-    assert len(exp.cells) == len(accepted) * 3 * 3
+    # every method gspl has; h-DQN, the paper's seventh, is not implemented yet
+    assert sorted({c.method for c in exp.cells}) == sorted(m for m in PAPER_METHODS if m != "hdqn")
+    assert not _accepts("hdqn")
+    assert len(exp.cells) == 6 * 3 * 3
     assert {c.max_height for c in exp.cells} == {1, 3, 5}
     assert {c.seed for c in exp.cells} == {0, 1, 2}
     for cell in exp.cells:
         assert cell.env_steps == 50_000 * cell.max_height
         assert cell.cfg.learner.updates_per_env_step == 0.4
-    missing = [m for m in PAPER_METHODS if m not in accepted]
-    if missing:
-        pytest.skip(f"run.method does not accept {', '.join(missing)} yet: the 63-cell check waits")
-    assert len(load_experiment(EXPERIMENTS / "paper.toml").cells) == 7 * 3 * 3
 
 
 def test_the_lambda2_grid_runs_three_methods_on_a_two_actor_cluster():

@@ -21,6 +21,9 @@ def _fail(message: str) -> typer.Exit:
     return typer.Exit(2)
 
 
+METHOD_HELP = "ours | uvfa | her | neighbor | shaped | curriculum (README: Training methods)."
+
+
 def train(
     run: Annotated[str, typer.Option("--run", help="Run name: writes runs/<name>/.")] = "local",
     preset: PresetOption = "paper",
@@ -28,7 +31,7 @@ def train(
     overrides: OverridesOption = None,
     max_height: Annotated[int | None, typer.Option("--max-height", help="Λ_h.")] = None,
     steps: Annotated[int | None, typer.Option("--steps", help="Total env steps.")] = None,
-    method: Annotated[str | None, typer.Option("--method", help="ours | uvfa.")] = None,
+    method: Annotated[str | None, typer.Option("--method", help=METHOD_HELP)] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Run seed.")] = None,
     device: Annotated[str | None, typer.Option("--device", help="auto | cpu | cuda.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue runs/<name>/.")] = False,
