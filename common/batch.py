@@ -57,13 +57,16 @@ class TensorBatch:
 
 def batch_to_tensors(batch: Batch, device: torch.device, heightmap_max_m: float) -> TensorBatch:
     """Dequantize the images to metres (heightmaps stored over 0..``heightmap_max_m``) and
-    move every array to ``device``."""
-
-    def image(a: np.ndarray, max_m: float) -> torch.Tensor:
-        return torch.from_numpy(dequantize(a, max_m)).unsqueeze(1).to(device)
+    move every array to ``device``; on CUDA through pinned host memory with non-blocking
+    copies (ordered before any kernel of the same stream that reads them)."""
+    pinned = device.type == "cuda"
 
     def plain(a: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(a).to(device)
+        host = torch.from_numpy(a)
+        return host.pin_memory().to(device, non_blocking=True) if pinned else host.to(device)
+
+    def image(a: np.ndarray, max_m: float) -> torch.Tensor:
+        return plain(dequantize(a, max_m)).unsqueeze(1)
 
     return TensorBatch(
         heightmap=image(batch.heightmap, heightmap_max_m),

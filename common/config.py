@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Any, get_type_hints
 
 from common.episode import check_heightmap_range, reference_heightmap_max_m
+from common.goal_graph import novel_graph, parse_objects
+from common.goal_sets import parse_goal_set
 
 INITIALISATIONS = ("xavier", "torch")
 """``model.init`` choices, as ``common.model`` implements them."""
@@ -48,6 +50,9 @@ class RunConfig:
     env_steps: int = 250_000  # total environment steps; 0 = derived: 50_000 * max_height
     device: str = "auto"  # auto | cpu | cuda
     torch_threads: int = 0  # 0 = torch default
+    objects: str = ""  # novel objects of the goal graph: "" = the paper's | t | y | t,y
+    goal_set: str = ""  # training and evaluation end goals: "" = Λ_h | a goal set (transfer)
+    init_from: str = ""  # a checkpoint whose online weights a fresh run starts from
 
 
 @dataclass
@@ -72,6 +77,7 @@ class PolicyConfig:
     noise_std_end: float = 0.05  # ... and at eps = 0
     random_pixel_prob: float = 0.01  # times eps: probability of a uniformly random pixel
     subgoal_max_steps: int = 4  # m
+    novelty_eps: bool = False  # explore only on subgoals holding a novel object
 
 
 @dataclass
@@ -97,6 +103,7 @@ class LearnerConfig:
     learning_starts: int = 320  # env steps before the first update
     publish_every_updates: int = 50  # updates between the weights actors act with
     checkpoint_every_s: float = 300.0
+    heightmap_augment: bool = False  # Perlin noise + blur on sampled heightmaps (common.augment)
 
 
 @dataclass
@@ -235,15 +242,17 @@ def resolve_derived(cfg: Config) -> Config:
     - replay.samples_per_insert 0 -> learner.batch_size * learner.updates_per_env_step
     - model.heightmap_max_m 0 -> the reference's range for run.max_height
     - learner.gamma and replay.relabel_prob 0 -> the method's (``METHOD_DEFAULTS``)
+    - run.objects -> its letters in extension order (``"y,t"`` -> ``"t,y"``)
     """
     env_steps = cfg.run.env_steps or 50_000 * cfg.run.max_height
     anneal = cfg.policy.eps_anneal_steps or env_steps
     spi = cfg.replay.samples_per_insert or cfg.learner.batch_size * cfg.learner.updates_per_env_step
     heightmap_max_m = cfg.model.heightmap_max_m or reference_heightmap_max_m(cfg.run.max_height)
     gamma, relabel = METHOD_DEFAULTS[cfg.run.method]
+    objects = ",".join(parse_objects(cfg.run.objects))
     return replace(
         cfg,
-        run=replace(cfg.run, env_steps=env_steps),
+        run=replace(cfg.run, env_steps=env_steps, objects=objects),
         model=replace(cfg.model, heightmap_max_m=heightmap_max_m),
         policy=replace(cfg.policy, eps_anneal_steps=anneal),
         learner=replace(cfg.learner, gamma=cfg.learner.gamma or gamma),
@@ -283,6 +292,8 @@ def validate(cfg: Config) -> None:
                 "and the CA is used only with one "
                 f"(router {cfg.cluster.zenoh_router!r}, CA {cfg.cluster.zenoh_tls_ca!r})"
             )
+        if cfg.run.goal_set:
+            problems += _goal_set_problems(cfg)
         if cfg.env.max_settle_steps < cfg.env.settle_steps:
             problems.append(
                 f"env.max_settle_steps: must be >= env.settle_steps ({cfg.env.settle_steps!r}), "
@@ -290,6 +301,22 @@ def validate(cfg: Config) -> None:
             )
     if problems:
         raise ConfigError("; ".join(problems))
+
+
+def _goal_set_problems(cfg: Config) -> list[str]:
+    """Why ``run.goal_set`` does not fit the run's graph (``run.objects``) or height."""
+    try:
+        graph = novel_graph(cfg.run.objects)
+        goals = parse_goal_set(graph, cfg.run.goal_set)
+    except ValueError as exc:
+        return [f"run.goal_set: {exc}"]
+    tallest = max(goals, key=graph.height)
+    if graph.height(tallest) > cfg.run.max_height:
+        return [
+            f"run.goal_set: goal {graph.name(tallest)!r} has {graph.height(tallest)} layers, "
+            f"more than run.max_height ({cfg.run.max_height!r}), which sets episode lengths"
+        ]
+    return []
 
 
 def check_distributed(cfg: Config) -> None:
@@ -474,6 +501,14 @@ def _run_name(v: str) -> str | None:
     return f"must be letters, digits, '_', '.' or '-' and start with a letter or digit, got {v!r}"
 
 
+def _objects(v: str) -> str | None:
+    try:
+        parse_objects(v)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
 def _endpoint(v: str) -> str | None:
     m = _ENDPOINT.fullmatch(v)
     if m is None:
@@ -494,6 +529,9 @@ _RULES: dict[str, Rule] = {
     "run.env_steps": _at_least(0),
     "run.device": _one_of("auto", "cpu", "cuda"),
     "run.torch_threads": _at_least(0),
+    "run.objects": _objects,
+    "run.goal_set": lambda v: None,  # checked against the graph in `validate`
+    "run.init_from": lambda v: None,  # read when a fresh run starts
     "env.sim_hz": _positive,
     "env.settle_steps": _positive,
     "env.max_settle_steps": _positive,
@@ -506,6 +544,7 @@ _RULES: dict[str, Rule] = {
     "policy.noise_std_end": _at_least(0),
     "policy.random_pixel_prob": _PROBABILITY,
     "policy.subgoal_max_steps": _positive,
+    "policy.novelty_eps": lambda v: None,
     "model.width": _positive,
     "model.heightmap_max_m": _at_least(0),
     "model.init": _one_of(*INITIALISATIONS),
@@ -519,6 +558,7 @@ _RULES: dict[str, Rule] = {
     "learner.learning_starts": _at_least(0),
     "learner.publish_every_updates": _positive,
     "learner.checkpoint_every_s": _positive,
+    "learner.heightmap_augment": lambda v: None,
     "replay.capacity_episodes": _positive,
     "replay.priority_exponent": _PROBABILITY,
     "replay.importance_exponent": _PROBABILITY,

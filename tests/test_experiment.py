@@ -16,7 +16,6 @@ import pytest
 from typer.testing import CliRunner
 
 from common.config import ConfigError, dump_toml, load_config
-from common.goal_graph import default_graph
 from services.cli.main import app
 from services.experiment.cost import (
     Rates,
@@ -259,15 +258,20 @@ def test_cost_on_the_cluster_takes_the_slower_side(tmp_path):
 
 
 def test_evaluation_steps_count_each_periodic_evaluation_and_the_final_one():
-    graph = default_graph()
     cfg = load_config("smoke", overrides=["eval.trials=1", "run.max_height=2"])
     # Λ2's 7 end goals hold 18 blocks: c_c,c_c 4; c_c,_b_ 3; c_c,_r_ 3; _b_,c_c 3; _b_,_b_ 2;
     # _b_,_r_ 2; _r_ 1
-    assert eval_env_steps(cfg, graph) == 36
+    assert eval_env_steps(cfg) == 36
     periodic = load_config(
         "smoke", overrides=["eval.trials=1", "run.env_steps=1000", "eval.every_env_steps=300"]
     )
-    assert eval_env_steps(periodic, graph) == 4 * 8  # at 300, 600, 900 and the end
+    assert eval_env_steps(periodic) == 4 * 8  # at 300, 600, 900 and the end
+    transfer = load_config(
+        "smoke",
+        overrides=["eval.trials=1", "run.max_height=3", "run.objects=t,y", "run.goal_set=transfer"],
+    )
+    # c_c,_b_,t_t 5; _b_,c_c,t_t 5; _b_,_b_,y_y 4; c_c,c_c,y_y 6 blocks
+    assert eval_env_steps(transfer) == 2 * 20
 
 
 def test_missing_rates_are_one_per_distinct_key_and_a_rates_file_round_trips(tmp_path):
@@ -301,6 +305,7 @@ def test_plan_skips_finished_cells_resumes_the_rest_and_refuses_other_settings(t
     }
     ours, uvfa = (root / "g" / c.name for c in exp.cells)
     ours.mkdir(parents=True)
+    (ours / "config.toml").write_text(dump_toml(exp.cells[0].cfg))
     (ours / "finished.json").write_text(json.dumps({"env_steps": exp.cells[0].env_steps}))
     uvfa.mkdir()
     (uvfa / "config.toml").write_text(dump_toml(exp.cells[1].cfg))
@@ -312,8 +317,14 @@ def test_plan_skips_finished_cells_resumes_the_rest_and_refuses_other_settings(t
     assert states["uvfa-h1-s0"].env_steps == 250
     # a finished run below the budget is carried on
     (ours / "finished.json").write_text(json.dumps({"env_steps": 10}))
-    (ours / "config.toml").write_text(dump_toml(exp.cells[0].cfg))
     assert plan(exp, root)["ours-h1-s0"].status == "resume"
+    # a finished run made with other settings is not taken as this cell's result
+    (ours / "finished.json").write_text(json.dumps({"env_steps": exp.cells[0].env_steps}))
+    wider = load_config("smoke", overrides=["run.name=ours-h1-s0", "model.width=0.5"])
+    (ours / "config.toml").write_text(dump_toml(wider))
+    with pytest.raises(ExperimentError, match=r"cell 'ours-h1-s0': .*model\.width 0\.5 -> "):
+        plan(exp, root)
+    (ours / "config.toml").write_text(dump_toml(exp.cells[0].cfg))
     # a run started with other settings is not resumed with these
     other = load_config(
         "smoke", overrides=["run.name=uvfa-h1-s0", "run.method=uvfa", "model.width=0.5"]

@@ -30,6 +30,9 @@ ALLOWED: dict[str, frozenset[str]] = {
         }
     ),
     "services.report": frozenset({"common", "services.planner", "services.actor"}),
+    "services.abstraction": frozenset(
+        {"common", "services.planner", "services.methods", "services.actor"}
+    ),
     "services.cluster": frozenset(
         {
             "common",
@@ -65,6 +68,7 @@ ALLOWED: dict[str, frozenset[str]] = {
             "services.experiment",
             "services.router",
             "services.report",
+            "services.abstraction",
         }
     ),
 }

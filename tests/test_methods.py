@@ -95,6 +95,8 @@ def test_each_method_resolves_its_discount_and_relabelling(
 ) -> None:
     cfg = load_config("smoke", overrides=[f"run.method={method}"])
     assert (cfg.learner.gamma, cfg.replay.relabel_prob) == (gamma, relabel)
+    for preset in ("paper", "cpu"):
+        assert load_config(preset, overrides=[f"run.method={method}"]).learner.gamma == gamma
     own = load_config("smoke", overrides=[f"run.method={method}", "learner.gamma=0.5"])
     assert own.learner.gamma == 0.5
     assert build_method(GRAPH, cfg).relabel_prob == relabel
@@ -199,6 +201,27 @@ def test_the_curriculum_adds_a_block_once_the_level_is_mastered() -> None:
     for _ in range(20):
         curriculum.record(END, True)
     assert curriculum.level == 4  # the last level is the whole goal set
+
+
+def test_the_curriculum_runs_over_every_goal_and_its_state_round_trips() -> None:
+    curriculum = method_class("curriculum")(GRAPH).goal_sampler(
+        GRAPH.end_goals(2), np.random.default_rng(0)
+    )
+    assert isinstance(curriculum, CurriculumGoals) and curriculum.goals == GRAPH.goals(2)
+    assert set(curriculum.level_goals()) == {idx("c__"), idx("_b_"), idx("_r_")}
+    for _ in range(100):
+        curriculum.record(idx("_b_"), True)
+    curriculum.record(idx("c_c"), False)
+    saved = curriculum.state()
+    assert saved == {"level": 2, "recent": [False]}
+    fresh = method_class("curriculum")(GRAPH).goal_sampler(
+        GRAPH.end_goals(2), np.random.default_rng(0)
+    )
+    fresh.restore(saved)
+    assert fresh.level == 2 and fresh.state() == saved
+    assert fresh.level_goals() == curriculum.level_goals()
+    with pytest.raises(ValueError, match="level 9"):
+        fresh.restore({"level": 9, "recent": []})
 
 
 def test_training_goals_follow_the_switch() -> None:

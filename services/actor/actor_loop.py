@@ -26,14 +26,15 @@ import numpy as np
 import torch
 
 from common.config import Config
-from common.goal_graph import GoalGraph, default_graph
+from common.goal_graph import GoalGraph
 from common.model import QNetwork, load_weights
+from common.run_graph import run_graph
 from common.schedule import epsilon_schedule
 from common.wire import EpisodeMessage, WeightsMessage
 from services.actor.env import BlockEnv
 from services.actor.episode_loop import EpisodeOutcome, PolicyInput
 from services.actor.episode_pool import EpisodePool, training_episodes
-from services.actor.policy import Policy
+from services.actor.policy import Policy, novelty_exploration
 from services.methods import build_method, training_goals
 from services.planner.search import Planner
 
@@ -71,7 +72,7 @@ class ActorLoop:
 
     def __init__(self, cfg: Config, actor_id: int, graph: GoalGraph | None = None) -> None:
         self.cfg, self.actor_id = cfg, actor_id
-        self.graph = graph or default_graph()
+        self.graph = graph or run_graph(cfg)
         self.seeds = actor_seeds(cfg.run.seed, actor_id, cfg.env.num_envs)
         self.model = QNetwork.from_config(self.graph.state_size, cfg.model)
         self.model.requires_grad_(False)
@@ -134,7 +135,10 @@ class ActorLoop:
         return steps, finished
 
     def _choose(self, inputs: list[PolicyInput]) -> list[tuple[int, int]]:
-        return self.policy.choose(inputs, self.epsilon(), self.policy_rng)
+        eps: float | list[float | None] = self.epsilon()
+        if self.cfg.policy.novelty_eps:
+            eps = novelty_exploration(self.graph, inputs, eps)
+        return self.policy.choose(inputs, eps, self.policy_rng)
 
     def close(self) -> None:
         """Release the simulators."""

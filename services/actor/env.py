@@ -108,10 +108,21 @@ class BlockEnv:
     """The block domain for one goal at a time (see the module docstring).
 
     ``scene`` is the PyBullet scene; ``physics_steps`` counts simulation steps so far.
+    ``reset_yaw_noise`` > 0 turns each spawned block by a yaw drawn uniformly from
+    +-``reset_yaw_noise`` rad (the paper's orientation noise on resets; off by default).
     """
 
-    def __init__(self, graph: GoalGraph, seed: int = 0, config: EnvConfig | None = None) -> None:
+    def __init__(
+        self,
+        graph: GoalGraph,
+        seed: int = 0,
+        config: EnvConfig | None = None,
+        reset_yaw_noise: float = 0.0,
+    ) -> None:
+        if reset_yaw_noise < 0:
+            raise ValueError(f"reset_yaw_noise must be >= 0 rad, got {reset_yaw_noise}")
         self.graph = graph
+        self.reset_yaw_noise = reset_yaw_noise
         self.config = config if config is not None else EnvConfig()
         c = self.config
         if c.settle_steps < 0 or c.max_settle_steps < 1:
@@ -147,8 +158,12 @@ class BlockEnv:
         self._kinds = self.graph.block_kinds(self._goal)
         centres = spawn_layout(self._kinds, self._rng, self.config.spawn_min_gap_m)
         self._bodies = self.scene.acquire(self._kinds)
-        for body, kind, (x, y) in zip(self._bodies, self._kinds, centres, strict=True):
-            self.scene.place(body, (x, y, g.shape(kind).half_height), (0.0, 0.0, 0.0, 1.0))
+        yaws = np.zeros(len(self._kinds))
+        if self.reset_yaw_noise > 0:
+            yaws = self._rng.uniform(-self.reset_yaw_noise, self.reset_yaw_noise, len(yaws))
+        for body, kind, (x, y), yaw in zip(self._bodies, self._kinds, centres, yaws, strict=True):
+            turn = (0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2)))
+            self.scene.place(body, (x, y, g.shape(kind).half_height), turn)
         self.scene.sleep(self._bodies)
         self._held = None
         self._in_hand = np.zeros_like(self._in_hand)

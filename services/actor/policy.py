@@ -4,7 +4,9 @@ Following the paper, epsilon sets both the Gaussian noise added to the Q-map (st
 ``eps*noise_std_start + (1-eps)*noise_std_end``) and the probability of acting at a
 uniformly random pixel (``eps*random_pixel_prob``); at ``eps == 0`` training still
 adds the end noise. ``eps=None`` is the greedy policy of evaluation: the pure argmax,
-drawing nothing from the generator.
+drawing nothing from the generator. A batch may take one epsilon per observation:
+with ``policy.novelty_eps`` only the steps whose conditioning goal holds a novel object
+explore and the others act greedily (``novelty_exploration``).
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from common.model import QNetwork
 from services.actor.episode_loop import PolicyInput
 
 Pixel = tuple[int, int]
+Epsilon = float | None | Sequence[float | None]
+"""One exploration rate for a whole batch, or one per observation (None: greedy)."""
 
 
 def exploration(eps: float, config: PolicyConfig | None = None) -> tuple[float, float]:
@@ -52,6 +56,15 @@ def select_action(
         q = q + rng.normal(0.0, noise_std, size=q.shape)
     px, py = np.unravel_index(int(np.argmax(q)), q.shape)
     return int(px), int(py)
+
+
+def novelty_exploration(
+    graph: GoalGraph, inputs: Sequence[PolicyInput], eps: float
+) -> list[float | None]:
+    """Per-step exploration under ``policy.novelty_eps``: ``eps`` for a step whose
+    conditioning goal (the subgoal, for subgoal-following methods) holds a novel object,
+    greedy (None) for every other step."""
+    return [eps if graph.is_novel(p.goal) else None for p in inputs]
 
 
 class Policy:
@@ -111,16 +124,20 @@ class Policy:
         observations: Sequence[Observation],
         states: Sequence[AbstractState],
         goals: Sequence[int],
-        eps: float | None,
+        eps: Epsilon,
         rng: np.random.Generator,
     ) -> list[Pixel]:
         """One epsilon-greedy pixel per observation (state = current abstract state,
-        goal = the structure index pursued); ``eps=None`` acts greedily."""
+        goal = the structure index pursued); ``eps=None`` acts greedily, a sequence gives
+        each observation its own rate."""
         maps = self.q_maps(observations, states, goals)
-        return [select_action(q, eps, rng, self.config) for q in maps]
+        rates = [eps] * len(maps) if eps is None or isinstance(eps, float | int) else list(eps)
+        if len(rates) != len(maps):
+            raise ValueError(f"need one eps per observation ({len(maps)}), got {len(rates)}")
+        return [select_action(q, e, rng, self.config) for q, e in zip(maps, rates, strict=True)]
 
     def choose(
-        self, inputs: Sequence[PolicyInput], eps: float | None, rng: np.random.Generator
+        self, inputs: Sequence[PolicyInput], eps: Epsilon, rng: np.random.Generator
     ) -> list[Pixel]:
         """``act`` on the inputs of an episode loop (observation, state, conditioning goal)."""
         return self.act(

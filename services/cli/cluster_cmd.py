@@ -19,6 +19,7 @@ from typing import Annotated, TextIO
 
 import typer
 
+from common.config import Config
 from services.cli.config_cmd import (
     ConfigFileOption,
     OverridesOption,
@@ -91,6 +92,10 @@ def up(
         int | None, typer.Option("--steps", min=1, help="Env-step budget (run.env_steps).")
     ] = None,
     seed: Annotated[int | None, typer.Option("--seed", min=0, help="Run seed.")] = None,
+    init_from: Annotated[
+        Path | None,
+        typer.Option("--init-from", help="Start from this checkpoint's network (run.init_from)."),
+    ] = None,
     no_tui: Annotated[
         bool, typer.Option("--no-tui", help="Print a one-line summary instead of the dashboard.")
     ] = False,
@@ -99,7 +104,8 @@ def up(
     """Launch replay, learner and N actors; supervise them until the budget is spent.
 
     The run stops by itself after its final evaluation at run.env_steps (or --steps), or
-    earlier on Ctrl-C; crashed actors are restarted."""
+    earlier on Ctrl-C; crashed actors are restarted. With --init-from a fresh run's
+    learner starts from that checkpoint's network, widened to the run's goal graph."""
     from rich.console import Console
 
     from common.run_dir import RunDir
@@ -114,6 +120,8 @@ def up(
         sets.append(f"run.env_steps={steps}")
     if seed is not None:
         sets.append(f"run.seed={seed}")
+    if init_from is not None:
+        sets.append(f"run.init_from={init_from.resolve()}")
     cfg = resolve_config(preset, config_file, sets, distributed=True)
     count = cfg.cluster.actors if actors is None else actors
     sets.append(f"cluster.actors={max(count, 1)}")
@@ -127,6 +135,8 @@ def up(
         current = None
     if current is not None and _is_gspl_process(current.supervisor_pid):
         raise _fail(f"run {run!r} is already up (supervisor pid {current.supervisor_pid})")
+    if cfg.run.init_from and not run_dir.latest_checkpoint.exists():
+        _check_init_from(cfg)
     try:
         ensure_secret(run_dir.path)
     except SecretError as exc:
@@ -165,6 +175,22 @@ def up(
         summary = json.loads(run_dir.finished.read_text(encoding="utf-8"))
         _say(json.dumps(summary), sys.stdout)
     log("stopped")
+
+
+def _check_init_from(cfg: Config) -> None:
+    """Refuse (exit 2) a ``run.init_from`` checkpoint the learner could not start from,
+    before any process is started."""
+    from common.model import QNetwork
+    from common.run_graph import run_graph
+    from services.learner.transfer import init_from_checkpoint
+
+    graph = run_graph(cfg)
+    try:
+        init_from_checkpoint(
+            QNetwork.from_config(graph.state_size, cfg.model), cfg.run.init_from, cfg, graph
+        )
+    except (ValueError, FileNotFoundError) as exc:
+        raise _fail(str(exc)) from None
 
 
 def down(

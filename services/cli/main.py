@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import typer
 
+from services.cli.abstraction_cmd import abstraction_app
 from services.cli.actor_cmd import actor
 from services.cli.bench import bench_app
 from services.cli.cluster_cmd import down, scale, secret, up
@@ -26,6 +27,7 @@ app.add_typer(graph_app, name="graph")
 app.add_typer(sim_app, name="sim")
 app.add_typer(bench_app, name="bench")
 app.add_typer(config_app, name="config")
+app.add_typer(abstraction_app, name="abstraction")
 app.command("train")(train)
 app.command("eval")(evaluate)
 app.command("actor")(actor)

@@ -85,10 +85,10 @@ def serve_roles(
 
     from common.bus import open_session
     from common.config import dump_toml
-    from common.goal_graph import default_graph
     from common.metrics import LearnerMetrics, PlannerMetrics, ReplayMetrics, start_metrics_server
     from common.model import torch_device
     from common.run_dir import RunDir
+    from common.run_graph import run_graph
     from services.learner.service import LearnerService
     from services.local.evaluation import RunEvaluator
     from services.planner.search import Planner
@@ -98,7 +98,7 @@ def serve_roles(
     if cfg.run.torch_threads > 0:
         torch.set_num_threads(cfg.run.torch_threads)
     registry = CollectorRegistry()
-    graph = default_graph()
+    graph = run_graph(cfg)
     run_dir = RunDir(cfg.run.name, root)
     if "replay" in roles or "learner" in roles:
         run_dir.config.write_text(dump_toml(cfg))

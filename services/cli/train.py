@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from functools import partial
 from pathlib import Path
 from typing import Annotated
 
@@ -35,11 +36,17 @@ def train(
     seed: Annotated[int | None, typer.Option("--seed", help="Run seed.")] = None,
     device: Annotated[str | None, typer.Option("--device", help="auto | cpu | cuda.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue runs/<name>/.")] = False,
+    init_from: Annotated[
+        Path | None,
+        typer.Option("--init-from", help="Start from this checkpoint's network (run.init_from)."),
+    ] = None,
     root: Annotated[Path, typer.Option("--root", help="Folder of runs.")] = Path("runs"),
 ) -> None:
     """Train in one process: the cluster's actor 0, replay core and learner in turn."""
     from common.run_dir import RunDir
 
+    if resume and init_from is not None:
+        raise _fail("--init-from starts a fresh run; a resumed run goes on from its own checkpoint")
     flags = {
         "run.name": run,
         "run.max_height": max_height,
@@ -47,6 +54,7 @@ def train(
         "run.method": method,
         "run.seed": seed,
         "run.device": device,
+        "run.init_from": None if init_from is None else init_from.resolve(),
     }
     sets = [f"{k}={v}" for k, v in flags.items() if v is not None] + list(overrides or [])
     saved = root / run / "config.toml"
@@ -88,14 +96,26 @@ def evaluate(
         Path | None, typer.Option("--out", help="Report folder (default: beside the checkpoint).")
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the JSON report only.")] = False,
+    abstraction: Annotated[
+        str,
+        typer.Option(
+            "--abstraction",
+            help="privileged | learned:CKPT (act with a side-view classifier, scored by the"
+            " privileged abstraction; reports both).",
+        ),
+    ] = "privileged",
 ) -> None:
     """Evaluate a checkpoint over a goal set: per-goal success and progress."""
     if (max_height is None) == (goals is None):
         raise _fail("give exactly one of --max-height H or --goals SET")
+    from services.cli.abstraction_cmd import learned_evaluation
     from services.cli.train_progress import run_evaluation
 
+    run = (
+        run_evaluation if abstraction == "privileged" else partial(learned_evaluation, abstraction)
+    )
     try:
-        doc, md = run_evaluation(
+        doc, md = run(
             checkpoint, max_height, goals, trials, envs, seed, device, out, as_json, policy
         )
     except (ValueError, FileNotFoundError) as exc:

@@ -9,9 +9,9 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from common.goal_graph import default_graph
 from common.goal_sets import parse_goal_set
 from common.model import torch_device
+from common.run_graph import run_graph
 from services.actor.env import BlockEnv
 from services.actor.evaluate import markdown_table, results_json, write_report
 from services.local.evaluation import greedy_evaluation, policy_from_checkpoint
@@ -81,9 +81,9 @@ def run_evaluation(
 ) -> tuple[dict[str, Any], str]:
     """Evaluate a checkpoint with ``policy`` (default: its run's ``eval.policy``); saves
     eval.json and eval.md and returns (JSON doc, markdown)."""
-    graph = default_graph()
     device = torch_device(device_name)
     model, cfg = policy_from_checkpoint(checkpoint, device)
+    graph = run_graph(cfg)
     if policy is not None:
         if policy not in ("greedy", "final"):
             raise ValueError(f"--policy must be greedy or final, got {policy!r}")

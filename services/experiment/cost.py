@@ -25,8 +25,8 @@ from pathlib import Path
 from typing import Any
 
 from common.config import Config
-from common.goal_graph import GoalGraph, default_graph
 from common.model import torch_device
+from common.run_graph import evaluation_goals, run_graph
 from services.experiment.grid import Cell, Experiment
 
 HOUR_S = 3600.0
@@ -162,15 +162,17 @@ class GridCost:
         }
 
 
-def eval_env_steps(cfg: Config, graph: GoalGraph) -> int:
-    """Env steps of a run's evaluations, at a correct build's length (see the module)."""
-    per_trial = sum(2 * graph.num_blocks(g) for g in graph.end_goals(cfg.run.max_height))
+def eval_env_steps(cfg: Config) -> int:
+    """Env steps of a run's evaluations over its evaluation goals (Λ_h's end goals, or its
+    ``run.goal_set``), at a correct build's length (see the module)."""
+    graph = run_graph(cfg)
+    per_trial = sum(2 * graph.num_blocks(g) for g in evaluation_goals(graph, cfg))
     every = cfg.eval.every_env_steps
     evaluations = 1 + ((cfg.run.env_steps - 1) // every if every else 0)
     return evaluations * cfg.eval.trials * per_trial
 
 
-def cell_cost(cell: Cell, runner: str, rates: Rates, graph: GoalGraph) -> CellCost:
+def cell_cost(cell: Cell, runner: str, rates: Rates) -> CellCost:
     """The cost of ``cell`` at ``rates``; raises RatesError when one is missing."""
     lkey, akey = learner_key(cell.cfg), acting_key(cell.cfg, runner)
     if lkey not in rates.updates_per_s or akey not in rates.env_steps_per_s:
@@ -180,7 +182,7 @@ def cell_cost(cell: Cell, runner: str, rates: Rates, graph: GoalGraph) -> CellCo
     learner_s = cell.updates / ups
     acting_s = cell.env_steps / (eps * actors)
     train_s = max(learner_s, acting_s) if runner == "cluster" else learner_s + acting_s
-    evals = eval_env_steps(cell.cfg, graph)
+    evals = eval_env_steps(cell.cfg)
     eval_s = evals / eps
     return CellCost(
         cell=cell.name,
@@ -198,8 +200,7 @@ def cell_cost(cell: Cell, runner: str, rates: Rates, graph: GoalGraph) -> CellCo
     )
 
 
-def grid_cost(experiment: Experiment, rates: Rates, graph: GoalGraph | None = None) -> GridCost:
+def grid_cost(experiment: Experiment, rates: Rates) -> GridCost:
     """The cost of every cell of ``experiment``."""
-    graph = graph if graph is not None else default_graph()
-    cells = tuple(cell_cost(c, experiment.runner, rates, graph) for c in experiment.cells)
+    cells = tuple(cell_cost(c, experiment.runner, rates) for c in experiment.cells)
     return GridCost(experiment.runner, cells)

@@ -95,12 +95,12 @@ def plan(experiment: Experiment, root: Path) -> dict[str, CellState]:
 
 
 def _state(cell: Cell, path: Path, runner: str) -> CellState:
+    if not (path / "config.toml").exists():
+        return CellState("new", 0)
+    _check_same_config(cell, path / "config.toml")  # a finished cell too: its result must fit
     finished = read_finished(path)
     if finished is not None and int(finished.get("env_steps", 0)) >= cell.env_steps:
         return CellState("done", int(finished["env_steps"]))
-    if not (path / "config.toml").exists():
-        return CellState("new", 0)
-    _check_same_config(cell, path / "config.toml")
     if runner == "cluster":
         pid = _cluster_up(path)
         if pid is not None:

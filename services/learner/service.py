@@ -1,10 +1,12 @@
 """The learner service: double DQN on batches pulled from replay, versioned weights out.
 
 - Several sample requests are kept in flight by ``IN_FLIGHT`` fetcher threads, each
-  doing a blocking ``session.get(keys.sample)`` and handing the decoded, validated batch
-  to the update loop through a small queue. A refusal ("not_ready", "rate_limited",
-  "busy") or no answer at all makes that fetcher back off (doubling, up to
-  ``MAX_BACKOFF_S``) and retry; a malformed answer is counted and dropped.
+  doing a blocking ``session.get(keys.sample)`` and handing the decoded, validated batch,
+  already dequantized and on the learner's device, to the update loop through a small
+  queue: the update never waits on replay or on a host copy while batches arrive. A
+  refusal ("not_ready", "rate_limited", "busy") or no answer at all makes that fetcher
+  back off (doubling, up to ``MAX_BACKOFF_S``) and retry; a malformed answer is counted
+  and dropped.
 - The update loop (the caller's thread, ``run``) applies ``DDQNLearner.update`` and every
   ``publish_every_updates`` updates puts the weights as a WeightsMessage on
   ``keys.weights``; the latest encoded message is served on ``keys.weights_latest``.
@@ -23,7 +25,9 @@
   answers ``finished`` (the env-step budget is spent and its updates are drawn) the loop
   publishes the final weights, checkpoints, writes the last metrics record, evaluates
   the final weights, writes ``finished.json`` and returns True; the process exits 0.
-- The network is built after ``torch.manual_seed(run.seed)``, as in ``gspl train``.
+- The network is built after ``torch.manual_seed(run.seed)``, as in ``gspl train``; a
+  fresh run with ``run.init_from`` then takes that checkpoint's online weights, widened
+  to the run's graph (``transfer``), and publishes them as version 0.
 """
 
 from __future__ import annotations
@@ -38,7 +42,8 @@ from typing import Any
 import torch
 import zenoh
 
-from common.batch import Batch, batch_from_arrays, batch_to_tensors
+from common.augment import batch_augmenter
+from common.batch import TensorBatch, batch_from_arrays, batch_to_tensors
 from common.bus import Keys
 from common.config import Config, config_to_dict
 from common.goal_graph import GoalGraph
@@ -59,6 +64,7 @@ from common.wire import (
 from services.learner.checkpoint import check_same_model, load_checkpoint, save_checkpoint
 from services.learner.ddqn import DDQNLearner
 from services.learner.run_record import Evaluate, RunRecorder
+from services.learner.transfer import init_from_checkpoint
 
 VERSION_FILE = "weights_version"
 """The last published weights version, in the run folder (a restart goes on from it)."""
@@ -99,19 +105,28 @@ class LearnerService:
         self.state_size = graph.state_size
         torch.manual_seed(cfg.run.seed)
         network = QNetwork.from_config(graph.state_size, cfg.model)
+        resuming = run.latest_checkpoint.exists()
+        init = None
+        if cfg.run.init_from and not resuming:
+            init = init_from_checkpoint(network, cfg.run.init_from, cfg, graph)
         self.learner = DDQNLearner(network, cfg.learner, device)
+        self.augment = batch_augmenter(
+            cfg.learner.heightmap_augment, cfg.model.heightmap_max_m, cfg.run.seed
+        )
         self.recorder = RunRecorder(cfg, run, evaluate, metrics, background=True)
         self.status: RunStatus | None = None
         self._finished = threading.Event()
         self.version = -1  # version of the last published weights
-        if run.latest_checkpoint.exists():
+        if resuming:
             self._resume()
+        elif init is not None:
+            run.log(init)
         # A learner killed after its last checkpoint may have published later versions;
         # actors accept only newer ones, so the sequence goes on from the last published.
         self.version = max(self.version, self._last_published())
         self.metrics.updates.inc(self.learner.updates)
         self.metrics.target_syncs.inc(self.learner.target_syncs)
-        self._batches: queue.Queue[Batch] = queue.Queue(IN_FLIGHT)
+        self._batches: queue.Queue[TensorBatch] = queue.Queue(IN_FLIGHT)
         self._stop = threading.Event()
         self._ids = itertools.count()
         self._threads: list[threading.Thread] = []
@@ -178,12 +193,13 @@ class LearnerService:
             query.reply(self.keys.weights_latest, data)
 
     # -- sampling ------------------------------------------------------------------------------
-    def _fetch_one(self, session: zenoh.Session) -> Batch | str:
-        """One sample request: the batch, or why there is none."""
+    def _fetch_one(self, session: zenoh.Session) -> TensorBatch | str:
+        """One sample request: the batch, already on the learner's device (from pinned host
+        memory on CUDA), or why there is none."""
         request_id = next(self._ids)
         request = encode(SampleRequest(request_id, self.cfg.learner.batch_size))
         started = time.perf_counter()
-        outcome: Batch | str = "no_reply"
+        outcome: TensorBatch | str = "no_reply"
         for reply in session.get(self.keys.sample, payload=request, timeout=SAMPLE_TIMEOUT_S):
             if reply.err is not None:
                 try:
@@ -202,12 +218,13 @@ class LearnerService:
                 )
                 if message.request_id != request_id:
                     raise ValueError(f"reply to request {message.request_id}, not {request_id}")
-                outcome = batch_from_arrays(message.arrays, self.state_size)
+                batch = batch_from_arrays(message.arrays, self.state_size)
             except (WireError, ValueError):
                 self.metrics.malformed.inc()
                 outcome = "malformed"
                 continue
             self.metrics.sample_latency.observe(time.perf_counter() - started)
+            outcome = batch_to_tensors(batch, self.device, self.cfg.model.heightmap_max_m)
         return outcome
 
     def _fetch_loop(self, session: zenoh.Session) -> None:
@@ -285,9 +302,7 @@ class LearnerService:
                 batch = None
             if batch is not None:
                 syncs = self.learner.target_syncs
-                info = self.learner.update(
-                    batch_to_tensors(batch, self.device, self.cfg.model.heightmap_max_m)
-                )
+                info = self.learner.update(self.augment(batch, self.learner.updates))
                 self.recorder.add_loss(float(info["loss"]))
                 self.metrics.updates.inc()
                 self.metrics.loss.set(float(info["loss"]))

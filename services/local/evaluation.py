@@ -14,8 +14,9 @@ from common.episode import check_heightmap_range
 from common.goal_graph import GoalGraph
 from common.model import QNetwork
 from common.run_dir import RunDir
+from common.run_graph import evaluation_goals
 from services.actor.env import BlockEnv
-from services.actor.episode_loop import EpisodeOutcome, PolicyInput
+from services.actor.episode_loop import Env, EpisodeOutcome, PolicyInput
 from services.actor.evaluate import GoalResult, evaluate, summary, write_report
 from services.actor.policy import Policy
 from services.learner.checkpoint import read_checkpoint
@@ -53,13 +54,15 @@ def greedy_evaluation(
     cfg: Config,
     goals: Sequence[int],
     trials: int,
-    envs: Sequence[BlockEnv],
+    envs: Sequence[Env],
     device: torch.device,
     on_episode: Callable[[EpisodeOutcome], None] | None = None,
+    run: Callable[..., list[GoalResult]] = evaluate,
 ) -> list[GoalResult]:
     """Run the evaluation policy over ``goals``, ``trials`` episodes each: ``eval.policy``
     greedy is the pure argmax; final is the policy training ends with (epsilon 0: Gaussian
-    noise of std ``policy.noise_std_end`` on the Q-map, no random pixels)."""
+    noise of std ``policy.noise_std_end`` on the Q-map, no random pixels). ``run`` is the
+    episode driver: ``evaluate``, or ``evaluate_learned`` on learned-abstraction envs."""
     policy = Policy(model, graph, device, cfg.policy)
     rng = np.random.default_rng([cfg.run.seed, 99])
     eps = None if cfg.eval.policy == "greedy" else 0.0
@@ -68,7 +71,7 @@ def greedy_evaluation(
         return policy.choose(inputs, eps, rng)
 
     check_heightmap_range(model.heightmap_max_m, max(graph.height(g) for g in goals))
-    return evaluate(
+    return run(
         envs,
         graph,
         goals,
@@ -82,14 +85,15 @@ def greedy_evaluation(
 
 
 class RunEvaluator:
-    """The periodic evaluation of a run (both runners): greedy on the end goals of Λ_h,
-    ``eval.trials`` each, on simulators of its own (made at the first call, released by
-    ``close``); a call writes ``eval/`` (and a copy per step under ``eval/steps/``) and
-    returns the ``eval/*`` figures of the metrics record."""
+    """The periodic evaluation of a run (both runners): greedy on the end goals of Λ_h
+    (or the goals of ``run.goal_set``), ``eval.trials`` each, on simulators of its own
+    (made at the first call, released by ``close``); a call writes ``eval/`` (and a copy
+    per step under ``eval/steps/``) and returns the ``eval/*`` figures of the metrics
+    record."""
 
     def __init__(self, cfg: Config, graph: GoalGraph, run: RunDir, device: torch.device) -> None:
         self.cfg, self.graph, self.run, self.device = cfg, graph, run, device
-        self.goals = graph.end_goals(cfg.run.max_height)
+        self.goals = evaluation_goals(graph, cfg)
         self.envs: list[BlockEnv] = []
 
     def __call__(self, model: QNetwork, env_steps: int) -> dict[str, Any]:

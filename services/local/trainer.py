@@ -27,17 +27,20 @@ from typing import Any
 import numpy as np
 import torch
 
+from common.augment import batch_augmenter
 from common.batch import Batch, TensorBatch, batch_to_tensors
 from common.config import Config, config_to_dict, dump_toml
-from common.goal_graph import GoalGraph, default_graph
+from common.goal_graph import GoalGraph
 from common.model import QNetwork, torch_device
 from common.run_dir import RunDir
+from common.run_graph import run_graph
 from common.schedule import LinearSchedule
 from common.wire import EpisodeMessage, RunStatus, WeightsMessage
 from services.actor.actor_loop import ActorLoop
 from services.learner.checkpoint import check_same_model, load_checkpoint, save_checkpoint
 from services.learner.ddqn import DDQNLearner
 from services.learner.run_record import RunRecorder
+from services.learner.transfer import init_from_checkpoint
 from services.local.evaluation import RunEvaluator
 from services.replay.core import Refused, ReplayCore
 
@@ -53,12 +56,15 @@ class LocalTrainer:
             torch.set_num_threads(cfg.run.torch_threads)
         np.random.seed(cfg.run.seed % 2**32)
         self.device = torch_device(cfg.run.device)
-        self.graph: GoalGraph = default_graph()
+        self.graph: GoalGraph = run_graph(cfg)
         torch.manual_seed(cfg.run.seed)  # the learner service seeds its network the same way
-        self.learner = DDQNLearner(
-            QNetwork.from_config(self.graph.state_size, cfg.model),
-            cfg.learner,
-            self.device,
+        network = QNetwork.from_config(self.graph.state_size, cfg.model)
+        init = None
+        if cfg.run.init_from and not resume:
+            init = init_from_checkpoint(network, cfg.run.init_from, cfg, self.graph)
+        self.learner = DDQNLearner(network, cfg.learner, self.device)
+        self.augment = batch_augmenter(
+            cfg.learner.heightmap_augment, cfg.model.heightmap_max_m, cfg.run.seed
         )
         self.replay = ReplayCore(cfg, self.graph, run.replay)
         self.actor = ActorLoop(cfg, 0, self.graph)
@@ -74,6 +80,8 @@ class LocalTrainer:
         self._pending: deque[EpisodeMessage] = deque()
         if resume:
             self._resume()
+        elif init is not None:
+            run.log(init)
         run.config.write_text(dump_toml(cfg))  # a resume may have changed the budget
         self._publish()
 
@@ -85,6 +93,8 @@ class LocalTrainer:
         extra = load_checkpoint(path, self.learner, generators=self.rngs)
         check_same_model(path, extra, self.graph.state_size, self.cfg.model)
         self.version = int(extra.get("weights_version", -1))
+        if extra.get("goal_sampler"):
+            self.actor.goals.restore(extra["goal_sampler"])
         while self.replay.restore_step(RESTORE_CHUNK):
             pass
         stats = self.replay.restore_stats
@@ -95,6 +105,7 @@ class LocalTrainer:
         """Sync replay and write ``latest.pt`` (learner, weights version, RNGs)."""
         self.replay.sync()
         extra = {
+            "goal_sampler": self.actor.goals.state(),
             "weights_version": self.version,
             "config": config_to_dict(self.cfg),
             "state_size": self.graph.state_size,
@@ -131,7 +142,8 @@ class LocalTrainer:
                 self._publish()
 
     def _tensors(self, batch: Batch) -> TensorBatch:
-        return batch_to_tensors(batch, self.device, self.cfg.model.heightmap_max_m)
+        tensors = batch_to_tensors(batch, self.device, self.cfg.model.heightmap_max_m)
+        return self.augment(tensors, self.learner.updates)
 
     def _update(self, size: int) -> dict[str, float | int]:
         if self.replay.store.priorities is None:

@@ -12,13 +12,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import ClassVar, Protocol
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
 from common.config import Config
 from common.episode import Episode
 from common.goal_graph import GoalGraph
+from common.run_graph import run_goal_set
 from services.planner.search import Planner
 
 
@@ -40,11 +41,16 @@ END_GOAL_ACTING = ActingRule(follows_subgoals=False, subgoal_timeout_fails=False
 
 
 class GoalSampler(Protocol):
-    """Draws the end goal of each training episode and hears how episodes ended."""
+    """Draws the end goal of each training episode and hears how episodes ended; its
+    ``state`` (plain JSON values) goes into the trainer's checkpoint."""
 
     def draw(self) -> int: ...
 
     def record(self, end_goal: int, success: bool) -> None: ...
+
+    def state(self) -> dict[str, Any]: ...
+
+    def restore(self, state: dict[str, Any]) -> None: ...
 
 
 class UniformGoals:
@@ -62,10 +68,21 @@ class UniformGoals:
     def record(self, end_goal: int, success: bool) -> None:
         """A uniform draw learns nothing from outcomes."""
 
+    def state(self) -> dict[str, Any]:
+        """Nothing beyond the goal RNG, which the trainer saves itself."""
+        return {}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Nothing to restore."""
+
 
 def training_goals(graph: GoalGraph, cfg: Config) -> list[int]:
-    """The end goals training episodes are drawn from: Λ_h's end goals, or every goal of
-    height <= h when ``run.train_goals`` is ``all_goals``."""
+    """The end goals training episodes are drawn from: the goals of ``run.goal_set`` when
+    it is set, else Λ_h's end goals, or every goal of height <= h when ``run.train_goals``
+    is ``all_goals``."""
+    goals = run_goal_set(graph, cfg)
+    if goals is not None:
+        return goals
     h = cfg.run.max_height
     return graph.goals(h) if cfg.run.train_goals == "all_goals" else graph.end_goals(h)
 

@@ -1,13 +1,15 @@
-"""Sequential curriculum (after Li et al. 2020): UVFA whose training end goals start with
-the goals of one block and grow by one block per level, once the success rate over the
-last ``WINDOW`` training episodes of the level exceeds ``THRESHOLD``. Levels holding no
-goal are skipped; the last level is the whole goal set. Each actor keeps its own level
-(the single-process trainer is one actor), starting again at level 1 when restarted."""
+"""Sequential curriculum (after Li et al. 2020): UVFA whose training end goals are all
+goal structures of at most n blocks (height <= h), n starting at 1 and raised by one
+once the success rate over the last ``WINDOW`` training episodes of the level exceeds
+``THRESHOLD``; levels holding no goal are skipped, and the last level is every goal of
+Λ_h's heights. Each actor keeps its own level (the single-process trainer is one actor):
+the trainer's checkpoint carries it, a restarted cluster actor starts again at level 1."""
 
 from __future__ import annotations
 
 from collections import deque
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -40,6 +42,19 @@ class CurriculumGoals:
         self._recent: deque[bool] = deque(maxlen=window)
         self._advance()
 
+    def state(self) -> dict[str, Any]:
+        """The level and the window's outcomes."""
+        return {"level": self.level, "recent": list(self._recent)}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Go back to a saved level and window (ValueError for one outside the goals)."""
+        level = int(state["level"])
+        if not 1 <= level <= self.max_level:
+            raise ValueError(f"curriculum level {level} is outside 1..{self.max_level}")
+        self.level = level - 1
+        self._advance()
+        self._recent.extend(bool(x) for x in state["recent"])
+
     def level_goals(self) -> list[int]:
         """The goals drawn from at the current level."""
         return [g for g in self.goals if self.graph.num_blocks(g) <= self.level]
@@ -71,5 +86,6 @@ class Curriculum(Method):
     name = "curriculum"
 
     def goal_sampler(self, goals: Sequence[int], rng: np.random.Generator) -> GoalSampler:
-        """The curriculum over ``goals``."""
-        return CurriculumGoals(self.graph, goals, rng)
+        """The curriculum over every goal as tall as ``goals`` (the run's training goals)."""
+        height = max(self.graph.height(g) for g in goals)
+        return CurriculumGoals(self.graph, self.graph.goals(height), rng)

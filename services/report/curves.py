@@ -149,6 +149,12 @@ def plot_learning_curves(curves: Sequence[Curve], path: Path) -> Path:
                 low = [max(0.0, s.mean - s.std) for s in stats]
                 high = [min(1.0, s.mean + s.std) for s in stats]
                 ax.fill_between(x, low, high, color=color, alpha=0.2, linewidth=0)
+                partial = [
+                    (xi, si.mean) for xi, si in zip(x, stats, strict=True) if si.n < len(c.runs)
+                ]
+                if partial:  # points some runs have not reached (yet): hollow, white inside
+                    px, py = zip(*partial, strict=True)
+                    ax.scatter(px, py, s=30, facecolors="white", edgecolors=color, zorder=3)
             if not here:
                 ax.text(
                     0.5,
@@ -160,7 +166,10 @@ def plot_learning_curves(curves: Sequence[Curve], path: Path) -> Path:
                     color="grey",
                 )
             _panel(ax, f"Λ{h}: evaluation {key}", f"greedy {key}", row == 1)
-    fig.suptitle("Learning curves: mean over seeds, band ± 1 std")
+    fig.suptitle(
+        "Learning curves: mean over seeds, band ± 1 std (population);"
+        " hollow points: not every run has reached them"
+    )
     fig.savefig(path, dpi=110)
     return path
 

@@ -23,9 +23,10 @@ METRICS_FILE = "metrics.jsonl"
 FINISHED_FILE = "finished.json"
 
 GROUP_BY = ("method", "name")
-"""How runs are grouped into series: by ``run.method``, or by run name less its seed suffix."""
+"""How runs are grouped into series: by ``run.method``, or by run name less its seed part
+(``-s<N>`` at the end or before a variant: ``ours-h1-s0-bf16`` -> ``ours-h1-bf16``)."""
 
-_SEED_SUFFIX = re.compile(r"[-_.]s(?:eed)?\d+$")
+_SEED_SUFFIX = re.compile(r"[-_.]s(?:eed)?\d+(?=$|-)")
 
 
 class ReportError(ValueError):

@@ -1,0 +1,1 @@
+"""The learned abstraction: (side view, abstract state) pairs, a classifier, its evaluation."""

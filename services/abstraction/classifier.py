@@ -1,0 +1,163 @@
+"""The side-view classifier: a small CNN from a 72x72 depth image to (structure, flag).
+
+Two heads over one trunk: a structure head over every structure of the graph (the index
+the privileged abstraction gives, flagged or not) and a two-way flag head. Two heads
+rather than one over structure x flag because the flag is a property of the scene (clutter,
+a block over the edge) that does not change the layers read below it; one joint head
+would double the classes and split the rare flagged examples over them. The loss is the
+sum of the two cross-entropies; the prediction is the argmax of each.
+
+Trunk: three stages of (3x3 conv + ReLU, 3x3 stride-2 conv + ReLU) with ``width``,
+2x and 4x channels (72 -> 36 -> 18 -> 9), then a 128-unit hidden layer over the
+flattened 9x9 map (positions matter: a left cube is not a right cube). Input: the uint8
+side view over 0..``IMAGE_MAX_M`` scaled to 0..1, which is how it is stored.
+
+Checkpoints are a plain dict of tensors and JSON values (``save_classifier``), loaded with
+``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from common.episode import quantize
+from common.goal_graph import AbstractState
+from services.abstraction.dataset import IMAGE_MAX_M, IMAGE_SIZE
+
+FORMAT = 1
+KIND = "gspl-abstraction-classifier"
+
+
+class SideViewNet(nn.Module):
+    """The CNN of the module docstring; ``forward`` gives (structure logits, flag logits)."""
+
+    def __init__(self, num_structures: int, width: int = 16) -> None:
+        super().__init__()
+        if num_structures < 1 or width < 1:
+            raise ValueError(
+                f"num_structures and width must be >= 1, got {num_structures}, {width}"
+            )
+        self.num_structures, self.width = num_structures, width
+        layers: list[nn.Module] = []
+        channels = 1
+        for out in (width, 2 * width, 4 * width):
+            layers += [nn.Conv2d(channels, out, 3, padding=1), nn.ReLU()]
+            layers += [nn.Conv2d(out, out, 3, stride=2, padding=1), nn.ReLU()]
+            channels = out
+        side = IMAGE_SIZE // 8
+        self.trunk = nn.Sequential(
+            *layers, nn.Flatten(), nn.Linear(channels * side * side, 128), nn.ReLU()
+        )
+        self.structure_head = nn.Linear(128, num_structures)
+        self.flag_head = nn.Linear(128, 2)
+
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.trunk(images)
+        return self.structure_head(h), self.flag_head(h)
+
+
+def to_input(images: torch.Tensor) -> torch.Tensor:
+    """uint8 (N, 72, 72) stored images -> float (N, 1, 72, 72) in 0..1 (same device)."""
+    if images.dtype != torch.uint8 or tuple(images.shape[1:]) != (IMAGE_SIZE, IMAGE_SIZE):
+        raise ValueError(
+            f"images must be uint8 (N, {IMAGE_SIZE}, {IMAGE_SIZE}), got {images.dtype} "
+            f"{tuple(images.shape)}"
+        )
+    return images.unsqueeze(1).float().div_(255.0)
+
+
+def loss_fn(
+    logits: tuple[torch.Tensor, torch.Tensor], structures: torch.Tensor, flags: torch.Tensor
+) -> torch.Tensor:
+    """Cross-entropy of the structure head plus that of the flag head."""
+    ce = nn.functional.cross_entropy
+    return ce(logits[0], structures) + ce(logits[1], flags)
+
+
+@torch.no_grad()
+def predict(
+    model: SideViewNet,
+    images: torch.Tensor,
+    transform: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    batch: int = 512,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(structures int64, flags bool) predicted for uint8 (N, 72, 72) images on the model's
+    device, each input batch passed through ``transform`` first when given."""
+    model.eval()
+    structures, flags = [], []
+    for start in range(0, len(images), batch):
+        x = to_input(images[start : start + batch])
+        s, f = model(x if transform is None else transform(x))
+        structures.append(s.argmax(1).cpu())
+        flags.append(f.argmax(1).cpu().bool())
+    if not structures:
+        return np.zeros(0, np.int64), np.zeros(0, np.bool_)
+    return torch.cat(structures).numpy(), torch.cat(flags).numpy()
+
+
+class LearnedAbstraction:
+    """A trained classifier as the abstraction function (``StateClassifier`` of
+    ``services.actor.learned_abstraction``): side views in metres -> abstract states."""
+
+    def __init__(self, model: SideViewNet, device: torch.device) -> None:
+        self.model, self.device = model.to(device).eval(), device
+
+    def predict(self, images: np.ndarray) -> list[AbstractState]:
+        """States for (N, 72, 72) float depths in metres, quantised as the data were."""
+        stored = torch.from_numpy(quantize(images, IMAGE_MAX_M)).to(self.device)
+        structures, flags = predict(self.model, stored)
+        return [AbstractState(int(s), bool(f)) for s, f in zip(structures, flags, strict=True)]
+
+
+def save_classifier(path: Path, model: SideViewNet, meta: dict[str, Any]) -> None:
+    """Write weights and JSON-able ``meta`` as a plain dict, atomically."""
+    json.dumps(meta)  # raises TypeError for anything weights-only loading could not restore
+    payload = {
+        "kind": KIND,
+        "format": FORMAT,
+        "num_structures": model.num_structures,
+        "width": model.width,
+        "weights": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "meta": meta,
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_classifier(path: Path, device: torch.device) -> tuple[SideViewNet, dict[str, Any]]:
+    """The classifier and its ``meta`` from ``save_classifier``'s file (weights only);
+    FileNotFoundError or ValueError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no classifier checkpoint at {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a file that is not its own
+        raise ValueError(f"{path}: not a classifier checkpoint ({type(exc).__name__})") from None
+    if not isinstance(payload, dict) or payload.get("kind") != KIND:
+        raise ValueError(f"{path}: not a {KIND} checkpoint")
+    if payload.get("format") != FORMAT:
+        raise ValueError(f"{path}: format {payload.get('format')!r}, expected {FORMAT}")
+    try:
+        model = SideViewNet(int(payload["num_structures"]), int(payload["width"]))
+        model.load_state_dict(payload["weights"])
+    except (KeyError, TypeError, RuntimeError) as exc:
+        raise ValueError(f"{path}: the classifier's weights do not fit: {exc}") from None
+    return model.to(device).eval(), payload.get("meta", {})

@@ -1,0 +1,167 @@
+"""Collecting (side view, abstract state) pairs from scripted builds of random goals.
+
+A scene resets the environment for a goal drawn uniformly from the goals of Λ_H, with
+small yaw noise on every spawned block, and builds it with the scripted oracle's pick and
+place pixels (``services.actor.oracle``), recording the side view and the privileged
+abstract state at reset and after every action. The oracle builds on the platform's centre
+line, a pair left block first, and places exactly; a learned policy does none of these, so
+here the bottom layer lands shifted by up to ``footprint_shift_m`` (x, y; drawn per scene;
+the side view sees an x shift as depth), each pair is built right block first with
+probability 1/2, and every place pixel is moved by up to ``place_jitter_px`` in x and y.
+With probability ``wrong_place_prob`` a place is moved by up to ``wrong_place_px``
+instead, which gives misaligned, cluttered, fallen and over-the-edge (flagged) states.
+The upper layers follow the blocks actually below. The build follows
+the oracle's rules: it carries on from a state it reads on its path and ends the scene at a
+flagged state, a structure off its path, a block out of the workspace, the goal or the step
+limit, so every scene ends in the state that stopped it.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from common.goal_graph import AbstractState, GoalGraph
+from services.abstraction.dataset import ChunkWriter
+from services.actor import geometry as g
+from services.actor.env import BlockEnv
+from services.actor.oracle import Oracle, Target, build_plan, target_xy
+
+
+@dataclass(frozen=True)
+class CollectOptions:
+    """Settings of a collection (recorded in the manifest)."""
+
+    max_height: int = 2
+    seed: int = 0
+    wrong_place_prob: float = 0.2
+    wrong_place_px: int = 12  # 12 px = 4 cm
+    place_jitter_px: int = 2  # every place; a cube stays within 2.25 px of the one below
+    footprint_shift_m: tuple[float, float] = (0.02, 0.01)  # bottom layer, per scene
+    yaw_noise_rad: float = 0.05
+    max_steps: int = 25  # per scene: the episode limit (m + 1) * H of PAPER.md
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.wrong_place_prob <= 1.0:
+            raise ValueError(f"wrong_place_prob must be in 0..1, got {self.wrong_place_prob}")
+        lengths = (self.wrong_place_px, self.place_jitter_px, self.yaw_noise_rad)
+        if min(*lengths, *self.footprint_shift_m) < 0:
+            raise ValueError("placement noise, shifts and yaw noise must be >= 0")
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One recorded pair: the side view in metres and the privileged state."""
+
+    image: np.ndarray
+    state: AbstractState
+
+
+def _frame(env: BlockEnv) -> Frame:
+    return Frame(env.side_view(), env.abstract_state())
+
+
+def _moved(pixel: tuple[int, int], rng: np.random.Generator, reach: int) -> tuple[int, int]:
+    dx, dy = rng.integers(-reach, reach + 1, size=2)
+    top = g.IMAGE_SIZE - 1
+    return int(np.clip(pixel[0] + dx, 0, top)), int(np.clip(pixel[1] + dy, 0, top))
+
+
+def _place_pixel(env: BlockEnv, target: Target, shift: np.ndarray) -> tuple[int, int]:
+    """The oracle's place pixel, the bottom layer's target moved by ``shift`` metres."""
+    held = env.held
+    if held is None:
+        raise RuntimeError("_place_pixel needs a held block")
+    tx, ty = target_xy(target, env.poses())
+    if target.layer == 0:
+        tx, ty = tx + shift[0], ty + shift[1]
+    return g.world_to_pixel(tx - held.offset[0], ty - held.offset[1])
+
+
+def shuffled_pairs(graph: GoalGraph, plan: list[Target], rng: np.random.Generator) -> list[Target]:
+    """``plan`` with each pair layer built right block first with probability 1/2."""
+    out = list(plan)
+    for i, (first, second) in enumerate(itertools.pairwise(plan)):
+        if first.layer == second.layer and rng.random() < 0.5:
+            *below, single = graph.structures[first.structure]
+            mirrored = graph.index((*below, single[::-1]))  # c__ -> __c
+            out[i] = replace(first, side="right", structure=mirrored)
+            out[i + 1] = replace(second, side="left")
+    return out
+
+
+def scene_frames(
+    env: BlockEnv, goal: int, rng: np.random.Generator, options: CollectOptions
+) -> Iterator[Frame]:
+    """The frames of one scripted build of ``goal`` (see the module docstring)."""
+    graph = env.graph
+    bot = Oracle(env)
+    env.reset(goal)
+    yield _frame(env)
+    plan = shuffled_pairs(graph, build_plan(graph, goal), rng)
+    shift = rng.uniform(-1.0, 1.0, 2) * np.array(options.footprint_shift_m)
+    path = [t.structure for t in plan]
+    done = 0
+    for _ in range(options.max_steps):
+        if done == len(plan):
+            return
+        target = plan[done]
+        placing = env.holding
+        if placing:
+            wrong = rng.random() < options.wrong_place_prob
+            reach = options.wrong_place_px if wrong else options.place_jitter_px
+            pixel = _moved(_place_pixel(env, target, shift), rng, reach)
+        else:
+            found = bot.pick_pixel(target.kind)
+            if found is None:
+                return
+            pixel = found
+        env.step(*pixel)
+        yield _frame(env)
+        if env.left_workspace():
+            return
+        intent = target.structure if placing else path[done - 1] if done else graph.root
+        state = env.abstract_state()
+        if state == AbstractState(intent, False):
+            done += placing
+            continue
+        if state.flag or (state.structure not in path and state.structure != graph.root):
+            return
+        done = path.index(state.structure) + 1 if state.structure in path else 0
+
+
+def collect(
+    out: Path,
+    graph: GoalGraph,
+    pairs: int,
+    options: CollectOptions,
+    chunk: int = 5000,
+    on_pair: Callable[[Frame, int], None] | None = None,
+) -> dict:
+    """Collect ``pairs`` pairs into the data folder ``out``; returns its manifest.
+    ``on_pair`` sees every stored frame with its scene id."""
+    if pairs < 1:
+        raise ValueError(f"pairs must be >= 1, got {pairs}")
+    goals = graph.goals(options.max_height)
+    writer = ChunkWriter(out, graph, chunk, {**asdict(options), "goals": len(goals)})
+    rng = np.random.default_rng([options.seed, 1])
+    stored = scene = 0
+    with BlockEnv(graph, seed=options.seed, reset_yaw_noise=options.yaw_noise_rad) as env:
+        while stored < pairs:
+            goal = goals[int(rng.integers(len(goals)))]
+            for frame in scene_frames(env, goal, rng, options):
+                writer.add(frame.image, frame.state, scene)
+                stored += 1
+                if on_pair is not None:
+                    on_pair(frame, scene)
+                if stored == pairs:
+                    break
+            scene += 1
+    writer.flush()
+    return writer.manifest

@@ -1,0 +1,267 @@
+"""Pairs of (side-view depth image, abstract state) on disk: chunked ``.npz`` files and a manifest.
+
+A data folder holds ``manifest.json`` and chunks ``pairs-00000.npz``, ... Each chunk is a
+numpy archive (written with ``savez_compressed``, read with ``allow_pickle=False``) of four
+arrays with one row per pair:
+
+- ``images``: uint8 (n, 72, 72), the side view quantised over 0..``IMAGE_MAX_M`` metres
+- ``structures``: int16 (n,), the structure index of the privileged abstraction
+- ``flags``: bool (n,), its clutter flag
+- ``scenes``: int32 (n,), the scene (one scripted build) the pair comes from
+
+The manifest records the counts, the graph (novel objects and number of structures), the
+image size and range, and the collection's settings. Reading checks the manifest, then
+every chunk's member names and array headers (dtype, shape, size) before any array data is
+read, then the value ranges; anything else is refused with a message naming the file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import tempfile
+import zipfile
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.episode import quantize
+from common.goal_graph import AbstractState, GoalGraph, novel_graph
+from services.actor.heightmap import SIDE_FAR, SIDE_SIZE
+
+FORMAT = 1
+KIND = "gspl-abstraction-pairs"
+MANIFEST = "manifest.json"
+IMAGE_SIZE = SIDE_SIZE
+IMAGE_MAX_M = SIDE_FAR
+MAX_MANIFEST_BYTES = 1 << 20
+_CHUNK_NAME = re.compile(r"pairs-\d{5}\.npz")
+_FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
+    "images": (np.dtype(np.uint8), (IMAGE_SIZE, IMAGE_SIZE)),
+    "structures": (np.dtype(np.int16), ()),
+    "flags": (np.dtype(np.bool_), ()),
+    "scenes": (np.dtype(np.int32), ()),
+}
+
+
+class DataError(ValueError):
+    """A data folder, manifest or chunk that is not what this format writes."""
+
+
+@dataclass
+class Pairs:
+    """Pairs in memory, one row each (see the module docstring for dtypes)."""
+
+    images: np.ndarray
+    structures: np.ndarray
+    flags: np.ndarray
+    scenes: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.structures)
+
+    def take(self, rows: np.ndarray) -> Pairs:
+        """The pairs at ``rows`` (indices or a boolean mask)."""
+        return Pairs(self.images[rows], self.structures[rows], self.flags[rows], self.scenes[rows])
+
+    @staticmethod
+    def concat(parts: Iterable[Pairs]) -> Pairs:
+        """The pairs of ``parts`` in order."""
+        parts = list(parts)
+        if not parts:
+            return Pairs(*(np.zeros((0, *shape), dtype=dtype) for dtype, shape in _FIELDS.values()))
+        return Pairs(*(np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS))
+
+
+def graph_name(graph: GoalGraph) -> str:
+    """``paper`` or ``paper+t,y``: the paper's graph and its novel objects."""
+    return "paper" + (f"+{','.join(graph.objects)}" if graph.objects else "")
+
+
+def _atomic_write(path: Path, write: Any) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_chunk(path: Path, pairs: Pairs) -> None:
+    """Write ``pairs`` as one chunk file (atomically)."""
+    arrays = {}
+    for name, (dtype, shape) in _FIELDS.items():
+        arr = np.ascontiguousarray(getattr(pairs, name))
+        if arr.dtype != dtype or arr.shape != (len(pairs), *shape):
+            raise ValueError(
+                f"{name} must be {dtype} {(len(pairs), *shape)}, got {arr.dtype} {arr.shape}"
+            )
+        arrays[name] = arr
+    _atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+
+
+def _check_member(zf: zipfile.ZipFile, path: Path, name: str, rows: int) -> None:
+    """Refuse a member whose header is not (dtype, shape) of ``rows`` pairs, or whose size
+    is not what that header implies, before its data is read."""
+    dtype, trailing = _FIELDS[name]
+    want_shape = (rows, *trailing)
+    info = zf.getinfo(f"{name}.npy")
+    with zf.open(info) as f:
+        try:
+            version = np.lib.format.read_magic(f)
+            if version == (1, 0):
+                shape, fortran, got = np.lib.format.read_array_header_1_0(f)
+            elif version == (2, 0):
+                shape, fortran, got = np.lib.format.read_array_header_2_0(f)
+            else:
+                raise ValueError(f"npy version {version}")
+        except ValueError as exc:
+            raise DataError(f"{path}: {name} is not a plain numpy array ({exc})") from None
+        header = f.tell()
+    if got != dtype or shape != want_shape or fortran:
+        raise DataError(
+            f"{path}: {name} is {got} {shape}, expected {dtype} {want_shape} (from the manifest)"
+        )
+    if info.file_size != header + dtype.itemsize * int(np.prod(want_shape)):
+        raise DataError(f"{path}: {name} holds {info.file_size} bytes, not what its header says")
+
+
+def read_chunk(path: Path, rows: int, num_structures: int) -> Pairs:
+    """One chunk of ``rows`` pairs over a graph of ``num_structures`` structures, checked."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            members = sorted(zf.namelist())
+            want = sorted(f"{name}.npy" for name in _FIELDS)
+            if members != want:
+                raise DataError(f"{path}: holds {members}, expected {want}")
+            for name in _FIELDS:
+                _check_member(zf, path, name, rows)
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise DataError(f"{path}: not a readable chunk ({exc})") from None
+    with np.load(path, allow_pickle=False) as npz:
+        pairs = Pairs(*(npz[name] for name in _FIELDS))
+    if rows and not (pairs.structures.min() >= 0 and pairs.structures.max() < num_structures):
+        raise DataError(f"{path}: structures outside 0..{num_structures - 1}")
+    if rows and pairs.scenes.min() < 0:
+        raise DataError(f"{path}: negative scene ids")
+    return pairs
+
+
+def write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
+    """Write ``manifest.json`` (atomically)."""
+    text = json.dumps(manifest, indent=2) + "\n"
+    _atomic_write(folder / MANIFEST, lambda f: f.write(text.encode()))
+
+
+def new_manifest(graph: GoalGraph, settings: dict[str, Any]) -> dict[str, Any]:
+    """An empty manifest for pairs over ``graph``, recording the collection ``settings``
+    (as JSON gives them back: tuples become lists)."""
+    return {
+        "kind": KIND,
+        "format": FORMAT,
+        "graph": graph_name(graph),
+        "objects": ",".join(graph.objects),
+        "structures": len(graph),
+        "image": {"size": IMAGE_SIZE, "dtype": "uint8", "min_m": 0.0, "max_m": IMAGE_MAX_M},
+        **json.loads(json.dumps(settings)),
+        "pairs": 0,
+        "scenes": 0,
+        "flagged": 0,
+        "chunks": [],
+    }
+
+
+def read_manifest(folder: Path) -> tuple[dict[str, Any], GoalGraph]:
+    """The manifest of a data folder and its graph; DataError for anything unexpected."""
+    path = Path(folder) / MANIFEST
+    if not path.is_file():
+        raise DataError(f"{folder}: no {MANIFEST} (not a data folder)")
+    if path.stat().st_size > MAX_MANIFEST_BYTES:
+        raise DataError(f"{path}: larger than {MAX_MANIFEST_BYTES} bytes")
+    try:
+        m = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path}: not JSON ({exc})") from None
+    if not isinstance(m, dict) or m.get("kind") != KIND or m.get("format") != FORMAT:
+        raise DataError(f"{path}: not a {KIND} manifest of format {FORMAT}")
+    want_image = {"size": IMAGE_SIZE, "dtype": "uint8", "min_m": 0.0, "max_m": IMAGE_MAX_M}
+    if m.get("image") != want_image:
+        raise DataError(f"{path}: image {m.get('image')!r}, expected {want_image!r}")
+    try:
+        graph = novel_graph(m["objects"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DataError(f"{path}: bad objects ({exc})") from None
+    if m.get("structures") != len(graph):
+        raise DataError(f"{path}: {m.get('structures')!r} structures, the graph has {len(graph)}")
+    chunks = m.get("chunks")
+    if not isinstance(chunks, list):
+        raise DataError(f"{path}: chunks must be a list")
+    for c in chunks:
+        ok = isinstance(c, dict) and isinstance(c.get("file"), str) and type(c.get("pairs")) is int
+        if not ok or not _CHUNK_NAME.fullmatch(c["file"]) or c["pairs"] < 0:
+            raise DataError(f"{path}: bad chunk entry {c!r}")
+    if m.get("pairs") != sum(c["pairs"] for c in chunks):
+        raise DataError(f"{path}: pairs {m.get('pairs')!r} is not the sum over its chunks")
+    return m, graph
+
+
+def load_pairs(folder: Path) -> tuple[Pairs, dict[str, Any], GoalGraph]:
+    """Every pair of a data folder, with its manifest and graph, all checked."""
+    folder = Path(folder)
+    manifest, graph = read_manifest(folder)
+    parts = [read_chunk(folder / c["file"], c["pairs"], len(graph)) for c in manifest["chunks"]]
+    return Pairs.concat(parts), manifest, graph
+
+
+class ChunkWriter:
+    """Appends pairs to a data folder, one chunk file per ``chunk`` pairs; the manifest is
+    rewritten after every chunk, so a stopped collection leaves a readable folder."""
+
+    def __init__(
+        self, folder: Path, graph: GoalGraph, chunk: int, settings: dict[str, Any]
+    ) -> None:
+        if chunk < 1:
+            raise ValueError(f"chunk must be >= 1, got {chunk}")
+        self.folder, self.graph, self.chunk = Path(folder), graph, chunk
+        if (self.folder / MANIFEST).exists():
+            raise FileExistsError(f"{self.folder} already holds a data set ({MANIFEST})")
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.manifest = new_manifest(graph, settings)
+        self._rows: list[tuple[np.ndarray, AbstractState, int]] = []
+        self._scenes: set[int] = set()
+
+    def add(self, image_m: np.ndarray, state: AbstractState, scene: int) -> None:
+        """One pair: a side view in metres (quantised here), its state and scene id."""
+        self._rows.append((quantize(image_m, IMAGE_MAX_M), state, scene))
+        self._scenes.add(scene)
+        if len(self._rows) >= self.chunk:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write the pending pairs as a chunk and update the manifest."""
+        if not self._rows:
+            return
+        n = len(self._rows)
+        pairs = Pairs(
+            np.stack([r[0] for r in self._rows]),
+            np.array([r[1].structure for r in self._rows], dtype=np.int16),
+            np.array([r[1].flag for r in self._rows], dtype=np.bool_),
+            np.array([r[2] for r in self._rows], dtype=np.int32),
+        )
+        m = self.manifest
+        name = f"pairs-{len(m['chunks']):05d}.npz"
+        write_chunk(self.folder / name, pairs)
+        m["chunks"].append({"file": name, "pairs": n})
+        m["pairs"] += n
+        m["flagged"] += int(pairs.flags.sum())
+        m["scenes"] = len(self._scenes)
+        write_manifest(self.folder, m)
+        self._rows.clear()

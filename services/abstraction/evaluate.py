@@ -1,0 +1,156 @@
+"""Accuracy of a side-view classifier: overall, per height, per structure, the confusions.
+
+A pair is right when the predicted structure and flag are both the privileged ones.
+On the data a classifier was trained on (same manifest fingerprint) only the held-out
+scenes are scored; on any other data folder every pair is. With ``noise`` the images get
+the training augmentation (Perlin noise, then blur), seeded, before prediction. Names of
+flagged states end in ``*``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from common.augment import augment
+from common.goal_graph import GoalGraph
+from services.abstraction.classifier import SideViewNet, predict
+from services.abstraction.dataset import Pairs
+from services.abstraction.train import fingerprint, held_out_mask
+
+TOP_CONFUSIONS = 10
+
+
+def evaluation_pairs(
+    pairs: Pairs, manifest: dict[str, Any], meta: dict[str, Any]
+) -> tuple[Pairs, str]:
+    """The pairs to score and which they are: ``held-out`` scenes of the training data, or
+    ``all`` for another data set."""
+    if meta.get("data") == fingerprint(manifest):
+        options = meta["options"]
+        return pairs.take(held_out_mask(pairs.scenes, options["held_out"], options["seed"])), (
+            "held-out"
+        )
+    return pairs, "all"
+
+
+def state_name(graph: GoalGraph, structure: int, flag: bool) -> str:
+    """A structure's name, with ``*`` when flagged."""
+    return graph.name(int(structure)) + ("*" if flag else "")
+
+
+def _rate(right: np.ndarray) -> dict[str, Any]:
+    return {
+        "pairs": int(right.size),
+        "accuracy": round(float(right.mean()), 4) if right.size else None,
+    }
+
+
+def accuracy_report(
+    graph: GoalGraph, pairs: Pairs, structures: np.ndarray, flags: np.ndarray
+) -> dict[str, Any]:
+    """The figures of the module docstring for predictions ``structures``, ``flags``."""
+    right = (structures == pairs.structures) & (flags == pairs.flags)
+    heights = np.array([graph.height(int(s)) for s in pairs.structures], dtype=np.int64)
+    confusions = Counter(
+        (state_name(graph, ts, tf), state_name(graph, ps, pf))
+        for ts, tf, ps, pf in zip(pairs.structures, pairs.flags, structures, flags, strict=True)
+        if ts != ps or tf != pf
+    )
+    return {
+        "pairs": len(pairs),
+        "accuracy": _rate(right)["accuracy"],
+        "structure_accuracy": _rate(structures == pairs.structures)["accuracy"],
+        "flag_accuracy": _rate(flags == pairs.flags)["accuracy"],
+        "flagged": _rate(right[pairs.flags]),
+        "per_height": {str(h): _rate(right[heights == h]) for h in np.unique(heights)},
+        "per_structure": {
+            graph.name(int(s)): _rate(right[pairs.structures == s])
+            for s in np.unique(pairs.structures)
+        },
+        "confusions": [
+            {"true": t, "predicted": p, "count": n}
+            for (t, p), n in confusions.most_common(TOP_CONFUSIONS)
+        ],
+    }
+
+
+def evaluate_classifier(
+    model: SideViewNet,
+    graph: GoalGraph,
+    pairs: Pairs,
+    manifest: dict[str, Any],
+    meta: dict[str, Any],
+    device: torch.device,
+    noise: bool = False,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """``accuracy_report`` of ``model`` (checkpoint ``meta``) on the pairs of a data set
+    (``evaluation_pairs``), clean or with the augmentation noise."""
+    scored, split = evaluation_pairs(pairs, manifest, meta)
+    if not len(scored):
+        raise ValueError(f"no {split} pairs to score")
+    transform = None
+    if noise:
+        generator = torch.Generator(device=device).manual_seed(seed)
+
+        def transform(x: torch.Tensor) -> torch.Tensor:
+            return augment(x, generator)
+
+    images = torch.from_numpy(scored.images).to(device)
+    structures, flags = predict(model.to(device), images, transform)
+    return {"split": split, "noise": noise, **accuracy_report(graph, scored, structures, flags)}
+
+
+def write_report(report: dict[str, Any], json_path: Path, png_path: Path) -> None:
+    """The report as JSON and as a PNG: per-height accuracy and the top confusions."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(report, indent=2) + "\n")
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2), width_ratios=(1, 1.4))
+    heights = report["per_height"]
+    xs = list(heights)
+    accs = [100 * (heights[h]["accuracy"] or 0.0) for h in xs]
+    bars = left.bar(xs, accs, color="tab:blue")
+    for bar, h, acc in zip(bars, xs, accs, strict=True):
+        left.annotate(
+            f"{acc:.1f}%\nn={heights[h]['pairs']}",
+            (bar.get_x() + bar.get_width() / 2, bar.get_height()),
+            ha="center",
+            va="bottom",
+            fontsize=8,
+        )
+    left.set_ylim(0, 115)
+    left.set_xlabel("height of the true structure (layers)")
+    left.set_ylabel("accuracy (structure and flag) %")
+    left.set_title("per height")
+    confusions = report["confusions"][::-1]
+    if confusions:
+        labels = [f"{c['true']} -> {c['predicted']}" for c in confusions]
+        right.barh(labels, [c["count"] for c in confusions], color="tab:red")
+        right.set_xlabel("pairs")
+        right.xaxis.set_major_locator(MaxNLocator(integer=True))
+        right.tick_params(axis="y", labelsize=8)
+    else:
+        right.text(0.5, 0.5, "no confusions", ha="center", va="center")
+        right.set_yticks([])
+    right.set_title(f"top {TOP_CONFUSIONS} confusions (true -> predicted; * = flagged)")
+    noise = "with Perlin+blur noise" if report["noise"] else "clean images"
+    fig.suptitle(
+        f"side-view classifier, {report['split']} pairs ({report['pairs']}), {noise}:"
+        f" accuracy {100 * report['accuracy']:.2f}%"
+    )
+    fig.tight_layout()
+    png_path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,148 @@
+"""Training the side-view classifier: cross-entropy, Adam, Perlin-and-blur augmentation.
+
+The held-out split is by scene: a seeded ``held_out`` fraction of the scene ids is kept
+out of training with all its frames, so no frame of a held-out build (nor a near copy of
+one, as consecutive frames of a scene often are) is trained on. With ``augment`` every
+training batch gets ``common.augment`` (Perlin noise of peak 0.05 on the 0..1 input, then
+a Gaussian blur with sigma uniform in 0.5..1); held-out accuracy is measured on clean
+images after every epoch.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from common.augment import augment as augment_images
+from services.abstraction.classifier import SideViewNet, loss_fn, predict, to_input
+from services.abstraction.dataset import Pairs
+
+FINGERPRINT_KEYS = ("graph", "seed", "pairs", "scenes", "max_height")
+"""Manifest fields that identify a data set (to find the held-out split again)."""
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    """Settings of a training run (recorded in the checkpoint)."""
+
+    epochs: int = 5
+    batch_size: int = 64
+    lr: float = 1e-3
+    augment: bool = True
+    held_out: float = 0.1  # fraction of scenes
+    seed: int = 0
+    width: int = 16
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1 or self.width < 1 or not self.lr > 0:
+            raise ValueError("epochs, batch_size and width must be >= 1 and lr > 0")
+        if not 0.0 <= self.held_out < 1.0:
+            raise ValueError(f"held_out must be in [0, 1), got {self.held_out}")
+
+
+@dataclass(frozen=True)
+class EpochRecord:
+    """Figures of one epoch (accuracy = structure and flag both right; the training figure
+    over the epoch's batches as they were trained on, the held-out one after it, clean)."""
+
+    epoch: int
+    loss: float
+    train_accuracy: float
+    held_out_accuracy: float | None
+    seconds: float
+
+
+def fingerprint(manifest: dict[str, Any]) -> dict[str, Any]:
+    """The fields of a manifest that identify its data set."""
+    return {k: manifest.get(k) for k in FINGERPRINT_KEYS}
+
+
+def held_out_mask(scenes: np.ndarray, fraction: float, seed: int) -> np.ndarray:
+    """True for the pairs of a seeded ``fraction`` of the scenes (at least one scene when
+    ``fraction`` > 0 and there are two or more scenes)."""
+    unique = np.unique(scenes)
+    count = round(fraction * len(unique))
+    if fraction > 0 and len(unique) > 1:
+        count = min(max(count, 1), len(unique) - 1)
+    chosen = np.random.default_rng([seed, 2]).choice(unique, size=count, replace=False)
+    return np.isin(scenes, chosen)
+
+
+def state_accuracy(pairs: Pairs, structures: np.ndarray, flags: np.ndarray) -> float:
+    """Fraction of pairs whose predicted structure and flag are both right."""
+    if not len(pairs):
+        return float("nan")
+    return float(np.mean((structures == pairs.structures) & (flags == pairs.flags)))
+
+
+def train_classifier(
+    pairs: Pairs,
+    num_structures: int,
+    options: TrainOptions,
+    device: torch.device,
+    on_batch: Callable[[int, int, float], None] | None = None,
+    on_epoch: Callable[[EpochRecord], None] | None = None,
+) -> tuple[SideViewNet, list[EpochRecord]]:
+    """Train a classifier on the pairs outside the held-out scenes. ``on_batch`` gets
+    (epoch, batches done in it, batch loss) and ``on_epoch`` each record."""
+    torch.manual_seed(options.seed)
+    test_rows = held_out_mask(pairs.scenes, options.held_out, options.seed)
+    train, test = pairs.take(~test_rows), pairs.take(test_rows)
+    if not len(train):
+        raise ValueError("no training pairs outside the held-out scenes")
+    model = SideViewNet(num_structures, options.width).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=options.lr)
+    images = torch.from_numpy(train.images).to(device)
+    structures = torch.from_numpy(train.structures.astype(np.int64)).to(device)
+    flags = torch.from_numpy(train.flags.astype(np.int64)).to(device)
+    test_images = torch.from_numpy(test.images).to(device)
+    order_rng = np.random.default_rng([options.seed, 3])
+    noise = torch.Generator(device=device).manual_seed(options.seed)
+    history: list[EpochRecord] = []
+    for epoch in range(1, options.epochs + 1):
+        start, total, batches, correct = time.perf_counter(), 0.0, 0, 0
+        model.train()
+        order = torch.from_numpy(order_rng.permutation(len(train))).to(device)
+        for first in range(0, len(train), options.batch_size):
+            rows = order[first : first + options.batch_size]
+            x = to_input(images[rows])
+            if options.augment:
+                x = augment_images(x, noise)
+            logits = model(x)
+            loss = loss_fn(logits, structures[rows], flags[rows])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            right = (logits[0].argmax(1) == structures[rows]) & (logits[1].argmax(1) == flags[rows])
+            correct += int(right.sum())
+            value = loss.item()
+            total, batches = total + value, batches + 1
+            if on_batch is not None:
+                on_batch(epoch, batches, value)
+        train_acc = correct / len(train)
+        test_acc = state_accuracy(test, *predict(model, test_images)) if len(test) else None
+        record = EpochRecord(
+            epoch, total / batches, train_acc, test_acc, time.perf_counter() - start
+        )
+        history.append(record)
+        if on_epoch is not None:
+            on_epoch(record)
+    return model, history
+
+
+def checkpoint_meta(
+    manifest: dict[str, Any], options: TrainOptions, history: list[EpochRecord]
+) -> dict[str, Any]:
+    """What a classifier checkpoint records besides its weights."""
+    return {
+        "graph": manifest["graph"],
+        "objects": manifest["objects"],
+        "data": fingerprint(manifest),
+        "options": asdict(options),
+        "history": [asdict(r) for r in history],
+    }

@@ -1,0 +1,160 @@
+"""Acting with a learned abstraction: a classifier reads the abstract state from the side view.
+
+``LearnedAbstractionEnv`` wraps a ``BlockEnv`` so that ``abstract_state()``, which the
+episode loop uses for planning and for its subgoal checks, is a classifier's prediction
+from the 72x72 side-view depth image (the paper's real-robot setup). The privileged
+abstraction stays available as ``privileged_state()``, and ``progress`` uses it.
+
+``evaluate_learned`` runs Algorithm 1 on such environments as ``evaluate`` does and scores
+every trial with the privileged abstraction: success is the reward condition R on the
+privileged state of the final scene, whatever the classifier claimed. A trial whose
+reading at reset has no plan to its goal (a flagged or unrelated structure) fails at once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from typing import Protocol
+
+import numpy as np
+
+from common.episode import Observation
+from common.goal_graph import AbstractState, GoalGraph
+from services.actor.env import BlockEnv
+from services.actor.episode_loop import EpisodeOutcome, SubgoalEpisode, reached
+from services.actor.episode_pool import Choose
+from services.actor.evaluate import GoalResult
+from services.methods import ActingRule
+from services.planner.search import NoPathError, Planner
+
+
+class StateClassifier(Protocol):
+    """Abstract states from side views: (N, 72, 72) float32 depths in metres -> N states."""
+
+    def predict(self, images: np.ndarray) -> list[AbstractState]: ...
+
+
+@dataclass
+class ActingStats:
+    """What acting with the classifier looked like on one environment."""
+
+    readings: int = 0  # abstract states read by the classifier
+    agreed: int = 0  # ... equal to the privileged abstraction
+    episodes: int = 0
+    claimed: int = 0  # episodes the loop ended as a success (by the classifier's reading)
+    scored: int = 0  # episodes that succeeded by the privileged abstraction
+    refused_starts: int = 0  # trials whose reading at reset had no plan
+
+
+class LearnedAbstractionEnv:
+    """A ``BlockEnv`` whose ``abstract_state()`` is ``classifier``'s reading of the side view."""
+
+    def __init__(self, env: BlockEnv, classifier: StateClassifier) -> None:
+        self.env, self.classifier = env, classifier
+        self.stats = ActingStats()
+        self._obs: Observation | None = None
+        self._state: AbstractState | None = None
+
+    def reset(self, goal: int) -> Observation:
+        self._obs, self._state = self.env.reset(goal), None
+        return self._obs
+
+    def step(self, px: int, py: int) -> Observation:
+        self._obs, self._state = self.env.step(px, py), None
+        return self._obs
+
+    def abstract_state(self) -> AbstractState:
+        """The classifier's reading of the current side view (once per scene)."""
+        if self._state is None:
+            self._state = self.classifier.predict(self.env.side_view()[None])[0]
+            self.stats.readings += 1
+            self.stats.agreed += self._state == self.env.abstract_state()
+        return self._state
+
+    def privileged_state(self) -> AbstractState:
+        """The abstraction of the true poses."""
+        return self.env.abstract_state()
+
+    def left_workspace(self) -> bool:
+        return self.env.left_workspace()
+
+    def progress(self, goal: int) -> float:
+        """Fraction of ``goal``'s blocks correctly placed, by the privileged abstraction."""
+        return self.env.progress(goal)
+
+    def scored_success(self, goal: int) -> bool:
+        """The reward condition R for ``goal`` on the privileged state of the current scene."""
+        if self._obs is None:
+            raise RuntimeError("scored_success() before reset()")
+        return reached(self.privileged_state(), goal, self._obs, self.env.left_workspace())
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def evaluate_learned(
+    envs: Sequence[LearnedAbstractionEnv],
+    graph: GoalGraph,
+    goals: Sequence[int],
+    trials: int,
+    choose: Choose,
+    acting: ActingRule,
+    subgoal_max_steps: int = 4,
+    on_episode: Callable[[EpisodeOutcome | None], None] | None = None,
+    *,
+    heightmap_max_m: float,
+) -> list[GoalResult]:
+    """``evaluate`` acting with the classifiers of ``envs`` and scoring success and progress
+    with the privileged abstraction; ``on_episode`` gets each rescored outcome (None for a
+    trial refused at reset). Each env's ``stats`` count what its classifier did."""
+    if trials < 1:
+        raise ValueError(f"trials must be >= 1, got {trials}")
+    planner = Planner(graph)
+    max_height = max(graph.height(g) for g in goals)
+    jobs = [g for g in goals for _ in range(trials)][::-1]
+    results = {g: GoalResult(g, graph.name(g), 0, 0, 0.0) for g in goals}
+
+    def score(env: LearnedAbstractionEnv, goal: int, outcome: EpisodeOutcome | None) -> None:
+        success, progress = env.scored_success(goal), env.progress(goal)
+        result = results[goal]
+        result.trials += 1
+        result.successes += success
+        result.progress_sum += progress
+        env.stats.episodes += 1
+        env.stats.claimed += outcome is not None and outcome.success
+        env.stats.scored += success
+        env.stats.refused_starts += outcome is None
+        if on_episode is not None:
+            on_episode(
+                None if outcome is None else replace(outcome, success=success, progress=progress)
+            )
+
+    def start(i: int) -> SubgoalEpisode | None:
+        while jobs:
+            goal = jobs.pop()
+            try:
+                return SubgoalEpisode(
+                    envs[i],
+                    graph,
+                    planner,
+                    goal,
+                    acting,
+                    subgoal_max_steps,
+                    max_height,
+                    heightmap_max_m=heightmap_max_m,
+                )
+            except NoPathError:
+                score(envs[i], goal, None)
+        return None
+
+    episodes = [start(i) for i in range(len(envs))]
+    while any(ep is not None for ep in episodes):
+        live = [(i, ep) for i, ep in enumerate(episodes) if ep is not None]
+        actions = choose([ep.policy_input() for _, ep in live])
+        for (i, ep), (px, py) in zip(live, actions, strict=True):
+            outcome = ep.advance(int(px), int(py))
+            if outcome is not None:
+                score(envs[i], ep.end_goal, outcome)
+                episodes[i] = start(i)
+    return [results[g] for g in goals]

@@ -1,0 +1,357 @@
+"""`gspl abstraction ...`: the learned abstraction (collect pairs, train and score the
+side-view classifier), and the driver of `gspl eval --abstraction learned:CKPT`."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskProgressColumn,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+
+from services.cli.graph import OBJECTS_HELP, graph_for
+
+abstraction_app = typer.Typer(
+    help="The learned abstraction: a side-view classifier of the abstract state.",
+    no_args_is_help=True,
+)
+STDERR = Console(stderr=True)
+
+
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(2)
+
+
+def _bar(description: str, quiet: bool = False) -> Progress:
+    return Progress(
+        TextColumn(f"[bold]{description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TaskProgressColumn(),
+        TimeElapsedColumn(),
+        TextColumn("eta"),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[info]}"),
+        console=STDERR,
+        disable=quiet,
+    )
+
+
+def _torch(device_name: str, threads: int) -> Any:
+    import torch
+
+    from common.model import torch_device
+
+    if threads > 0:
+        torch.set_num_threads(threads)
+    try:
+        return torch_device(device_name)
+    except ValueError as exc:
+        raise _fail(str(exc)) from None
+
+
+DeviceOption = Annotated[str, typer.Option("--device", help="auto | cpu | cuda.")]
+ThreadsOption = Annotated[int, typer.Option("--threads", min=0, help="Torch threads (0: default).")]
+
+
+@abstraction_app.command("collect")
+def collect(
+    out: Annotated[Path, typer.Option("--out", help="New data folder to write.")],
+    pairs: Annotated[int, typer.Option("--pairs", min=1, help="Pairs to collect (paper: 150k).")],
+    max_height: Annotated[
+        int, typer.Option("--max-height", min=1, max=5, help="Goals of Λ_H.")
+    ] = 2,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Collection seed.")] = 0,
+    chunk: Annotated[int, typer.Option("--chunk", min=1, help="Pairs per chunk file.")] = 5000,
+    wrong_place_prob: Annotated[
+        float, typer.Option("--wrong-place-prob", min=0.0, max=1.0, help="Misplaced fraction.")
+    ] = 0.2,
+    yaw_noise: Annotated[
+        float, typer.Option("--yaw-noise", min=0.0, help="Max yaw of spawned blocks, rad.")
+    ] = 0.05,
+    objects: Annotated[str | None, typer.Option("--objects", help=OBJECTS_HELP)] = None,
+) -> None:
+    """Scripted builds of random goals: a side view and the privileged abstract state after
+    every action, with deliberately misplaced blocks and orientation noise on reset."""
+    from services.abstraction.collect import CollectOptions
+    from services.abstraction.collect import collect as run_collect
+
+    graph = graph_for(objects)
+    options = CollectOptions(max_height, seed, wrong_place_prob, yaw_noise_rad=yaw_noise)
+    counts = {"scenes": 0, "flagged": 0, "last": -1}
+    start = time.perf_counter()
+    with _bar("collect") as bar:
+        task = bar.add_task("collect", total=pairs, info="")
+
+        def on_pair(frame: Any, scene: int) -> None:
+            counts["scenes"] += scene != counts["last"]
+            counts["last"] = scene
+            counts["flagged"] += frame.state.flag
+            done = bar.tasks[0].completed + 1
+            rate = done / max(time.perf_counter() - start, 1e-9)
+            info = (
+                f"scenes {counts['scenes']}  flagged {counts['flagged'] / done:.1%}"
+                f"  {rate:.0f} pairs/s"
+            )
+            bar.update(task, advance=1, info=info)
+
+        try:
+            manifest = run_collect(out, graph, pairs, options, chunk, on_pair)
+        except FileExistsError as exc:
+            raise _fail(str(exc)) from None
+    elapsed = time.perf_counter() - start
+    summary = {k: v for k, v in manifest.items() if k != "chunks"}
+    summary.update(chunks=len(manifest["chunks"]), seconds=round(elapsed, 1))
+    typer.echo(json.dumps(summary))
+
+
+@abstraction_app.command("train")
+def train(
+    data: Annotated[Path, typer.Option("--data", help="Data folder from `collect`.")],
+    out: Annotated[Path, typer.Option("--out", help="Checkpoint file to write (.pt).")],
+    epochs: Annotated[int, typer.Option("--epochs", min=1, help="Passes over the data.")] = 5,
+    augment: Annotated[
+        bool, typer.Option("--augment/--no-augment", help="Perlin noise + blur on batches.")
+    ] = True,
+    batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = 64,
+    lr: Annotated[float, typer.Option("--lr", min=0.0, help="Adam learning rate.")] = 1e-3,
+    width: Annotated[int, typer.Option("--width", min=1, help="Channels of the first stage.")] = 16,
+    held_out: Annotated[
+        float, typer.Option("--held-out", min=0.0, max=0.9, help="Fraction of scenes held out.")
+    ] = 0.1,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Split, init and noise seed.")] = 0,
+    device: DeviceOption = "auto",
+    threads: ThreadsOption = 0,
+) -> None:
+    """Train the side-view classifier (structure and flag heads, cross-entropy) on the
+    pairs outside the held-out scenes; prints one JSON summary."""
+    from services.abstraction.classifier import save_classifier
+    from services.abstraction.dataset import DataError, load_pairs
+    from services.abstraction.train import (
+        EpochRecord,
+        TrainOptions,
+        checkpoint_meta,
+        held_out_mask,
+        train_classifier,
+    )
+
+    dev = _torch(device, threads)
+    try:
+        pairs, manifest, graph = load_pairs(data)
+        options = TrainOptions(epochs, batch_size, lr, augment, held_out, seed, width)
+    except (DataError, ValueError) as exc:
+        raise _fail(str(exc)) from None
+    train_pairs = int((~held_out_mask(pairs.scenes, held_out, seed)).sum())
+    batches = -(-train_pairs // batch_size)
+    start = time.perf_counter()
+    with _bar("train") as bar:
+        task = bar.add_task("train", total=epochs * batches, info="")
+        last: dict[str, str] = {"epoch": ""}
+
+        def on_batch(epoch: int, done: int, loss: float) -> None:
+            info = f"epoch {epoch}/{epochs}  loss {loss:.3f}  {last['epoch']}"
+            bar.update(task, completed=(epoch - 1) * batches + done, info=info)
+
+        def on_epoch(r: EpochRecord) -> None:
+            held = "-" if r.held_out_accuracy is None else f"{r.held_out_accuracy:.2%}"
+            last["epoch"] = f"(epoch {r.epoch}: train {r.train_accuracy:.2%}, held-out {held})"
+            STDERR.print(f"epoch {r.epoch}: loss {r.loss:.4f}  {last['epoch']}  {r.seconds:.0f} s")
+
+        model, history = train_classifier(pairs, len(graph), options, dev, on_batch, on_epoch)
+    save_classifier(out, model, checkpoint_meta(manifest, options, history))
+    final = history[-1]
+    typer.echo(
+        json.dumps(
+            {
+                "checkpoint": str(out),
+                "pairs": len(pairs),
+                "options": asdict(options),
+                "held_out_accuracy": final.held_out_accuracy,
+                "train_accuracy": final.train_accuracy,
+                "seconds": round(time.perf_counter() - start, 1),
+            }
+        )
+    )
+
+
+@abstraction_app.command("eval")
+def evaluate(
+    data: Annotated[
+        Path,
+        typer.Option("--data", help="Data folder: the held-out scenes if trained on, else all."),
+    ],
+    ckpt: Annotated[Path, typer.Option("--ckpt", help="Classifier checkpoint from `train`.")],
+    noise: Annotated[
+        bool, typer.Option("--noise", help="Apply the training augmentation to the images.")
+    ] = False,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Report path stem (default: beside CKPT).")
+    ] = None,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Noise seed.")] = 0,
+    device: DeviceOption = "auto",
+    threads: ThreadsOption = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the whole report.")] = False,
+) -> None:
+    """Accuracy overall, per height and per structure, and the most-confused pairs;
+    writes STEM.json and STEM.png."""
+    from services.abstraction.classifier import load_classifier
+    from services.abstraction.dataset import DataError, load_pairs
+    from services.abstraction.evaluate import evaluate_classifier, write_report
+
+    dev = _torch(device, threads)
+    try:
+        pairs, manifest, graph = load_pairs(data)
+        model, meta = load_classifier(ckpt, dev)
+        if model.num_structures != len(graph):
+            raise ValueError(
+                f"{ckpt}: classifies {model.num_structures} structures, {data} has {len(graph)}"
+            )
+        report = evaluate_classifier(model, graph, pairs, manifest, meta, dev, noise, seed)
+    except (DataError, ValueError, FileNotFoundError) as exc:
+        raise _fail(str(exc)) from None
+    report = {"checkpoint": str(ckpt), "data": str(data), **report}
+    stem = out or ckpt.with_name(ckpt.stem + ("-eval-noise" if noise else "-eval"))
+    json_path, png_path = stem.with_suffix(".json"), stem.with_suffix(".png")
+    write_report(report, json_path, png_path)
+    if as_json:
+        typer.echo(json.dumps(report))
+        return
+    typer.echo(
+        f"{report['split']} pairs {report['pairs']}, {'noisy' if noise else 'clean'} images:"
+        f" accuracy {report['accuracy']:.2%} (structure {report['structure_accuracy']:.2%},"
+        f" flag {report['flag_accuracy']:.2%})"
+    )
+    for h, r in report["per_height"].items():
+        typer.echo(f"  height {h}: {r['accuracy']:.2%} of {r['pairs']}")
+    for c in report["confusions"][:5]:
+        typer.echo(f"  {c['true']} -> {c['predicted']}: {c['count']}")
+    typer.echo(f"wrote {json_path} and {png_path}")
+
+
+def learned_evaluation(
+    abstraction: str,
+    checkpoint: Path,
+    max_height: int | None,
+    goal_set: str | None,
+    trials: int,
+    num_envs: int,
+    seed: int,
+    device_name: str,
+    out: Path | None,
+    quiet: bool,
+    policy: str | None = None,
+) -> tuple[dict[str, Any], str]:
+    """`gspl eval --abstraction learned:CKPT`: the checkpoint's greedy policy over the goal
+    set twice on the same simulator seeds, with the privileged abstraction and acting with
+    the classifier (scored by the privileged one); writes privileged/ and learned/ reports
+    and comparison.json, returns (comparison, markdown)."""
+    from common.goal_graph import default_graph
+    from common.goal_sets import parse_goal_set
+    from common.model import torch_device
+    from services.abstraction.classifier import LearnedAbstraction, load_classifier
+    from services.actor.env import BlockEnv
+    from services.actor.evaluate import markdown_table, results_json, summary, write_report
+    from services.actor.learned_abstraction import LearnedAbstractionEnv, evaluate_learned
+    from services.local.evaluation import greedy_evaluation, policy_from_checkpoint
+
+    kind, _, classifier_path = abstraction.partition(":")
+    if kind != "learned" or not classifier_path:
+        raise ValueError(f"--abstraction must be privileged or learned:CKPT, got {abstraction!r}")
+    graph = default_graph()
+    device = torch_device(device_name)
+    model, cfg = policy_from_checkpoint(checkpoint, device)
+    if policy is not None:
+        if policy not in ("greedy", "final"):
+            raise ValueError(f"--policy must be greedy or final, got {policy!r}")
+        cfg = replace(cfg, eval=replace(cfg.eval, policy=policy))
+    net, _ = load_classifier(Path(classifier_path), device)
+    if net.num_structures != len(graph):
+        raise ValueError(
+            f"{classifier_path}: classifies {net.num_structures} structures, not {len(graph)}"
+        )
+    classifier = LearnedAbstraction(net, device)
+    goals = graph.end_goals(max_height) if max_height is not None else None
+    if goals is None:
+        goals = parse_goal_set(graph, goal_set or "")
+    privileged_envs = [BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(num_envs)]
+    learned_envs = [
+        LearnedAbstractionEnv(BlockEnv(graph, seed=seed + i, config=cfg.env), classifier)
+        for i in range(num_envs)
+    ]
+    try:
+        with _bar("eval", quiet) as bar:
+            task = bar.add_task("eval", total=2 * len(goals) * trials, info="privileged")
+            privileged = greedy_evaluation(
+                model,
+                graph,
+                cfg,
+                goals,
+                trials,
+                privileged_envs,
+                device,
+                lambda _: bar.advance(task),
+            )
+            bar.update(task, info="learned")
+            learned = greedy_evaluation(
+                model,
+                graph,
+                cfg,
+                goals,
+                trials,
+                learned_envs,
+                device,
+                lambda _: bar.advance(task),
+                run=evaluate_learned,
+            )
+    finally:
+        for env in [*privileged_envs, *learned_envs]:
+            env.close()
+    stats = {
+        field: sum(getattr(env.stats, field) for env in learned_envs)
+        for field in asdict(learned_envs[0].stats)
+    }
+    stats["agreement"] = round(stats["agreed"] / max(stats["readings"], 1), 4)
+    meta = {
+        "checkpoint": str(checkpoint),
+        "trials": trials,
+        "seed": seed,
+        "policy": cfg.eval.policy,
+    }
+    out_dir = out or checkpoint.parent.parent / "eval" / "abstraction"
+    write_report(privileged, {**meta, "abstraction": "privileged"}, out_dir / "privileged")
+    write_report(learned, {**meta, "abstraction": abstraction}, out_dir / "learned")
+    p, q = summary(privileged), summary(learned)
+    doc = {
+        **meta,
+        "classifier": classifier_path,
+        "privileged": results_json(privileged, {"abstraction": "privileged"}),
+        "learned": {**results_json(learned, {"abstraction": abstraction}), "acting": stats},
+        "drop": {
+            "success": round(p["success"] - q["success"], 4),
+            "progress": round(p["progress"] - q["progress"], 4),
+        },
+    }
+    (out_dir / "comparison.json").write_text(json.dumps(doc, indent=2) + "\n")
+    md = (
+        f"privileged abstraction: success {p['success']:.1%}, progress {p['progress']:.1%}\n"
+        f"learned abstraction:    success {q['success']:.1%}, progress {q['progress']:.1%}"
+        f" (drop {100 * doc['drop']['success']:.1f} points of success)\n"
+        f"classifier: {stats['agreement']:.1%} of {stats['readings']} readings agreed with the"
+        f" privileged abstraction; {stats['claimed']} episodes claimed, {stats['scored']}"
+        f" succeeded, {stats['refused_starts']} refused at reset\n\n"
+        f"## privileged\n\n{markdown_table(privileged)}\n## learned\n\n{markdown_table(learned)}"
+    )
+    return doc, md

@@ -1,0 +1,346 @@
+"""The learned abstraction: pair collection, the chunk format, the augmentation, the
+classifier's learning signal, and acting with a classifier scored by the privileged
+abstraction."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from common.augment import augment, batch_augmenter, perlin_noise
+from common.batch import TensorBatch
+from common.episode import quantize
+from common.goal_graph import AbstractState, default_graph
+from services.abstraction.classifier import load_classifier, save_classifier
+from services.abstraction.collect import CollectOptions, collect, scene_frames, shuffled_pairs
+from services.abstraction.dataset import (
+    MANIFEST,
+    DataError,
+    Pairs,
+    load_pairs,
+    read_chunk,
+    write_chunk,
+)
+from services.abstraction.train import TrainOptions, held_out_mask, train_classifier
+from services.actor.abstraction import touches_platform
+from services.actor.env import BlockEnv
+from services.actor.episode_loop import PolicyInput
+from services.actor.evaluate import evaluate
+from services.actor.learned_abstraction import LearnedAbstractionEnv, evaluate_learned
+from services.actor.oracle import Oracle, build_plan
+from services.methods import acting_rule
+
+GRAPH = default_graph()
+HM_MAX = 0.04  # heightmap range of Λ1
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+# --- collection --------------------------------------------------------------------------------
+
+
+def test_frames_are_side_views_with_the_privileged_state_of_their_scene() -> None:
+    options = CollectOptions(max_height=2, wrong_place_prob=0.5, yaw_noise_rad=0.05)
+    rng = np.random.default_rng(0)
+    states, xs = [], []
+    with BlockEnv(GRAPH, seed=1, reset_yaw_noise=options.yaw_noise_rad) as env:
+        for goal in GRAPH.goals(2)[::2]:
+            for frame in scene_frames(env, goal, rng, options):
+                assert frame.image.shape == (72, 72) and frame.image.dtype == np.float32
+                assert np.array_equal(frame.image, env.side_view())
+                assert frame.state == env.abstract_state()
+                states.append(frame.state)
+                xs += [p.position[0] for p in env.poses() if touches_platform(p)]
+    assert len(states) >= 24
+    assert states[0] == AbstractState(GRAPH.root, False)  # every scene starts at reset
+    assert any(s.flag for s in states), "misplacements give flagged states"
+    assert any(GRAPH.height(s.structure) == 2 for s in states)
+    assert np.ptp(xs) > 0.02  # the bottom layer is not always on the centre line
+
+
+def test_pairs_are_built_in_either_order() -> None:
+    goal = GRAPH.index("c_c,c_c")
+    rng = np.random.default_rng(0)
+    plans = [shuffled_pairs(GRAPH, build_plan(GRAPH, goal), rng) for _ in range(16)]
+    firsts = {(GRAPH.name(p[0].structure), p[0].side) for p in plans}
+    assert firsts == {("c__", "left"), ("__c", "right")}
+    assert {GRAPH.name(p[2].structure) for p in plans} == {"c_c,c__", "c_c,__c"}
+    assert all([t.structure for t in p][1::2] == [3, goal] for p in plans)
+
+
+def test_reset_yaw_noise_is_bounded_and_off_by_default() -> None:
+    goal = GRAPH.index("c_c,_b_")
+    with BlockEnv(GRAPH, seed=2) as plain, BlockEnv(GRAPH, seed=2, reset_yaw_noise=0.05) as noisy:
+        plain.reset(goal)
+        noisy.reset(goal)
+        assert all(np.allclose(p.rotation, np.eye(3)) for p in plain.poses())
+        yaws = [np.arctan2(p.rotation[1, 0], p.rotation[0, 0]) for p in noisy.poses()]
+    assert all(abs(y) <= 0.05 + 1e-6 for y in yaws) and any(abs(y) > 1e-3 for y in yaws)
+    with pytest.raises(ValueError, match="reset_yaw_noise"):
+        BlockEnv(GRAPH, reset_yaw_noise=-0.1)
+
+
+def test_collect_writes_chunks_that_load_back_as_recorded(tmp_path: Path) -> None:
+    seen: list[tuple[np.ndarray, AbstractState, int]] = []
+    manifest = collect(
+        tmp_path / "d",
+        GRAPH,
+        40,
+        CollectOptions(max_height=2, seed=3),
+        chunk=16,
+        on_pair=lambda f, scene: seen.append((f.image, f.state, scene)),
+    )
+    assert manifest["pairs"] == 40 and [c["pairs"] for c in manifest["chunks"]] == [16, 16, 8]
+    pairs, on_disk, graph = load_pairs(tmp_path / "d")
+    assert on_disk == manifest and len(graph) == len(GRAPH)
+    assert pairs.images.shape == (40, 72, 72) and pairs.images.dtype == np.uint8
+    assert np.array_equal(pairs.images, np.stack([quantize(s[0], 0.12) for s in seen]))
+    stored = zip(pairs.structures, pairs.flags, strict=True)
+    assert [AbstractState(int(s), bool(f)) for s, f in stored] == [s[1] for s in seen]
+    assert pairs.scenes.tolist() == [s[2] for s in seen]
+    with pytest.raises(FileExistsError):
+        collect(tmp_path / "d", GRAPH, 5, CollectOptions())
+
+
+# --- the chunk format --------------------------------------------------------------------------
+
+
+def _pairs(n: int) -> Pairs:
+    rng = np.random.default_rng(4)
+    return Pairs(
+        rng.integers(0, 256, (n, 72, 72), dtype=np.uint8),
+        rng.integers(0, 16, n).astype(np.int16),
+        rng.random(n) < 0.2,
+        np.arange(n, dtype=np.int32) // 3,
+    )
+
+
+def test_chunk_round_trip(tmp_path: Path) -> None:
+    pairs = _pairs(7)
+    write_chunk(tmp_path / "pairs-00000.npz", pairs)
+    back = read_chunk(tmp_path / "pairs-00000.npz", 7, len(GRAPH))
+    for name in ("images", "structures", "flags", "scenes"):
+        assert np.array_equal(getattr(back, name), getattr(pairs, name))
+        assert getattr(back, name).dtype == getattr(pairs, name).dtype
+
+
+@pytest.mark.parametrize(
+    ("field", "bad", "message"),
+    [
+        ("images", np.zeros((7, 72, 71), np.uint8), "images is uint8 \\(7, 72, 71\\)"),
+        ("images", np.zeros((7, 72, 72), np.float32), "images is float32"),
+        ("structures", np.zeros(7, np.int64), "structures is int64"),
+        ("flags", np.zeros(8, np.bool_), "flags is bool \\(8,\\)"),
+        ("scenes", np.array([None] * 7, dtype=object), "scenes is object"),
+        ("structures", np.full(7, 999, np.int16), "structures outside"),
+    ],
+)
+def test_a_tampered_chunk_is_refused(tmp_path: Path, field: str, bad: np.ndarray, message: str):
+    arrays = {n: getattr(_pairs(7), n) for n in ("images", "structures", "flags", "scenes")}
+    arrays[field] = bad
+    path = tmp_path / "pairs-00000.npz"
+    np.savez_compressed(path, **arrays)
+    with pytest.raises(DataError, match=message):
+        read_chunk(path, 7, len(GRAPH))
+
+
+def test_a_bad_manifest_is_refused(tmp_path: Path) -> None:
+    collect(tmp_path, GRAPH, 6, CollectOptions(max_height=1))
+    good = json.loads((tmp_path / MANIFEST).read_text())
+    edits = {
+        "image range": ({"image": {**good["image"], "max_m": 0.2}}, "image"),
+        "path in a chunk name": ({"chunks": [{"file": "../pairs-00000.npz", "pairs": 6}]}, "chunk"),
+        "count": ({"pairs": 7}, "sum over its chunks"),
+        "graph": ({"structures": 10}, "structures"),
+    }
+    for edit, match in edits.values():
+        (tmp_path / MANIFEST).write_text(json.dumps({**good, **edit}))
+        with pytest.raises(DataError, match=match):
+            load_pairs(tmp_path)
+    (tmp_path / MANIFEST).write_text(
+        json.dumps({**good, "chunks": [{**good["chunks"][0], "pairs": 5}], "pairs": 5})
+    )
+    with pytest.raises(DataError, match=r"\(5, 72, 72\)"):
+        load_pairs(tmp_path)
+
+
+# --- augmentation ------------------------------------------------------------------------------
+
+
+def test_perlin_noise_has_peak_magnitude_and_is_smooth() -> None:
+    g = torch.Generator().manual_seed(0)
+    noise = perlin_noise(16, (72, 72), g)
+    assert torch.allclose(noise.abs().amax(dim=(1, 2)), torch.full((16,), 0.05))
+    assert noise.mean().abs() < 0.01
+    assert (noise[:, 1:] - noise[:, :-1]).abs().max() < 0.02  # white noise would jump ~0.1
+    assert perlin_noise(2, (90, 90), g, magnitude=0.002).abs().max() <= 0.002 + 1e-7
+
+
+def test_blur_sigma_is_drawn_from_half_to_one_pixel() -> None:
+    impulses = torch.zeros(64, 1, 21, 21)
+    impulses[:, 0, 10, 10] = 1.0
+    blurred = augment(impulses, torch.Generator().manual_seed(1), magnitude=0.0)
+    offsets = (torch.arange(21.0) - 10) ** 2
+    sigmas = ((blurred[:, 0].sum(dim=1) * offsets).sum(dim=1)).sqrt()  # unit mass
+    assert torch.allclose(blurred.sum(dim=(1, 2, 3)), torch.ones(64), atol=1e-5)
+    assert sigmas.min() >= 0.45 and sigmas.max() <= 1.0  # a sampled 0.5 spreads as 0.46
+    assert sigmas.min() < 0.6 and sigmas.max() > 0.9
+
+
+def test_heightmap_augmenter_is_off_by_default_and_seeded_by_step() -> None:
+    hm = torch.full((4, 1, 90, 90), 0.5 * HM_MAX)  # flat: the blur alone changes nothing
+    batch = TensorBatch(hm, *([torch.zeros(1)] * 6), hm.clone(), *([torch.zeros(1)] * 3))
+    assert batch_augmenter(False, HM_MAX, 0)(batch, 5) is batch
+    on = batch_augmenter(True, HM_MAX, 0)
+    a, b, c = on(batch, 5), on(batch, 5), on(batch, 6)
+    assert torch.equal(a.heightmap, b.heightmap) and not torch.equal(a.heightmap, c.heightmap)
+    assert not torch.equal(a.heightmap, a.next_heightmap)
+    assert torch.equal(a.in_hand, batch.in_hand) and torch.equal(batch.heightmap, hm)
+    assert 0.5 * 0.05 * HM_MAX < (a.heightmap - hm).abs().max() <= 0.05 * HM_MAX + 1e-7
+
+
+# --- the classifier ----------------------------------------------------------------------------
+
+
+def test_classifier_learns_lambda1_side_views(tmp_path: Path) -> None:
+    collect(tmp_path / "d", GRAPH, 360, CollectOptions(max_height=1, wrong_place_prob=0.0, seed=5))
+    pairs, _, graph = load_pairs(tmp_path / "d")
+    options = TrainOptions(epochs=20, batch_size=16, held_out=0.25, seed=0, width=8, augment=False)
+    model, history = train_classifier(pairs, len(graph), options, torch.device("cpu"))
+    assert history[0].held_out_accuracy < 0.9 and history[-1].held_out_accuracy >= 0.95
+    held = held_out_mask(pairs.scenes, 0.25, 0)
+    assert set(pairs.scenes[held]).isdisjoint(pairs.scenes[~held])
+    save_classifier(tmp_path / "c.pt", model, {"note": "test"})
+    back, meta = load_classifier(tmp_path / "c.pt", torch.device("cpu"))
+    assert meta == {"note": "test"}
+    x = torch.rand(3, 1, 72, 72)
+    assert all(torch.equal(p, q) for p, q in zip(model.eval()(x), back(x), strict=True))
+    torch.save({"kind": "something else"}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a gspl-abstraction-classifier"):
+        load_classifier(tmp_path / "other.pt", torch.device("cpu"))
+
+
+def test_cli_collect_train_eval(tmp_path: Path) -> None:
+    from services.cli.main import app
+
+    runner = CliRunner()
+    data, ckpt = tmp_path / "d", tmp_path / "c.pt"
+    args = ["abstraction", "collect", "--out", str(data), "--pairs", "48", "--max-height", "1"]
+    assert runner.invoke(app, args).exit_code == 0
+    args = ["abstraction", "train", "--data", str(data), "--out", str(ckpt), "--epochs", "1"]
+    result = runner.invoke(app, [*args, "--width", "4", "--held-out", "0.3", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    args = ["abstraction", "eval", "--data", str(data), "--ckpt", str(ckpt), "--noise"]
+    result = runner.invoke(app, [*args, "--device", "cpu", "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output.strip().splitlines()[-1])
+    assert report["split"] == "held-out" and report["noise"] is True
+    assert sum(r["pairs"] for r in report["per_height"].values()) == report["pairs"]
+    assert (tmp_path / "c-eval-noise.png").stat().st_size > 0
+    bad = runner.invoke(app, ["abstraction", "eval", "--data", str(tmp_path), "--ckpt", str(ckpt)])
+    assert bad.exit_code == 2 and "not a data folder" in bad.output
+
+
+# --- acting with a classifier ------------------------------------------------------------------
+
+
+class RightClassifier:
+    """Reads the privileged abstraction of ``env``."""
+
+    def __init__(self, env: BlockEnv) -> None:
+        self.env = env
+
+    def predict(self, images: np.ndarray) -> list[AbstractState]:
+        return [self.env.abstract_state()] * len(images)
+
+
+class FixedClassifier:
+    """Always reads ``state``."""
+
+    def __init__(self, state: AbstractState) -> None:
+        self.state = state
+
+    def predict(self, images: np.ndarray) -> list[AbstractState]:
+        return [self.state] * len(images)
+
+
+class ClaimingClassifier:
+    """Always reads the episode's goal as built."""
+
+    def __init__(self, env: BlockEnv) -> None:
+        self.env = env
+
+    def predict(self, images: np.ndarray) -> list[AbstractState]:
+        return [AbstractState(self.env.goal, False)] * len(images)
+
+
+def _scripted(env: BlockEnv):
+    """A policy that builds the block its subgoal adds, with the oracle's pixels."""
+    bot = Oracle(env)
+
+    def choose(inputs: list[PolicyInput]) -> list[tuple[int, int]]:
+        (p,) = inputs
+        target = build_plan(GRAPH, p.goal)[-1]
+        if p.observation.holding:
+            return [bot.place_pixel(target)]
+        return [bot.pick_pixel(target.kind) or (0, 0)]
+
+    return choose
+
+
+GOALS = [GRAPH.index("c_c"), GRAPH.index("_b_")]
+
+
+def _run(classifier_for, trials: int = 2):
+    with BlockEnv(GRAPH, seed=7) as inner:
+        env = LearnedAbstractionEnv(inner, classifier_for(inner))
+        outcomes: list = []
+        results = evaluate_learned(
+            [env],
+            GRAPH,
+            GOALS,
+            trials,
+            _scripted(inner),
+            acting_rule("ours"),
+            on_episode=outcomes.append,
+            heightmap_max_m=HM_MAX,
+        )
+        return results, env.stats, outcomes
+
+
+def test_an_always_right_classifier_scores_as_the_privileged_abstraction() -> None:
+    with BlockEnv(GRAPH, seed=7) as env:
+        privileged = evaluate(
+            [env], GRAPH, GOALS, 2, _scripted(env), acting_rule("ours"), heightmap_max_m=HM_MAX
+        )
+    learned, stats, outcomes = _run(RightClassifier)
+    assert [(r.successes, r.progress_sum) for r in learned] == [
+        (r.successes, r.progress_sum) for r in privileged
+    ]
+    assert sum(r.successes for r in learned) == 4  # the scripted policy builds both goals
+    assert stats.agreed == stats.readings > 0 and stats.claimed == stats.scored == 4
+    assert all(o.success for o in outcomes)
+
+
+def test_a_wrong_classifier_fails_by_the_privileged_abstraction() -> None:
+    # It claims the goal at once, so each episode ends after its first place: that builds
+    # the brick but only one of the two cubes of c_c.
+    learned, stats, outcomes = _run(ClaimingClassifier, 1)
+    c_c, brick = learned
+    assert stats.claimed == 2 and stats.scored == 1 and stats.agreed < stats.readings
+    assert (c_c.successes, brick.successes) == (0, 1)
+    assert [o.steps for o in outcomes] == [2, 2]
+    assert [o.success for o in outcomes] == [False, True]
+    assert outcomes[0].progress == c_c.mean_progress < 1
+    # A flagged reading at reset has no plan: every trial fails before its first action.
+    learned, stats, outcomes = _run(lambda env: FixedClassifier(AbstractState(0, True)))
+    assert stats.refused_starts == 4 and outcomes == [None] * 4
+    assert all(r.successes == 0 and r.trials == 2 for r in learned)
