@@ -167,8 +167,8 @@ def plot_learning_curves(curves: Sequence[Curve], path: Path) -> Path:
                 )
             _panel(ax, f"Λ{h}: evaluation {key}", f"greedy {key}", row == 1)
     fig.suptitle(
-        "Learning curves: mean over seeds, band ± 1 std (population);"
-        " hollow points: not every run has reached them"
+        "Learning curves: mean over seeds, band ± 1 std (population)\n"
+        "hollow points: not every run has reached them"
     )
     fig.savefig(path, dpi=110)
     return path
