@@ -52,8 +52,9 @@ def test_each_method_trains_in_process(method: str, tmp_path: Path) -> None:
         assert set(np.unique(batch.reward)) <= {-1.0, 0.0}
         assert np.array_equal(batch.reward == 0.0, batch.done)
     if method == "curriculum":
-        goals = trainer.actor.goals
-        assert goals.level >= 1 and set(goals.level_goals()) <= set(goals.goals)
+        goals = trainer.actor.goals  # every goal of Λ1 (not only its end goals), by blocks
+        assert goals.goals == trainer.graph.goals(1) and len(goals.goals) == 4
+        assert goals.level_goals()[0] == trainer.graph.index("c__")
 
 
 @pytest.mark.timeout(240)

@@ -6,10 +6,8 @@ workspace) earns +i, any other step 0; reaching s_N is terminal. Trained with ga
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 from common.episode import Episode
-from common.goal_graph import AbstractState
+from common.goal_graph import AbstractState, GoalGraph
 from services.methods.base import Method, reached_at
 from services.planner.search import NoPathError
 
@@ -18,6 +16,10 @@ class Shaped(Method):
     """Reward shaped by the index of the planned subgoal reached."""
 
     name = "shaped"
+
+    def __init__(self, graph: GoalGraph, relabel_prob: float = 0.0) -> None:
+        super().__init__(graph, relabel_prob)
+        self._plans: dict[tuple[AbstractState, int], tuple[int, ...]] = {}
 
     def reward(self, episode: Episode, t: int, goal: int) -> tuple[float, bool]:
         """(+i at the plan's i-th structure else 0, terminal at the goal)."""
@@ -29,9 +31,11 @@ class Shaped(Method):
         index = path.index(state) + 1
         return float(index), index == len(path)
 
-    @lru_cache(maxsize=4096)  # noqa: B019 - one cache per method object, bounded
     def _plan(self, start: AbstractState, goal: int) -> tuple[int, ...]:
-        try:
-            return tuple(self.planner.plan(start, goal))
-        except NoPathError:
-            return ()
+        key = (start, goal)  # at most (structures x 2) x goals entries
+        if key not in self._plans:
+            try:
+                self._plans[key] = tuple(self.planner.plan(start, goal))
+            except NoPathError:
+                self._plans[key] = ()
+        return self._plans[key]
