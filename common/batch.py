@@ -6,11 +6,16 @@ message; the receiving side checks every name, dtype and shape and the value ran
 learner indexes with (actions inside the heightmap, finite bounded rewards, finite encodings),
 so a forged batch is refused with a message naming the field instead of failing in an
 update.
+
+A method with a meta-controller (h-DQN) adds a ``MetaBatch`` of subgoal choices, one per
+sampled episode, travelling as the ``meta_*`` arrays of the same message; its actions are
+checked against the meta-controller's output count.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 import torch
@@ -19,6 +24,29 @@ from common.episode import HEIGHTMAP_SIZE, IN_HAND_MAX_M, IN_HAND_SIZE, dequanti
 
 MAX_ABS_REWARD = 100.0
 """The largest |reward| a batch may carry (the shaped reward's path index stays far below)."""
+
+
+@dataclass
+class MetaBatch:
+    """Sampled subgoal choices of a meta-controller (M of them): from the abstract state
+    where a subgoal was chosen to the one where its attempt ended."""
+
+    state_goal: np.ndarray  # float32 (M, 2*state_size): encode_pair(state, end goal)
+    action: np.ndarray  # int64 (M,) the subgoal's position among the meta-controller's outputs
+    reward: np.ndarray  # float32 (M,) in 0..1: the episode's outcome
+    done: np.ndarray  # bool (M,) the episode ended there: no bootstrapping
+    next_state_goal: np.ndarray  # float32 (M, 2*state_size)
+
+
+@dataclass
+class MetaTensors:
+    """A MetaBatch on a device."""
+
+    state_goal: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    done: torch.Tensor
+    next_state_goal: torch.Tensor
 
 
 @dataclass
@@ -36,6 +64,7 @@ class Batch:
     next_in_hand: np.ndarray
     next_holding: np.ndarray
     next_state_goal: np.ndarray  # encode_pair(state_{t+1}, label)
+    meta: MetaBatch | None = None  # the meta-controller's transitions (h-DQN only)
 
 
 @dataclass
@@ -53,6 +82,7 @@ class TensorBatch:
     next_in_hand: torch.Tensor
     next_holding: torch.Tensor
     next_state_goal: torch.Tensor
+    meta: MetaTensors | None = None
 
 
 def batch_to_tensors(batch: Batch, device: torch.device, heightmap_max_m: float) -> TensorBatch:
@@ -68,6 +98,11 @@ def batch_to_tensors(batch: Batch, device: torch.device, heightmap_max_m: float)
     def image(a: np.ndarray, max_m: float) -> torch.Tensor:
         return plain(dequantize(a, max_m)).unsqueeze(1)
 
+    meta = None
+    if batch.meta is not None:
+        meta = MetaTensors(
+            **{f.name: plain(getattr(batch.meta, f.name)) for f in fields(MetaBatch)}
+        )
     return TensorBatch(
         heightmap=image(batch.heightmap, heightmap_max_m),
         in_hand=image(batch.in_hand, IN_HAND_MAX_M),
@@ -80,10 +115,14 @@ def batch_to_tensors(batch: Batch, device: torch.device, heightmap_max_m: float)
         next_in_hand=image(batch.next_in_hand, IN_HAND_MAX_M),
         next_holding=plain(batch.next_holding),
         next_state_goal=plain(batch.next_state_goal),
+        meta=meta,
     )
 
 
-BATCH_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(Batch))
+BATCH_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(Batch) if f.name != "meta")
+META_PREFIX = "meta_"
+META_FIELDS: tuple[str, ...] = tuple(META_PREFIX + f.name for f in fields(MetaBatch))
+"""The wire names of a MetaBatch's arrays."""
 
 
 def _spec(state_size: int) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
@@ -108,16 +147,25 @@ def _spec(state_size: int) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
 
 
 def batch_to_arrays(batch: Batch) -> dict[str, np.ndarray]:
-    """The arrays of a Batch by field name (no copies)."""
-    return {name: getattr(batch, name) for name in BATCH_FIELDS}
+    """The arrays of a Batch by field name, a MetaBatch's prefixed ``meta_`` (no copies)."""
+    arrays = {name: getattr(batch, name) for name in BATCH_FIELDS}
+    if batch.meta is not None:
+        for f in fields(MetaBatch):
+            arrays[META_PREFIX + f.name] = getattr(batch.meta, f.name)
+    return arrays
 
 
-def batch_from_arrays(arrays: dict[str, np.ndarray], state_size: int) -> Batch:
-    """A Batch from a SampleBatch's arrays; raises ValueError naming the first bad field."""
-    missing = [name for name in BATCH_FIELDS if name not in arrays]
+def batch_from_arrays(
+    arrays: dict[str, np.ndarray], state_size: int, meta_actions: int = 0
+) -> Batch:
+    """A Batch from a SampleBatch's arrays; raises ValueError naming the first bad field.
+    With ``meta_actions`` > 0 the ``meta_*`` arrays must be there, with actions below it;
+    without, they must not."""
+    expected = BATCH_FIELDS + (META_FIELDS if meta_actions else ())
+    missing = [name for name in expected if name not in arrays]
     if missing:
         raise ValueError(f"batch lacks array {missing[0]!r}")
-    extra = sorted(set(arrays) - set(BATCH_FIELDS))
+    extra = sorted(set(arrays) - set(expected))
     if extra:
         raise ValueError(f"batch holds unknown array {extra[0]!r}")
     size = arrays["reward"].shape[0] if arrays["reward"].ndim == 1 else -1
@@ -140,4 +188,38 @@ def batch_from_arrays(arrays: dict[str, np.ndarray], state_size: int) -> Batch:
     for name in ("state_goal", "next_state_goal"):
         if not np.isfinite(arrays[name]).all():
             raise ValueError(f"batch {name!r} holds non-finite values")
-    return Batch(**{name: arrays[name] for name in BATCH_FIELDS})
+    meta = _meta_from_arrays(arrays, state_size, meta_actions) if meta_actions else None
+    return Batch(**{name: arrays[name] for name in BATCH_FIELDS}, meta=meta)
+
+
+def _meta_from_arrays(arrays: dict[str, Any], state_size: int, meta_actions: int) -> MetaBatch:
+    """The MetaBatch of a SampleBatch's ``meta_*`` arrays, every value checked."""
+    reward = arrays["meta_reward"]
+    size = reward.shape[0] if reward.ndim == 1 else -1
+    if size < 1:
+        raise ValueError(
+            f"batch 'meta_reward' must have shape (M,) with M >= 1, got {reward.shape}"
+        )
+    sg = (np.dtype(np.float32), (2 * state_size,))
+    spec = {
+        "meta_state_goal": sg,
+        "meta_action": (np.dtype(np.int64), ()),
+        "meta_reward": (np.dtype(np.float32), ()),
+        "meta_done": (np.dtype(np.bool_), ()),
+        "meta_next_state_goal": sg,
+    }
+    for name, (dtype, trailing) in spec.items():
+        arr = arrays[name]
+        if arr.dtype != dtype:
+            raise ValueError(f"batch {name!r} has dtype {arr.dtype}, expected {dtype}")
+        if arr.shape != (size, *trailing):
+            raise ValueError(f"batch {name!r} has shape {arr.shape}, expected {(size, *trailing)}")
+    action = arrays["meta_action"]
+    if action.min() < 0 or action.max() >= meta_actions:
+        raise ValueError(f"batch 'meta_action' holds a subgoal outside 0..{meta_actions - 1}")
+    if not (np.isfinite(reward).all() and reward.min() >= 0 and reward.max() <= 1):
+        raise ValueError("batch 'meta_reward' holds values outside 0..1")
+    for name in ("meta_state_goal", "meta_next_state_goal"):
+        if not np.isfinite(arrays[name]).all():
+            raise ValueError(f"batch {name!r} holds non-finite values")
+    return MetaBatch(**{f.name: arrays[META_PREFIX + f.name] for f in fields(MetaBatch)})

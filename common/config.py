@@ -29,10 +29,14 @@ METHOD_DEFAULTS: dict[str, tuple[float, float]] = {
     "neighbor": (1.0, 0.8),
     "shaped": (0.9, 0.0),
     "curriculum": (1.0, 0.0),
+    "hdqn": (1.0, 0.0),
 }
 """``run.method`` choices (``services.methods`` implements one module per name), each with
 the discount and relabelling probability it trains with when ``learner.gamma`` and
 ``replay.relabel_prob`` are left at 0 (the paper's values)."""
+META_CONTROLLER_METHODS = frozenset({"hdqn"})
+"""Methods whose subgoals come from a learned meta-controller (``QNetwork.meta``) that the
+learner trains beside the Q-maps, instead of from the planner."""
 TRAIN_GOALS = ("end_goals", "all_goals")
 """``run.train_goals``: training end goals drawn from Λ_h's end goals (the paper's text)
 or from every goal of height <= h (the reference's UVFA)."""
@@ -44,7 +48,7 @@ class RunConfig:
 
     name: str = "local"
     seed: int = 0
-    method: str = "ours"  # ours | uvfa | her | neighbor | shaped | curriculum
+    method: str = "ours"  # ours | uvfa | her | neighbor | shaped | curriculum | hdqn
     train_goals: str = "end_goals"  # end_goals: Λ_h's end goals | all_goals: every goal <= h
     max_height: int = 5  # Λ_h: end goals of max height h, 1..5
     env_steps: int = 250_000  # total environment steps; 0 = derived: 50_000 * max_height
@@ -76,6 +80,7 @@ class PolicyConfig:
     noise_std_start: float = 0.5  # Gaussian noise on the Q-map at eps = 1
     noise_std_end: float = 0.05  # ... and at eps = 0
     random_pixel_prob: float = 0.01  # times eps: probability of a uniformly random pixel
+    meta_eps_min: float = 0.1  # hdqn: the meta-controller explores at max(eps, this)
     subgoal_max_steps: int = 4  # m
     novelty_eps: bool = False  # explore only on subgoals holding a novel object
 
@@ -104,6 +109,7 @@ class LearnerConfig:
     publish_every_updates: int = 50  # updates between the weights actors act with
     checkpoint_every_s: float = 300.0
     heightmap_augment: bool = False  # Perlin noise + blur on sampled heightmaps (common.augment)
+    meta_gamma: float = 0.9  # hdqn: the meta-controller's discount per subgoal choice
 
 
 @dataclass
@@ -298,6 +304,11 @@ def validate(cfg: Config) -> None:
             problems.append(
                 f"env.max_settle_steps: must be >= env.settle_steps ({cfg.env.settle_steps!r}), "
                 f"got {cfg.env.max_settle_steps!r}"
+            )
+        if cfg.run.init_from and cfg.run.method in META_CONTROLLER_METHODS:
+            problems.append(
+                f"run.init_from: not supported with run.method {cfg.run.method!r} (its "
+                "meta-controller chooses among the graph's goals, which a new graph changes)"
             )
     if problems:
         raise ConfigError("; ".join(problems))
@@ -543,6 +554,7 @@ _RULES: dict[str, Rule] = {
     "policy.noise_std_start": _at_least(0),
     "policy.noise_std_end": _at_least(0),
     "policy.random_pixel_prob": _PROBABILITY,
+    "policy.meta_eps_min": _PROBABILITY,
     "policy.subgoal_max_steps": _positive,
     "policy.novelty_eps": lambda v: None,
     "model.width": _positive,
@@ -559,6 +571,7 @@ _RULES: dict[str, Rule] = {
     "learner.publish_every_updates": _positive,
     "learner.checkpoint_every_s": _positive,
     "learner.heightmap_augment": lambda v: None,
+    "learner.meta_gamma": _PROBABILITY,
     "replay.capacity_episodes": _positive,
     "replay.priority_exponent": _PROBABILITY,
     "replay.importance_exponent": _PROBABILITY,

@@ -23,6 +23,12 @@ reference implementation and has 10,293,218 parameters for the 157-entry state:
   64->32 (@90); then two 1x1 heads 32->1, the pick map (channel 0) and the place map
   (channel 1); the holding flag selects the head.
 
+With ``meta_actions`` > 0 (h-DQN) the network also holds the meta-controller ``meta``: a
+two-layer MLP from the state+goal encoding (the current state and the end goal) through
+one hidden ReLU layer of 256 (times the width) to one Q-value per subgoal it may choose.
+It is a submodule so that published weights, checkpoints and evaluation carry it; the
+Q-maps do not depend on it.
+
 A residual block is 3x3 conv, ReLU, 3x3 conv, plus the input (or its 1x1 projection when
 the channel count changes), then ReLU. Both MLPs end in a ReLU. The first heightmap conv,
 the in-hand convs, the MLPs and the heads have biases; the UNet body has none, and there
@@ -117,16 +123,24 @@ class QNetwork(nn.Module):
     ``init`` the initialisation (``INITIALISATIONS``); see ``Config.model``."""
 
     @classmethod
-    def from_config(cls, state_size: int, model: ModelConfig) -> QNetwork:
-        """The network a run's resolved ``model`` section describes."""
-        return cls(state_size, model.width, model.heightmap_max_m, model.init)
+    def from_config(cls, state_size: int, model: ModelConfig, meta_actions: int = 0) -> QNetwork:
+        """The network a run's resolved ``model`` section describes (``meta_actions``: see
+        ``common.network.build_network``)."""
+        return cls(state_size, model.width, model.heightmap_max_m, model.init, meta_actions)
 
     def __init__(
-        self, state_size: int, width: float, heightmap_max_m: float, init: str = "xavier"
+        self,
+        state_size: int,
+        width: float,
+        heightmap_max_m: float,
+        init: str = "xavier",
+        meta_actions: int = 0,
     ) -> None:
         super().__init__()
         if state_size < 1:
             raise ValueError(f"state_size must be >= 1, got {state_size}")
+        if meta_actions < 0:
+            raise ValueError(f"meta_actions must be >= 0, got {meta_actions}")
         if width <= 0:
             raise ValueError(f"width must be > 0, got {width}")
         if not heightmap_max_m > 0:
@@ -170,6 +184,11 @@ class QNetwork(nn.Module):
         self.dec1 = ResidualBlock(c32 + c32, c32)  # 90
         self.pick_head = nn.Conv2d(c32, 1, 1)
         self.place_head = nn.Conv2d(c32, 1, 1)
+        self.meta_actions = meta_actions
+        if meta_actions:
+            self.meta = nn.Sequential(
+                nn.Linear(sg_in, c256), nn.ReLU(), nn.Linear(c256, meta_actions)
+            )
         _initialise(self, init)
         self.to(memory_format=torch.channels_last)
 
@@ -209,6 +228,18 @@ class QNetwork(nn.Module):
         if holding.shape != (maps.shape[0],):
             raise ValueError(f"holding must have shape ({maps.shape[0]},), got {holding.shape}")
         return maps[torch.arange(maps.shape[0], device=maps.device), holding.long()]
+
+    def meta_q(self, state_goal: torch.Tensor) -> torch.Tensor:
+        """(B, meta_actions) meta-controller Q-values of ``state_goal`` (B, 2*state_size):
+        the encoding of the current state and the end goal."""
+        if not self.meta_actions:
+            raise ValueError("this network has no meta-controller (meta_actions = 0)")
+        if tuple(state_goal.shape[1:]) != (2 * self.state_size,):
+            raise ValueError(
+                f"state_goal must have shape (B, {2 * self.state_size}), "
+                f"got {tuple(state_goal.shape)}"
+            )
+        return self.meta(state_goal)
 
     def _check_inputs(
         self, heightmap: torch.Tensor, in_hand: torch.Tensor, state_goal: torch.Tensor

@@ -6,7 +6,7 @@ a run (actors, replay, learner, evaluation) encodes states over the same structu
 
 from __future__ import annotations
 
-from common.config import Config
+from common.config import META_CONTROLLER_METHODS, Config
 from common.goal_graph import GoalGraph, novel_graph
 from common.goal_sets import parse_goal_set
 
@@ -27,3 +27,12 @@ def evaluation_goals(graph: GoalGraph, cfg: Config) -> list[int]:
     """The goals a run is evaluated on: ``run.goal_set``, else the end goals of Λ_h."""
     goals = run_goal_set(graph, cfg)
     return graph.end_goals(cfg.run.max_height) if goals is None else goals
+
+
+def meta_subgoals(graph: GoalGraph, cfg: Config) -> list[int]:
+    """The subgoals a meta-controller method (h-DQN) chooses among, in the order of the
+    meta-controller's outputs: every goal structure of height <= ``run.max_height``, the
+    same abstract states the planner's subgoals come from. Empty for the other methods."""
+    if cfg.run.method not in META_CONTROLLER_METHODS:
+        return []
+    return graph.goals(cfg.run.max_height)

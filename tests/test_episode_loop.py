@@ -160,3 +160,43 @@ def test_training_episodes_draw_from_lambda_h_with_the_run_settings():
         envs, GRAPH, PLANNER, cfg, UniformGoals(GRAPH.end_goals(2), np.random.default_rng(4)), ours
     )
     assert [again(0).end_goal for _ in range(40)] == [e.end_goal for e in episodes]
+
+
+class ScriptedSubgoals:
+    """A subgoal source that hands out the named subgoals in order."""
+
+    def __init__(self, *names: str) -> None:
+        self.names = list(names)
+        self.asked: list[AbstractState] = []
+
+    def next_subgoal(self, state: AbstractState, end_goal: int) -> int:
+        self.asked.append(state)
+        return idx(self.names.pop(0))
+
+
+def test_hdqn_hands_a_timed_out_subgoal_to_the_next_choice():
+    # _r_ is chosen and missed for m = 4 steps; then _b_ is chosen and reached; then the
+    # end goal is chosen and built, two steps later.
+    script = [hold("___"), put("___")] * 2 + [hold("___"), put("_b_"), hold("_b_"), put("_b_,_r_")]
+    subgoals = ScriptedSubgoals("_r_", "_b_", "_b_,_r_")
+    ep = SubgoalEpisode(
+        ScriptedEnv(script),
+        GRAPH,
+        subgoals,
+        idx("_b_,_r_"),
+        acting_rule("hdqn"),
+        max_height=2,
+        heightmap_max_m=0.07,
+    )
+    inputs, outcome = [], None
+    while outcome is None:
+        inputs.append(ep.policy_input())
+        outcome = ep.advance(1, 2)
+    assert outcome.success and outcome.steps == 8
+    assert [GRAPH.name(p.goal) for p in inputs] == ["_r_"] * 4 + ["_b_"] * 2 + ["_b_,_r_"] * 2
+    assert outcome.subgoal_results == [
+        (idx("_r_"), False),
+        (idx("_b_"), True),
+        (idx("_b_,_r_"), True),
+    ]
+    assert [GRAPH.name(s.structure) for s in subgoals.asked] == ["___", "___", "_b_"]

@@ -11,7 +11,7 @@ from common.config import METHOD_DEFAULTS, load_config
 from common.episode import Episode
 from common.goal_graph import default_graph
 from services.methods import METHOD_CLASSES, build_method, method_class, training_goals
-from services.methods.base import END_GOAL_ACTING, SUBGOAL_ACTING
+from services.methods.base import END_GOAL_ACTING, META_ACTING, SUBGOAL_ACTING
 from services.methods.curriculum import CurriculumGoals
 from services.methods.her import Her
 from services.methods.neighbor import Neighbor
@@ -82,7 +82,9 @@ def test_the_registry_is_the_config_s_method_list() -> None:
     for name, cls in METHOD_CLASSES.items():
         assert cls.name == name
     assert method_class("ours").acting == SUBGOAL_ACTING
-    assert {method_class(m).acting for m in METHOD_DEFAULTS if m != "ours"} == {END_GOAL_ACTING}
+    assert method_class("hdqn").acting == META_ACTING
+    others = {method_class(m).acting for m in METHOD_DEFAULTS if m not in ("ours", "hdqn")}
+    assert others == {END_GOAL_ACTING}
 
 
 @pytest.mark.parametrize(

@@ -33,6 +33,11 @@ TINY = [
 CLUSTER_STEPS = 60  # past the smoke preset's learning_starts (40)
 
 
+def records(run: RunDir) -> list[dict]:
+    """The run's metrics records."""
+    return [json.loads(line) for line in run.metrics.read_text().splitlines() if line]
+
+
 @pytest.mark.parametrize("method", list(METHOD_DEFAULTS))
 def test_each_method_trains_in_process(method: str, tmp_path: Path) -> None:
     cfg = load_config("smoke", overrides=[*TINY, f"run.method={method}"])
@@ -51,6 +56,10 @@ def test_each_method_trains_in_process(method: str, tmp_path: Path) -> None:
     else:
         assert set(np.unique(batch.reward)) <= {-1.0, 0.0}
         assert np.array_equal(batch.reward == 0.0, batch.done)
+    assert (batch.meta is not None) == (method == "hdqn")
+    if method == "hdqn":  # the meta-controller's choices come with the batch and are learned
+        assert batch.meta.action.shape == (256,) and set(np.unique(batch.meta.reward)) <= {0, 1}
+        assert any(r.get("losses/meta_loss") is not None for r in records(trainer.run))
     if method == "curriculum":
         goals = trainer.actor.goals  # every goal of Λ1 (not only its end goals), by blocks
         assert goals.goals == trainer.graph.goals(1) and len(goals.goals) == 4
@@ -75,5 +84,7 @@ def test_each_method_trains_through_the_cluster(method: str, tmp_path: Path) -> 
     assert summary["env_steps"] >= CLUSTER_STEPS and summary["updates"] > 0
     assert "eval/success" in summary
     assert load_config(None, run.config).run.method == method
+    if method == "hdqn":
+        assert any(r.get("losses/meta_loss") is not None for r in records(run))
     for name in ("actor-0", "learner-0", "replay-0"):
         assert "Traceback" not in (run.path / "logs" / f"{name}.log").read_text(), name

@@ -27,7 +27,8 @@ import torch
 
 from common.config import Config
 from common.goal_graph import GoalGraph
-from common.model import QNetwork, load_weights
+from common.model import load_weights
+from common.network import build_network
 from common.run_graph import run_graph
 from common.schedule import epsilon_schedule
 from common.wire import EpisodeMessage, WeightsMessage
@@ -36,7 +37,6 @@ from services.actor.episode_loop import EpisodeOutcome, PolicyInput
 from services.actor.episode_pool import EpisodePool, training_episodes
 from services.actor.policy import Policy, novelty_exploration
 from services.methods import build_method, training_goals
-from services.planner.search import Planner
 
 
 @dataclass(frozen=True)
@@ -74,15 +74,15 @@ class ActorLoop:
         self.cfg, self.actor_id = cfg, actor_id
         self.graph = graph or run_graph(cfg)
         self.seeds = actor_seeds(cfg.run.seed, actor_id, cfg.env.num_envs)
-        self.model = QNetwork.from_config(self.graph.state_size, cfg.model)
+        self.model = build_network(self.graph, cfg)
         self.model.requires_grad_(False)
         self.policy = Policy(self.model, self.graph, torch.device("cpu"), cfg.policy)
-        self.planner = Planner(self.graph)
         self.schedule = epsilon_schedule(cfg)
         self.goal_rng = np.random.default_rng(self.seeds.goals)
         self.method = build_method(self.graph, cfg)
         self.goals = self.method.goal_sampler(training_goals(self.graph, cfg), self.goal_rng)
         self.policy_rng = np.random.default_rng(self.seeds.policy)
+        self.subgoals = self.method.subgoal_source(self.model, self.epsilon, self.policy_rng)
         self.version = -1
         self.env_steps = 0
         self._report = (0, 0)  # (the run's env steps at replay's last report, ours then)
@@ -112,7 +112,7 @@ class ActorLoop:
         """One action in every environment: (env steps taken, episodes that finished)."""
         if self._pool is None:
             start = training_episodes(
-                self.envs, self.graph, self.planner, self.cfg, self.goals, self.method.acting
+                self.envs, self.graph, self.subgoals, self.cfg, self.goals, self.method.acting
             )
             self._pool = EpisodePool(len(self.envs), start)
         steps, outcomes = self._pool.step(self._choose)

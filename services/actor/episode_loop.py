@@ -7,10 +7,11 @@ goal is reached. The loop is a small state machine (``policy_input`` then
 ``advance``) so that a trainer can batch the action choice of several environments.
 
 The method's ``ActingRule`` says what the policy is conditioned on: the current subgoal
-(``ours``: a subgoal not reached in ``m`` steps fails the episode) or the end goal
-(UVFA and its kin: no subgoal termination; the episode runs until the end goal or the
-step limit). Either way every step records the subgoal the planner proposes, so
-replay can label a step by subgoal or by end goal.
+(``ours``: a subgoal not reached in ``m`` steps fails the episode; h-DQN: it hands over to
+the next subgoal) or the end goal (UVFA and its kin: no subgoal termination; the episode
+runs until the end goal or the step limit). Either way every step records the subgoal
+proposed, so replay can label a step by subgoal or by end goal. Subgoals come from a
+``SubgoalSource``: the planner, or h-DQN's meta-controller.
 """
 
 from __future__ import annotations
@@ -28,8 +29,8 @@ from common.episode import (
     quantize,
 )
 from common.goal_graph import AbstractState, GoalGraph
-from services.methods import ActingRule
-from services.planner.search import NoPathError, Planner
+from services.methods import ActingRule, SubgoalSource
+from services.planner.search import NoPathError
 
 
 class Env(Protocol):
@@ -125,7 +126,7 @@ class SubgoalEpisode:
         self,
         env: Env,
         graph: GoalGraph,
-        planner: Planner,
+        planner: SubgoalSource,
         end_goal: int,
         acting: ActingRule,
         subgoal_max_steps: int = 4,
@@ -174,9 +175,12 @@ class SubgoalEpisode:
         if subgoal_reached:
             self._results.append((self._subgoal, True))
             return self._next_subgoal()
-        if self.acting.subgoal_timeout_fails and self._subgoal_steps >= self.subgoal_max_steps:
+        timeout = self.acting.subgoal_timeout
+        if self._subgoal_steps >= self.subgoal_max_steps and timeout != "continue":
             self._results.append((self._subgoal, False))
-            return self._finish(False)
+            if timeout == "fail":
+                return self._finish(False)
+            return self._next_subgoal()
         if not self.acting.follows_subgoals and not self._obs.holding:
             return self._replan()
         return None

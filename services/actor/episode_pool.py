@@ -7,8 +7,7 @@ from collections.abc import Callable, Sequence
 from common.config import Config
 from common.goal_graph import GoalGraph
 from services.actor.episode_loop import Env, EpisodeOutcome, PolicyInput, SubgoalEpisode
-from services.methods import ActingRule, GoalSampler
-from services.planner.search import Planner
+from services.methods import ActingRule, GoalSampler, SubgoalSource
 
 Choose = Callable[[Sequence[PolicyInput]], Sequence[tuple[int, int]]]
 """Maps the inputs of every active episode to one pixel action each."""
@@ -20,19 +19,19 @@ StartEpisode = Callable[[int], SubgoalEpisode | None]
 def training_episodes(
     envs: Sequence[Env],
     graph: GoalGraph,
-    planner: Planner,
+    subgoals: SubgoalSource,
     cfg: Config,
     goals: GoalSampler,
     acting: ActingRule,
 ) -> StartEpisode:
     """Starts, on environment ``i``, an episode acting by ``acting`` towards an end goal
-    drawn from ``goals``; never runs dry."""
+    drawn from ``goals``, its subgoals from ``subgoals``; never runs dry."""
 
     def start(i: int) -> SubgoalEpisode:
         return SubgoalEpisode(
             envs[i],
             graph,
-            planner,
+            subgoals,
             goals.draw(),
             acting,
             cfg.policy.subgoal_max_steps,

@@ -11,7 +11,7 @@ from typing import Any
 from common.goal_graph import GoalGraph
 from services.actor.episode_loop import Env, SubgoalEpisode
 from services.actor.episode_pool import Choose, EpisodePool
-from services.methods import ActingRule
+from services.methods import ActingRule, SubgoalSource
 from services.planner.search import Planner
 
 
@@ -47,12 +47,14 @@ def evaluate(
     on_episode: Any = None,
     *,
     heightmap_max_m: float,
+    subgoals: SubgoalSource | None = None,
 ) -> list[GoalResult]:
-    """Run ``trials`` episodes per goal with ``choose`` (greedy for a real evaluation);
-    episode records store heightmaps over 0..``heightmap_max_m`` metres."""
+    """Run ``trials`` episodes per goal with ``choose`` (greedy for a real evaluation),
+    subgoals from ``subgoals`` (default: the planner); episode records store heightmaps
+    over 0..``heightmap_max_m`` metres."""
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
-    planner = Planner(graph)
+    planner = subgoals or Planner(graph)
     max_height = max(graph.height(g) for g in goals)
     jobs = [g for g in goals for _ in range(trials)][::-1]
     results = {g: GoalResult(g, graph.name(g), 0, 0, 0.0) for g in goals}

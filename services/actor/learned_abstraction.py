@@ -25,7 +25,7 @@ from services.actor.env import BlockEnv
 from services.actor.episode_loop import EpisodeOutcome, SubgoalEpisode, reached
 from services.actor.episode_pool import Choose
 from services.actor.evaluate import GoalResult
-from services.methods import ActingRule
+from services.methods import ActingRule, SubgoalSource
 from services.planner.search import NoPathError, Planner
 
 
@@ -104,13 +104,15 @@ def evaluate_learned(
     on_episode: Callable[[EpisodeOutcome | None], None] | None = None,
     *,
     heightmap_max_m: float,
+    subgoals: SubgoalSource | None = None,
 ) -> list[GoalResult]:
     """``evaluate`` acting with the classifiers of ``envs`` and scoring success and progress
     with the privileged abstraction; ``on_episode`` gets each rescored outcome (None for a
-    trial refused at reset). Each env's ``stats`` count what its classifier did."""
+    trial refused at reset). Each env's ``stats`` count what its classifier did; subgoals
+    come from ``subgoals`` (default: the planner)."""
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
-    planner = Planner(graph)
+    planner = subgoals or Planner(graph)
     max_height = max(graph.height(g) for g in goals)
     jobs = [g for g in goals for _ in range(trials)][::-1]
     results = {g: GoalResult(g, graph.name(g), 0, 0, 0.0) for g in goals}

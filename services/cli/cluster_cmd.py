@@ -180,15 +180,13 @@ def up(
 def _check_init_from(cfg: Config) -> None:
     """Refuse (exit 2) a ``run.init_from`` checkpoint the learner could not start from,
     before any process is started."""
-    from common.model import QNetwork
+    from common.network import build_network
     from common.run_graph import run_graph
     from services.learner.transfer import init_from_checkpoint
 
     graph = run_graph(cfg)
     try:
-        init_from_checkpoint(
-            QNetwork.from_config(graph.state_size, cfg.model), cfg.run.init_from, cfg, graph
-        )
+        init_from_checkpoint(build_network(graph, cfg), cfg.run.init_from, cfg, graph)
     except (ValueError, FileNotFoundError) as exc:
         raise _fail(str(exc)) from None
 

@@ -8,6 +8,12 @@ The loss is the mean squared TD error; every gradient element is clamped to
 ``+-grad_clamp`` before the Adam step; the target network is a hard copy of the online
 one after every ``target_update_period`` optimizer steps.
 
+A batch that carries a meta-controller's transitions (h-DQN, ``TensorBatch.meta``) also
+trains the network's ``meta`` MLP by double DQN over its subgoal values, with discount
+``meta_gamma``, in float32: its mean squared TD error is added to the loss, so one
+backward pass, one clamp and one Adam step cover both, and the hard target copy includes
+it.
+
 ``precision = "bf16"`` runs the three forward passes (and so the backward) under
 bfloat16 autocast; weights, Adam state, the TD target and the loss stay float32. On
 CPUs with AMX or AVX-512 BF16 this roughly halves the cost of an update.
@@ -30,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from common.batch import TensorBatch
+from common.batch import MetaTensors, TensorBatch
 from common.config import LearnerConfig
 
 
@@ -86,6 +92,8 @@ class DDQNLearner:
                 f"gamma must be in (0, 1], got {config.gamma} (learner.gamma 0 stands for the "
                 "method's discount: resolve the config first)"
             )
+        if not 0 <= config.meta_gamma <= 1:
+            raise ValueError(f"meta_gamma must be in [0, 1], got {config.meta_gamma}")
         if config.grad_clamp <= 0:
             raise ValueError(f"grad_clamp must be > 0, got {config.grad_clamp}")
         if config.precision not in PRECISIONS:
@@ -145,6 +153,11 @@ class DDQNLearner:
         else:
             loss = torch.mean(weights * (q_taken - target) ** 2)
         self.last_td_errors = (q_taken - target).detach().abs()
+        figures: dict[str, float | int] = {"loss": float(loss.detach())}
+        if batch.meta is not None:
+            meta_loss, meta_q = self._meta_loss(batch.meta)
+            figures.update(meta_loss=float(meta_loss.detach()), meta_q_mean=meta_q)
+            loss = loss + meta_loss
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         clamp = self.config.grad_clamp
@@ -159,10 +172,24 @@ class DDQNLearner:
         if self.updates % self.config.target_update_period == 0:
             self.sync_target()
         return {
-            "loss": float(loss.detach()),
+            **figures,
             "q_mean": float(q_taken.detach().mean()),
             "target_syncs": self.target_syncs,
         }
+
+    def _meta_loss(self, meta: MetaTensors) -> tuple[torch.Tensor, float]:
+        """The meta-controller's mean squared double-DQN error and its mean Q(s, g)."""
+        with torch.no_grad():
+            target = td_target(
+                meta.reward,
+                meta.done,
+                self.online.meta_q(meta.next_state_goal),
+                self.target.meta_q(meta.next_state_goal),
+                self.config.meta_gamma,
+            )
+        q = self.online.meta_q(meta.state_goal)
+        taken = q.gather(1, meta.action[:, None]).squeeze(1)
+        return F.mse_loss(taken, target), float(taken.detach().mean())
 
     def sync_target(self) -> None:
         """Hard copy of the online weights into the target network."""

@@ -19,7 +19,7 @@ import copy
 import json
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from torch import nn
@@ -61,11 +61,15 @@ class RunRecorder:
         self.eval_every = every
         self.next_eval: int | None = None
         self.losses: list[float] = []
+        self.meta_losses: list[float] = []
         self._eval_thread: threading.Thread | None = None
 
-    def add_loss(self, loss: float) -> None:
-        """Remember one update's TD loss for the next record's mean."""
-        self.losses.append(loss)
+    def add_update(self, info: Mapping[str, float | int]) -> None:
+        """Remember one update's TD losses (``DDQNLearner.update``'s figures) for the next
+        record's means."""
+        self.losses.append(float(info["loss"]))
+        if "meta_loss" in info:
+            self.meta_losses.append(float(info["meta_loss"]))
 
     def tick(self, status: RunStatus, learner: DDQNLearner) -> dict[str, Any] | None:
         """Log and evaluate when due; returns the record written, if any."""
@@ -109,15 +113,16 @@ class RunRecorder:
             "charts/updates_per_env_step": round(self._ratio(learner, status.env_steps), 4),
             "charts/success_rate": _fraction(status.recent_success),
             "charts/progress": _fraction(status.recent_progress),
-            "losses/td_loss": round(sum(self.losses) / len(self.losses), 6)
-            if self.losses
-            else None,
+            "losses/td_loss": _mean(self.losses),
             "goals/attempts": dict(status.goal_attempts),
             "goals/successes": dict(status.goal_successes),
             "subgoals/attempts": dict(status.subgoal_attempts),
             "subgoals/successes": dict(status.subgoal_successes),
         }
+        if self.meta_losses:
+            record["losses/meta_loss"] = _mean(self.meta_losses)
         self.losses.clear()
+        self.meta_losses.clear()
         self.last_log_steps = status.env_steps
         self.run.log(record)
         return record
@@ -189,3 +194,7 @@ class RunRecorder:
 
 def _fraction(value: float) -> float | None:
     return None if value < 0 else round(value, 4)
+
+
+def _mean(values: list[float]) -> float | None:
+    return round(sum(values) / len(values), 6) if values else None

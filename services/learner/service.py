@@ -48,7 +48,7 @@ from common.bus import Keys
 from common.config import Config, config_to_dict
 from common.goal_graph import GoalGraph
 from common.metrics import LearnerMetrics
-from common.model import QNetwork
+from common.network import build_network
 from common.run_dir import RunDir
 from common.run_secret import RunKey
 from common.wire import (
@@ -104,7 +104,8 @@ class LearnerService:
         self.keys = Keys(run.name)
         self.state_size = graph.state_size
         torch.manual_seed(cfg.run.seed)
-        network = QNetwork.from_config(graph.state_size, cfg.model)
+        network = build_network(graph, cfg)
+        self.meta_actions = network.meta_actions
         resuming = run.latest_checkpoint.exists()
         init = None
         if cfg.run.init_from and not resuming:
@@ -218,7 +219,7 @@ class LearnerService:
                 )
                 if message.request_id != request_id:
                     raise ValueError(f"reply to request {message.request_id}, not {request_id}")
-                batch = batch_from_arrays(message.arrays, self.state_size)
+                batch = batch_from_arrays(message.arrays, self.state_size, self.meta_actions)
             except (WireError, ValueError):
                 self.metrics.malformed.inc()
                 outcome = "malformed"
@@ -303,7 +304,7 @@ class LearnerService:
             if batch is not None:
                 syncs = self.learner.target_syncs
                 info = self.learner.update(self.augment(batch, self.learner.updates))
-                self.recorder.add_loss(float(info["loss"]))
+                self.recorder.add_update(info)
                 self.metrics.updates.inc()
                 self.metrics.loss.set(float(info["loss"]))
                 self.metrics.target_syncs.inc(self.learner.target_syncs - syncs)

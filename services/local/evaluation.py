@@ -13,14 +13,15 @@ from common.config import Config, config_from_dict
 from common.episode import check_heightmap_range
 from common.goal_graph import GoalGraph
 from common.model import QNetwork
+from common.network import build_network
 from common.run_dir import RunDir
-from common.run_graph import evaluation_goals
+from common.run_graph import evaluation_goals, run_graph
 from services.actor.env import BlockEnv
 from services.actor.episode_loop import Env, EpisodeOutcome, PolicyInput
 from services.actor.evaluate import GoalResult, evaluate, summary, write_report
 from services.actor.policy import Policy
 from services.learner.checkpoint import read_checkpoint
-from services.methods import acting_rule
+from services.methods import build_method
 
 EVAL_SEED_OFFSET = 500
 """Evaluation simulators are seeded ``run.seed * 1000 + EVAL_SEED_OFFSET + i``."""
@@ -40,7 +41,12 @@ def policy_from_checkpoint(path: Path, device: torch.device) -> tuple[QNetwork, 
             f"{path}: the checkpoint records no model.heightmap_max_m (it predates recorded "
             "heightmap ranges); its inputs cannot be reproduced"
         )
-    model = QNetwork.from_config(state_size, cfg.model)
+    model = build_network(run_graph(cfg), cfg)
+    if model.state_size != state_size:
+        raise ValueError(
+            f"{path}: the checkpoint's states have {state_size} entries; its config's graph "
+            f"(run.objects {cfg.run.objects!r}) has {model.state_size}"
+        )
     try:
         model.load_state_dict(weights)
     except (RuntimeError, TypeError) as exc:
@@ -71,16 +77,18 @@ def greedy_evaluation(
         return policy.choose(inputs, eps, rng)
 
     check_heightmap_range(model.heightmap_max_m, max(graph.height(g) for g in goals))
+    method = build_method(graph, cfg)
     return run(
         envs,
         graph,
         goals,
         trials,
         choose,
-        acting_rule(cfg.run.method),
+        method.acting,
         cfg.policy.subgoal_max_steps,
         on_episode,
         heightmap_max_m=model.heightmap_max_m,
+        subgoals=method.subgoal_source(model, lambda: None, rng),
     )
 
 

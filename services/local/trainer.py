@@ -31,7 +31,8 @@ from common.augment import batch_augmenter
 from common.batch import Batch, TensorBatch, batch_to_tensors
 from common.config import Config, config_to_dict, dump_toml
 from common.goal_graph import GoalGraph
-from common.model import QNetwork, torch_device
+from common.model import torch_device
+from common.network import build_network
 from common.run_dir import RunDir
 from common.run_graph import run_graph
 from common.schedule import LinearSchedule
@@ -58,7 +59,7 @@ class LocalTrainer:
         self.device = torch_device(cfg.run.device)
         self.graph: GoalGraph = run_graph(cfg)
         torch.manual_seed(cfg.run.seed)  # the learner service seeds its network the same way
-        network = QNetwork.from_config(self.graph.state_size, cfg.model)
+        network = build_network(self.graph, cfg)
         init = None
         if cfg.run.init_from and not resume:
             init = init_from_checkpoint(network, cfg.run.init_from, cfg, self.graph)
@@ -137,7 +138,7 @@ class LocalTrainer:
                 info = self._update(size)
             except Refused as refused:
                 return refused.reason == "finished"
-            self.recorder.add_loss(float(info["loss"]))
+            self.recorder.add_update(info)
             if self.learner.updates % every == 0:
                 self._publish()
 

@@ -9,8 +9,15 @@ from __future__ import annotations
 
 from common.config import Config
 from common.goal_graph import GoalGraph
-from services.methods.base import ActingRule, GoalSampler, Method, training_goals
+from services.methods.base import (
+    ActingRule,
+    GoalSampler,
+    Method,
+    SubgoalSource,
+    training_goals,
+)
 from services.methods.curriculum import Curriculum
+from services.methods.hdqn import Hdqn
 from services.methods.her import Her
 from services.methods.neighbor import Neighbor
 from services.methods.ours import Ours
@@ -18,10 +25,18 @@ from services.methods.shaped import Shaped
 from services.methods.uvfa import Uvfa
 
 METHOD_CLASSES: dict[str, type[Method]] = {
-    cls.name: cls for cls in (Ours, Uvfa, Her, Neighbor, Shaped, Curriculum)
+    cls.name: cls for cls in (Ours, Uvfa, Her, Neighbor, Shaped, Curriculum, Hdqn)
 }
 
-__all__ = ["ActingRule", "GoalSampler", "Method", "acting_rule", "build_method", "training_goals"]
+__all__ = [
+    "ActingRule",
+    "GoalSampler",
+    "Method",
+    "SubgoalSource",
+    "acting_rule",
+    "build_method",
+    "training_goals",
+]
 
 
 def method_class(name: str) -> type[Method]:
@@ -40,4 +55,4 @@ def acting_rule(name: str) -> ActingRule:
 
 def build_method(graph: GoalGraph, cfg: Config) -> Method:
     """The run's method (``run.method``) over ``graph``, with its relabelling probability."""
-    return method_class(cfg.run.method)(graph, cfg.replay.relabel_prob)
+    return method_class(cfg.run.method).from_config(graph, cfg)

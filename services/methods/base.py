@@ -4,40 +4,66 @@ on, which goal replay trains each sampled step towards, and that step's reward.
 A method is one module holding one ``Method`` subclass; ``services.methods`` registers
 it by name (the names ``run.method`` accepts are ``common.config.METHOD_DEFAULTS``). The
 hooks are used identically by ``gspl train`` and the cluster: the actor loop draws end
-goals from ``goal_sampler`` and steps episodes under ``acting``; replay calls ``label``
-and ``reward`` for every sampled transition.
+goals from ``goal_sampler``, steps episodes under ``acting`` and takes their subgoals from
+``subgoal_source`` (the planner, or a learned meta-controller); replay ``check``s every
+episode it stores, calls ``label`` and ``reward`` for every sampled transition and adds
+the ``meta_batch`` a meta-controller learns from.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
+from common.batch import MetaBatch
 from common.config import Config
 from common.episode import Episode
-from common.goal_graph import GoalGraph
+from common.goal_graph import AbstractState, GoalGraph
+from common.model import QNetwork
 from common.run_graph import run_goal_set
 from services.planner.search import Planner
+
+SUBGOAL_TIMEOUTS = ("fail", "continue", "next")
+"""What a subgoal not reached within ``m`` steps does: ends the episode in failure, is
+ignored (the episode goes on to its step limit), or hands over to the next subgoal."""
 
 
 @dataclass(frozen=True)
 class ActingRule:
-    """How an episode runs. ``follows_subgoals``: the policy is conditioned on the planner's
+    """How an episode runs. ``follows_subgoals``: the policy is conditioned on the current
     subgoal, and an unreachable end goal ends the episode (else on the end goal, the
-    subgoal only recorded). ``subgoal_timeout_fails``: a subgoal not reached within ``m``
-    steps ends the episode in failure (else the episode goes on to its step limit)."""
+    subgoal only recorded). ``subgoal_timeout``: one of ``SUBGOAL_TIMEOUTS``."""
 
     follows_subgoals: bool
-    subgoal_timeout_fails: bool
+    subgoal_timeout: str
+
+    def __post_init__(self) -> None:
+        if self.subgoal_timeout not in SUBGOAL_TIMEOUTS:
+            raise ValueError(
+                f"subgoal_timeout must be one of {SUBGOAL_TIMEOUTS}, got {self.subgoal_timeout!r}"
+            )
 
 
-SUBGOAL_ACTING = ActingRule(follows_subgoals=True, subgoal_timeout_fails=True)
+SUBGOAL_ACTING = ActingRule(follows_subgoals=True, subgoal_timeout="fail")
 """Algorithm 1 of the paper."""
-END_GOAL_ACTING = ActingRule(follows_subgoals=False, subgoal_timeout_fails=False)
+END_GOAL_ACTING = ActingRule(follows_subgoals=False, subgoal_timeout="continue")
 """A goal-conditioned agent aimed at the end goal for the whole episode (UVFA and kin)."""
+META_ACTING = ActingRule(follows_subgoals=True, subgoal_timeout="next")
+"""h-DQN: the policy pursues the chosen subgoal for at most ``m`` steps, reached or not,
+and then the next subgoal is chosen; the episode runs until the end goal or its limit."""
+
+Explore = Callable[[], float | None]
+"""The exploration rate of the next subgoal choice; None chooses greedily."""
+
+
+class SubgoalSource(Protocol):
+    """Gives the subgoal to pursue next (``Planner`` is one; it raises NoPathError when
+    the end goal cannot be reached)."""
+
+    def next_subgoal(self, state: AbstractState, end_goal: int) -> int: ...
 
 
 class GoalSampler(Protocol):
@@ -111,9 +137,29 @@ class Method:
         self.graph, self.relabel_prob = graph, relabel_prob
         self.planner = Planner(graph)
 
+    @classmethod
+    def from_config(cls, graph: GoalGraph, cfg: Config) -> Method:
+        """The method as a run's resolved config sets it up."""
+        return cls(graph, cfg.replay.relabel_prob)
+
     def goal_sampler(self, goals: Sequence[int], rng: np.random.Generator) -> GoalSampler:
         """Draws training end goals from ``goals`` (``training_goals``)."""
         return UniformGoals(goals, rng)
+
+    def subgoal_source(
+        self, model: QNetwork, explore: Explore, rng: np.random.Generator
+    ) -> SubgoalSource:
+        """Where episodes take their subgoals: the goal graph's planner."""
+        return self.planner
+
+    def check(self, episode: Episode) -> None:
+        """Raise ValueError naming what the method cannot learn from in ``episode`` (the
+        store has checked every index against the graph)."""
+
+    def meta_batch(self, episodes: Sequence[Episode], rng: np.random.Generator) -> MetaBatch | None:
+        """The meta-controller's transitions to go with a batch drawn from ``episodes``:
+        none without a meta-controller."""
+        return None
 
     def label(self, episode: Episode, t: int, rng: np.random.Generator) -> int:
         """The goal step ``t`` is trained towards: the episode's end goal."""

@@ -5,8 +5,9 @@ paper's rule); a store built with ``StepPriorities`` can instead draw steps by
 priority (``sample_prioritized``, with importance weights). The goal a step is trained
 towards and its reward come from the run's method (``services.methods``: ``label``, e.g.
 the subgoal pursued at that step for ``ours``, a relabelled goal for ``her``; ``reward``,
-the paper's -1 per step and 0 on reaching the label, or the shaped reward). Pure logic:
-no threads, no I/O.
+the paper's -1 per step and 0 on reaching the label, or the shaped reward). A method with
+a meta-controller adds its subgoal choices drawn from the batch's episodes
+(``Method.meta_batch``). Pure logic: no threads, no I/O.
 """
 
 from __future__ import annotations
@@ -83,6 +84,7 @@ class ReplayStore:
                 f"episode actions hold a pixel outside 0..{HEIGHTMAP_SIZE - 1} "
                 f"(range {actions.min()}..{actions.max()})"
             )
+        self.method.check(episode)
 
     def add(self, episode: Episode) -> None:
         """Store an episode (``check``ed first), evicting the oldest when full."""
@@ -171,4 +173,5 @@ class ReplayStore:
             next_in_hand=obs(nxt, "in_hands"),
             next_holding=obs(nxt, "holding"),
             next_state_goal=pairs(nxt),
+            meta=self.method.meta_batch(picked, self.rng),
         )
