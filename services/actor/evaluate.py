@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from common.goal_graph import GoalGraph
-from services.actor.episode_loop import Env, SubgoalEpisode
-from services.actor.episode_pool import Choose, EpisodePool
+from services.actor.episode_loop import Env, EpisodeOutcome, SubgoalEpisode
+from services.actor.episode_pool import Choose
 from services.methods import ActingRule, SubgoalSource
-from services.planner.search import Planner
+from services.planner.search import NoPathError, Planner
 
 
 @dataclass
@@ -36,6 +36,11 @@ class GoalResult:
         return self.progress_sum / self.trials if self.trials else 0.0
 
 
+Score = Callable[[int, int, EpisodeOutcome | None], tuple[bool, float]]
+"""(environment index, goal, outcome) -> the trial's (success, progress); the outcome is
+None for a trial whose start had no subgoal to pursue."""
+
+
 def evaluate(
     envs: Sequence[Env],
     graph: GoalGraph,
@@ -44,14 +49,17 @@ def evaluate(
     choose: Choose,
     acting: ActingRule,
     subgoal_max_steps: int = 4,
-    on_episode: Any = None,
+    on_episode: Callable[[EpisodeOutcome | None], None] | None = None,
     *,
     heightmap_max_m: float,
     subgoals: SubgoalSource | None = None,
+    score: Score | None = None,
 ) -> list[GoalResult]:
     """Run ``trials`` episodes per goal with ``choose`` (greedy for a real evaluation),
     subgoals from ``subgoals`` (default: the planner); episode records store heightmaps
-    over 0..``heightmap_max_m`` metres."""
+    over 0..``heightmap_max_m`` metres. A trial whose start has no path to its goal
+    fails at once. ``score`` judges each trial (default: the episode's own success and
+    progress); ``on_episode`` gets each outcome as scored (None for a refused start)."""
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
     planner = subgoals or Planner(graph)
@@ -59,30 +67,49 @@ def evaluate(
     jobs = [g for g in goals for _ in range(trials)][::-1]
     results = {g: GoalResult(g, graph.name(g), 0, 0, 0.0) for g in goals}
 
-    def start(i: int) -> SubgoalEpisode | None:
-        if not jobs:
-            return None
-        return SubgoalEpisode(
-            envs[i],
-            graph,
-            planner,
-            jobs.pop(),
-            acting,
-            subgoal_max_steps,
-            max_height,
-            heightmap_max_m=heightmap_max_m,
-        )
+    def record(i: int, goal: int, outcome: EpisodeOutcome | None) -> None:
+        if score is not None:
+            success, progress = score(i, goal, outcome)
+        elif outcome is None:
+            success, progress = False, envs[i].progress(goal)
+        else:
+            success, progress = outcome.success, outcome.progress
+        result = results[goal]
+        result.trials += 1
+        result.successes += int(success)
+        result.progress_sum += progress
+        if on_episode is not None:
+            on_episode(
+                None if outcome is None else replace(outcome, success=success, progress=progress)
+            )
 
-    pool = EpisodePool(len(envs), start)
-    while pool.active:
-        _, finished = pool.step(choose)
-        for outcome in finished:
-            result = results[outcome.episode.end_goal]
-            result.trials += 1
-            result.successes += int(outcome.success)
-            result.progress_sum += outcome.progress
-            if on_episode is not None:
-                on_episode(outcome)
+    def start(i: int) -> SubgoalEpisode | None:
+        while jobs:
+            goal = jobs.pop()
+            try:
+                return SubgoalEpisode(
+                    envs[i],
+                    graph,
+                    planner,
+                    goal,
+                    acting,
+                    subgoal_max_steps,
+                    max_height,
+                    heightmap_max_m=heightmap_max_m,
+                )
+            except NoPathError:
+                record(i, goal, None)
+        return None
+
+    episodes = [start(i) for i in range(len(envs))]
+    while any(ep is not None for ep in episodes):
+        live = [(i, ep) for i, ep in enumerate(episodes) if ep is not None]
+        actions = choose([ep.policy_input() for _, ep in live])
+        for (i, ep), (px, py) in zip(live, actions, strict=True):
+            outcome = ep.advance(int(px), int(py))
+            if outcome is not None:
+                record(i, ep.end_goal, outcome)
+                episodes[i] = start(i)
     return [results[g] for g in goals]
 
 

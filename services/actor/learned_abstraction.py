@@ -14,7 +14,7 @@ reading at reset has no plan to its goal (a flagged or unrelated structure) fail
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -22,11 +22,10 @@ import numpy as np
 from common.episode import Observation
 from common.goal_graph import AbstractState, GoalGraph
 from services.actor.env import BlockEnv
-from services.actor.episode_loop import EpisodeOutcome, SubgoalEpisode, reached
+from services.actor.episode_loop import EpisodeOutcome, reached
 from services.actor.episode_pool import Choose
-from services.actor.evaluate import GoalResult
+from services.actor.evaluate import GoalResult, evaluate
 from services.methods import ActingRule, SubgoalSource
-from services.planner.search import NoPathError, Planner
 
 
 class StateClassifier(Protocol):
@@ -108,55 +107,27 @@ def evaluate_learned(
 ) -> list[GoalResult]:
     """``evaluate`` acting with the classifiers of ``envs`` and scoring success and progress
     with the privileged abstraction; ``on_episode`` gets each rescored outcome (None for a
-    trial refused at reset). Each env's ``stats`` count what its classifier did; subgoals
-    come from ``subgoals`` (default: the planner)."""
-    if trials < 1:
-        raise ValueError(f"trials must be >= 1, got {trials}")
-    planner = subgoals or Planner(graph)
-    max_height = max(graph.height(g) for g in goals)
-    jobs = [g for g in goals for _ in range(trials)][::-1]
-    results = {g: GoalResult(g, graph.name(g), 0, 0, 0.0) for g in goals}
+    trial refused at reset). Each env's ``stats`` count what its classifier did."""
 
-    def score(env: LearnedAbstractionEnv, goal: int, outcome: EpisodeOutcome | None) -> None:
-        success, progress = env.scored_success(goal), env.progress(goal)
-        result = results[goal]
-        result.trials += 1
-        result.successes += success
-        result.progress_sum += progress
+    def score(i: int, goal: int, outcome: EpisodeOutcome | None) -> tuple[bool, float]:
+        env = envs[i]
+        success = env.scored_success(goal)
         env.stats.episodes += 1
         env.stats.claimed += outcome is not None and outcome.success
         env.stats.scored += success
         env.stats.refused_starts += outcome is None
-        if on_episode is not None:
-            on_episode(
-                None if outcome is None else replace(outcome, success=success, progress=progress)
-            )
+        return success, env.progress(goal)
 
-    def start(i: int) -> SubgoalEpisode | None:
-        while jobs:
-            goal = jobs.pop()
-            try:
-                return SubgoalEpisode(
-                    envs[i],
-                    graph,
-                    planner,
-                    goal,
-                    acting,
-                    subgoal_max_steps,
-                    max_height,
-                    heightmap_max_m=heightmap_max_m,
-                )
-            except NoPathError:
-                score(envs[i], goal, None)
-        return None
-
-    episodes = [start(i) for i in range(len(envs))]
-    while any(ep is not None for ep in episodes):
-        live = [(i, ep) for i, ep in enumerate(episodes) if ep is not None]
-        actions = choose([ep.policy_input() for _, ep in live])
-        for (i, ep), (px, py) in zip(live, actions, strict=True):
-            outcome = ep.advance(int(px), int(py))
-            if outcome is not None:
-                score(envs[i], ep.end_goal, outcome)
-                episodes[i] = start(i)
-    return [results[g] for g in goals]
+    return evaluate(
+        envs,
+        graph,
+        goals,
+        trials,
+        choose,
+        acting,
+        subgoal_max_steps,
+        on_episode,
+        heightmap_max_m=heightmap_max_m,
+        subgoals=subgoals,
+        score=score,
+    )

@@ -62,7 +62,7 @@ def greedy_evaluation(
     trials: int,
     envs: Sequence[Env],
     device: torch.device,
-    on_episode: Callable[[EpisodeOutcome], None] | None = None,
+    on_episode: Callable[[EpisodeOutcome | None], None] | None = None,
     run: Callable[..., list[GoalResult]] = evaluate,
 ) -> list[GoalResult]:
     """Run the evaluation policy over ``goals``, ``trials`` episodes each: ``eval.policy``
