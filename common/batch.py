@@ -15,7 +15,6 @@ checked against the meta-controller's output count.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Any
 
 import numpy as np
 import torch
@@ -125,7 +124,11 @@ META_FIELDS: tuple[str, ...] = tuple(META_PREFIX + f.name for f in fields(MetaBa
 """The wire names of a MetaBatch's arrays."""
 
 
-def _spec(state_size: int) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
+Spec = dict[str, tuple[np.dtype, tuple[int, ...]]]
+"""dtype and trailing shape of arrays by name."""
+
+
+def _spec(state_size: int) -> Spec:
     """dtype and trailing shape of every field."""
     hm = (np.dtype(np.uint8), (HEIGHTMAP_SIZE, HEIGHTMAP_SIZE))
     ih = (np.dtype(np.uint8), (IN_HAND_SIZE, IN_HAND_SIZE))
@@ -168,38 +171,22 @@ def batch_from_arrays(
     extra = sorted(set(arrays) - set(expected))
     if extra:
         raise ValueError(f"batch holds unknown array {extra[0]!r}")
-    size = arrays["reward"].shape[0] if arrays["reward"].ndim == 1 else -1
-    if size < 1:
-        raise ValueError(
-            f"batch 'reward' must have shape (B,) with B >= 1, got {arrays['reward'].shape}"
-        )
-    for name, (dtype, trailing) in _spec(state_size).items():
-        arr = arrays[name]
-        if arr.dtype != dtype:
-            raise ValueError(f"batch {name!r} has dtype {arr.dtype}, expected {dtype}")
-        if arr.shape != (size, *trailing):
-            raise ValueError(f"batch {name!r} has shape {arr.shape}, expected {(size, *trailing)}")
+    _check_layout(arrays, _spec(state_size), "reward", "B")
     action = arrays["action"]
     if action.min() < 0 or action.max() >= HEIGHTMAP_SIZE:
         raise ValueError(f"batch 'action' holds a pixel outside 0..{HEIGHTMAP_SIZE - 1}")
     reward = arrays["reward"]
     if not (np.isfinite(reward).all() and np.abs(reward).max() <= MAX_ABS_REWARD):
         raise ValueError(f"batch 'reward' holds values outside -{MAX_ABS_REWARD}..{MAX_ABS_REWARD}")
-    for name in ("state_goal", "next_state_goal"):
-        if not np.isfinite(arrays[name]).all():
-            raise ValueError(f"batch {name!r} holds non-finite values")
+    _check_finite(arrays, ("state_goal", "next_state_goal"))
     meta = _meta_from_arrays(arrays, state_size, meta_actions) if meta_actions else None
     return Batch(**{name: arrays[name] for name in BATCH_FIELDS}, meta=meta)
 
 
-def _meta_from_arrays(arrays: dict[str, Any], state_size: int, meta_actions: int) -> MetaBatch:
+def _meta_from_arrays(
+    arrays: dict[str, np.ndarray], state_size: int, meta_actions: int
+) -> MetaBatch:
     """The MetaBatch of a SampleBatch's ``meta_*`` arrays, every value checked."""
-    reward = arrays["meta_reward"]
-    size = reward.shape[0] if reward.ndim == 1 else -1
-    if size < 1:
-        raise ValueError(
-            f"batch 'meta_reward' must have shape (M,) with M >= 1, got {reward.shape}"
-        )
     sg = (np.dtype(np.float32), (2 * state_size,))
     spec = {
         "meta_state_goal": sg,
@@ -208,18 +195,35 @@ def _meta_from_arrays(arrays: dict[str, Any], state_size: int, meta_actions: int
         "meta_done": (np.dtype(np.bool_), ()),
         "meta_next_state_goal": sg,
     }
+    _check_layout(arrays, spec, "meta_reward", "M")
+    action = arrays["meta_action"]
+    if action.min() < 0 or action.max() >= meta_actions:
+        raise ValueError(f"batch 'meta_action' holds a subgoal outside 0..{meta_actions - 1}")
+    reward = arrays["meta_reward"]
+    if not (np.isfinite(reward).all() and reward.min() >= 0 and reward.max() <= 1):
+        raise ValueError("batch 'meta_reward' holds values outside 0..1")
+    _check_finite(arrays, ("meta_state_goal", "meta_next_state_goal"))
+    return MetaBatch(**{f.name: arrays[META_PREFIX + f.name] for f in fields(MetaBatch)})
+
+
+def _check_layout(arrays: dict[str, np.ndarray], spec: Spec, leading: str, rows: str) -> None:
+    """Every array of ``spec`` has its dtype and (N, *trailing) shape, N >= 1 being the
+    length of the 1-D array ``leading`` (``rows`` names N in the message)."""
+    first = arrays[leading]
+    size = first.shape[0] if first.ndim == 1 else -1
+    if size < 1:
+        raise ValueError(
+            f"batch {leading!r} must have shape ({rows},) with {rows} >= 1, got {first.shape}"
+        )
     for name, (dtype, trailing) in spec.items():
         arr = arrays[name]
         if arr.dtype != dtype:
             raise ValueError(f"batch {name!r} has dtype {arr.dtype}, expected {dtype}")
         if arr.shape != (size, *trailing):
             raise ValueError(f"batch {name!r} has shape {arr.shape}, expected {(size, *trailing)}")
-    action = arrays["meta_action"]
-    if action.min() < 0 or action.max() >= meta_actions:
-        raise ValueError(f"batch 'meta_action' holds a subgoal outside 0..{meta_actions - 1}")
-    if not (np.isfinite(reward).all() and reward.min() >= 0 and reward.max() <= 1):
-        raise ValueError("batch 'meta_reward' holds values outside 0..1")
-    for name in ("meta_state_goal", "meta_next_state_goal"):
+
+
+def _check_finite(arrays: dict[str, np.ndarray], names: tuple[str, ...]) -> None:
+    for name in names:
         if not np.isfinite(arrays[name]).all():
             raise ValueError(f"batch {name!r} holds non-finite values")
-    return MetaBatch(**{f.name: arrays[META_PREFIX + f.name] for f in fields(MetaBatch)})

@@ -25,12 +25,13 @@ reference implementation and has 10,293,218 parameters for the 157-entry state:
 
 With ``meta_actions`` > 0 (h-DQN) the network also holds the meta-controller ``meta``: a
 two-layer MLP from the state+goal encoding (the current state and the end goal) through
-one hidden ReLU layer of 256 (times the width) to one Q-value per subgoal it may choose.
+one hidden ReLU layer of 256 (times the width) to one Q-value per subgoal it may choose
+(a plain Linear output; PyTorch's default initialisation, drawn after every other layer's).
 It is a submodule so that published weights, checkpoints and evaluation carry it; the
 Q-maps do not depend on it.
 
 A residual block is 3x3 conv, ReLU, 3x3 conv, plus the input (or its 1x1 projection when
-the channel count changes), then ReLU. Both MLPs end in a ReLU. The first heightmap conv,
+the channel count changes), then ReLU. Both state+goal MLPs end in a ReLU. The first heightmap conv,
 the in-hand convs, the MLPs and the heads have biases; the UNet body has none, and there
 are no normalisation layers. Every conv weight is Xavier-normal and every conv bias zero;
 the Linear layers keep PyTorch's default initialisation (as the reference does). Weights
@@ -184,12 +185,12 @@ class QNetwork(nn.Module):
         self.dec1 = ResidualBlock(c32 + c32, c32)  # 90
         self.pick_head = nn.Conv2d(c32, 1, 1)
         self.place_head = nn.Conv2d(c32, 1, 1)
+        _initialise(self, init)
         self.meta_actions = meta_actions
-        if meta_actions:
+        if meta_actions:  # made last, so the layers above draw the same initial weights
             self.meta = nn.Sequential(
                 nn.Linear(sg_in, c256), nn.ReLU(), nn.Linear(c256, meta_actions)
             )
-        _initialise(self, init)
         self.to(memory_format=torch.channels_last)
 
     def q_maps(

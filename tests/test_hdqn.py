@@ -131,6 +131,18 @@ def test_the_run_config_builds_the_meta_controller_over_lambda_h_goals() -> None
     assert not hasattr(build_network(GRAPH, ours), "meta")
 
 
+def test_the_meta_controller_leaves_the_q_network_s_initial_weights_alone() -> None:
+    torch.manual_seed(7)
+    plain = QNetwork(GRAPH.state_size, 0.125, 0.07).state_dict()
+    torch.manual_seed(7)
+    with_meta = QNetwork(GRAPH.state_size, 0.125, 0.07, meta_actions=12).state_dict()
+    assert set(with_meta) - set(plain) == {
+        f"meta.{i}.{p}" for i in (0, 2) for p in ("weight", "bias")
+    }
+    for name, tensor in plain.items():  # same seed, same Q-map weights: paired comparisons
+        assert torch.equal(tensor, with_meta[name]), name
+
+
 def meta_model(best: int) -> QNetwork:
     model = QNetwork(GRAPH.state_size, 0.125, 0.07, meta_actions=len(SUBGOALS))
     with torch.no_grad():

@@ -126,7 +126,7 @@ class SubgoalEpisode:
         self,
         env: Env,
         graph: GoalGraph,
-        planner: SubgoalSource,
+        subgoals: SubgoalSource,
         end_goal: int,
         acting: ActingRule,
         subgoal_max_steps: int = 4,
@@ -134,7 +134,7 @@ class SubgoalEpisode:
         *,
         heightmap_max_m: float,
     ) -> None:
-        self.env, self.graph, self.planner = env, graph, planner
+        self.env, self.graph, self.subgoals = env, graph, subgoals
         self.end_goal, self.acting = end_goal, acting
         self.subgoal_max_steps = subgoal_max_steps
         self.max_steps = max_episode_steps(subgoal_max_steps, max_height)
@@ -142,7 +142,7 @@ class SubgoalEpisode:
         self._obs = env.reset(end_goal)
         self._state = env.abstract_state()
         self._record.observe(self._obs, self._state, env.left_workspace())
-        self._subgoal = planner.next_subgoal(self._state, end_goal)
+        self._subgoal = subgoals.next_subgoal(self._state, end_goal)
         self._subgoal_steps = 0
         self._results: list[tuple[int, bool]] = []
 
@@ -191,7 +191,7 @@ class SubgoalEpisode:
 
     def _replan(self) -> EpisodeOutcome | None:
         try:
-            self._subgoal = self.planner.next_subgoal(self._state, self.end_goal)
+            self._subgoal = self.subgoals.next_subgoal(self._state, self.end_goal)
         except NoPathError:
             if self.acting.follows_subgoals:
                 return self._finish(False)

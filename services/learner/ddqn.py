@@ -140,7 +140,8 @@ class DDQNLearner:
     def update(
         self, batch: TensorBatch, weights: torch.Tensor | None = None
     ) -> dict[str, float | int]:
-        """One optimizer step on a batch; returns loss, mean Q(s, a) and target_syncs.
+        """One optimizer step on a batch; returns loss, mean Q(s, a) and target_syncs (and
+        meta_loss, the meta-controller's, when the batch carries its choices).
         ``weights`` (B,) are importance weights of prioritized replay: the loss becomes
         their weighted mean of squared TD errors. ``last_td_errors`` then holds |TD error|."""
         target = self.targets(batch)
@@ -155,8 +156,8 @@ class DDQNLearner:
         self.last_td_errors = (q_taken - target).detach().abs()
         figures: dict[str, float | int] = {"loss": float(loss.detach())}
         if batch.meta is not None:
-            meta_loss, meta_q = self._meta_loss(batch.meta)
-            figures.update(meta_loss=float(meta_loss.detach()), meta_q_mean=meta_q)
+            meta_loss = self._meta_loss(batch.meta)
+            figures["meta_loss"] = float(meta_loss.detach())
             loss = loss + meta_loss
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -177,8 +178,9 @@ class DDQNLearner:
             "target_syncs": self.target_syncs,
         }
 
-    def _meta_loss(self, meta: MetaTensors) -> tuple[torch.Tensor, float]:
-        """The meta-controller's mean squared double-DQN error and its mean Q(s, g)."""
+    def _meta_loss(self, meta: MetaTensors) -> torch.Tensor:
+        """The meta-controller's mean squared double-DQN error (unweighted: prioritized
+        replay weighs the steps, not the subgoal choices)."""
         with torch.no_grad():
             target = td_target(
                 meta.reward,
@@ -189,7 +191,7 @@ class DDQNLearner:
             )
         q = self.online.meta_q(meta.state_goal)
         taken = q.gather(1, meta.action[:, None]).squeeze(1)
-        return F.mse_loss(taken, target), float(taken.detach().mean())
+        return F.mse_loss(taken, target)
 
     def sync_target(self) -> None:
         """Hard copy of the online weights into the target network."""

@@ -34,7 +34,8 @@ from common.model import QNetwork
 from services.learner.checkpoint import read_checkpoint
 
 STATE_GOAL_INPUTS = ("goal_mlp.0.weight", "hand_goal_mlp.0.weight")
-"""The network's only tensors whose shape depends on the graph: (hidden, 2 * state_size)."""
+"""The Q-maps' only tensors whose shape depends on the graph: (hidden, 2 * state_size).
+(A meta-controller's would too; ``run.init_from`` is refused for methods with one.)"""
 
 
 def input_columns(old: GoalGraph, new: GoalGraph) -> np.ndarray:

@@ -67,7 +67,8 @@ def greedy_evaluation(
 ) -> list[GoalResult]:
     """Run the evaluation policy over ``goals``, ``trials`` episodes each: ``eval.policy``
     greedy is the pure argmax; final is the policy training ends with (epsilon 0: Gaussian
-    noise of std ``policy.noise_std_end`` on the Q-map, no random pixels). ``run`` is the
+    noise of std ``policy.noise_std_end`` on the Q-map, no random pixels; h-DQN's
+    meta-controller explores at ``policy.meta_eps_min``). ``run`` is the
     episode driver: ``evaluate``, or ``evaluate_learned`` on learned-abstraction envs."""
     policy = Policy(model, graph, device, cfg.policy)
     rng = np.random.default_rng([cfg.run.seed, 99])
@@ -88,7 +89,7 @@ def greedy_evaluation(
         cfg.policy.subgoal_max_steps,
         on_episode,
         heightmap_max_m=model.heightmap_max_m,
-        subgoals=method.subgoal_source(model, lambda: None, rng),
+        subgoals=method.subgoal_source(model, lambda: eps, rng),
     )
 
 

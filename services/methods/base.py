@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar, Protocol
+from typing import Any, ClassVar, Literal, Protocol, get_args
 
 import numpy as np
 
@@ -26,7 +26,8 @@ from common.model import QNetwork
 from common.run_graph import run_goal_set
 from services.planner.search import Planner
 
-SUBGOAL_TIMEOUTS = ("fail", "continue", "next")
+SubgoalTimeout = Literal["fail", "continue", "next"]
+SUBGOAL_TIMEOUTS: tuple[str, ...] = get_args(SubgoalTimeout)
 """What a subgoal not reached within ``m`` steps does: ends the episode in failure, is
 ignored (the episode goes on to its step limit), or hands over to the next subgoal."""
 
@@ -38,7 +39,7 @@ class ActingRule:
     subgoal only recorded). ``subgoal_timeout``: one of ``SUBGOAL_TIMEOUTS``."""
 
     follows_subgoals: bool
-    subgoal_timeout: str
+    subgoal_timeout: SubgoalTimeout
 
     def __post_init__(self) -> None:
         if self.subgoal_timeout not in SUBGOAL_TIMEOUTS:

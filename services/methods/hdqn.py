@@ -87,7 +87,7 @@ class Hdqn(Ours):
         super().__init__(graph, relabel_prob)
         if subgoal_max_steps < 1:
             raise ValueError(f"subgoal_max_steps must be >= 1, got {subgoal_max_steps}")
-        self.subgoals = list(graph.goals() if subgoals is None else subgoals)
+        self.subgoals = list(graph.goals() if subgoals is None else subgoals)  # default: all
         if not self.subgoals:
             raise ValueError("a meta-controller needs at least one subgoal to choose")
         self.action_of = {g: i for i, g in enumerate(self.subgoals)}
