@@ -185,10 +185,9 @@ def test_the_cli_refuses_a_bad_file_before_any_work(tmp_path):
 def test_the_paper_grid_has_every_method_height_and_seed_at_the_paper_budget():
     exp = load_experiment(EXPERIMENTS / "paper.toml")
     assert (exp.name, exp.preset, exp.runner) == ("paper", "paper", "local")
-    # every method gspl has; h-DQN, the paper's seventh, is not implemented yet
-    assert sorted({c.method for c in exp.cells}) == sorted(m for m in PAPER_METHODS if m != "hdqn")
-    assert not _accepts("hdqn")
-    assert len(exp.cells) == 6 * 3 * 3
+    assert sorted({c.method for c in exp.cells}) == sorted(PAPER_METHODS)  # all seven
+    assert all(_accepts(m) for m in PAPER_METHODS)
+    assert len(exp.cells) == 7 * 3 * 3
     assert {c.max_height for c in exp.cells} == {1, 3, 5}
     assert {c.seed for c in exp.cells} == {0, 1, 2}
     for cell in exp.cells:
@@ -197,7 +196,7 @@ def test_the_paper_grid_has_every_method_height_and_seed_at_the_paper_budget():
 
 
 def test_the_lambda2_grid_runs_three_methods_on_a_two_actor_cluster():
-    methods = [m for m in ("ours", "uvfa", "her") if _accepts(m)]
+    methods = ["ours", "uvfa", "her"]
     exp = load_experiment(EXPERIMENTS / "lambda2.toml", [f"{m}-*" for m in methods])
     assert [c.name for c in exp.cells] == [f"{m}-h2-s0" for m in methods]
     assert (exp.runner, exp.preset, exp.actors) == ("cluster", "cpu", 2)
