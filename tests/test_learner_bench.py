@@ -13,7 +13,7 @@ def test_bench_reports_every_width_at_every_precision() -> None:
     assert set(rows) == {(0.125, "fp32"), (0.125, "bf16")}
     for row in rows.values():
         assert row["updates_per_s"] > 0 and row["bare_updates_per_s"] > 0
-        assert row["full_to_bare_ratio"] > 0
+        assert row["full_to_bare_ratio"] > 0 and row["augmented_to_bare_ratio"] > 0
         assert row["parameters"] == rows[(0.125, "fp32")]["parameters"]
     # One fp32 policy latency per width, whatever the learner's precision.
     assert rows[(0.125, "bf16")]["action_latency_ms"] == rows[(0.125, "fp32")]["action_latency_ms"]

@@ -2,8 +2,10 @@
 
 For each width, the full update (sample from a filled ReplayStore of synthetic episodes,
 ``batch_to_tensors``, ``DDQNLearner.update``) is timed against a bare update of the
-same learner on one pre-made batch; the two are interleaved so machine load hits both
-alike. Their rate ratio says whether replay and conversion cost anything (target >= 0.9).
+same learner on one pre-made batch, and against the bare update of a batch augmented as
+``learner.heightmap_augment`` does; the three are interleaved so machine load hits them
+alike. The rate ratios say whether replay and conversion cost anything (target >= 0.9)
+and what the augmentation costs.
 Each width is measured at both learner precisions (fp32, bf16 autocast); the action
 latency (the policy's fp32 forward pass) once per width. The update options
 (``UpdateOptions``) are timed on a pre-made batch, interleaved: the plain update, each
@@ -26,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from common.augment import batch_augmenter
 from common.batch import batch_to_tensors
 from common.config import LearnerConfig
 from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE, Observation, reference_heightmap_max_m
@@ -102,12 +105,19 @@ def bench_width(
     def full() -> None:
         learner.update(batch_to_tensors(store.sample(batch_size), device, BENCH_HEIGHTMAP_MAX_M))
 
+    augment = batch_augmenter(True, BENCH_HEIGHTMAP_MAX_M, seed)
+
+    def augmented() -> None:
+        learner.update(augment(premade, learner.updates))
+
     bare()
     full()
-    bare_s = full_s = 0.0
+    augmented()
+    bare_s = full_s = augmented_s = 0.0
     for _ in range(updates):
         bare_s += _timed(bare, device)
         full_s += _timed(full, device)
+        augmented_s += _timed(augmented, device)
     return {
         "width": width,
         "precision": precision,
@@ -115,6 +125,8 @@ def bench_width(
         "updates_per_s": updates / full_s,
         "bare_updates_per_s": updates / bare_s,
         "full_to_bare_ratio": bare_s / full_s,
+        "augmented_updates_per_s": updates / augmented_s,
+        "augmented_to_bare_ratio": bare_s / augmented_s,
     }
 
 
