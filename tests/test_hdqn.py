@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from handmade_episodes import handmade_episode
 
 from common.batch import (
     META_FIELDS,
@@ -38,18 +39,8 @@ def episode(
     names: list[str], subgoals: list[str], left: list[bool] | None = None, end_goal: int = END
 ) -> Episode:
     """Pick/place alternating through the named structures, pursuing the named subgoals."""
-    n = len(names)
-    return Episode(
-        end_goal=end_goal,
-        heightmaps=np.zeros((n, 90, 90), np.uint8),
-        in_hands=np.zeros((n, 24, 24), np.uint8),
-        holding=np.arange(n) % 2 == 1,
-        structures=np.array([idx(s) for s in names], np.int16),
-        flags=np.zeros(n, bool),
-        left_workspace=np.array(left or [False] * n),
-        actions=np.zeros((n - 1, 2), np.int16),
-        subgoals=np.array([idx(s) for s in subgoals], np.int16),
-    )
+    holding = [i % 2 == 1 for i in range(len(names))]
+    return handmade_episode(GRAPH, names, holding, subgoals, end_goal, left=left)
 
 
 # m = 2: c__ reached at step 1; c_c times out at step 3; c_c chosen again and reached at

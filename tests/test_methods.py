@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from handmade_episodes import handmade_episode
 
 from common.config import METHOD_DEFAULTS, load_config
 from common.episode import Episode
@@ -28,19 +29,8 @@ def episode(
     flags: list[bool] | None = None,
     end_goal: int = END,
 ) -> Episode:
-    """An episode through the named structures (one per observation)."""
-    n = len(names)
-    return Episode(
-        end_goal=end_goal,
-        heightmaps=np.zeros((n, 90, 90), np.uint8),
-        in_hands=np.zeros((n, 24, 24), np.uint8),
-        holding=np.array(holding),
-        structures=np.array([idx(s) for s in names], np.int16),
-        flags=np.array(flags or [False] * n),
-        left_workspace=np.zeros(n, bool),
-        actions=np.zeros((n - 1, 2), np.int16),
-        subgoals=np.array([idx("c__")] * (n - 1), np.int16),
-    )
+    """An episode through the named structures (one per observation), pursuing c__."""
+    return handmade_episode(GRAPH, names, holding, ["c__"] * (len(names) - 1), end_goal, flags)
 
 
 # pick, place c__, pick, place c_c, pick, place _b_ on top: the end goal.
