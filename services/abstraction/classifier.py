@@ -19,8 +19,6 @@ Checkpoints are a plain dict of tensors and JSON values (``save_classifier``), l
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -29,6 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from common.atomic_file import atomic_write
 from common.episode import quantize
 from common.goal_graph import AbstractState
 from services.abstraction.dataset import IMAGE_MAX_M, IMAGE_SIZE
@@ -129,16 +128,7 @@ def save_classifier(path: Path, model: SideViewNet, meta: dict[str, Any]) -> Non
         "weights": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "meta": meta,
     }
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda f: torch.save(payload, f))
 
 
 def load_classifier(path: Path, device: torch.device) -> tuple[SideViewNet, dict[str, Any]]:

@@ -18,9 +18,7 @@ read, then the value ranges; anything else is refused with a message naming the 
 from __future__ import annotations
 
 import json
-import os
 import re
-import tempfile
 import zipfile
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -29,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from common.atomic_file import atomic_write
 from common.episode import quantize
 from common.goal_graph import AbstractState, GoalGraph, novel_graph
 from services.actor.heightmap import SIDE_FAR, SIDE_SIZE
@@ -82,19 +81,6 @@ def graph_name(graph: GoalGraph) -> str:
     return "paper" + (f"+{','.join(graph.objects)}" if graph.objects else "")
 
 
-def _atomic_write(path: Path, write: Any) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_chunk(path: Path, pairs: Pairs) -> None:
     """Write ``pairs`` as one chunk file (atomically)."""
     arrays = {}
@@ -105,7 +91,7 @@ def write_chunk(path: Path, pairs: Pairs) -> None:
                 f"{name} must be {dtype} {(len(pairs), *shape)}, got {arr.dtype} {arr.shape}"
             )
         arrays[name] = arr
-    _atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+    atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
 
 def _check_member(zf: zipfile.ZipFile, path: Path, name: str, rows: int) -> None:
@@ -158,7 +144,7 @@ def read_chunk(path: Path, rows: int, num_structures: int) -> Pairs:
 def write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
     """Write ``manifest.json`` (atomically)."""
     text = json.dumps(manifest, indent=2) + "\n"
-    _atomic_write(folder / MANIFEST, lambda f: f.write(text.encode()))
+    atomic_write(folder / MANIFEST, lambda f: f.write(text.encode()))
 
 
 def new_manifest(graph: GoalGraph, settings: dict[str, Any]) -> dict[str, Any]:

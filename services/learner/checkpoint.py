@@ -10,9 +10,7 @@ is written to a temporary name beside the target and renamed into place.
 
 from __future__ import annotations
 
-import os
 import random
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -20,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from common.atomic_file import atomic_write
 from common.config import ModelConfig
 from services.learner.ddqn import DDQNLearner
 
@@ -83,18 +82,7 @@ def save_checkpoint(
         "generators": states,
         "extra": extra,
     }
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda f: torch.save(payload, f))
 
 
 PARTS = ("format", "learner", "rng", "generators", "extra")
