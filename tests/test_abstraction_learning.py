@@ -31,7 +31,7 @@ from services.actor.abstraction import touches_platform
 from services.actor.env import BlockEnv
 from services.actor.episode_loop import PolicyInput
 from services.actor.evaluate import evaluate
-from services.actor.learned_abstraction import LearnedAbstractionEnv, evaluate_learned
+from services.actor.learned_abstraction import LearnedAbstractionEnv, privileged_score
 from services.actor.oracle import Oracle, build_plan
 from services.methods import acting_rule
 
@@ -303,7 +303,7 @@ def _run(classifier_for, trials: int = 2):
     with BlockEnv(GRAPH, seed=7) as inner:
         env = LearnedAbstractionEnv(inner, classifier_for(inner))
         outcomes: list = []
-        results = evaluate_learned(
+        results = evaluate(
             [env],
             GRAPH,
             GOALS,
@@ -312,6 +312,7 @@ def _run(classifier_for, trials: int = 2):
             acting_rule("ours"),
             on_episode=outcomes.append,
             heightmap_max_m=HM_MAX,
+            score=privileged_score([env]),
         )
         return results, env.stats, outcomes
 

@@ -5,27 +5,25 @@ episode loop uses for planning and for its subgoal checks, is a classifier's pre
 from the 72x72 side-view depth image (the paper's real-robot setup). The privileged
 abstraction stays available as ``privileged_state()``, and ``progress`` uses it.
 
-``evaluate_learned`` runs Algorithm 1 on such environments as ``evaluate`` does and scores
-every trial with the privileged abstraction: success is the reward condition R on the
+``evaluate`` with the ``privileged_score`` hook runs Algorithm 1 on such environments and
+scores every trial with the privileged abstraction: success is the reward condition R on the
 privileged state of the final scene, whatever the classifier claimed. A trial whose
 reading at reset has no plan to its goal (a flagged or unrelated structure) fails at once.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from common.episode import Observation
-from common.goal_graph import AbstractState, GoalGraph
+from common.goal_graph import AbstractState
 from services.actor.env import BlockEnv
 from services.actor.episode_loop import EpisodeOutcome, reached
-from services.actor.episode_pool import Choose
-from services.actor.evaluate import GoalResult, evaluate
-from services.methods import ActingRule, SubgoalSource
+from services.actor.evaluate import Score
 
 
 class StateClassifier(Protocol):
@@ -92,22 +90,10 @@ class LearnedAbstractionEnv:
         self.env.close()
 
 
-def evaluate_learned(
-    envs: Sequence[LearnedAbstractionEnv],
-    graph: GoalGraph,
-    goals: Sequence[int],
-    trials: int,
-    choose: Choose,
-    acting: ActingRule,
-    subgoal_max_steps: int = 4,
-    on_episode: Callable[[EpisodeOutcome | None], None] | None = None,
-    *,
-    heightmap_max_m: float,
-    subgoals: SubgoalSource | None = None,
-) -> list[GoalResult]:
-    """``evaluate`` acting with the classifiers of ``envs`` and scoring success and progress
-    with the privileged abstraction; ``on_episode`` gets each rescored outcome (None for a
-    trial refused at reset). Each env's ``stats`` count what its classifier did."""
+def privileged_score(envs: Sequence[LearnedAbstractionEnv]) -> Score:
+    """``evaluate``'s scoring hook for trials on ``envs``: success and progress by the
+    privileged abstraction, whatever the classifier claimed; each env's ``stats`` count
+    what its classifier did."""
 
     def score(i: int, goal: int, outcome: EpisodeOutcome | None) -> tuple[bool, float]:
         env = envs[i]
@@ -118,16 +104,4 @@ def evaluate_learned(
         env.stats.refused_starts += outcome is None
         return success, env.progress(goal)
 
-    return evaluate(
-        envs,
-        graph,
-        goals,
-        trials,
-        choose,
-        acting,
-        subgoal_max_steps,
-        on_episode,
-        heightmap_max_m=heightmap_max_m,
-        subgoals=subgoals,
-        score=score,
-    )
+    return score

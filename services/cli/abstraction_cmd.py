@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -258,34 +258,25 @@ def learned_evaluation(
     set twice on the same simulator seeds, with the privileged abstraction and acting with
     the classifier (scored by the privileged one); writes privileged/ and learned/ reports
     and comparison.json, returns (comparison, markdown)."""
-    from common.goal_graph import default_graph
-    from common.goal_sets import parse_goal_set
-    from common.model import torch_device
     from services.abstraction.classifier import LearnedAbstraction, load_classifier
     from services.actor.env import BlockEnv
     from services.actor.evaluate import markdown_table, results_json, summary, write_report
-    from services.actor.learned_abstraction import LearnedAbstractionEnv, evaluate_learned
-    from services.local.evaluation import greedy_evaluation, policy_from_checkpoint
+    from services.actor.learned_abstraction import LearnedAbstractionEnv, privileged_score
+    from services.cli.train_progress import evaluation_setup
+    from services.local.evaluation import greedy_evaluation
 
     kind, _, classifier_path = abstraction.partition(":")
     if kind != "learned" or not classifier_path:
         raise ValueError(f"--abstraction must be privileged or learned:CKPT, got {abstraction!r}")
-    graph = default_graph()
-    device = torch_device(device_name)
-    model, cfg = policy_from_checkpoint(checkpoint, device)
-    if policy is not None:
-        if policy not in ("greedy", "final"):
-            raise ValueError(f"--policy must be greedy or final, got {policy!r}")
-        cfg = replace(cfg, eval=replace(cfg.eval, policy=policy))
+    model, cfg, graph, goals, device = evaluation_setup(
+        checkpoint, max_height, goal_set, device_name, policy
+    )
     net, _ = load_classifier(Path(classifier_path), device)
     if net.num_structures != len(graph):
         raise ValueError(
             f"{classifier_path}: classifies {net.num_structures} structures, not {len(graph)}"
         )
     classifier = LearnedAbstraction(net, device)
-    goals = graph.end_goals(max_height) if max_height is not None else None
-    if goals is None:
-        goals = parse_goal_set(graph, goal_set or "")
     privileged_envs = [BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(num_envs)]
     learned_envs = [
         LearnedAbstractionEnv(BlockEnv(graph, seed=seed + i, config=cfg.env), classifier)
@@ -314,7 +305,7 @@ def learned_evaluation(
                 learned_envs,
                 device,
                 lambda _: bar.advance(task),
-                run=evaluate_learned,
+                score=privileged_score(learned_envs),
             )
     finally:
         for env in [*privileged_envs, *learned_envs]:

@@ -4,13 +4,16 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
+import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from common.config import Config
+from common.goal_graph import GoalGraph
 from common.goal_sets import parse_goal_set
-from common.model import torch_device
+from common.model import QNetwork, torch_device
 from common.run_graph import run_graph
 from services.actor.env import BlockEnv
 from services.actor.evaluate import markdown_table, results_json, write_report
@@ -67,6 +70,40 @@ def run_training(trainer: LocalTrainer) -> dict:
         trainer.close()
 
 
+class EvaluationSetup(NamedTuple):
+    """What ``gspl eval`` evaluates: a checkpoint's network and config (its
+    ``eval.policy`` overridden when asked), the run's graph and the goals, on a device."""
+
+    model: QNetwork
+    cfg: Config
+    graph: GoalGraph
+    goals: list[int]
+    device: torch.device
+
+
+def evaluation_setup(
+    checkpoint: Path,
+    max_height: int | None,
+    goal_set: str | None,
+    device_name: str,
+    policy: str | None,
+) -> EvaluationSetup:
+    """Load ``checkpoint`` and pick the goals: Λ_h's end goals, else ``goal_set``; raises
+    ValueError naming a bad policy, checkpoint or goal set."""
+    device = torch_device(device_name)
+    model, cfg = policy_from_checkpoint(checkpoint, device)
+    graph = run_graph(cfg)
+    if policy is not None:
+        if policy not in ("greedy", "final"):
+            raise ValueError(f"--policy must be greedy or final, got {policy!r}")
+        cfg = replace(cfg, eval=replace(cfg.eval, policy=policy))
+    if max_height is not None:
+        goals = graph.end_goals(max_height)
+    else:
+        goals = parse_goal_set(graph, goal_set or "")
+    return EvaluationSetup(model, cfg, graph, goals, device)
+
+
 def run_evaluation(
     checkpoint: Path,
     max_height: int | None,
@@ -81,16 +118,9 @@ def run_evaluation(
 ) -> tuple[dict[str, Any], str]:
     """Evaluate a checkpoint with ``policy`` (default: its run's ``eval.policy``); saves
     eval.json and eval.md and returns (JSON doc, markdown)."""
-    device = torch_device(device_name)
-    model, cfg = policy_from_checkpoint(checkpoint, device)
-    graph = run_graph(cfg)
-    if policy is not None:
-        if policy not in ("greedy", "final"):
-            raise ValueError(f"--policy must be greedy or final, got {policy!r}")
-        cfg = replace(cfg, eval=replace(cfg.eval, policy=policy))
-    goals = graph.end_goals(max_height) if max_height is not None else None
-    if goals is None:
-        goals = parse_goal_set(graph, goal_set or "")
+    model, cfg, graph, goals, device = evaluation_setup(
+        checkpoint, max_height, goal_set, device_name, policy
+    )
     envs = [BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(num_envs)]
     try:
         with _bar("eval", quiet) as bar:

@@ -18,7 +18,7 @@ from common.run_dir import RunDir
 from common.run_graph import evaluation_goals, run_graph
 from services.actor.env import BlockEnv
 from services.actor.episode_loop import Env, EpisodeOutcome, PolicyInput
-from services.actor.evaluate import GoalResult, evaluate, summary, write_report
+from services.actor.evaluate import GoalResult, Score, evaluate, summary, write_report
 from services.actor.policy import Policy
 from services.learner.checkpoint import read_checkpoint
 from services.methods import build_method
@@ -63,13 +63,13 @@ def greedy_evaluation(
     envs: Sequence[Env],
     device: torch.device,
     on_episode: Callable[[EpisodeOutcome | None], None] | None = None,
-    run: Callable[..., list[GoalResult]] = evaluate,
+    score: Score | None = None,
 ) -> list[GoalResult]:
     """Run the evaluation policy over ``goals``, ``trials`` episodes each: ``eval.policy``
     greedy is the pure argmax; final is the policy training ends with (epsilon 0: Gaussian
     noise of std ``policy.noise_std_end`` on the Q-map, no random pixels; h-DQN's
-    meta-controller explores at ``policy.meta_eps_min``). ``run`` is the
-    episode driver: ``evaluate``, or ``evaluate_learned`` on learned-abstraction envs."""
+    meta-controller explores at ``policy.meta_eps_min``). ``score`` judges each
+    trial (``evaluate``'s hook: ``privileged_score`` on learned-abstraction envs)."""
     policy = Policy(model, graph, device, cfg.policy)
     rng = np.random.default_rng([cfg.run.seed, 99])
     eps = None if cfg.eval.policy == "greedy" else 0.0
@@ -79,7 +79,7 @@ def greedy_evaluation(
 
     check_heightmap_range(model.heightmap_max_m, max(graph.height(g) for g in goals))
     method = build_method(graph, cfg)
-    return run(
+    return evaluate(
         envs,
         graph,
         goals,
@@ -90,6 +90,7 @@ def greedy_evaluation(
         on_episode,
         heightmap_max_m=model.heightmap_max_m,
         subgoals=method.subgoal_source(model, lambda: eps, rng),
+        score=score,
     )
 
 
