@@ -70,11 +70,12 @@ def perlin_noise(
     return noise * (magnitude / peak)
 
 
-def gaussian_blur(images: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
-    """Blur each image of (B, 1, H, W) with its own sigma (B,) in pixels: a separable
-    Gaussian over 3 sigma of the largest, with reflected borders."""
+def gaussian_blur(images: torch.Tensor, sigmas: torch.Tensor, max_sigma: float) -> torch.Tensor:
+    """Blur each image of (B, 1, H, W) with its own sigma (B,) in pixels, none above
+    ``max_sigma``: a separable Gaussian over 3 ``max_sigma``, with reflected borders (the
+    bound sizes the kernel without reading the sigmas back from the device)."""
     b = images.shape[0]
-    radius = max(1, math.ceil(3 * float(sigmas.max())))
+    radius = max(1, math.ceil(3 * max_sigma))
     taps = torch.arange(-radius, radius + 1, device=images.device, dtype=images.dtype)
     kernel = torch.exp(-(taps[None, :] ** 2) / (2 * sigmas.to(images.dtype)[:, None] ** 2))
     kernel = kernel / kernel.sum(dim=1, keepdim=True)
@@ -98,7 +99,7 @@ def augment(
     noise = perlin_noise(b, (h, w), generator, magnitude).to(images.dtype)
     lo, hi = sigma_range
     sigmas = lo + (hi - lo) * torch.rand(b, generator=generator, device=generator.device)
-    return gaussian_blur(images + noise[:, None], sigmas.to(images.device))
+    return gaussian_blur(images + noise[:, None], sigmas.to(images.device), hi)
 
 
 def update_generator(seed: int, step: int, device: torch.device) -> torch.Generator:
@@ -119,10 +120,8 @@ def batch_augmenter(enabled: bool, heightmap_max_m: float, seed: int) -> BatchAu
 
     def apply(batch: TensorBatch, step: int) -> TensorBatch:
         g = update_generator(seed, step, batch.heightmap.device)
-        return replace(
-            batch,
-            heightmap=augment(batch.heightmap, g, magnitude),
-            next_heightmap=augment(batch.next_heightmap, g, magnitude),
-        )
+        both = augment(torch.cat([batch.heightmap, batch.next_heightmap]), g, magnitude)
+        heightmap, next_heightmap = both.split(batch.heightmap.shape[0])
+        return replace(batch, heightmap=heightmap, next_heightmap=next_heightmap)
 
     return apply
