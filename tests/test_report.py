@@ -18,7 +18,14 @@ from common.run_dir import RunDir
 from services.cli.main import app
 from services.report.build import make_report
 from services.report.curves import learning_curves
-from services.report.runs import ReportError, find_run_dirs, load_run, load_runs, seeds_caption
+from services.report.runs import (
+    ReportError,
+    find_run_dirs,
+    load_run,
+    load_runs,
+    report_graph,
+    seeds_caption,
+)
 from services.report.structures import contact_sheet, render_structures
 from services.report.tables import final_rows, goal_tables
 
@@ -53,6 +60,7 @@ def write_run(
     evals: list[tuple[int, float, float, dict[str, float]]],
     finished: bool,
     last_steps: int | None = None,
+    run_settings: dict | None = None,
 ) -> RunDir:
     """A run folder as the runners write it: config, training lines, eval events and, when
     ``finished``, the finished event and finished.json at the last evaluation."""
@@ -64,6 +72,7 @@ def write_run(
                 "seed": seed,
                 "max_height": 1,
                 "env_steps": BUDGET,
+                **(run_settings or {}),
             },
             "eval": {"every_env_steps": EVERY, "trials": 4},
         }
@@ -218,6 +227,24 @@ def test_final_and_per_goal_tables(experiment: Path):
     assert (rows["_b_"].cells["ours"].mean, rows["_b_"].cells["ours"].std) == (0.5, 0.5)
     assert (rows["c_c"].cells["uvfa"].mean, rows["c_c"].cells["uvfa"].std) == (0.25, 0.25)
     assert rows["_r_"].cells["ours"].n == 2
+
+
+def test_a_transfer_run_s_table_holds_its_goal_set_in_the_extended_graph(tmp_path: Path):
+    transfer = ["c_c,_b_,t_t", "_b_,c_c,t_t", "_b_,_b_,y_y", "c_c,c_c,y_y"]
+    settings = {"objects": "t,y", "goal_set": "transfer", "max_height": 3}
+    per_goal = dict(zip(transfer, (1.0, 0.5, 0.25, 0.0), strict=True))
+    write_run(
+        tmp_path, "ours-t-s0", "ours", 0, [(2500, 0.4375, 0.5, per_goal)], True, None, settings
+    )
+    write_run(tmp_path, "ours-h1-s0", "ours", 0, EVALS[("ours", 0)], True)
+    runs = load_runs([tmp_path])
+    graph = report_graph(runs)
+    assert graph.objects == ("t", "y")
+    h1, h3 = goal_tables(runs, graph)
+    base = default_graph()  # the Λ1 run's own graph: no novel-object goals in its table
+    assert [r.name for r in h1.rows] == [base.name(g) for g in base.end_goals(1)]
+    rows = {r.name: r.cells["ours"].mean for r in h3.rows}
+    assert set(rows) == set(transfer) and rows["_b_,c_c,t_t"] == 0.5
 
 
 # --- the report -------------------------------------------------------------------------

@@ -8,14 +8,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.goal_graph import GoalGraph, default_graph
+from common.goal_graph import GoalGraph
 from services.report.curves import (
     Curve,
     learning_curves,
     plot_learning_curves,
     plot_training,
 )
-from services.report.runs import RunRecord
+from services.report.runs import RunRecord, report_graph
 from services.report.structures import StructureImage, contact_sheet, render_structures
 from services.report.tables import FinalRow, GoalTable, final_rows, goal_tables, plot_goal_table
 from services.report.write import report_markdown, run_status
@@ -95,7 +95,7 @@ def make_report(
     pictures are cached under ``out/structures/``; ``structures=False`` skips them."""
     if not runs:
         raise ValueError("make_report needs at least one run")
-    graph = graph if graph is not None else default_graph()
+    graph = graph if graph is not None else report_graph(runs)
     out.mkdir(parents=True, exist_ok=True)
     curves = learning_curves(runs, group_by)
     finals = final_rows(runs, group_by)

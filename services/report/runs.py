@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from common.config import METHOD_DEFAULTS, ConfigError, config_from_dict, resolve_derived
+from common.goal_graph import GoalGraph, novel_graph, parse_objects
+from common.run_graph import evaluation_goals, run_graph
 
 CONFIG_FILE = "config.toml"
 METRICS_FILE = "metrics.jsonl"
@@ -62,6 +64,8 @@ class RunRecord:
     max_height: int
     seed: int
     budget: int  # run.env_steps, resolved
+    objects: str  # run.objects: the novel objects of its goal graph
+    eval_goals: tuple[str, ...]  # the goals it is evaluated on (common.run_graph)
     eval_every: int  # eval.every_env_steps (0 = only at the end)
     env_steps: int  # the most env steps any line reports
     finished: bool
@@ -117,6 +121,7 @@ def load_run(path: Path) -> RunRecord:
         cfg = resolve_derived(config_from_dict(tomllib.loads((path / CONFIG_FILE).read_text())))
     except (ConfigError, tomllib.TOMLDecodeError) as exc:
         raise ReportError(f"{path / CONFIG_FILE}: {exc}") from None
+    graph = run_graph(cfg)
     records = read_metrics(path / METRICS_FILE)
     evals: dict[int, EvalPoint] = {}
     training: list[TrainPoint] = []
@@ -144,6 +149,8 @@ def load_run(path: Path) -> RunRecord:
         max_height=cfg.run.max_height,
         seed=cfg.run.seed,
         budget=cfg.run.env_steps,
+        objects=cfg.run.objects,
+        eval_goals=tuple(graph.name(g) for g in evaluation_goals(graph, cfg)),
         eval_every=cfg.eval.every_env_steps,
         env_steps=env_steps,
         finished=finished,
@@ -223,3 +230,10 @@ def _finished_summary(path: Path) -> dict[str, Any] | None:
     except json.JSONDecodeError as exc:
         raise ReportError(f"{path}: {exc}") from None
     return doc if isinstance(doc, dict) else None
+
+
+def report_graph(runs: Iterable[RunRecord]) -> GoalGraph:
+    """The goal graph every run's goals are named in: the paper's, extended with the
+    novel objects of any run (an extension keeps every index)."""
+    letters = {letter for r in runs for letter in parse_objects(r.objects)}
+    return novel_graph(",".join(sorted(letters)))

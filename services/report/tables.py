@@ -41,7 +41,8 @@ class GoalRow:
 
 @dataclass(frozen=True)
 class GoalTable:
-    """Final success per end goal of Λ_H, rows by goal height then graph index."""
+    """Final success per evaluated goal of the runs of max height H, rows by goal height
+    then graph index."""
 
     max_height: int
     seeds: dict[str, tuple[int, ...]]  # the seeds of each series' runs, in column order
@@ -86,12 +87,14 @@ def final_rows(runs: Sequence[RunRecord], group_by: str = "method") -> list[Fina
 def goal_tables(
     runs: Sequence[RunRecord], graph: GoalGraph, group_by: str = "method"
 ) -> list[GoalTable]:
-    """One table per max height among ``runs``: its end goals x series."""
+    """One table per max height among ``runs``: the goals its runs are evaluated on (Λ_H's
+    end goals, or their ``run.goal_set``), named in ``graph``, x series."""
     groups = group_runs(runs, group_by)
     tables = []
     for h in sorted({h for _, h in groups}):
         here = {label: group for (label, gh), group in groups.items() if gh == h}
-        goals = sorted(graph.end_goals(h), key=lambda g: (graph.height(g), g))
+        names = {name for group in here.values() for r in group for name in r.eval_goals}
+        goals = sorted((graph.index(n) for n in names), key=lambda g: (graph.height(g), g))
         rows = []
         for goal in goals:
             name = graph.name(goal)

@@ -79,7 +79,8 @@ def report_markdown(
         h = table.max_height
         parts += [
             f"## Per-goal success on Λ{h}\n",
-            f"Final success per end goal of Λ{h} ({len(table.rows)} goals), rows by goal "
+            f"Final success per evaluated goal of the Λ{h} runs ({len(table.rows)} goals: "
+            "Λ_H's end goals, or the runs' goal set), rows by goal "
             "height, mean ± std over seeds (n = runs that evaluated the goal).\n",
             link(f"per_goal_h{h}", f"per-goal success on Λ{h}"),
             goal_markdown(table, pictures),
