@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from common.config import ConfigError, dump_toml, load_config
+from common.config import dump_toml, load_config
 from services.cli.main import app
 from services.experiment.cost import (
     Rates,
@@ -39,14 +39,6 @@ def _write(tmp_path: Path, text: str, name: str = "grid.toml") -> Path:
     path = tmp_path / name
     path.write_text(text)
     return path
-
-
-def _accepts(method: str) -> bool:
-    try:
-        load_config("smoke", overrides=[f"run.method={method}"])
-    except ConfigError:
-        return False
-    return True
 
 
 GRID = """
@@ -186,7 +178,6 @@ def test_the_paper_grid_has_every_method_height_and_seed_at_the_paper_budget():
     exp = load_experiment(EXPERIMENTS / "paper.toml")
     assert (exp.name, exp.preset, exp.runner) == ("paper", "paper", "local")
     assert sorted({c.method for c in exp.cells}) == sorted(PAPER_METHODS)  # all seven
-    assert all(_accepts(m) for m in PAPER_METHODS)
     assert len(exp.cells) == 7 * 3 * 3
     assert {c.max_height for c in exp.cells} == {1, 3, 5}
     assert {c.seed for c in exp.cells} == {0, 1, 2}

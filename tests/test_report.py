@@ -247,6 +247,18 @@ def test_a_transfer_run_s_table_holds_its_goal_set_in_the_extended_graph(tmp_pat
     assert set(rows) == set(transfer) and rows["_b_,c_c,t_t"] == 0.5
 
 
+def test_grouping_by_name_drops_only_the_run_s_own_seed(tmp_path: Path):
+    names = {"ours-h1-s0": 0, "ours-h1-s2-bf16": 2, "ours-h1-s1-s2": 2}
+    for name, seed in names.items():
+        write_run(tmp_path, name, "ours", seed, EVALS[("ours", 0)], True)
+    labels = {r.name: r.label("name") for r in load_runs([tmp_path])}
+    assert labels == {
+        "ours-h1-s0": "ours-h1",
+        "ours-h1-s2-bf16": "ours-h1-bf16",
+        "ours-h1-s1-s2": "ours-h1-s1",
+    }
+
+
 # --- the report -------------------------------------------------------------------------
 
 

@@ -11,10 +11,11 @@ settle steps, torch threads). Per cell::
     eval_s    = evaluation env steps / env_steps_per_s
 
 The bound is whichever of learner_s and acting_s is larger. Evaluation env steps are
-counted at a correct build's length (a pick and a place per block) for every end goal of
-Λ_h, ``eval.trials`` times, once per ``eval.every_env_steps`` below the budget and once at
-the end: a lower bound, since a failed episode runs longer. The cluster evaluates in the
-learner's process beside training, so there it is an upper bound on the time it adds.
+counted at a correct build's length (a pick and a place per block) for every goal the run
+is evaluated on (``common.run_graph.evaluation_goals``), ``eval.trials`` times, once per
+``eval.every_env_steps`` below the budget and once at the end: a lower bound, since a
+failed episode runs longer. The cluster evaluates in the learner's process beside
+training, so there it is an upper bound on the time it adds.
 """
 
 from __future__ import annotations

@@ -26,9 +26,8 @@ FINISHED_FILE = "finished.json"
 
 GROUP_BY = ("method", "name")
 """How runs are grouped into series: by ``run.method``, or by run name less its seed part
-(``-s<N>`` at the end or before a variant: ``ours-h1-s0-bf16`` -> ``ours-h1-bf16``)."""
-
-_SEED_SUFFIX = re.compile(r"[-_.]s(?:eed)?\d+(?=$|-)")
+(``-s<seed>`` with the run's own seed, at the end or before a variant: ``ours-h1-s0-bf16``
+-> ``ours-h1-bf16``)."""
 
 
 class ReportError(ValueError):
@@ -78,7 +77,8 @@ class RunRecord:
         if group_by == "method":
             return self.method
         if group_by == "name":
-            return _SEED_SUFFIX.sub("", self.name) or self.name
+            seed_part = rf"[-_.]s(?:eed)?{self.seed}(?=$|-)"
+            return re.sub(seed_part, "", self.name, count=1) or self.name
         raise ValueError(f"group_by must be one of {GROUP_BY}, got {group_by!r}")
 
 
