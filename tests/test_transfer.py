@@ -300,7 +300,7 @@ def test_the_cli_refuses_a_bad_init_from(base_run, tmp_path) -> None:
     for cmd in (["train", "--run", "x"], ["up", "--run", "y", "--no-tui"]):
         result = runner.invoke(app, [*cmd, *args, "--set", "model.heightmap_max_m=0.1"])
         assert result.exit_code == 2, result.stderr
-        assert f"no checkpoint at {missing}" in result.stderr
+        assert f"no gspl checkpoint at {missing}" in result.stderr
     assert not (tmp_path / "y" / "cluster.json").exists()  # nothing was started
     wide = ["up", "--run", "z", *args[:-1], str(base_run), "--set", "model.width=0.25"]
     result = runner.invoke(app, [*wide, "--set", "model.heightmap_max_m=0.1"])

@@ -30,6 +30,7 @@ from torch import nn
 from common.atomic_file import atomic_write
 from common.episode import quantize
 from common.goal_graph import AbstractState
+from common.torch_file import load_plain
 from services.abstraction.dataset import IMAGE_MAX_M, IMAGE_SIZE
 
 FORMAT = 1
@@ -134,13 +135,7 @@ def save_classifier(path: Path, model: SideViewNet, meta: dict[str, Any]) -> Non
 def load_classifier(path: Path, device: torch.device) -> tuple[SideViewNet, dict[str, Any]]:
     """The classifier and its ``meta`` from ``save_classifier``'s file (weights only);
     FileNotFoundError or ValueError naming the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no classifier checkpoint at {path}")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a file that is not its own
-        raise ValueError(f"{path}: not a classifier checkpoint ({type(exc).__name__})") from None
+    payload = load_plain(path, "classifier checkpoint")
     if not isinstance(payload, dict) or payload.get("kind") != KIND:
         raise ValueError(f"{path}: not a {KIND} checkpoint")
     if payload.get("format") != FORMAT:

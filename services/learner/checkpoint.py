@@ -20,6 +20,7 @@ import torch
 
 from common.atomic_file import atomic_write
 from common.config import ModelConfig
+from common.torch_file import load_plain
 from services.learner.ddqn import DDQNLearner
 
 FORMAT_VERSION = 1
@@ -92,15 +93,7 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """The contents of a gspl checkpoint (tensors and plain values only). Raises
     FileNotFoundError for a missing file and ValueError naming the file for anything that
     is not a gspl checkpoint of this format (corrupt, truncated, another format)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a file that is not its own
-        raise ValueError(
-            f"{path}: not a gspl checkpoint (cannot be read: {type(exc).__name__})"
-        ) from None
+    payload = load_plain(path, "gspl checkpoint")
     if not isinstance(payload, dict) or payload.get("format") != FORMAT_VERSION:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise ValueError(f"{path}: not a gspl checkpoint of format {FORMAT_VERSION} ({found!r})")
