@@ -26,7 +26,12 @@ from services.abstraction.dataset import (
     read_chunk,
     write_chunk,
 )
-from services.abstraction.train import TrainOptions, held_out_mask, train_classifier
+from services.abstraction.train import (
+    TrainOptions,
+    held_out_mask,
+    lr_schedule,
+    train_classifier,
+)
 from services.actor.abstraction import touches_platform
 from services.actor.env import BlockEnv
 from services.actor.episode_loop import PolicyInput
@@ -213,7 +218,15 @@ def test_heightmap_augmenter_is_off_by_default_and_seeded_by_step() -> None:
 def test_classifier_learns_lambda1_side_views(tmp_path: Path) -> None:
     collect(tmp_path / "d", GRAPH, 360, CollectOptions(max_height=1, wrong_place_prob=0.0, seed=5))
     pairs, _, graph = load_pairs(tmp_path / "d")
-    options = TrainOptions(epochs=20, batch_size=16, held_out=0.25, seed=0, width=8, augment=False)
+    options = TrainOptions(
+        epochs=20,
+        batch_size=16,
+        held_out=0.25,
+        seed=0,
+        width=8,
+        augment=False,
+        lr_schedule="constant",
+    )
     model, history = train_classifier(pairs, len(graph), options, torch.device("cpu"))
     assert history[0].held_out_accuracy < 0.9 and history[-1].held_out_accuracy >= 0.95
     held = held_out_mask(pairs.scenes, 0.25, 0)
@@ -226,6 +239,25 @@ def test_classifier_learns_lambda1_side_views(tmp_path: Path) -> None:
     torch.save({"kind": "something else"}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a gspl-abstraction-classifier"):
         load_classifier(tmp_path / "other.pt", torch.device("cpu"))
+
+
+def test_the_cosine_schedule_falls_to_zero_over_the_run_and_constant_keeps_the_rate() -> None:
+    def rates(kind: str) -> list[float]:
+        optimizer = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=0.01)
+        schedule = lr_schedule(optimizer, kind, total_batches=10)  # type: ignore[arg-type]
+        seen = []
+        for _ in range(10):
+            optimizer.step()
+            schedule.step()
+            seen.append(optimizer.param_groups[0]["lr"])
+        return seen
+
+    cosine = rates("cosine")
+    assert cosine[4] == pytest.approx(0.005) and cosine[-1] == pytest.approx(0.0, abs=1e-12)
+    assert all(a > b for a, b in zip(cosine, cosine[1:], strict=False))
+    assert rates("constant") == [0.01] * 10
+    with pytest.raises(ValueError, match="lr_schedule must be one of cosine, constant"):
+        TrainOptions(lr_schedule="step")  # type: ignore[arg-type]
 
 
 def test_cli_collect_train_eval(tmp_path: Path) -> None:

@@ -5,7 +5,8 @@ out of training with all its frames, so no frame of a held-out build (nor a near
 one, as consecutive frames of a scene often are) is trained on. With ``augment`` every
 training batch gets ``common.augment`` (Perlin noise of peak 0.05 on the 0..1 input, then
 a Gaussian blur with sigma uniform in 0.5..1); held-out accuracy is measured on clean
-images after every epoch.
+images after every epoch. With the ``cosine`` schedule the learning rate falls from ``lr``
+to 0 over the run's batches (half a cosine, stepped per batch); ``constant`` keeps it.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -21,6 +22,9 @@ import torch
 from common.augment import augment as augment_images
 from services.abstraction.classifier import SideViewNet, loss_fn, predict, to_input
 from services.abstraction.dataset import Pairs
+
+LrSchedule = Literal["cosine", "constant"]
+LR_SCHEDULES: tuple[LrSchedule, ...] = ("cosine", "constant")
 
 FINGERPRINT_KEYS = ("graph", "seed", "pairs", "scenes", "max_height")
 """Manifest fields that identify a data set (to find the held-out split again)."""
@@ -37,10 +41,15 @@ class TrainOptions:
     held_out: float = 0.1  # fraction of scenes
     seed: int = 0
     width: int = 16
+    lr_schedule: LrSchedule = "cosine"
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.width < 1 or not self.lr > 0:
             raise ValueError("epochs, batch_size and width must be >= 1 and lr > 0")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(
+                f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}"
+            )
         if not 0.0 <= self.held_out < 1.0:
             raise ValueError(f"held_out must be in [0, 1), got {self.held_out}")
 
@@ -97,6 +106,8 @@ def train_classifier(
         raise ValueError("no training pairs outside the held-out scenes")
     model = SideViewNet(num_structures, options.width).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=options.lr)
+    batches_per_epoch = -(-len(train) // options.batch_size)
+    schedule = lr_schedule(optimizer, options.lr_schedule, options.epochs * batches_per_epoch)
     images = torch.from_numpy(train.images).to(device)
     structures = torch.from_numpy(train.structures.astype(np.int64)).to(device)
     flags = torch.from_numpy(train.flags.astype(np.int64)).to(device)
@@ -118,6 +129,7 @@ def train_classifier(
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
+            schedule.step()
             right = (logits[0].argmax(1) == structures[rows]) & (logits[1].argmax(1) == flags[rows])
             correct += int(right.sum())
             value = loss.item()
@@ -133,6 +145,15 @@ def train_classifier(
         if on_epoch is not None:
             on_epoch(record)
     return model, history
+
+
+def lr_schedule(
+    optimizer: torch.optim.Optimizer, kind: LrSchedule, total_batches: int
+) -> torch.optim.lr_scheduler.LRScheduler:
+    """The per-batch learning-rate schedule of the module docstring."""
+    if kind == "cosine":
+        return torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total_batches)
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda _: 1.0)
 
 
 def checkpoint_meta(

@@ -7,7 +7,7 @@ import json
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, cast
 
 import typer
 from rich.console import Console
@@ -128,6 +128,9 @@ def train(
     ] = True,
     batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = 64,
     lr: Annotated[float, typer.Option("--lr", min=0.0, help="Adam learning rate.")] = 1e-3,
+    lr_schedule: Annotated[
+        str, typer.Option("--lr-schedule", help="cosine (to 0 over the run) | constant.")
+    ] = "cosine",
     width: Annotated[int, typer.Option("--width", min=1, help="Channels of the first stage.")] = 16,
     held_out: Annotated[
         float, typer.Option("--held-out", min=0.0, max=0.9, help="Fraction of scenes held out.")
@@ -142,6 +145,7 @@ def train(
     from services.abstraction.dataset import DataError, load_pairs
     from services.abstraction.train import (
         EpochRecord,
+        LrSchedule,
         TrainOptions,
         checkpoint_meta,
         held_out_mask,
@@ -150,8 +154,10 @@ def train(
 
     dev = _torch(device, threads)
     try:
+        options = TrainOptions(
+            epochs, batch_size, lr, augment, held_out, seed, width, cast(LrSchedule, lr_schedule)
+        )
         pairs, manifest, graph = load_pairs(data)
-        options = TrainOptions(epochs, batch_size, lr, augment, held_out, seed, width)
     except (DataError, ValueError) as exc:
         raise _fail(str(exc)) from None
     train_pairs = int((~held_out_mask(pairs.scenes, held_out, seed)).sum())
