@@ -1,10 +1,13 @@
-"""`gspl bench learner`: one row per width and precision, bad precisions named."""
+"""`gspl bench learner`: one row per width and precision, bad precisions named, the
+fastest variant against the plain update, and the update profile's Amdahl bound."""
 
 from __future__ import annotations
 
 import pytest
+import torch
 
-from services.local.learner_bench import run_learner_bench
+from services.local.learner_bench import fastest_over_plain, run_learner_bench
+from services.local.update_profile import update_profile
 
 
 def test_bench_reports_every_width_at_every_precision() -> None:
@@ -29,6 +32,58 @@ def test_bench_reports_every_width_at_every_precision() -> None:
             "default",
         }
         assert study["speedup_over_plain"]["plain"] == 1.0
+    (summary,) = result["summary"]
+    assert summary["width"] == 0.125
+    assert summary["plain_fp32_updates_per_s"] == options[(0.125, "fp32")]["updates_per_s"]["plain"]
+    assert summary["fastest_over_plain"] >= summary["fastest_fp32_over_plain"] >= 1.0
+    assert "profiles" not in result
+
+
+def test_the_summary_finds_the_fastest_variant_at_any_precision_and_at_fp32() -> None:
+    options = [
+        {"width": 1.0, "precision": "fp32", "updates_per_s": {"plain": 2.0, "default": 2.5}},
+        {"width": 1.0, "precision": "bf16", "updates_per_s": {"plain": 6.0, "default": 5.0}},
+    ]
+    (summary,) = fastest_over_plain(options)
+    assert summary["fastest"] == {"precision": "bf16", "variant": "plain", "updates_per_s": 6.0}
+    assert summary["fastest_over_plain"] == 3.0
+    assert summary["fastest_fp32"] == {"variant": "default", "updates_per_s": 2.5}
+    assert summary["fastest_fp32_over_plain"] == 1.25
+    assert summary["bf16_over_fp32"] == 6.0 / 2.5
+
+
+def test_the_profile_bounds_what_leaving_the_convolutions_alone_can_gain() -> None:
+    self_ms = {
+        "aten::mkldnn_convolution": 50.0,
+        "aten::convolution_backward": 30.0,
+        "aten::add": 15.0,
+        "aten::cat": 5.0,
+    }
+    profile = update_profile(self_ms)
+    assert profile["convolution_share"] == 0.8 and profile["convolution_forward_share"] == 0.5
+    assert profile["bound_without_faster_convolutions"] == 1.25
+    assert [o["op"] for o in profile["top_ops"]][:3] == [
+        "aten::mkldnn_convolution",
+        "aten::convolution_backward",
+        "aten::add",
+    ]
+    with pytest.raises(ValueError, match="no CPU time"):
+        update_profile({})
+
+
+def test_a_profiled_bench_measures_the_plain_update_s_convolutions() -> None:
+    result = run_learner_bench(
+        updates=1, widths=(0.125,), batch_size=4, precisions=("fp32",), profile=True
+    )
+    (profile,) = result["profiles"]
+    assert (profile["width"], profile["precision"]) == (0.125, "fp32")
+    assert 0.2 < profile["convolution_share"] < 1.0  # a UNet update is mostly convolution
+    assert profile["bound_without_faster_convolutions"] == pytest.approx(
+        1 / profile["convolution_share"], rel=1e-2
+    )
+    assert sum(o["share"] for o in profile["top_ops"]) <= 1.0 + 1e-6
+    with pytest.raises(ValueError, match="CPU only"):
+        run_learner_bench(updates=1, widths=(0.125,), device=torch.device("meta"), profile=True)
 
 
 def test_bench_names_an_unknown_precision() -> None:

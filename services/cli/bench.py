@@ -23,6 +23,9 @@ def learner(
     compile_too: bool = typer.Option(
         False, "--compile", help="Also time torch.compile (compiles for minutes on a CPU)."
     ),
+    profile: bool = typer.Option(
+        False, "--profile", help="Also profile the plain update: the convolutions' share (CPU)."
+    ),
 ) -> None:
     """DDQN update rate (batch 32) and action latency at the paper and CPU widths, and the
     speed-up of each update option over the plain update."""
@@ -37,6 +40,7 @@ def learner(
             device=torch_device(device),
             precisions=[p.strip() for p in precision.split(",") if p.strip()],
             compile_too=compile_too,
+            profile=profile,
         )
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)

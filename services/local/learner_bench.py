@@ -10,7 +10,9 @@ Each width is measured at both learner precisions (fp32, bf16 autocast); the act
 latency (the policy's fp32 forward pass) once per width. The update options
 (``UpdateOptions``) are timed on a pre-made batch, interleaved: the plain update, each
 option alone on top of it, all default options together and, with ``compile``, those
-plus ``torch.compile``.
+plus ``torch.compile``. With ``profile`` (CPU only) the plain update of each width and
+precision is also profiled (``update_profile``): the convolutions' share of its time and
+the bound that share puts on any change that leaves them as they are.
 
 It sits in the runner layer, not in services/learner, because it wires the replay store,
 the actor's policy and the learner together (tests/test_layers.py).
@@ -36,6 +38,7 @@ from common.goal_graph import AbstractState, GoalGraph, default_graph
 from common.model import QNetwork, parameter_count
 from services.actor.policy import Policy
 from services.learner.ddqn import PLAIN, PRECISIONS, DDQNLearner, UpdateOptions
+from services.local.update_profile import op_self_ms, update_profile
 from services.replay.store import ReplayStore
 from services.replay.synthetic import synthetic_episode
 
@@ -179,6 +182,54 @@ def bench_options(
     }
 
 
+def profile_plain_update(
+    width: float, device: torch.device, precision: str, batch_size: int = 32, seed: int = 0
+) -> dict[str, Any]:
+    """``update_profile`` of the plain update at one width and precision."""
+    graph = default_graph()
+    store = _filled_store(graph, seed)
+    premade = batch_to_tensors(store.sample(batch_size), device, BENCH_HEIGHTMAP_MAX_M)
+    network = QNetwork(graph.state_size, width, BENCH_HEIGHTMAP_MAX_M)
+    learner = DDQNLearner(network, LearnerConfig(gamma=1.0, precision=precision), device, PLAIN)
+    return {
+        "width": width,
+        "precision": precision,
+        **update_profile(op_self_ms(learner, premade)),
+    }
+
+
+def fastest_over_plain(options: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per width: the plain fp32 update, the fastest variant at any precision and its
+    speed-up, the fastest at fp32 alone, and bf16's best rate over fp32's."""
+    summary = []
+    for width in dict.fromkeys(o["width"] for o in options):
+        rates = {
+            (o["precision"], name): rate
+            for o in options
+            if o["width"] == width
+            for name, rate in o["updates_per_s"].items()
+        }
+        if ("fp32", "plain") not in rates:
+            continue
+        plain = rates[("fp32", "plain")]
+        best = max(rates, key=rates.__getitem__)
+        best_fp32 = max((k for k in rates if k[0] == "fp32"), key=rates.__getitem__)
+        bf16 = [r for (precision, _), r in rates.items() if precision == "bf16"]
+        fp32_best = rates[best_fp32]
+        summary.append(
+            {
+                "width": width,
+                "plain_fp32_updates_per_s": plain,
+                "fastest": {"precision": best[0], "variant": best[1], "updates_per_s": rates[best]},
+                "fastest_over_plain": rates[best] / plain,
+                "fastest_fp32": {"variant": best_fp32[1], "updates_per_s": fp32_best},
+                "fastest_fp32_over_plain": fp32_best / plain,
+                "bf16_over_fp32": max(bf16) / fp32_best if bf16 else None,
+            }
+        )
+    return summary
+
+
 def run_learner_bench(
     updates: int = 5,
     threads: int = 0,
@@ -187,6 +238,7 @@ def run_learner_bench(
     batch_size: int = 32,
     precisions: Sequence[str] = PRECISIONS,
     compile_too: bool = False,
+    profile: bool = False,
 ) -> dict[str, Any]:
     """The whole benchmark as one JSON-ready dict."""
     if updates < 1:
@@ -196,11 +248,13 @@ def run_learner_bench(
     unknown = [p for p in precisions if p not in PRECISIONS]
     if unknown or not precisions:
         raise ValueError(f"precisions must be among {PRECISIONS}, got {list(precisions)}")
+    dev = device or torch.device("cpu")
+    if profile and dev.type != "cpu":
+        raise ValueError(f"--profile is CPU only, the device is {dev}")
     if threads:
         torch.set_num_threads(threads)
-    dev = device or torch.device("cpu")
     graph = default_graph()
-    rows, options = [], []
+    rows, options, profiles = [], [], []
     for w in widths:
         latency = _action_latency_ms(
             QNetwork(graph.state_size, w, BENCH_HEIGHTMAP_MAX_M), dev, max(5, 2 * updates)
@@ -213,6 +267,8 @@ def run_learner_bench(
                 }
             )
             options.append(bench_options(w, updates, dev, p, compile_too, batch_size))
+            if profile:
+                profiles.append(profile_plain_update(w, dev, p, batch_size))
     return {
         "bench": "learner",
         "device": str(dev),
@@ -221,4 +277,6 @@ def run_learner_bench(
         "updates": updates,
         "widths": rows,
         "options": options,
+        "summary": fastest_over_plain(options),
+        **({"profiles": profiles} if profile else {}),
     }
