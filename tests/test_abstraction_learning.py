@@ -232,8 +232,10 @@ def test_classifier_learns_lambda1_side_views(tmp_path: Path) -> None:
     held = held_out_mask(pairs.scenes, 0.25, 0)
     assert set(pairs.scenes[held]).isdisjoint(pairs.scenes[~held])
     save_classifier(tmp_path / "c.pt", model, {"note": "test"})
-    back, meta = load_classifier(tmp_path / "c.pt", torch.device("cpu"))
+    back, meta = load_classifier(tmp_path / "c.pt", torch.device("cpu"), len(graph))
     assert meta == {"note": "test"}
+    with pytest.raises(ValueError, match=f"classifies {len(graph)} structures, the graph has"):
+        load_classifier(tmp_path / "c.pt", torch.device("cpu"), len(graph) + 6)
     x = torch.rand(3, 1, 72, 72)
     assert all(torch.equal(p, q) for p, q in zip(model.eval()(x), back(x), strict=True))
     torch.save({"kind": "something else"}, tmp_path / "other.pt")

@@ -132,14 +132,22 @@ def save_classifier(path: Path, model: SideViewNet, meta: dict[str, Any]) -> Non
     atomic_write(path, lambda f: torch.save(payload, f))
 
 
-def load_classifier(path: Path, device: torch.device) -> tuple[SideViewNet, dict[str, Any]]:
+def load_classifier(
+    path: Path, device: torch.device, num_structures: int | None = None
+) -> tuple[SideViewNet, dict[str, Any]]:
     """The classifier and its ``meta`` from ``save_classifier``'s file (weights only);
-    FileNotFoundError or ValueError naming the file."""
+    FileNotFoundError or ValueError naming the file, also when ``num_structures`` is given
+    and the classifier's structure head has another size."""
     payload = load_plain(path, "classifier checkpoint")
     if not isinstance(payload, dict) or payload.get("kind") != KIND:
         raise ValueError(f"{path}: not a {KIND} checkpoint")
     if payload.get("format") != FORMAT:
         raise ValueError(f"{path}: format {payload.get('format')!r}, expected {FORMAT}")
+    if num_structures is not None and payload.get("num_structures") != num_structures:
+        raise ValueError(
+            f"{path}: classifies {payload.get('num_structures')} structures, "
+            f"the graph has {num_structures}"
+        )
     try:
         model = SideViewNet(int(payload["num_structures"]), int(payload["width"]))
         model.load_state_dict(payload["weights"])

@@ -220,11 +220,7 @@ def evaluate(
     dev = _torch(device, threads)
     try:
         pairs, manifest, graph = load_pairs(data)
-        model, meta = load_classifier(ckpt, dev)
-        if model.num_structures != len(graph):
-            raise ValueError(
-                f"{ckpt}: classifies {model.num_structures} structures, {data} has {len(graph)}"
-            )
+        model, meta = load_classifier(ckpt, dev, len(graph))
         report = evaluate_classifier(model, graph, pairs, manifest, meta, dev, noise, seed)
     except (DataError, ValueError, FileNotFoundError) as exc:
         raise _fail(str(exc)) from None
@@ -277,11 +273,7 @@ def learned_evaluation(
     model, cfg, graph, goals, device = evaluation_setup(
         checkpoint, max_height, goal_set, device_name, policy
     )
-    net, _ = load_classifier(Path(classifier_path), device)
-    if net.num_structures != len(graph):
-        raise ValueError(
-            f"{classifier_path}: classifies {net.num_structures} structures, not {len(graph)}"
-        )
+    net, _ = load_classifier(Path(classifier_path), device, len(graph))
     classifier = LearnedAbstraction(net, device)
     privileged_envs = [BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(num_envs)]
     learned_envs = [
