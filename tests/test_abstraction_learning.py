@@ -219,13 +219,7 @@ def test_classifier_learns_lambda1_side_views(tmp_path: Path) -> None:
     collect(tmp_path / "d", GRAPH, 360, CollectOptions(max_height=1, wrong_place_prob=0.0, seed=5))
     pairs, _, graph = load_pairs(tmp_path / "d")
     options = TrainOptions(
-        epochs=20,
-        batch_size=16,
-        held_out=0.25,
-        seed=0,
-        width=8,
-        augment=False,
-        lr_schedule="constant",
+        epochs=20, batch_size=16, held_out=0.25, width=8, augment=False, lr_schedule="constant"
     )
     model, history = train_classifier(pairs, len(graph), options, torch.device("cpu"))
     assert history[0].held_out_accuracy < 0.9 and history[-1].held_out_accuracy >= 0.95
