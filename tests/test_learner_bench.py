@@ -11,7 +11,7 @@ from services.local.update_profile import update_profile
 
 
 def test_bench_reports_every_width_at_every_precision() -> None:
-    result = run_learner_bench(updates=1, widths=(0.125,), batch_size=4)
+    result = run_learner_bench(updates=1, widths=(0.125,), batch_size=4, allocator=False)
     rows = {(r["width"], r["precision"]): r for r in result["widths"]}
     assert set(rows) == {(0.125, "fp32"), (0.125, "bf16")}
     for row in rows.values():
@@ -36,7 +36,19 @@ def test_bench_reports_every_width_at_every_precision() -> None:
     assert summary["width"] == 0.125
     assert summary["plain_fp32_updates_per_s"] == options[(0.125, "fp32")]["updates_per_s"]["plain"]
     assert summary["fastest_over_plain"] >= summary["fastest_fp32_over_plain"] >= 1.0
-    assert "profiles" not in result
+    assert "profiles" not in result and "allocator" not in result
+    assert summary["default_learner_fp32_over_plain"] is None
+
+
+def test_the_allocator_study_times_three_workers_and_feeds_the_summary() -> None:
+    result = run_learner_bench(updates=2, widths=(0.125,), batch_size=4, precisions=("fp32",))
+    (study,) = result["allocator"]
+    assert set(study["updates_per_s"]) == {"plain", "plain+keep_freed_memory", "default"}
+    assert all(rate > 0 for rate in study["updates_per_s"].values())
+    assert all(faults >= 0 for faults in study["minor_faults_per_update"].values())
+    assert study["speedup_over_plain"]["plain"] == 1.0
+    (summary,) = result["summary"]
+    assert summary["default_learner_fp32_over_plain"] == study["speedup_over_plain"]["default"]
 
 
 def test_the_summary_finds_the_fastest_variant_at_any_precision_and_at_fp32() -> None:

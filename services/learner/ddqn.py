@@ -21,7 +21,9 @@ CPUs with AMX or AVX-512 BF16 this roughly halves the cost of an update.
 ``UpdateOptions`` are ways of computing the same update faster (``PLAIN`` turns them
 all off, for ``gspl bench learner`` and the equivalence tests): the target passes under
 ``torch.inference_mode``, one fused clamp over all gradients, Adam's fused kernel and
-``torch.compile`` of the network (off by default: see docs/results.md).
+``torch.compile`` of the network (off by default: see docs/results.md). With
+``keep_freed_memory`` (the default) a CPU learner makes its process keep freed memory for
+reuse (``common.heap_memory``), so updates stop page-faulting their activations in.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from torch import nn
 
 from common.batch import MetaTensors, TensorBatch
 from common.config import LearnerConfig
+from common.heap_memory import keep_freed_memory
 
 
 def td_target(
@@ -100,6 +103,8 @@ class DDQNLearner:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {config.precision!r}")
         self.config, self.options = config, options
         self.device = device or torch.device("cpu")
+        if config.keep_freed_memory and self.device.type == "cpu":
+            keep_freed_memory()
         online = model if isinstance(model, nn.Module) else model()
         self.online = online.to(self.device).train()
         self.target = copy.deepcopy(self.online).requires_grad_(False)

@@ -10,7 +10,9 @@ Each width is measured at both learner precisions (fp32, bf16 autocast); the act
 latency (the policy's fp32 forward pass) once per width. The update options
 (``UpdateOptions``) are timed on a pre-made batch, interleaved: the plain update, each
 option alone on top of it, all default options together and, with ``compile``, those
-plus ``torch.compile``. With ``profile`` (CPU only) the plain update of each width and
+plus ``torch.compile``. On CPU ``bench_allocator`` times the plain and the default
+update against glibc's default allocation in worker processes (``learner.keep_freed_memory``
+is process-wide). With ``profile`` (CPU only) the plain update of each width and
 precision is also profiled (``update_profile``): the convolutions' share of its time and
 the bound that share puts on any change that leaves them as they are.
 
@@ -31,21 +33,18 @@ import numpy as np
 import torch
 
 from common.augment import batch_augmenter
-from common.batch import batch_to_tensors
 from common.config import LearnerConfig
-from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE, Observation, reference_heightmap_max_m
-from common.goal_graph import AbstractState, GoalGraph, default_graph
+from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE, Observation
+from common.goal_graph import AbstractState, default_graph
 from common.model import QNetwork, parameter_count
 from services.actor.policy import Policy
 from services.learner.ddqn import PLAIN, PRECISIONS, DDQNLearner, UpdateOptions
+from services.local.allocator_bench import bench_allocator
+from services.local.bench_batches import BENCH_HEIGHTMAP_MAX_M, filled_store, sampled_batch
 from services.local.update_profile import op_self_ms, update_profile
-from services.replay.store import ReplayStore
-from services.replay.synthetic import synthetic_episode
 
 PAPER_WIDTH = 1.0
 CPU_WIDTH = 0.25
-STORE_EPISODES = 200
-BENCH_HEIGHTMAP_MAX_M = reference_heightmap_max_m(5)  # the paper's full task; speed ignores it
 
 
 def _timed(fn: Callable[[], object], device: torch.device) -> float:
@@ -77,16 +76,6 @@ def _action_latency_ms(model: QNetwork, device: torch.device, repeats: int) -> f
     return 1000.0 * statistics.median(_timed(act, device) for _ in range(repeats))
 
 
-def _filled_store(graph: GoalGraph, seed: int) -> ReplayStore:
-    """A replay store of synthetic episodes, after seeding torch (the network comes next)."""
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
-    store = ReplayStore(STORE_EPISODES, graph, seed=seed)
-    for _ in range(STORE_EPISODES):
-        store.add(synthetic_episode(rng, graph, int(rng.integers(1, 26))))
-    return store
-
-
 def bench_width(
     width: float,
     updates: int,
@@ -97,16 +86,16 @@ def bench_width(
 ) -> dict[str, Any]:
     """Update figures for one network width at one learner precision."""
     graph = default_graph()
-    store = _filled_store(graph, seed)
-    config = LearnerConfig(gamma=1.0, precision=precision)
+    store = filled_store(graph, seed)
+    config = LearnerConfig(gamma=1.0, precision=precision, keep_freed_memory=False)
     learner = DDQNLearner(QNetwork(graph.state_size, width, BENCH_HEIGHTMAP_MAX_M), config, device)
-    premade = batch_to_tensors(store.sample(batch_size), device, BENCH_HEIGHTMAP_MAX_M)
+    premade = sampled_batch(store, batch_size, device)
 
     def bare() -> None:
         learner.update(premade)
 
     def full() -> None:
-        learner.update(batch_to_tensors(store.sample(batch_size), device, BENCH_HEIGHTMAP_MAX_M))
+        learner.update(sampled_batch(store, batch_size, device))
 
     augment = batch_augmenter(True, BENCH_HEIGHTMAP_MAX_M, seed)
 
@@ -159,10 +148,10 @@ def bench_options(
     """Updates/s of each option variant (same weights, same batch), and each one's
     speed-up over the plain update."""
     graph = default_graph()
-    store = _filled_store(graph, seed)
-    premade = batch_to_tensors(store.sample(batch_size), device, BENCH_HEIGHTMAP_MAX_M)
+    store = filled_store(graph, seed)
+    premade = sampled_batch(store, batch_size, device)
     network = QNetwork(graph.state_size, width, BENCH_HEIGHTMAP_MAX_M)
-    config = LearnerConfig(gamma=1.0, precision=precision)
+    config = LearnerConfig(gamma=1.0, precision=precision, keep_freed_memory=False)
     learners = {
         name: DDQNLearner(copy.deepcopy(network), config, device, options)
         for name, options in option_variants(compile_too).items()
@@ -187,10 +176,15 @@ def profile_plain_update(
 ) -> dict[str, Any]:
     """``update_profile`` of the plain update at one width and precision."""
     graph = default_graph()
-    store = _filled_store(graph, seed)
-    premade = batch_to_tensors(store.sample(batch_size), device, BENCH_HEIGHTMAP_MAX_M)
+    store = filled_store(graph, seed)
+    premade = sampled_batch(store, batch_size, device)
     network = QNetwork(graph.state_size, width, BENCH_HEIGHTMAP_MAX_M)
-    learner = DDQNLearner(network, LearnerConfig(gamma=1.0, precision=precision), device, PLAIN)
+    learner = DDQNLearner(
+        network,
+        LearnerConfig(gamma=1.0, precision=precision, keep_freed_memory=False),
+        device,
+        PLAIN,
+    )
     return {
         "width": width,
         "precision": precision,
@@ -198,9 +192,12 @@ def profile_plain_update(
     }
 
 
-def fastest_over_plain(options: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+def fastest_over_plain(
+    options: Sequence[dict[str, Any]], allocators: Sequence[dict[str, Any]] = ()
+) -> list[dict[str, Any]]:
     """Per width: the plain fp32 update, the fastest variant at any precision and its
-    speed-up, the fastest at fp32 alone, and bf16's best rate over fp32's."""
+    speed-up, the fastest at fp32 alone, bf16's best rate over fp32's and, from the
+    allocator study, the default learner's (options and kept memory) over plain at fp32."""
     summary = []
     for width in dict.fromkeys(o["width"] for o in options):
         rates = {
@@ -225,6 +222,14 @@ def fastest_over_plain(options: Sequence[dict[str, Any]]) -> list[dict[str, Any]
                 "fastest_fp32": {"variant": best_fp32[1], "updates_per_s": fp32_best},
                 "fastest_fp32_over_plain": fp32_best / plain,
                 "bf16_over_fp32": max(bf16) / fp32_best if bf16 else None,
+                "default_learner_fp32_over_plain": next(
+                    (
+                        a["speedup_over_plain"]["default"]
+                        for a in allocators
+                        if a["width"] == width and a["precision"] == "fp32"
+                    ),
+                    None,
+                ),
             }
         )
     return summary
@@ -239,8 +244,10 @@ def run_learner_bench(
     precisions: Sequence[str] = PRECISIONS,
     compile_too: bool = False,
     profile: bool = False,
+    allocator: bool = True,
 ) -> dict[str, Any]:
-    """The whole benchmark as one JSON-ready dict."""
+    """The whole benchmark as one JSON-ready dict (``allocator``: also time
+    ``bench_allocator`` on CPU, in worker processes)."""
     if updates < 1:
         raise ValueError(f"updates must be >= 1, got {updates}")
     if threads < 0:
@@ -254,7 +261,7 @@ def run_learner_bench(
     if threads:
         torch.set_num_threads(threads)
     graph = default_graph()
-    rows, options, profiles = [], [], []
+    rows, options, profiles, allocators = [], [], [], []
     for w in widths:
         latency = _action_latency_ms(
             QNetwork(graph.state_size, w, BENCH_HEIGHTMAP_MAX_M), dev, max(5, 2 * updates)
@@ -269,6 +276,10 @@ def run_learner_bench(
             options.append(bench_options(w, updates, dev, p, compile_too, batch_size))
             if profile:
                 profiles.append(profile_plain_update(w, dev, p, batch_size))
+            if allocator and dev.type == "cpu":
+                allocators.append(
+                    bench_allocator(w, updates, p, torch.get_num_threads(), batch_size)
+                )
     return {
         "bench": "learner",
         "device": str(dev),
@@ -277,6 +288,7 @@ def run_learner_bench(
         "updates": updates,
         "widths": rows,
         "options": options,
-        "summary": fastest_over_plain(options),
+        "summary": fastest_over_plain(options, allocators),
+        **({"allocator": allocators} if allocators else {}),
         **({"profiles": profiles} if profile else {}),
     }
