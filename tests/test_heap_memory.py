@@ -4,6 +4,7 @@ CPU learner is built (in a fresh process: the setting is process-wide)."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -32,8 +33,10 @@ print(json.dumps({{"given_back": given_back, "kept": faults()}}))
 
 
 def run(keep: bool) -> dict[str, int]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MALLOC_", "GLIBC_TUNABLES"))}
     out = subprocess.run(
         [sys.executable, "-c", SCRIPT.format(keep=keep)],
+        env=env,
         capture_output=True,
         text=True,
         check=True,
@@ -44,9 +47,9 @@ def run(keep: bool) -> dict[str, int]:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_a_cpu_learner_keeps_freed_memory_and_the_setting_can_be_left_off() -> None:
-    pages = 10 * (40 * 2**20 // 4096)  # ten 40 MiB tensors, touched whole
+    # glibc maps each tensor afresh: a fault per page (or per 2 MiB with huge pages).
     kept = run(keep=True)
-    assert kept["given_back"] > 0.9 * pages  # glibc maps each one afresh
-    assert kept["kept"] < 0.01 * pages
+    assert kept["given_back"] >= 10
+    assert kept["kept"] < kept["given_back"] / 50
     off = run(keep=False)
-    assert off["kept"] > 0.9 * pages
+    assert off["kept"] > off["given_back"] / 2

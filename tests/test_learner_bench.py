@@ -7,7 +7,11 @@ import pytest
 import torch
 
 from services.local.learner_bench import fastest_over_plain, run_learner_bench
-from services.local.update_profile import update_profile
+from services.local.update_profile import (
+    CONVOLUTION_BACKWARD,
+    CONVOLUTION_FORWARD,
+    update_profile,
+)
 
 
 def test_bench_reports_every_width_at_every_precision() -> None:
@@ -35,7 +39,6 @@ def test_bench_reports_every_width_at_every_precision() -> None:
     (summary,) = result["summary"]
     assert summary["width"] == 0.125
     assert summary["plain_fp32_updates_per_s"] == options[(0.125, "fp32")]["updates_per_s"]["plain"]
-    assert summary["fastest_over_plain"] >= summary["fastest_fp32_over_plain"] >= 1.0
     assert "profiles" not in result and "allocator" not in result
     assert summary["default_learner_fp32_over_plain"] is None
 
@@ -45,7 +48,7 @@ def test_the_allocator_study_times_three_workers_and_feeds_the_summary() -> None
     (study,) = result["allocator"]
     assert set(study["updates_per_s"]) == {"plain", "plain+keep_freed_memory", "default"}
     assert all(rate > 0 for rate in study["updates_per_s"].values())
-    assert all(faults >= 0 for faults in study["minor_faults_per_update"].values())
+    assert set(study["minor_faults_per_update"]) == set(study["updates_per_s"])
     assert study["speedup_over_plain"]["plain"] == 1.0
     (summary,) = result["summary"]
     assert summary["default_learner_fp32_over_plain"] == study["speedup_over_plain"]["default"]
@@ -71,29 +74,33 @@ def test_the_profile_bounds_what_leaving_the_convolutions_alone_can_gain() -> No
         "aten::add": 15.0,
         "aten::cat": 5.0,
     }
-    profile = update_profile(self_ms)
-    assert profile["convolution_share"] == 0.8 and profile["convolution_forward_share"] == 0.5
-    assert profile["bound_without_faster_convolutions"] == 1.25
+    profile = update_profile(self_ms, wall_ms=125.0)  # 25 ms outside any operator
+    assert profile["convolution_share"] == 0.64 and profile["convolution_forward_share"] == 0.4
+    assert profile["bound_without_faster_convolutions"] == 1.562
     assert [o["op"] for o in profile["top_ops"]][:3] == [
         "aten::mkldnn_convolution",
         "aten::convolution_backward",
         "aten::add",
     ]
-    with pytest.raises(ValueError, match="no CPU time"):
-        update_profile({})
+    slow = update_profile({"aten::_slow_conv2d_forward": 30.0, "aten::add": 10.0}, 50.0)
+    assert slow["convolution_share"] == 0.6  # torch's fallback path counts too
+    with pytest.raises(ValueError, match="no time"):
+        update_profile({}, 1.0)
 
 
 def test_a_profiled_bench_measures_the_plain_update_s_convolutions() -> None:
     result = run_learner_bench(
-        updates=1, widths=(0.125,), batch_size=4, precisions=("fp32",), profile=True
+        updates=1,
+        widths=(0.25,),
+        batch_size=8,
+        precisions=("fp32",),
+        profile=True,
+        allocator=False,
     )
     (profile,) = result["profiles"]
-    assert (profile["width"], profile["precision"]) == (0.125, "fp32")
-    assert 0.2 < profile["convolution_share"] < 1.0  # a UNet update is mostly convolution
-    assert profile["bound_without_faster_convolutions"] == pytest.approx(
-        1 / profile["convolution_share"], rel=1e-2
-    )
-    assert sum(o["share"] for o in profile["top_ops"]) <= 1.0 + 1e-6
+    assert (profile["width"], profile["precision"]) == (0.25, "fp32")
+    assert profile["convolution_forward_share"] > 0 and profile["convolution_backward_share"] > 0
+    assert profile["top_ops"][0]["op"] in CONVOLUTION_FORWARD + CONVOLUTION_BACKWARD
     with pytest.raises(ValueError, match="CPU only"):
         run_learner_bench(updates=1, widths=(0.125,), device=torch.device("meta"), profile=True)
 

@@ -143,14 +143,13 @@ def load_classifier(
         raise ValueError(f"{path}: not a {KIND} checkpoint")
     if payload.get("format") != FORMAT:
         raise ValueError(f"{path}: format {payload.get('format')!r}, expected {FORMAT}")
-    if num_structures is not None and payload.get("num_structures") != num_structures:
-        raise ValueError(
-            f"{path}: classifies {payload.get('num_structures')} structures, "
-            f"the graph has {num_structures}"
-        )
     try:
         model = SideViewNet(int(payload["num_structures"]), int(payload["width"]))
         model.load_state_dict(payload["weights"])
     except (KeyError, TypeError, RuntimeError) as exc:
         raise ValueError(f"{path}: the classifier's weights do not fit: {exc}") from None
+    if num_structures is not None and model.num_structures != num_structures:
+        raise ValueError(
+            f"{path}: classifies {model.num_structures} structures, the graph has {num_structures}"
+        )
     return model.to(device).eval(), payload.get("meta", {})

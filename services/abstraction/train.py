@@ -153,7 +153,7 @@ def lr_schedule(
     """The per-batch learning-rate schedule of the module docstring."""
     if kind == "cosine":
         return torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total_batches)
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda _: 1.0)
+    return torch.optim.lr_scheduler.ConstantLR(optimizer, factor=1.0, total_iters=0)
 
 
 def checkpoint_meta(

@@ -155,7 +155,14 @@ def train(
     dev = _torch(device, threads)
     try:
         options = TrainOptions(
-            epochs, batch_size, lr, augment, held_out, seed, width, cast(LrSchedule, lr_schedule)
+            epochs=epochs,
+            batch_size=batch_size,
+            lr=lr,
+            augment=augment,
+            held_out=held_out,
+            seed=seed,
+            width=width,
+            lr_schedule=cast(LrSchedule, lr_schedule),
         )
         pairs, manifest, graph = load_pairs(data)
     except (DataError, ValueError) as exc:

@@ -14,7 +14,8 @@ from __future__ import annotations
 import multiprocessing
 import resource
 import time
-from multiprocessing.connection import Connection
+from multiprocessing.connection import Connection, wait
+from multiprocessing.process import BaseProcess
 from typing import Any
 
 import torch
@@ -67,44 +68,52 @@ def _worker(
     conn.send(faults)
 
 
-def _receive(conn: Connection) -> Any:
-    if not conn.poll(WORKER_TIMEOUT_S):
-        raise RuntimeError(f"an allocator bench worker gave no answer in {WORKER_TIMEOUT_S:.0f} s")
-    return conn.recv()
+def _receive(conn: Connection, worker: BaseProcess) -> Any:
+    """The worker's next answer; RuntimeError when it exits or stays silent instead."""
+    ready = wait([conn, worker.sentinel], WORKER_TIMEOUT_S)
+    if conn in ready:
+        return conn.recv()
+    if worker.sentinel in ready:
+        raise RuntimeError(f"an allocator bench worker exited with code {worker.exitcode}")
+    raise RuntimeError(f"an allocator bench worker gave no answer in {WORKER_TIMEOUT_S:.0f} s")
 
 
 def bench_allocator(
     width: float, updates: int, precision: str, threads: int, batch_size: int = 32, seed: int = 0
 ) -> dict[str, Any]:
     """Updates/s and minor faults per update of each of ``SIDES`` on CPU, and each one's
-    speed-up over the plain update with glibc's defaults."""
+    speed-up over the plain update with glibc's defaults (the sides take turns in a
+    rotating order, so none always runs right after another)."""
     ctx = multiprocessing.get_context("spawn")
-    conns: dict[str, Connection] = {}
-    workers = []
+    sides: dict[str, tuple[Connection, BaseProcess]] = {}
     try:
         for name in SIDES:
             parent, child = ctx.Pipe()
             args = (child, name, width, precision, threads, batch_size, seed)
             worker = ctx.Process(target=_worker, args=args, daemon=True)
             worker.start()
-            workers.append(worker)
-            conns[name] = parent
-        for conn in conns.values():
-            _receive(conn)
-        seconds = dict.fromkeys(conns, 0.0)
-        for _ in range(updates):
-            for name, conn in conns.items():
+            child.close()  # the worker holds its end: a dead worker reads as end of file
+            sides[name] = (parent, worker)
+        for conn, worker in sides.values():
+            _receive(conn, worker)
+        seconds = dict.fromkeys(sides, 0.0)
+        names = list(sides)
+        for turn in range(updates):
+            for name in names[turn % len(names) :] + names[: turn % len(names)]:
+                conn, worker = sides[name]
                 conn.send("update")
-                seconds[name] += float(_receive(conn))
+                seconds[name] += float(_receive(conn, worker))
         faults = {}
-        for name, conn in conns.items():
+        for name, (conn, worker) in sides.items():
             conn.send("stop")
-            faults[name] = int(_receive(conn)) // updates
+            faults[name] = int(_receive(conn, worker)) // updates
     finally:
-        for worker in workers:
+        for conn, worker in sides.values():
+            conn.close()
             worker.join(timeout=10)
             if worker.is_alive():
                 worker.kill()
+                worker.join()
     rates = {name: updates / s for name, s in seconds.items()}
     return {
         "width": width,

@@ -10,11 +10,13 @@ Each width is measured at both learner precisions (fp32, bf16 autocast); the act
 latency (the policy's fp32 forward pass) once per width. The update options
 (``UpdateOptions``) are timed on a pre-made batch, interleaved: the plain update, each
 option alone on top of it, all default options together and, with ``compile``, those
-plus ``torch.compile``. On CPU ``bench_allocator`` times the plain and the default
-update against glibc's default allocation in worker processes (``learner.keep_freed_memory``
-is process-wide). With ``profile`` (CPU only) the plain update of each width and
-precision is also profiled (``update_profile``): the convolutions' share of its time and
-the bound that share puts on any change that leaves them as they are.
+plus ``torch.compile``. These in-process learners leave glibc's allocation as it is. At
+fp32 on CPU ``bench_allocator`` also times the plain and the default update against
+glibc's default allocation in worker processes (``learner.keep_freed_memory`` is
+process-wide); the summary's ``default_learner_fp32_over_plain`` is over that study's own
+plain update. With ``profile`` (CPU only) the plain update of each width and precision is
+also profiled (``update_profile``): the convolutions' share of its time and the bound
+that share puts on any change that leaves them as they are.
 
 It sits in the runner layer, not in services/learner, because it wires the replay store,
 the actor's policy and the learner together (tests/test_layers.py).
@@ -188,7 +190,7 @@ def profile_plain_update(
     return {
         "width": width,
         "precision": precision,
-        **update_profile(op_self_ms(learner, premade)),
+        **update_profile(*op_self_ms(learner, premade)),
     }
 
 
@@ -247,7 +249,7 @@ def run_learner_bench(
     allocator: bool = True,
 ) -> dict[str, Any]:
     """The whole benchmark as one JSON-ready dict (``allocator``: also time
-    ``bench_allocator`` on CPU, in worker processes)."""
+    ``bench_allocator`` at fp32 on CPU, in worker processes)."""
     if updates < 1:
         raise ValueError(f"updates must be >= 1, got {updates}")
     if threads < 0:
@@ -276,7 +278,7 @@ def run_learner_bench(
             options.append(bench_options(w, updates, dev, p, compile_too, batch_size))
             if profile:
                 profiles.append(profile_plain_update(w, dev, p, batch_size))
-            if allocator and dev.type == "cpu":
+            if allocator and dev.type == "cpu" and p == "fp32":
                 allocators.append(
                     bench_allocator(w, updates, p, torch.get_num_threads(), batch_size)
                 )
