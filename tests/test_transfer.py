@@ -382,14 +382,13 @@ def test_the_transfer_experiment_runs_at_smoke_scale(base_run, tmp_path) -> None
         assert saved.policy.novelty_eps == outcome.cell.endswith("novelty-eps")
 
 
-def test_the_lambda1_transfer_experiment_starts_two_variants_from_the_h1_run() -> None:
+def test_the_lambda1_transfer_experiment_starts_its_pretrained_cell_from_the_h1_run() -> None:
     exp = load_experiment(ROOT / "experiments" / "transfer_lambda1.toml")
-    names = ["ours-h1-s0-pretrained", "ours-h1-s0-pretrained-novelty-eps", "ours-h1-s0-scratch"]
-    assert [c.name for c in exp.cells] == names
+    assert [c.name for c in exp.cells] == ["ours-h1-s0-pretrained", "ours-h1-s0-scratch"]
     for cell in exp.cells:
         graph = run_graph(cell.cfg)
         goals = {graph.name(g) for g in evaluation_goals(graph, cell.cfg)}
         assert goals == {"t_t", "y_y"} and cell.cfg.model.heightmap_max_m == 0.04
         pretrained = not cell.name.endswith("scratch")
         assert cell.cfg.run.init_from == ("runs/h1-s0/checkpoints/latest.pt" if pretrained else "")
-        assert cell.cfg.policy.novelty_eps == cell.name.endswith("novelty-eps")
+        assert not cell.cfg.policy.novelty_eps
