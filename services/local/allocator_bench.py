@@ -3,17 +3,22 @@
 The setting is process-wide and cannot be undone, so each side runs in its own fresh
 (spawned) worker process with the same seed, network and batch: the plain update with
 glibc's defaults, the plain update keeping freed memory, and the update a learner runs by
-default (every default ``UpdateOptions``, memory kept). The parent times them interleaved,
-one update each in turn, so machine load hits all alike. Each worker also counts its
-minor page faults per update. The pipes carry only floats and short strings between this
-benchmark's own processes.
+default (every default ``UpdateOptions``, memory kept). The parent times them
+interleaved, one update each in turn, so machine load hits all alike. The workers run
+with ``OMP_WAIT_POLICY=PASSIVE``, so an idle worker's OpenMP threads sleep instead of
+spinning on the cores the timed one uses (spinning neighbours made the plain side look
+1.6 times slower than it is). Each worker also counts its minor page faults per update.
+The pipes carry only floats and short strings between this benchmark's own processes.
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
+import os
 import resource
 import time
+from collections.abc import Iterator
 from multiprocessing.connection import Connection, wait
 from multiprocessing.process import BaseProcess
 from typing import Any
@@ -68,6 +73,21 @@ def _worker(
     conn.send(faults)
 
 
+@contextlib.contextmanager
+def _environment(**values: str) -> Iterator[None]:
+    """``values`` in this process's environment (which spawned workers inherit) inside."""
+    saved = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, old in saved.items():
+            if old is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = old
+
+
 def _receive(conn: Connection, worker: BaseProcess) -> Any:
     """The worker's next answer; RuntimeError when it exits or stays silent instead."""
     ready = wait([conn, worker.sentinel], WORKER_TIMEOUT_S)
@@ -91,7 +111,8 @@ def bench_allocator(
             parent, child = ctx.Pipe()
             args = (child, name, width, precision, threads, batch_size, seed)
             worker = ctx.Process(target=_worker, args=args, daemon=True)
-            worker.start()
+            with _environment(OMP_WAIT_POLICY="PASSIVE"):
+                worker.start()
             child.close()  # the worker holds its end: a dead worker reads as end of file
             sides[name] = (parent, worker)
         for conn, worker in sides.values():
