@@ -110,7 +110,7 @@ class LearnerConfig:
     checkpoint_every_s: float = 300.0
     heightmap_augment: bool = False  # Perlin noise + blur on sampled heightmaps (common.augment)
     meta_gamma: float = 0.9  # hdqn: the meta-controller's discount per subgoal choice
-    keep_freed_memory: bool = True  # glibc keeps freed blocks for reuse (common.heap_memory)
+    keep_freed_memory: bool = False  # glibc keeps freed blocks for reuse (common.heap_memory)
 
 
 @dataclass

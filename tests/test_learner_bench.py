@@ -40,18 +40,16 @@ def test_bench_reports_every_width_at_every_precision() -> None:
     assert summary["width"] == 0.125
     assert summary["plain_fp32_updates_per_s"] == options[(0.125, "fp32")]["updates_per_s"]["plain"]
     assert "profiles" not in result and "allocator" not in result
-    assert summary["default_learner_fp32_over_plain"] is None
 
 
-def test_the_allocator_study_times_three_workers_and_feeds_the_summary() -> None:
+def test_the_allocator_study_times_the_plain_update_both_ways_in_workers() -> None:
     result = run_learner_bench(updates=2, widths=(0.125,), batch_size=4, precisions=("fp32",))
     (study,) = result["allocator"]
-    assert set(study["updates_per_s"]) == {"plain", "plain+keep_freed_memory", "default"}
+    assert set(study["updates_per_s"]) == {"plain", "plain+keep_freed_memory"}
     assert all(rate > 0 for rate in study["updates_per_s"].values())
     assert set(study["minor_faults_per_update"]) == set(study["updates_per_s"])
     assert study["speedup_over_plain"]["plain"] == 1.0
-    (summary,) = result["summary"]
-    assert summary["default_learner_fp32_over_plain"] == study["speedup_over_plain"]["default"]
+    assert result["summary"][0]["plain_fp32_updates_per_s"] > 0
 
 
 def test_the_summary_finds_the_fastest_variant_at_any_precision_and_at_fp32() -> None:

@@ -22,8 +22,8 @@ CPUs with AMX or AVX-512 BF16 this roughly halves the cost of an update.
 all off, for ``gspl bench learner`` and the equivalence tests): the target passes under
 ``torch.inference_mode``, one fused clamp over all gradients, Adam's fused kernel and
 ``torch.compile`` of the network (off by default: see docs/results.md). With
-``keep_freed_memory`` (the default) a CPU learner makes its process keep freed memory for
-reuse (``common.heap_memory``), so updates stop page-faulting their activations in.
+``keep_freed_memory`` (off by default) a CPU learner makes its process keep freed memory
+for reuse (``common.heap_memory``), so updates stop page-faulting their activations in.
 """
 
 from __future__ import annotations

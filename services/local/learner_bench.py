@@ -11,12 +11,11 @@ latency (the policy's fp32 forward pass) once per width. The update options
 (``UpdateOptions``) are timed on a pre-made batch, interleaved: the plain update, each
 option alone on top of it, all default options together and, with ``compile``, those
 plus ``torch.compile``. These in-process learners leave glibc's allocation as it is. At
-fp32 on CPU ``bench_allocator`` also times the plain and the default update against
-glibc's default allocation in worker processes (``learner.keep_freed_memory`` is
-process-wide); the summary's ``default_learner_fp32_over_plain`` is over that study's own
-plain update. With ``profile`` (CPU only) the plain update of each width and precision is
-also profiled (``update_profile``): the convolutions' share of its time and the bound
-that share puts on any change that leaves them as they are.
+fp32 on CPU ``bench_allocator`` also times the plain update with and without
+``learner.keep_freed_memory``, in worker processes (the setting is process-wide). With
+``profile`` (CPU only) the plain update of each width and precision is also profiled
+(``update_profile``): the convolutions' share of its time and the bound that share puts
+on any change that leaves them as they are.
 
 It sits in the runner layer, not in services/learner, because it wires the replay store,
 the actor's policy and the learner together (tests/test_layers.py).
@@ -194,12 +193,9 @@ def profile_plain_update(
     }
 
 
-def fastest_over_plain(
-    options: Sequence[dict[str, Any]], allocators: Sequence[dict[str, Any]] = ()
-) -> list[dict[str, Any]]:
+def fastest_over_plain(options: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per width: the plain fp32 update, the fastest variant at any precision and its
-    speed-up, the fastest at fp32 alone, bf16's best rate over fp32's and, from the
-    allocator study, the default learner's (options and kept memory) over plain at fp32."""
+    speed-up, the fastest at fp32 alone, and bf16's best rate over fp32's."""
     summary = []
     for width in dict.fromkeys(o["width"] for o in options):
         rates = {
@@ -224,14 +220,6 @@ def fastest_over_plain(
                 "fastest_fp32": {"variant": best_fp32[1], "updates_per_s": fp32_best},
                 "fastest_fp32_over_plain": fp32_best / plain,
                 "bf16_over_fp32": max(bf16) / fp32_best if bf16 else None,
-                "default_learner_fp32_over_plain": next(
-                    (
-                        a["speedup_over_plain"]["default"]
-                        for a in allocators
-                        if a["width"] == width and a["precision"] == "fp32"
-                    ),
-                    None,
-                ),
             }
         )
     return summary
@@ -290,7 +278,7 @@ def run_learner_bench(
         "updates": updates,
         "widths": rows,
         "options": options,
-        "summary": fastest_over_plain(options, allocators),
+        "summary": fastest_over_plain(options),
         **({"allocator": allocators} if allocators else {}),
         **({"profiles": profiles} if profile else {}),
     }
