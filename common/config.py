@@ -110,7 +110,6 @@ class LearnerConfig:
     checkpoint_every_s: float = 300.0
     heightmap_augment: bool = False  # Perlin noise + blur on sampled heightmaps (common.augment)
     meta_gamma: float = 0.9  # hdqn: the meta-controller's discount per subgoal choice
-    keep_freed_memory: bool = False  # glibc keeps freed blocks for reuse (common.heap_memory)
 
 
 @dataclass
@@ -573,7 +572,6 @@ _RULES: dict[str, Rule] = {
     "learner.checkpoint_every_s": _positive,
     "learner.heightmap_augment": lambda v: None,
     "learner.meta_gamma": _PROBABILITY,
-    "learner.keep_freed_memory": lambda v: None,
     "replay.capacity_episodes": _positive,
     "replay.priority_exponent": _PROBABILITY,
     "replay.importance_exponent": _PROBABILITY,

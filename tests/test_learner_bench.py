@@ -15,7 +15,7 @@ from services.local.update_profile import (
 
 
 def test_bench_reports_every_width_at_every_precision() -> None:
-    result = run_learner_bench(updates=1, widths=(0.125,), batch_size=4, allocator=False)
+    result = run_learner_bench(updates=1, widths=(0.125,), batch_size=4)
     rows = {(r["width"], r["precision"]): r for r in result["widths"]}
     assert set(rows) == {(0.125, "fp32"), (0.125, "bf16")}
     for row in rows.values():
@@ -39,17 +39,7 @@ def test_bench_reports_every_width_at_every_precision() -> None:
     (summary,) = result["summary"]
     assert summary["width"] == 0.125
     assert summary["plain_fp32_updates_per_s"] == options[(0.125, "fp32")]["updates_per_s"]["plain"]
-    assert "profiles" not in result and "allocator" not in result
-
-
-def test_the_allocator_study_times_the_plain_update_both_ways_in_workers() -> None:
-    result = run_learner_bench(updates=2, widths=(0.125,), batch_size=4, precisions=("fp32",))
-    (study,) = result["allocator"]
-    assert set(study["updates_per_s"]) == {"plain", "plain+keep_freed_memory"}
-    assert all(rate > 0 for rate in study["updates_per_s"].values())
-    assert set(study["minor_faults_per_update"]) == set(study["updates_per_s"])
-    assert study["speedup_over_plain"]["plain"] == 1.0
-    assert result["summary"][0]["plain_fp32_updates_per_s"] > 0
+    assert "profiles" not in result
 
 
 def test_the_summary_finds_the_fastest_variant_at_any_precision_and_at_fp32() -> None:
@@ -93,7 +83,6 @@ def test_a_profiled_bench_measures_the_plain_update_s_convolutions() -> None:
         batch_size=8,
         precisions=("fp32",),
         profile=True,
-        allocator=False,
     )
     (profile,) = result["profiles"]
     assert (profile["width"], profile["precision"]) == (0.25, "fp32")

@@ -27,9 +27,8 @@ def learner(
         False, "--profile", help="Also profile the plain update: the convolutions' share (CPU)."
     ),
 ) -> None:
-    """DDQN update rate (batch 32) and action latency at the paper and CPU widths, the
-    speed-up of each update option over the plain update and, at fp32 on CPU, of keeping
-    freed memory (in worker processes)."""
+    """DDQN update rate (batch 32) and action latency at the paper and CPU widths, and the
+    speed-up of each update option over the plain update."""
     # Imported here so other `gspl` commands do not pay torch's import time.
     from common.model import torch_device
     from services.local.learner_bench import run_learner_bench
@@ -43,7 +42,7 @@ def learner(
             compile_too=compile_too,
             profile=profile,
         )
-    except (ValueError, RuntimeError) as exc:
+    except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     typer.echo(json.dumps(result))

@@ -21,9 +21,7 @@ CPUs with AMX or AVX-512 BF16 this roughly halves the cost of an update.
 ``UpdateOptions`` are ways of computing the same update faster (``PLAIN`` turns them
 all off, for ``gspl bench learner`` and the equivalence tests): the target passes under
 ``torch.inference_mode``, one fused clamp over all gradients, Adam's fused kernel and
-``torch.compile`` of the network (off by default: see docs/results.md). With
-``keep_freed_memory`` (off by default) a CPU learner makes its process keep freed memory
-for reuse (``common.heap_memory``), so updates stop page-faulting their activations in.
+``torch.compile`` of the network (off by default: see docs/results.md).
 """
 
 from __future__ import annotations
@@ -40,7 +38,6 @@ from torch import nn
 
 from common.batch import MetaTensors, TensorBatch
 from common.config import LearnerConfig
-from common.heap_memory import keep_freed_memory
 
 
 def td_target(
@@ -103,8 +100,6 @@ class DDQNLearner:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {config.precision!r}")
         self.config, self.options = config, options
         self.device = device or torch.device("cpu")
-        if config.keep_freed_memory and self.device.type == "cpu":
-            keep_freed_memory()
         online = model if isinstance(model, nn.Module) else model()
         self.online = online.to(self.device).train()
         self.target = copy.deepcopy(self.online).requires_grad_(False)

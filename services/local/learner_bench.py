@@ -10,12 +10,9 @@ Each width is measured at both learner precisions (fp32, bf16 autocast); the act
 latency (the policy's fp32 forward pass) once per width. The update options
 (``UpdateOptions``) are timed on a pre-made batch, interleaved: the plain update, each
 option alone on top of it, all default options together and, with ``compile``, those
-plus ``torch.compile``. These in-process learners leave glibc's allocation as it is. At
-fp32 on CPU ``bench_allocator`` also times the plain update with and without
-``learner.keep_freed_memory``, in worker processes (the setting is process-wide). With
-``profile`` (CPU only) the plain update of each width and precision is also profiled
-(``update_profile``): the convolutions' share of its time and the bound that share puts
-on any change that leaves them as they are.
+plus ``torch.compile``. With ``profile`` (CPU only) the plain update of each width and
+precision is also profiled (``update_profile``): the convolutions' share of its time and
+the bound that share puts on any change that leaves them as they are.
 
 It sits in the runner layer, not in services/learner, because it wires the replay store,
 the actor's policy and the learner together (tests/test_layers.py).
@@ -28,24 +25,27 @@ import statistics
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
 from common.augment import batch_augmenter
+from common.batch import TensorBatch, batch_to_tensors
 from common.config import LearnerConfig
-from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE, Observation
-from common.goal_graph import AbstractState, default_graph
+from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE, Observation, reference_heightmap_max_m
+from common.goal_graph import AbstractState, GoalGraph, default_graph
 from common.model import QNetwork, parameter_count
 from services.actor.policy import Policy
 from services.learner.ddqn import PLAIN, PRECISIONS, DDQNLearner, UpdateOptions
-from services.local.allocator_bench import bench_allocator
-from services.local.bench_batches import BENCH_HEIGHTMAP_MAX_M, filled_store, sampled_batch
 from services.local.update_profile import op_self_ms, update_profile
+from services.replay.store import ReplayStore
+from services.replay.synthetic import synthetic_episode
 
 PAPER_WIDTH = 1.0
 CPU_WIDTH = 0.25
+STORE_EPISODES = 200
+BENCH_HEIGHTMAP_MAX_M = reference_heightmap_max_m(5)  # the paper's full task; speed ignores it
 
 
 def _timed(fn: Callable[[], object], device: torch.device) -> float:
@@ -77,6 +77,38 @@ def _action_latency_ms(model: QNetwork, device: torch.device, repeats: int) -> f
     return 1000.0 * statistics.median(_timed(act, device) for _ in range(repeats))
 
 
+def _filled_store(graph: GoalGraph, seed: int) -> ReplayStore:
+    """A replay store of synthetic episodes, after seeding torch (the network comes next)."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    store = ReplayStore(STORE_EPISODES, graph, seed=seed)
+    for _ in range(STORE_EPISODES):
+        store.add(synthetic_episode(rng, graph, int(rng.integers(1, 26))))
+    return store
+
+
+def _sampled_batch(store: ReplayStore, batch_size: int, device: torch.device) -> TensorBatch:
+    return batch_to_tensors(store.sample(batch_size), device, BENCH_HEIGHTMAP_MAX_M)
+
+
+class _Setup(NamedTuple):
+    store: ReplayStore
+    premade: TensorBatch
+    network: QNetwork
+    config: LearnerConfig
+
+
+def _setup(
+    width: float, device: torch.device, precision: str, batch_size: int, seed: int
+) -> _Setup:
+    """The seeded replay store, one batch from it, a network and a learner config."""
+    graph = default_graph()
+    store = _filled_store(graph, seed)
+    premade = _sampled_batch(store, batch_size, device)
+    network = QNetwork(graph.state_size, width, BENCH_HEIGHTMAP_MAX_M)
+    return _Setup(store, premade, network, LearnerConfig(gamma=1.0, precision=precision))
+
+
 def bench_width(
     width: float,
     updates: int,
@@ -86,17 +118,14 @@ def bench_width(
     precision: str = "fp32",
 ) -> dict[str, Any]:
     """Update figures for one network width at one learner precision."""
-    graph = default_graph()
-    store = filled_store(graph, seed)
-    config = LearnerConfig(gamma=1.0, precision=precision, keep_freed_memory=False)
-    learner = DDQNLearner(QNetwork(graph.state_size, width, BENCH_HEIGHTMAP_MAX_M), config, device)
-    premade = sampled_batch(store, batch_size, device)
+    store, premade, network, config = _setup(width, device, precision, batch_size, seed)
+    learner = DDQNLearner(network, config, device)
 
     def bare() -> None:
         learner.update(premade)
 
     def full() -> None:
-        learner.update(sampled_batch(store, batch_size, device))
+        learner.update(_sampled_batch(store, batch_size, device))
 
     augment = batch_augmenter(True, BENCH_HEIGHTMAP_MAX_M, seed)
 
@@ -148,11 +177,7 @@ def bench_options(
 ) -> dict[str, Any]:
     """Updates/s of each option variant (same weights, same batch), and each one's
     speed-up over the plain update."""
-    graph = default_graph()
-    store = filled_store(graph, seed)
-    premade = sampled_batch(store, batch_size, device)
-    network = QNetwork(graph.state_size, width, BENCH_HEIGHTMAP_MAX_M)
-    config = LearnerConfig(gamma=1.0, precision=precision, keep_freed_memory=False)
+    _, premade, network, config = _setup(width, device, precision, batch_size, seed)
     learners = {
         name: DDQNLearner(copy.deepcopy(network), config, device, options)
         for name, options in option_variants(compile_too).items()
@@ -176,16 +201,8 @@ def profile_plain_update(
     width: float, device: torch.device, precision: str, batch_size: int = 32, seed: int = 0
 ) -> dict[str, Any]:
     """``update_profile`` of the plain update at one width and precision."""
-    graph = default_graph()
-    store = filled_store(graph, seed)
-    premade = sampled_batch(store, batch_size, device)
-    network = QNetwork(graph.state_size, width, BENCH_HEIGHTMAP_MAX_M)
-    learner = DDQNLearner(
-        network,
-        LearnerConfig(gamma=1.0, precision=precision, keep_freed_memory=False),
-        device,
-        PLAIN,
-    )
+    _, premade, network, config = _setup(width, device, precision, batch_size, seed)
+    learner = DDQNLearner(network, config, device, PLAIN)
     return {
         "width": width,
         "precision": precision,
@@ -234,10 +251,8 @@ def run_learner_bench(
     precisions: Sequence[str] = PRECISIONS,
     compile_too: bool = False,
     profile: bool = False,
-    allocator: bool = True,
 ) -> dict[str, Any]:
-    """The whole benchmark as one JSON-ready dict (``allocator``: also time
-    ``bench_allocator`` at fp32 on CPU, in worker processes)."""
+    """The whole benchmark as one JSON-ready dict."""
     if updates < 1:
         raise ValueError(f"updates must be >= 1, got {updates}")
     if threads < 0:
@@ -251,7 +266,7 @@ def run_learner_bench(
     if threads:
         torch.set_num_threads(threads)
     graph = default_graph()
-    rows, options, profiles, allocators = [], [], [], []
+    rows, options, profiles = [], [], []
     for w in widths:
         latency = _action_latency_ms(
             QNetwork(graph.state_size, w, BENCH_HEIGHTMAP_MAX_M), dev, max(5, 2 * updates)
@@ -266,10 +281,6 @@ def run_learner_bench(
             options.append(bench_options(w, updates, dev, p, compile_too, batch_size))
             if profile:
                 profiles.append(profile_plain_update(w, dev, p, batch_size))
-            if allocator and dev.type == "cpu" and p == "fp32":
-                allocators.append(
-                    bench_allocator(w, updates, p, torch.get_num_threads(), batch_size)
-                )
     return {
         "bench": "learner",
         "device": str(dev),
@@ -279,6 +290,5 @@ def run_learner_bench(
         "widths": rows,
         "options": options,
         "summary": fastest_over_plain(options),
-        **({"allocator": allocators} if allocators else {}),
         **({"profiles": profiles} if profile else {}),
     }
