@@ -392,3 +392,22 @@ def test_the_lambda1_transfer_experiment_starts_its_pretrained_cell_from_the_h1_
         pretrained = not cell.name.endswith("scratch")
         assert cell.cfg.run.init_from == ("runs/h1-s0/checkpoints/latest.pt" if pretrained else "")
         assert not cell.cfg.policy.novelty_eps
+
+
+def test_the_novelty_experiment_starts_both_cells_from_the_lambda2_run() -> None:
+    exp = load_experiment(ROOT / "experiments" / "transfer_novelty_lambda2.toml")
+    names = ["ours-h2-s0-novelty_eps", "ours-h2-s0-eps_everywhere"]
+    assert [c.name for c in exp.cells] == names
+    for cell in exp.cells:
+        graph = run_graph(cell.cfg)
+        goals = [graph.name(g) for g in evaluation_goals(graph, cell.cfg)]
+        assert sorted(goals) == ["_b_,t_t", "_b_,y_y"]
+        assert cell.cfg.model.heightmap_max_m == pytest.approx(0.07)
+        assert cell.cfg.run.init_from == "runs/l2-ours-s0/checkpoints/latest.pt"
+        assert cell.cfg.policy.novelty_eps == cell.name.endswith("novelty_eps")
+        # the brick base is known: novelty_eps explores on the novel layers only
+        assert [graph.is_novel(graph.index(n)) for n in ("_b_", "_b_,t__", "_b_,y_y")] == [
+            False,
+            True,
+            True,
+        ]
