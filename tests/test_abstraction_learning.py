@@ -26,12 +26,14 @@ from services.abstraction.dataset import (
     read_chunk,
     write_chunk,
 )
+from services.abstraction.evaluate import margin_report
 from services.abstraction.train import (
     TrainOptions,
     held_out_mask,
     lr_schedule,
     train_classifier,
 )
+from services.actor import geometry as g
 from services.actor.abstraction import touches_platform
 from services.actor.env import BlockEnv
 from services.actor.episode_loop import PolicyInput
@@ -94,14 +96,14 @@ def test_reset_yaw_noise_is_bounded_and_off_by_default() -> None:
 
 
 def test_collect_writes_chunks_that_load_back_as_recorded(tmp_path: Path) -> None:
-    seen: list[tuple[np.ndarray, AbstractState, int]] = []
+    seen: list[tuple[np.ndarray, AbstractState, int, float]] = []
     manifest = collect(
         tmp_path / "d",
         GRAPH,
         40,
         CollectOptions(max_height=2, seed=3),
         chunk=16,
-        on_pair=lambda f, scene: seen.append((f.image, f.state, scene)),
+        on_pair=lambda f, scene: seen.append((f.image, f.state, scene, f.margin_m)),
     )
     assert manifest["pairs"] == 40 and [c["pairs"] for c in manifest["chunks"]] == [16, 16, 8]
     pairs, on_disk, graph = load_pairs(tmp_path / "d")
@@ -111,6 +113,8 @@ def test_collect_writes_chunks_that_load_back_as_recorded(tmp_path: Path) -> Non
     stored = zip(pairs.structures, pairs.flags, strict=True)
     assert [AbstractState(int(s), bool(f)) for s, f in stored] == [s[1] for s in seen]
     assert pairs.scenes.tolist() == [s[2] for s in seen]
+    assert np.array_equal(pairs.margins, np.array([s[3] for s in seen], np.float32))
+    assert manifest["format"] == 2 and (pairs.margins > 0).all()
     with pytest.raises(FileExistsError):
         collect(tmp_path / "d", GRAPH, 5, CollectOptions())
 
@@ -125,6 +129,7 @@ def _pairs(n: int) -> Pairs:
         rng.integers(0, 16, n).astype(np.int16),
         rng.random(n) < 0.2,
         np.arange(n, dtype=np.int32) // 3,
+        rng.uniform(0.0, 0.01, n).astype(np.float32),
     )
 
 
@@ -132,9 +137,24 @@ def test_chunk_round_trip(tmp_path: Path) -> None:
     pairs = _pairs(7)
     write_chunk(tmp_path / "pairs-00000.npz", pairs)
     back = read_chunk(tmp_path / "pairs-00000.npz", 7, len(GRAPH))
-    for name in ("images", "structures", "flags", "scenes"):
+    for name in ("images", "structures", "flags", "scenes", "margins"):
         assert np.array_equal(getattr(back, name), getattr(pairs, name))
         assert getattr(back, name).dtype == getattr(pairs, name).dtype
+
+
+def test_a_format_1_folder_loads_with_unknown_margins(tmp_path: Path) -> None:
+    collect(tmp_path, GRAPH, 6, CollectOptions(max_height=1))
+    manifest = json.loads((tmp_path / MANIFEST).read_text())
+    path = tmp_path / manifest["chunks"][0]["file"]
+    with np.load(path) as npz:
+        old = {n: npz[n] for n in ("images", "structures", "flags", "scenes")}
+    np.savez_compressed(path, **old)
+    with pytest.raises(DataError, match="holds"):
+        load_pairs(tmp_path)  # format 2 needs its margins
+    (tmp_path / MANIFEST).write_text(json.dumps({**manifest, "format": 1}))
+    pairs, _, _ = load_pairs(tmp_path)
+    assert len(pairs) == 6 and np.isnan(pairs.margins).all()
+    assert np.array_equal(pairs.images, old["images"])
 
 
 @pytest.mark.parametrize(
@@ -146,10 +166,12 @@ def test_chunk_round_trip(tmp_path: Path) -> None:
         ("flags", np.zeros(8, np.bool_), "flags is bool \\(8,\\)"),
         ("scenes", np.array([None] * 7, dtype=object), "scenes is object"),
         ("structures", np.full(7, 999, np.int16), "structures outside"),
+        ("margins", np.full(7, np.nan, np.float32), "margins must be >= 0"),
     ],
 )
 def test_a_tampered_chunk_is_refused(tmp_path: Path, field: str, bad: np.ndarray, message: str):
-    arrays = {n: getattr(_pairs(7), n) for n in ("images", "structures", "flags", "scenes")}
+    names = ("images", "structures", "flags", "scenes", "margins")
+    arrays = {n: getattr(_pairs(7), n) for n in names}
     arrays[field] = bad
     path = tmp_path / "pairs-00000.npz"
     np.savez_compressed(path, **arrays)
@@ -165,6 +187,7 @@ def test_a_bad_manifest_is_refused(tmp_path: Path) -> None:
         "path in a chunk name": ({"chunks": [{"file": "../pairs-00000.npz", "pairs": 6}]}, "chunk"),
         "count": ({"pairs": 7}, "sum over its chunks"),
         "graph": ({"structures": 10}, "structures"),
+        "side-view rays": ({"side_supersample": 0}, "side_supersample must be an integer"),
     }
     for edit, match in edits.values():
         (tmp_path / MANIFEST).write_text(json.dumps({**good, **edit}))
@@ -175,6 +198,26 @@ def test_a_bad_manifest_is_refused(tmp_path: Path) -> None:
     )
     with pytest.raises(DataError, match=r"\(5, 72, 72\)"):
         load_pairs(tmp_path)
+
+
+def test_accuracy_is_reported_by_distance_from_a_rule_boundary() -> None:
+    pairs = _pairs(6)
+    pairs.margins[:] = np.array([0.0002, 0.0004, 0.0015, 0.003, 0.008, np.inf], np.float32)
+    right = np.array([False, True, False, True, True, True])
+    report = margin_report(right, pairs)
+    bins = report["per_margin"]
+    assert list(bins) == ["0-0.5 mm", "0.5-1 mm", "1-2 mm", "2-5 mm", "5+ mm"]
+    assert [(b["pairs"], b["accuracy"]) for b in bins.values()] == [
+        (2, 0.5),
+        (0, None),
+        (1, 0.0),
+        (1, 1.0),
+        (2, 1.0),
+    ]
+    assert report["margin_at_least"]["1 mm"] == {"pairs": 4, "accuracy": 0.75}
+    assert report["margin_at_least"]["2 mm"] == {"pairs": 3, "accuracy": 1.0}
+    pairs.margins[:] = np.nan  # format-1 data
+    assert margin_report(right, pairs) == {"per_margin": {}, "margin_at_least": {}}
 
 
 # --- augmentation ------------------------------------------------------------------------------
@@ -275,23 +318,33 @@ def test_cli_collect_train_eval(tmp_path: Path) -> None:
     assert (tmp_path / "c-eval-noise.png").stat().st_size > 0
     bad = runner.invoke(app, ["abstraction", "eval", "--data", str(tmp_path), "--ckpt", str(ckpt)])
     assert bad.exit_code == 2 and "not a data folder" in bad.output
+    one_ray = tmp_path / "d1"
+    args = ["abstraction", "collect", "--out", str(one_ray), "--pairs", "8", "--max-height", "1"]
+    assert runner.invoke(app, [*args, "--side-supersample", "1"]).exit_code == 0
+    bad = runner.invoke(app, ["abstraction", "eval", "--data", str(one_ray), "--ckpt", str(ckpt)])
+    assert bad.exit_code == 2
+    assert "side views of 4 rays per pixel side, the data has 1" in bad.output
 
 
 # --- acting with a classifier ------------------------------------------------------------------
 
 
 class RightClassifier:
-    """Reads the privileged abstraction of ``env``."""
+    """Reads the privileged abstraction of ``env``, keeping the images it was given."""
 
-    def __init__(self, env: BlockEnv) -> None:
-        self.env = env
+    def __init__(self, env: BlockEnv, supersample: int = 1) -> None:
+        self.env, self.supersample = env, supersample
+        self.images: list[np.ndarray] = []
 
     def predict(self, images: np.ndarray) -> list[AbstractState]:
+        self.images.append(images)
         return [self.env.abstract_state()] * len(images)
 
 
 class FixedClassifier:
     """Always reads ``state``."""
+
+    supersample = 1
 
     def __init__(self, state: AbstractState) -> None:
         self.state = state
@@ -302,6 +355,8 @@ class FixedClassifier:
 
 class ClaimingClassifier:
     """Always reads the episode's goal as built."""
+
+    supersample = 1
 
     def __init__(self, env: BlockEnv) -> None:
         self.env = env
@@ -357,6 +412,20 @@ def test_an_always_right_classifier_scores_as_the_privileged_abstraction() -> No
     assert sum(r.successes for r in learned) == 4  # the scripted policy builds both goals
     assert stats.agreed == stats.readings > 0 and stats.claimed == stats.scored == 4
     assert all(o.success for o in outcomes)
+
+
+def test_the_classifier_reads_side_views_rendered_as_its_data_were() -> None:
+    with BlockEnv(GRAPH, seed=7) as env:
+        env.reset(GOALS[0])
+        bot = Oracle(env)
+        env.step(*bot.pick_pixel("cube"))
+        env.step(*g.world_to_pixel(g.PLATFORM_CENTER[0], g.PLATFORM_CENTER[1] + 0.0011))
+        views = {k: env.side_view(k) for k in (1, 4)}
+        assert not np.allclose(views[1], views[4])  # the cube's faces fall inside pixels
+        for k, view in views.items():
+            classifier = RightClassifier(env, supersample=k)
+            LearnedAbstractionEnv(env, classifier).abstract_state()
+            assert np.array_equal(classifier.images[0][0], view)
 
 
 def test_a_wrong_classifier_fails_by_the_privileged_abstraction() -> None:

@@ -273,3 +273,24 @@ def test_progress_counts_the_clean_prefix() -> None:
     built = read_structure(G, [on("cube", -D), on("cube", D), on("brick", 0.03, 1)])
     assert built.state == state("c_c", True)
     assert G.correct_blocks(built.state.structure, goal) == 2
+
+
+@pytest.mark.parametrize(
+    ("blocks", "flag", "margin_mm"),
+    [
+        # a pair 45 mm apart: its distance test, 12 mm above the 33 mm bound, is the closest
+        (pair(), False, 12.0),
+        (pair(dist=0.040), False, 7.0),
+        # a cube 7 or 8 mm from the left cube below: half a millimetre from the 7.5 mm bound
+        ([*pair(), on("cube", -D + 0.007, layer=1)], False, 0.5),
+        ([*pair(), on("cube", -D + 0.008, layer=1)], True, 0.5),
+        # a brick whose box ends 1 mm past the platform's front edge: over the edge
+        ([on("brick", dx=-(g.PLATFORM_HALF[0] - 0.015) - 0.001)], True, 1.0),
+    ],
+)
+def test_the_reading_records_its_distance_from_the_nearest_rule_boundary(
+    blocks: list, flag: bool, margin_mm: float
+) -> None:
+    reading = read_structure(G, blocks)
+    assert reading.state.flag is flag
+    assert reading.margin_m * 1000 == pytest.approx(margin_mm, abs=1e-6)

@@ -62,6 +62,24 @@ def test_roof_ridge_and_side_view() -> None:
     assert side[platform_row, col] == pytest.approx(g.PLATFORM_X[0] - SIDE_PLANE_X)
 
 
+def test_a_side_view_pixel_reads_the_mean_depth_over_its_area() -> None:
+    """A cube's left face a quarter into a pixel: one centre ray reads the cube, four rays
+    per pixel side read three quarters cube and one quarter far plane."""
+    col, row = 30, int((SIDE_TOP - 0.025) / SIDE_RES)  # a row through the cube's middle
+    y_left = SIDE_Y0 + (col + 0.25) * SIDE_RES
+    cube = g.block_pose("cube", g.PLATFORM_CENTER[0], y_left + 0.015, g.PLATFORM_TOP + 0.015)
+    solids = [solid(cube.kind, cube.position, cube.rotation)]
+    front = g.PLATFORM_CENTER[0] - 0.015 - SIDE_PLANE_X
+    one, four = side_view(1).render(solids), side_view(4).render(solids)
+    assert one.shape == four.shape == (72, 72)
+    assert one[row, col] == pytest.approx(front)
+    assert four[row, col] == pytest.approx(0.75 * front + 0.25 * SIDE_FAR)
+    assert four[row, col + 1] == pytest.approx(front) and four[row, col - 1] == SIDE_FAR
+    assert np.allclose(one[:, : col - 1], four[:, : col - 1])  # the platform's face is flat
+    with pytest.raises(ValueError, match="supersample must be >= 1"):
+        side_view(0)
+
+
 def test_analytic_heightmap_matches_bullet_ray_casts() -> None:
     """Random tilted blocks: the analytic map agrees with rayTestBatch up to Bullet's margin."""
     scene = Scene()

@@ -106,10 +106,14 @@ def predict(
 
 class LearnedAbstraction:
     """A trained classifier as the abstraction function (``StateClassifier`` of
-    ``services.actor.learned_abstraction``): side views in metres -> abstract states."""
+    ``services.actor.learned_abstraction``): side views in metres, rendered with
+    ``supersample`` rays per pixel side as its training data were, -> abstract states."""
 
-    def __init__(self, model: SideViewNet, device: torch.device) -> None:
+    def __init__(self, model: SideViewNet, device: torch.device, supersample: int) -> None:
+        if supersample < 1:
+            raise ValueError(f"supersample must be >= 1, got {supersample}")
         self.model, self.device = model.to(device).eval(), device
+        self.supersample = supersample
 
     def predict(self, images: np.ndarray) -> list[AbstractState]:
         """States for (N, 72, 72) float depths in metres, quantised as the data were."""

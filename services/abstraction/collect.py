@@ -29,6 +29,7 @@ from common.goal_graph import AbstractState, GoalGraph
 from services.abstraction.dataset import ChunkWriter
 from services.actor import geometry as g
 from services.actor.env import BlockEnv
+from services.actor.heightmap import SIDE_SUPERSAMPLE
 from services.actor.oracle import Oracle, Target, build_plan, target_xy
 
 
@@ -44,6 +45,7 @@ class CollectOptions:
     footprint_shift_m: tuple[float, float] = (0.02, 0.01)  # bottom layer, per scene
     yaw_noise_rad: float = 0.05
     max_steps: int = 25  # per scene: the episode limit (m + 1) * H of PAPER.md
+    side_supersample: int = SIDE_SUPERSAMPLE  # rays per side-view pixel side
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.wrong_place_prob <= 1.0:
@@ -53,18 +55,23 @@ class CollectOptions:
             raise ValueError("placement noise, shifts and yaw noise must be >= 0")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.side_supersample < 1:
+            raise ValueError(f"side_supersample must be >= 1, got {self.side_supersample}")
 
 
 @dataclass(frozen=True)
 class Frame:
-    """One recorded pair: the side view in metres and the privileged state."""
+    """One recorded pair: the side view in metres, the privileged state and how far (m) its
+    reading sits from a rule's boundary (``Reading.margin_m``)."""
 
     image: np.ndarray
     state: AbstractState
+    margin_m: float
 
 
-def _frame(env: BlockEnv) -> Frame:
-    return Frame(env.side_view(), env.abstract_state())
+def _frame(env: BlockEnv, supersample: int) -> Frame:
+    reading = env.reading()
+    return Frame(env.side_view(supersample), reading.state, reading.margin_m)
 
 
 def _moved(pixel: tuple[int, int], rng: np.random.Generator, reach: int) -> tuple[int, int]:
@@ -103,7 +110,7 @@ def scene_frames(
     graph = env.graph
     bot = Oracle(env)
     env.reset(goal)
-    yield _frame(env)
+    yield _frame(env, options.side_supersample)
     plan = shuffled_pairs(graph, build_plan(graph, goal), rng)
     shift = rng.uniform(-1.0, 1.0, 2) * np.array(options.footprint_shift_m)
     path = [t.structure for t in plan]
@@ -123,7 +130,7 @@ def scene_frames(
                 return
             pixel = found
         env.step(*pixel)
-        yield _frame(env)
+        yield _frame(env, options.side_supersample)
         if env.left_workspace():
             return
         intent = target.structure if placing else path[done - 1] if done else graph.root
@@ -156,7 +163,7 @@ def collect(
         while stored < pairs:
             goal = goals[int(rng.integers(len(goals)))]
             for frame in scene_frames(env, goal, rng, options):
-                writer.add(frame.image, frame.state, scene)
+                writer.add(frame.image, frame.state, scene, frame.margin_m)
                 stored += 1
                 if on_pair is not None:
                     on_pair(frame, scene)

@@ -1,13 +1,18 @@
 """Pairs of (side-view depth image, abstract state) on disk: chunked ``.npz`` files and a manifest.
 
 A data folder holds ``manifest.json`` and chunks ``pairs-00000.npz``, ... Each chunk is a
-numpy archive (written with ``savez_compressed``, read with ``allow_pickle=False``) of four
+numpy archive (written with ``savez_compressed``, read with ``allow_pickle=False``) of five
 arrays with one row per pair:
 
 - ``images``: uint8 (n, 72, 72), the side view quantised over 0..``IMAGE_MAX_M`` metres
 - ``structures``: int16 (n,), the structure index of the privileged abstraction
 - ``flags``: bool (n,), its clutter flag
 - ``scenes``: int32 (n,), the scene (one scripted build) the pair comes from
+- ``margins``: float32 (n,), the reading's distance in metres from a rule's boundary
+  (``Reading.margin_m``; inf when no test ran)
+
+Format 1 folders, written before margins were recorded, have the first four; they load
+with every margin NaN (unknown).
 
 The manifest records the counts, the graph (novel objects and number of structures), the
 image size and range, and the collection's settings. Reading checks the manifest, then
@@ -32,7 +37,8 @@ from common.episode import quantize
 from common.goal_graph import AbstractState, GoalGraph, novel_graph
 from services.actor.heightmap import SIDE_FAR, SIDE_SIZE
 
-FORMAT = 1
+FORMAT = 2
+READABLE_FORMATS = (1, 2)
 KIND = "gspl-abstraction-pairs"
 MANIFEST = "manifest.json"
 IMAGE_SIZE = SIDE_SIZE
@@ -44,7 +50,9 @@ _FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "structures": (np.dtype(np.int16), ()),
     "flags": (np.dtype(np.bool_), ()),
     "scenes": (np.dtype(np.int32), ()),
+    "margins": (np.dtype(np.float32), ()),
 }
+_FORMAT1_FIELDS = ("images", "structures", "flags", "scenes")
 
 
 class DataError(ValueError):
@@ -59,13 +67,14 @@ class Pairs:
     structures: np.ndarray
     flags: np.ndarray
     scenes: np.ndarray
+    margins: np.ndarray
 
     def __len__(self) -> int:
         return len(self.structures)
 
     def take(self, rows: np.ndarray) -> Pairs:
         """The pairs at ``rows`` (indices or a boolean mask)."""
-        return Pairs(self.images[rows], self.structures[rows], self.flags[rows], self.scenes[rows])
+        return Pairs(*(getattr(self, f)[rows] for f in _FIELDS))
 
     @staticmethod
     def concat(parts: Iterable[Pairs]) -> Pairs:
@@ -120,24 +129,30 @@ def _check_member(zf: zipfile.ZipFile, path: Path, name: str, rows: int) -> None
         raise DataError(f"{path}: {name} holds {info.file_size} bytes, not what its header says")
 
 
-def read_chunk(path: Path, rows: int, num_structures: int) -> Pairs:
-    """One chunk of ``rows`` pairs over a graph of ``num_structures`` structures, checked."""
+def read_chunk(path: Path, rows: int, num_structures: int, data_format: int = FORMAT) -> Pairs:
+    """One chunk of ``rows`` pairs over a graph of ``num_structures`` structures, checked
+    (``data_format`` 1: no margins, read as NaN)."""
+    fields = tuple(_FIELDS) if data_format >= 2 else _FORMAT1_FIELDS
     try:
         with zipfile.ZipFile(path) as zf:
             members = sorted(zf.namelist())
-            want = sorted(f"{name}.npy" for name in _FIELDS)
+            want = sorted(f"{name}.npy" for name in fields)
             if members != want:
                 raise DataError(f"{path}: holds {members}, expected {want}")
-            for name in _FIELDS:
+            for name in fields:
                 _check_member(zf, path, name, rows)
     except (zipfile.BadZipFile, OSError) as exc:
         raise DataError(f"{path}: not a readable chunk ({exc})") from None
     with np.load(path, allow_pickle=False) as npz:
-        pairs = Pairs(*(npz[name] for name in _FIELDS))
+        arrays = {name: npz[name] for name in fields}
+    arrays.setdefault("margins", np.full(rows, np.nan, np.float32))
+    pairs = Pairs(**arrays)
     if rows and not (pairs.structures.min() >= 0 and pairs.structures.max() < num_structures):
         raise DataError(f"{path}: structures outside 0..{num_structures - 1}")
     if rows and pairs.scenes.min() < 0:
         raise DataError(f"{path}: negative scene ids")
+    if data_format >= 2 and rows and not (pairs.margins >= 0).all():
+        raise DataError(f"{path}: margins must be >= 0")
     return pairs
 
 
@@ -176,8 +191,9 @@ def read_manifest(folder: Path) -> tuple[dict[str, Any], GoalGraph]:
         m = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(f"{path}: not JSON ({exc})") from None
-    if not isinstance(m, dict) or m.get("kind") != KIND or m.get("format") != FORMAT:
-        raise DataError(f"{path}: not a {KIND} manifest of format {FORMAT}")
+    if not isinstance(m, dict) or m.get("kind") != KIND or m.get("format") not in READABLE_FORMATS:
+        formats = " or ".join(map(str, READABLE_FORMATS))
+        raise DataError(f"{path}: not a {KIND} manifest of format {formats}")
     want_image = {"size": IMAGE_SIZE, "dtype": "uint8", "min_m": 0.0, "max_m": IMAGE_MAX_M}
     if m.get("image") != want_image:
         raise DataError(f"{path}: image {m.get('image')!r}, expected {want_image!r}")
@@ -196,14 +212,26 @@ def read_manifest(folder: Path) -> tuple[dict[str, Any], GoalGraph]:
             raise DataError(f"{path}: bad chunk entry {c!r}")
     if m.get("pairs") != sum(c["pairs"] for c in chunks):
         raise DataError(f"{path}: pairs {m.get('pairs')!r} is not the sum over its chunks")
+    rays = m.get("side_supersample", 1)
+    if type(rays) is not int or rays < 1:
+        raise DataError(f"{path}: side_supersample must be an integer >= 1, got {rays!r}")
     return m, graph
+
+
+def side_supersample(manifest: dict[str, Any]) -> int:
+    """Rays per side-view pixel side the images were rendered with (1 for data collected
+    before the setting was recorded, which had one ray per pixel)."""
+    return int(manifest.get("side_supersample", 1))
 
 
 def load_pairs(folder: Path) -> tuple[Pairs, dict[str, Any], GoalGraph]:
     """Every pair of a data folder, with its manifest and graph, all checked."""
     folder = Path(folder)
     manifest, graph = read_manifest(folder)
-    parts = [read_chunk(folder / c["file"], c["pairs"], len(graph)) for c in manifest["chunks"]]
+    parts = [
+        read_chunk(folder / c["file"], c["pairs"], len(graph), manifest["format"])
+        for c in manifest["chunks"]
+    ]
     return Pairs.concat(parts), manifest, graph
 
 
@@ -221,12 +249,13 @@ class ChunkWriter:
             raise FileExistsError(f"{self.folder} already holds a data set ({MANIFEST})")
         self.folder.mkdir(parents=True, exist_ok=True)
         self.manifest = new_manifest(graph, settings)
-        self._rows: list[tuple[np.ndarray, AbstractState, int]] = []
+        self._rows: list[tuple[np.ndarray, AbstractState, int, float]] = []
         self._scenes: set[int] = set()
 
-    def add(self, image_m: np.ndarray, state: AbstractState, scene: int) -> None:
-        """One pair: a side view in metres (quantised here), its state and scene id."""
-        self._rows.append((quantize(image_m, IMAGE_MAX_M), state, scene))
+    def add(self, image_m: np.ndarray, state: AbstractState, scene: int, margin_m: float) -> None:
+        """One pair: a side view in metres (quantised here), its state, scene id and the
+        reading's margin from a rule boundary in metres."""
+        self._rows.append((quantize(image_m, IMAGE_MAX_M), state, scene, margin_m))
         self._scenes.add(scene)
         if len(self._rows) >= self.chunk:
             self.flush()
@@ -241,6 +270,7 @@ class ChunkWriter:
             np.array([r[1].structure for r in self._rows], dtype=np.int16),
             np.array([r[1].flag for r in self._rows], dtype=np.bool_),
             np.array([r[2] for r in self._rows], dtype=np.int32),
+            np.array([r[3] for r in self._rows], dtype=np.float32),
         )
         m = self.manifest
         name = f"pairs-{len(m['chunks']):05d}.npz"

@@ -1,4 +1,5 @@
-"""Accuracy of a side-view classifier: overall, per height, per structure, the confusions.
+"""Accuracy of a side-view classifier: overall, per height, per structure, by the reading's
+distance from a rule's boundary, and the confusions.
 
 A pair is right when the predicted structure and flag are both the privileged ones.
 On the data a classifier was trained on (same manifest fingerprint) only the held-out
@@ -9,6 +10,7 @@ flagged states end in ``*``.
 
 from __future__ import annotations
 
+import itertools
 import json
 from collections import Counter
 from pathlib import Path
@@ -20,10 +22,12 @@ import torch
 from common.augment import augment
 from common.goal_graph import GoalGraph
 from services.abstraction.classifier import SideViewNet, predict
-from services.abstraction.dataset import Pairs
+from services.abstraction.dataset import Pairs, side_supersample
 from services.abstraction.train import fingerprint, held_out_mask
 
 TOP_CONFUSIONS = 10
+MARGIN_EDGES_MM = (0.5, 1.0, 2.0, 5.0)
+"""Bins of ``per_margin``: 0-0.5, 0.5-1, 1-2, 2-5 and 5+ mm from a rule's boundary."""
 
 
 def evaluation_pairs(
@@ -51,6 +55,24 @@ def _rate(right: np.ndarray) -> dict[str, Any]:
     }
 
 
+def margin_report(right: np.ndarray, pairs: Pairs) -> dict[str, Any]:
+    """Accuracy by the reading's distance from a rule's boundary (``Pairs.margins``), in
+    ``MARGIN_EDGES_MM`` bins and at or above each edge, over the pairs whose margin is known
+    (none in format-1 data: both parts empty)."""
+    known = ~np.isnan(pairs.margins)
+    mm, right, flagged = pairs.margins[known] * 1000.0, right[known], pairs.flags[known]
+    if not mm.size:
+        return {"per_margin": {}, "margin_at_least": {}}
+    edges = (0.0, *MARGIN_EDGES_MM, np.inf)
+    bins = {}
+    for lo, hi in itertools.pairwise(edges):
+        rows = (mm >= lo) & ((mm < hi) | np.isinf(hi))  # the last bin holds inf
+        label = f"{lo:g}-{hi:g} mm" if np.isfinite(hi) else f"{lo:g}+ mm"
+        bins[label] = {**_rate(right[rows]), "flagged": int(flagged[rows].sum())}
+    at_least = {f"{e:g} mm": _rate(right[mm >= e]) for e in MARGIN_EDGES_MM}
+    return {"per_margin": bins, "margin_at_least": at_least}
+
+
 def accuracy_report(
     graph: GoalGraph, pairs: Pairs, structures: np.ndarray, flags: np.ndarray
 ) -> dict[str, Any]:
@@ -73,6 +95,7 @@ def accuracy_report(
             graph.name(int(s)): _rate(right[pairs.structures == s])
             for s in np.unique(pairs.structures)
         },
+        **margin_report(right, pairs),
         "confusions": [
             {"true": t, "predicted": p, "count": n}
             for (t, p), n in confusions.most_common(TOP_CONFUSIONS)
@@ -91,7 +114,14 @@ def evaluate_classifier(
     seed: int = 0,
 ) -> dict[str, Any]:
     """``accuracy_report`` of ``model`` (checkpoint ``meta``) on the pairs of a data set
-    (``evaluation_pairs``), clean or with the augmentation noise."""
+    (``evaluation_pairs``), clean or with the augmentation noise; ValueError when the data's
+    side views were rendered with another number of rays than the classifier's."""
+    trained, data = side_supersample(meta), side_supersample(manifest)
+    if trained != data:
+        raise ValueError(
+            f"the classifier was trained on side views of {trained} rays per pixel side, the "
+            f"data has {data}"
+        )
     scored, split = evaluation_pairs(pairs, manifest, meta)
     if not len(scored):
         raise ValueError(f"no {split} pairs to score")
@@ -107,8 +137,24 @@ def evaluate_classifier(
     return {"split": split, "noise": noise, **accuracy_report(graph, scored, structures, flags)}
 
 
+def _accuracy_bars(ax: Any, rates: dict[str, dict[str, Any]], color: str) -> None:
+    """One bar per entry of ``rates`` (``_rate`` dicts), labelled with accuracy and count."""
+    accs = [100 * (r["accuracy"] or 0.0) for r in rates.values()]
+    bars = ax.bar(list(rates), accs, color=color)
+    for bar, r, acc in zip(bars, rates.values(), accs, strict=True):
+        ax.annotate(
+            f"{acc:.1f}%\nn={r['pairs']}",
+            (bar.get_x() + bar.get_width() / 2, bar.get_height()),
+            ha="center",
+            va="bottom",
+            fontsize=8,
+        )
+    ax.set_ylim(0, 115)
+
+
 def write_report(report: dict[str, Any], json_path: Path, png_path: Path) -> None:
-    """The report as JSON and as a PNG: per-height accuracy and the top confusions."""
+    """The report as JSON and as a PNG: accuracy per height and by margin, and the top
+    confusions."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -117,23 +163,18 @@ def write_report(report: dict[str, Any], json_path: Path, png_path: Path) -> Non
 
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(report, indent=2) + "\n")
-    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2), width_ratios=(1, 1.4))
-    heights = report["per_height"]
-    xs = list(heights)
-    accs = [100 * (heights[h]["accuracy"] or 0.0) for h in xs]
-    bars = left.bar(xs, accs, color="tab:blue")
-    for bar, h, acc in zip(bars, xs, accs, strict=True):
-        left.annotate(
-            f"{acc:.1f}%\nn={heights[h]['pairs']}",
-            (bar.get_x() + bar.get_width() / 2, bar.get_height()),
-            ha="center",
-            va="bottom",
-            fontsize=8,
-        )
-    left.set_ylim(0, 115)
+    fig, (left, middle, right) = plt.subplots(1, 3, figsize=(15, 4.2), width_ratios=(1, 1, 1.4))
+    _accuracy_bars(left, report["per_height"], "tab:blue")
     left.set_xlabel("height of the true structure (layers)")
     left.set_ylabel("accuracy (structure and flag) %")
     left.set_title("per height")
+    if report["per_margin"]:
+        _accuracy_bars(middle, report["per_margin"], "tab:green")
+        middle.tick_params(axis="x", labelsize=8)
+    else:
+        middle.text(0.5, 0.5, "no margins in this data", ha="center", va="center")
+    middle.set_xlabel("distance of the reading from a rule's boundary")
+    middle.set_title("by margin")
     confusions = report["confusions"][::-1]
     if confusions:
         labels = [f"{c['true']} -> {c['predicted']}" for c in confusions]

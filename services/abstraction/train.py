@@ -21,7 +21,7 @@ import torch
 
 from common.augment import augment as augment_images
 from services.abstraction.classifier import SideViewNet, loss_fn, predict, to_input
-from services.abstraction.dataset import Pairs
+from services.abstraction.dataset import Pairs, side_supersample
 
 LrSchedule = Literal["cosine", "constant"]
 LR_SCHEDULES: tuple[LrSchedule, ...] = ("cosine", "constant")
@@ -163,6 +163,7 @@ def checkpoint_meta(
     return {
         "graph": manifest["graph"],
         "objects": manifest["objects"],
+        "side_supersample": side_supersample(manifest),
         "data": fingerprint(manifest),
         "options": asdict(options),
         "history": [asdict(r) for r in history],

@@ -47,6 +47,14 @@ block's xy box is the bounding box of its vertices.
 
 The structure is the layers read; the flag is set by a flagged layer, a block over
 the edge or a block above the last layer read. ``Reading.reason`` says why in words.
+
+``Reading.margin_m`` is how close the reading sits to a rule's boundary: the smallest
+distance, over every test that decided it (inside or over the platform's edge, a block's
+layer, a pair's distance and angle, a block's distance from the blocks below or the
+footprint, a single block's side), between the tested length and its threshold. An angle
+test counts as the sideways shift that would cross it (pair distance x angle difference).
+A reading within a millimetre or two of a boundary can flip with a nudge that a 2.5 mm
+side-view pixel barely shows.
 """
 
 from __future__ import annotations
@@ -75,6 +83,7 @@ class Reading:
     state: AbstractState
     layers: tuple[str, ...]
     reason: str = ""
+    margin_m: float = math.inf  # see the module docstring; inf when no test ran
 
 
 @dataclass(frozen=True)
@@ -95,27 +104,45 @@ def footprint(pose: g.BlockPose) -> tuple[float, float, float, float]:
     return float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1])
 
 
+def _touch_slacks(pose: g.BlockPose) -> list[float]:
+    """How far (m) each side of the block's xy box is inside the overlap condition with the
+    platform shrunk by ``EDGE_MARGIN`` (all positive: it overlaps)."""
+    x0, x1, y0, y1 = footprint(pose)
+    return [
+        g.PLATFORM_X[1] - EDGE_MARGIN - x0,
+        x1 - g.PLATFORM_X[0] - EDGE_MARGIN,
+        g.PLATFORM_Y[1] - EDGE_MARGIN - y0,
+        y1 - g.PLATFORM_Y[0] - EDGE_MARGIN,
+    ]
+
+
+def _inside_slacks(pose: g.BlockPose) -> list[float]:
+    """How far (m) each side of the block's xy box is inside the platform's."""
+    x0, x1, y0, y1 = footprint(pose)
+    return [
+        x0 - g.PLATFORM_X[0],
+        g.PLATFORM_X[1] - x1,
+        y0 - g.PLATFORM_Y[0],
+        g.PLATFORM_Y[1] - y1,
+    ]
+
+
+def _all_margin(slacks: list[float]) -> float:
+    """Distance to the boundary of 'every slack positive': the smallest slack when all hold,
+    else the largest violation."""
+    low = min(slacks)
+    return low if low > 0 else max(-s for s in slacks if s <= 0)
+
+
 def touches_platform(pose: g.BlockPose) -> bool:
     """True when the block counts for the abstraction: its xy box overlaps the platform
     shrunk by ``EDGE_MARGIN`` on every side."""
-    x0, x1, y0, y1 = footprint(pose)
-    return (
-        x0 < g.PLATFORM_X[1] - EDGE_MARGIN
-        and x1 > g.PLATFORM_X[0] + EDGE_MARGIN
-        and y0 < g.PLATFORM_Y[1] - EDGE_MARGIN
-        and y1 > g.PLATFORM_Y[0] + EDGE_MARGIN
-    )
+    return min(_touch_slacks(pose)) > 0
 
 
 def on_platform(pose: g.BlockPose) -> bool:
     """True when the block's xy box lies inside the platform's."""
-    x0, x1, y0, y1 = footprint(pose)
-    return (
-        x0 >= g.PLATFORM_X[0]
-        and x1 <= g.PLATFORM_X[1]
-        and y0 >= g.PLATFORM_Y[0]
-        and y1 <= g.PLATFORM_Y[1]
-    )
+    return min(_inside_slacks(pose)) >= 0
 
 
 def pair_angle(offset: np.ndarray) -> float:
@@ -148,9 +175,15 @@ def _dist(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _classify(
-    k: int, blocks: list[g.BlockPose], below: list[g.BlockPose], frame: _Frame, alphabet: _Alphabet
+    k: int,
+    blocks: list[g.BlockPose],
+    below: list[g.BlockPose],
+    frame: _Frame,
+    alphabet: _Alphabet,
+    near: list[float],
 ) -> tuple[str | None, str, _Frame]:
-    """(layer name, '', footprint) or (None, why the layer is flagged, footprint)."""
+    """(layer name, '', footprint) or (None, why the layer is flagged, footprint); appends
+    to ``near`` each tested length's distance from its threshold."""
     kinds = sorted({b.kind for b in blocks})
     if len(blocks) > 2:
         return None, f"{len(blocks)} blocks in one layer", frame
@@ -163,25 +196,32 @@ def _classify(
         if len(blocks) == 1:
             if len(below_xy) == 2:
                 gap = min(_dist(xy[0], s) for s in below_xy)
+                near.append(abs(gap - STACK_TOL))
                 if gap > STACK_TOL:
                     return None, f"{kind} {gap * 1000:.1f} mm from the pair below (max 7.5)", frame
             elif len(below_xy) == 1:
                 off = _dist(xy[0], below_xy[0])
+                near.append(abs(off - CENTRE_TOL))
                 if off < CENTRE_TOL:
                     why = f"{kind} {off * 1000:.1f} mm from the centre of the block below (min 15)"
                     return None, why, frame
-            side = "left" if float(np.dot(xy[0] - frame.xy, frame.y_axis)) < 0 else "right"
+            along = float(np.dot(xy[0] - frame.xy, frame.y_axis))
+            near.append(abs(along))
+            side = "left" if along < 0 else "right"
         else:
             offset = xy[1] - xy[0]
             dist = float(np.linalg.norm(offset))
+            near.append(min(abs(dist - PAIR_DISTANCE[0]), abs(dist - PAIR_DISTANCE[1])))
             if not PAIR_DISTANCE[0] < dist < PAIR_DISTANCE[1]:
                 return None, f"two {kind}s {dist * 1000:.1f} mm apart (needs 33..67.5)", frame
             angle = pair_angle(offset)
+            near.append(dist * abs(abs(angle) - PAIR_ANGLE_MAX))
             if not abs(angle) < PAIR_ANGLE_MAX:
                 return None, f"two {kind}s at {abs(angle):.2f} rad to y (max 0.4)", frame
             if len(below_xy) == 2:
                 for p in xy:
                     gap = min(_dist(p, s) for s in below_xy)
+                    near.append(abs(gap - STACK_TOL))
                     if gap > STACK_TOL:
                         why = f"{kind} {gap * 1000:.1f} mm from the pair below (max 7.5)"
                         return None, why, frame
@@ -195,6 +235,7 @@ def _classify(
             frame = _Frame(xy[0], block_yaw(blocks[0]))
         else:
             off = _dist(xy[0], frame.xy)
+            near.append(abs(off - CENTRE_TOL))
             if off > CENTRE_TOL:
                 return None, f"{kind} {off * 1000:.1f} mm from the footprint (max 15)", frame
         side = "centre"
@@ -209,13 +250,22 @@ def read_structure(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> Reading:
     limit = graph.max_height
     layers: dict[int, list[g.BlockPose]] = {}
     edge: list[g.BlockPose] = []
+    near: list[float] = []
     for pose in poses:
-        if not touches_platform(pose):
+        touch = _touch_slacks(pose)
+        near.append(_all_margin(touch))
+        if min(touch) <= 0:
             continue
-        if not on_platform(pose):
+        inside = _inside_slacks(pose)
+        near.append(_all_margin(inside))
+        if min(inside) < 0:
             edge.append(pose)
             continue
-        layers.setdefault(max(0, g.layer_of(float(pose.position[2]))), []).append(pose)
+        z = float(pose.position[2])
+        level = (z - B / 2 - g.PLATFORM_TOP) / B  # layer boundaries at half-integers; any
+        # level below 0.5 is layer 0
+        near.append(B * (0.5 - level if level < 0.5 else abs(0.5 - abs(level - round(level)))))
+        layers.setdefault(max(0, g.layer_of(z)), []).append(pose)
     alphabet = _Alphabet(graph)
     frame = _Frame(np.array(g.PLATFORM_CENTER, dtype=float), 0.0)
     names: list[str] = []
@@ -226,7 +276,7 @@ def read_structure(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> Reading:
         if not blocks:
             stop = f"layer {k + 1} is empty"
             break
-        name, why, frame = _classify(k, blocks, layers.get(k - 1, []), frame, alphabet)
+        name, why, frame = _classify(k, blocks, layers.get(k - 1, []), frame, alphabet, near)
         if name is None:
             reasons.append(f"layer {k + 1}: {why}")
             break
@@ -244,7 +294,7 @@ def read_structure(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> Reading:
         more = f" and {len(edge) - 1} more" if len(edge) > 1 else ""
         reasons.append(f"{edge[0].kind}{more} over the platform edge")
     state = AbstractState(graph.index(tuple(names)), bool(reasons))
-    return Reading(state, tuple(names), "; ".join(reasons))
+    return Reading(state, tuple(names), "; ".join(reasons), min(near, default=math.inf))
 
 
 def abstract_state(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> AbstractState:

@@ -48,7 +48,8 @@ from services.actor import geometry as g
 from services.actor.abstraction import Reading, read_structure
 from services.actor.heightmap import (
     HEIGHTMAP_CAMERA_Z,
-    OrthoView,
+    SIDE_SUPERSAMPLE,
+    AreaSampledView,
     Patch,
     heightmap_view,
     side_view,
@@ -135,7 +136,7 @@ class BlockEnv:
         self._rng = np.random.default_rng(seed)
         self.scene = Scene(c.sim_hz)
         self._top = heightmap_view()
-        self._side: OrthoView | None = None
+        self._side: dict[int, AreaSampledView] = {}
         self._bodies: list[int] = []
         self._kinds: list[str] = []
         self._held: _Held | None = None
@@ -240,12 +241,13 @@ class BlockEnv:
         """The current 90x90 heightmap in metres (a copy)."""
         return self._current_heightmap().copy()
 
-    def side_view(self) -> np.ndarray:
-        """72x72 float32 depth of the platform from the side (see ``heightmap``)."""
-        if self._side is None:
-            self._side = side_view()
+    def side_view(self, supersample: int = SIDE_SUPERSAMPLE) -> np.ndarray:
+        """72x72 float32 depth of the platform from the side, each pixel the mean of
+        ``supersample`` squared rays (see ``heightmap.side_view``)."""
+        if supersample not in self._side:
+            self._side[supersample] = side_view(supersample)
         solids = [solid(p.kind, p.position, p.rotation) for p in self.poses()]
-        return self._side.render(solids).astype(np.float32)
+        return self._side[supersample].render(solids).astype(np.float32)
 
     def render_rgb(self, width: int = 480, height: int = 360) -> np.ndarray:
         """An RGB picture (height, width, 3) uint8 of the scene, for people."""

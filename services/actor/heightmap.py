@@ -14,7 +14,11 @@ x = 0.545 m (1 cm in front of the platform) looking along +x; ``side[i, j]`` is 
 distance in metres from that plane to the first surface (0 where a block reaches
 through the plane), row i from the top (z = 0.18 m) down to the ground, column j
 along y from -0.165 to 0.015 m (the platform with 3 cm on each side), 2.5 mm square
-pixels; a ray that hits nothing within ``SIDE_FAR`` reads ``SIDE_FAR``.
+pixels; a ray that hits nothing within ``SIDE_FAR`` reads ``SIDE_FAR``. A side-view pixel
+is the mean of ``SIDE_SUPERSAMPLE`` x ``SIDE_SUPERSAMPLE`` rays over its square
+(``AreaSampledView``), as a sensor integrates depth over a pixel's area, so a block's edge
+inside a pixel shows as a mixed value and the image places edges to better than a pixel;
+with one ray per pixel an edge moves the image only when it crosses a pixel centre.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ SIDE_FAR = 0.12
 SIDE_Y0 = g.PLATFORM_Y[0] - 0.03
 SIDE_TOP = 0.18
 SIDE_RES = SIDE_TOP / SIDE_SIZE
+SIDE_SUPERSAMPLE = 4  # rays per pixel side; see ``side_view``
 _PARALLEL = 1e-9
 
 Patch = tuple[int, int, np.ndarray]
@@ -147,20 +152,42 @@ def heightmap_view() -> OrthoView:
     )
 
 
-def side_view() -> OrthoView:
-    """The 72x72 side view of the platform (see the module docstring)."""
-    half = SIDE_RES / 2
-    return OrthoView(
-        origin0=np.array([SIDE_PLANE_X, SIDE_Y0 + half, SIDE_TOP - half]),
+class AreaSampledView:
+    """An ``OrthoView`` rendered at ``factor`` x ``factor`` rays per output pixel and averaged
+    over each pixel's square: the depth a pixel reads is the mean over its area, as a real
+    sensor integrates it, so an edge inside a pixel shows as a mixed value."""
+
+    def __init__(self, fine: OrthoView, factor: int) -> None:
+        if factor < 1 or fine.shape[0] % factor or fine.shape[1] % factor:
+            raise ValueError(f"factor {factor} does not divide the fine shape {fine.shape}")
+        self.fine, self.factor = fine, factor
+        self.shape = (fine.shape[0] // factor, fine.shape[1] // factor)
+
+    def render(self, solids: Iterable[Solid]) -> np.ndarray:
+        """Mean depth over each pixel (float64, ``far`` where no ray hits)."""
+        k = self.factor
+        depth = self.fine.render(solids)
+        return depth.reshape(self.shape[0], k, self.shape[1], k).mean(axis=(1, 3))
+
+
+def side_view(supersample: int = SIDE_SUPERSAMPLE) -> AreaSampledView:
+    """The 72x72 side view of the platform (see the module docstring), each pixel the mean of
+    ``supersample`` x ``supersample`` rays over its square (1: one ray at its centre)."""
+    if supersample < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample}")
+    step = SIDE_RES / supersample
+    fine = OrthoView(
+        origin0=np.array([SIDE_PLANE_X, SIDE_Y0 + step / 2, SIDE_TOP - step / 2]),
         axis_a=np.array([0.0, 0.0, -1.0]),
         axis_b=np.array([0.0, 1.0, 0.0]),
-        step_a=SIDE_RES,
-        step_b=SIDE_RES,
-        shape=(SIDE_SIZE, SIDE_SIZE),
+        step_a=step,
+        step_b=step,
+        shape=(SIDE_SIZE * supersample, SIDE_SIZE * supersample),
         direction=np.array([1.0, 0.0, 0.0]),
         far=SIDE_FAR,
         static=[platform_solid()],
     )
+    return AreaSampledView(fine, supersample)
 
 
 def heights(view: OrthoView, solids: Iterable[Solid]) -> np.ndarray:

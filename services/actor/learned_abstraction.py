@@ -27,7 +27,10 @@ from services.actor.evaluate import Score
 
 
 class StateClassifier(Protocol):
-    """Abstract states from side views: (N, 72, 72) float32 depths in metres -> N states."""
+    """Abstract states from side views: (N, 72, 72) float32 depths in metres, rendered with
+    ``supersample`` rays per pixel side -> N states."""
+
+    supersample: int
 
     def predict(self, images: np.ndarray) -> list[AbstractState]: ...
 
@@ -64,7 +67,8 @@ class LearnedAbstractionEnv:
     def abstract_state(self) -> AbstractState:
         """The classifier's reading of the current side view (once per scene)."""
         if self._state is None:
-            self._state = self.classifier.predict(self.env.side_view()[None])[0]
+            view = self.env.side_view(self.classifier.supersample)
+            self._state = self.classifier.predict(view[None])[0]
             self.stats.readings += 1
             self.stats.agreed += self._state == self.env.abstract_state()
         return self._state

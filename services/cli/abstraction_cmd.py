@@ -21,6 +21,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+from services.actor.heightmap import SIDE_SUPERSAMPLE
 from services.cli.graph import OBJECTS_HELP, graph_for
 
 abstraction_app = typer.Typer(
@@ -82,6 +83,12 @@ def collect(
     yaw_noise: Annotated[
         float, typer.Option("--yaw-noise", min=0.0, help="Max yaw of spawned blocks, rad.")
     ] = 0.05,
+    side_supersample: Annotated[
+        int,
+        typer.Option(
+            "--side-supersample", min=1, help="Rays per side-view pixel side (1: one ray)."
+        ),
+    ] = SIDE_SUPERSAMPLE,
     objects: Annotated[str | None, typer.Option("--objects", help=OBJECTS_HELP)] = None,
 ) -> None:
     """Scripted builds of random goals: a side view and the privileged abstract state after
@@ -90,7 +97,13 @@ def collect(
     from services.abstraction.collect import collect as run_collect
 
     graph = graph_for(objects)
-    options = CollectOptions(max_height, seed, wrong_place_prob, yaw_noise_rad=yaw_noise)
+    options = CollectOptions(
+        max_height,
+        seed,
+        wrong_place_prob,
+        yaw_noise_rad=yaw_noise,
+        side_supersample=side_supersample,
+    )
     counts = {"scenes": 0, "flagged": 0, "last": -1}
     start = time.perf_counter()
     with _bar("collect") as bar:
@@ -245,6 +258,9 @@ def evaluate(
     )
     for h, r in report["per_height"].items():
         typer.echo(f"  height {h}: {r['accuracy']:.2%} of {r['pairs']}")
+    for label, r in report["per_margin"].items():
+        if r["pairs"]:
+            typer.echo(f"  {label} from a rule's boundary: {r['accuracy']:.2%} of {r['pairs']}")
     for c in report["confusions"][:5]:
         typer.echo(f"  {c['true']} -> {c['predicted']}: {c['count']}")
     typer.echo(f"wrote {json_path} and {png_path}")
@@ -268,6 +284,7 @@ def learned_evaluation(
     the classifier (scored by the privileged one); writes privileged/ and learned/ reports
     and comparison.json, returns (comparison, markdown)."""
     from services.abstraction.classifier import LearnedAbstraction, load_classifier
+    from services.abstraction.dataset import side_supersample
     from services.actor.env import BlockEnv
     from services.actor.evaluate import markdown_table, results_json, summary, write_report
     from services.actor.learned_abstraction import LearnedAbstractionEnv, privileged_score
@@ -280,8 +297,8 @@ def learned_evaluation(
     model, cfg, graph, goals, device = evaluation_setup(
         checkpoint, max_height, goal_set, device_name, policy
     )
-    net, _ = load_classifier(Path(classifier_path), device, len(graph))
-    classifier = LearnedAbstraction(net, device)
+    net, classifier_meta = load_classifier(Path(classifier_path), device, len(graph))
+    classifier = LearnedAbstraction(net, device, side_supersample(classifier_meta))
     privileged_envs = [BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(num_envs)]
     learned_envs = [
         LearnedAbstractionEnv(BlockEnv(graph, seed=seed + i, config=cfg.env), classifier)
