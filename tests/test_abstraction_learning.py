@@ -188,6 +188,9 @@ def test_a_bad_manifest_is_refused(tmp_path: Path) -> None:
         "count": ({"pairs": 7}, "sum over its chunks"),
         "graph": ({"structures": 10}, "structures"),
         "side-view rays": ({"side_supersample": 0}, "side_supersample must be an integer"),
+        "side-view rays, too many": ({"side_supersample": 10**5}, "in 1..16, got 100000"),
+        "side-view rays, not an integer": ({"side_supersample": "4"}, "got '4'"),
+        "format": ({"format": True}, "manifest of format 1 or 2"),
     }
     for edit, match in edits.values():
         (tmp_path / MANIFEST).write_text(json.dumps({**good, **edit}))
@@ -275,6 +278,9 @@ def test_classifier_learns_lambda1_side_views(tmp_path: Path) -> None:
         load_classifier(tmp_path / "c.pt", torch.device("cpu"), len(graph) + 6)
     x = torch.rand(3, 1, 72, 72)
     assert all(torch.equal(p, q) for p, q in zip(model.eval()(x), back(x), strict=True))
+    save_classifier(tmp_path / "big.pt", model, {"side_supersample": 10**5})
+    with pytest.raises(ValueError, match="big.pt: side_supersample must be an integer in 1..16"):
+        load_classifier(tmp_path / "big.pt", torch.device("cpu"))
     torch.save({"kind": "something else"}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a gspl-abstraction-classifier"):
         load_classifier(tmp_path / "other.pt", torch.device("cpu"))

@@ -286,6 +286,13 @@ def test_progress_counts_the_clean_prefix() -> None:
         ([*pair(), on("cube", -D + 0.008, layer=1)], True, 0.5),
         # a brick whose box ends 1 mm past the platform's front edge: over the edge
         ([on("brick", dx=-(g.PLATFORM_HALF[0] - 0.015) - 0.001)], True, 1.0),
+        # a pair at 0.7 rad: only the failed angle test counts, not the distance test that
+        # passed by 0.5 mm (a pair under 33 mm apart would be flagged the same)
+        (pair(angle=0.7, dist=0.0335), True, 0.0335 * 0.3 * 1000),
+        # a brick raised to 0.45 of a layer: 1.5 mm below layer 1's boundary
+        ([g.block_pose("brick", XC, YC, TOP + 0.015 + 0.45 * g.LAYER_HEIGHT)], False, 1.5),
+        # a single cube 2 mm left of the centre line: 2 mm from reading as right
+        ([on("cube", -0.002)], False, 2.0),
     ],
 )
 def test_the_reading_records_its_distance_from_the_nearest_rule_boundary(

@@ -76,8 +76,9 @@ def test_a_side_view_pixel_reads_the_mean_depth_over_its_area() -> None:
     assert four[row, col] == pytest.approx(0.75 * front + 0.25 * SIDE_FAR)
     assert four[row, col + 1] == pytest.approx(front) and four[row, col - 1] == SIDE_FAR
     assert np.allclose(one[:, : col - 1], four[:, : col - 1])  # the platform's face is flat
-    with pytest.raises(ValueError, match="supersample must be >= 1"):
-        side_view(0)
+    for bad in (0, 17):
+        with pytest.raises(ValueError, match="supersample must be in 1..16"):
+            side_view(bad)
 
 
 def test_analytic_heightmap_matches_bullet_ray_casts() -> None:

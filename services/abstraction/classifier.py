@@ -31,7 +31,12 @@ from common.atomic_file import atomic_write
 from common.episode import quantize
 from common.goal_graph import AbstractState
 from common.torch_file import load_plain
-from services.abstraction.dataset import IMAGE_MAX_M, IMAGE_SIZE
+from services.abstraction.dataset import (
+    IMAGE_MAX_M,
+    IMAGE_SIZE,
+    checked_supersample,
+    side_supersample,
+)
 
 FORMAT = 1
 KIND = "gspl-abstraction-classifier"
@@ -110,8 +115,7 @@ class LearnedAbstraction:
     ``supersample`` rays per pixel side as its training data were, -> abstract states."""
 
     def __init__(self, model: SideViewNet, device: torch.device, supersample: int) -> None:
-        if supersample < 1:
-            raise ValueError(f"supersample must be >= 1, got {supersample}")
+        checked_supersample(supersample)
         self.model, self.device = model.to(device).eval(), device
         self.supersample = supersample
 
@@ -156,4 +160,11 @@ def load_classifier(
         raise ValueError(
             f"{path}: classifies {model.num_structures} structures, the graph has {num_structures}"
         )
-    return model.to(device).eval(), payload.get("meta", {})
+    meta = payload.get("meta", {})
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: meta is not a mapping")
+    try:
+        side_supersample(meta)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    return model.to(device).eval(), meta

@@ -35,7 +35,7 @@ import numpy as np
 from common.atomic_file import atomic_write
 from common.episode import quantize
 from common.goal_graph import AbstractState, GoalGraph, novel_graph
-from services.actor.heightmap import SIDE_FAR, SIDE_SIZE
+from services.actor.heightmap import SIDE_FAR, SIDE_SIZE, SIDE_SUPERSAMPLE_MAX
 
 FORMAT = 2
 READABLE_FORMATS = (1, 2)
@@ -191,7 +191,8 @@ def read_manifest(folder: Path) -> tuple[dict[str, Any], GoalGraph]:
         m = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(f"{path}: not JSON ({exc})") from None
-    if not isinstance(m, dict) or m.get("kind") != KIND or m.get("format") not in READABLE_FORMATS:
+    ours = isinstance(m, dict) and m.get("kind") == KIND
+    if not ours or type(m.get("format")) is not int or m["format"] not in READABLE_FORMATS:
         formats = " or ".join(map(str, READABLE_FORMATS))
         raise DataError(f"{path}: not a {KIND} manifest of format {formats}")
     want_image = {"size": IMAGE_SIZE, "dtype": "uint8", "min_m": 0.0, "max_m": IMAGE_MAX_M}
@@ -212,16 +213,27 @@ def read_manifest(folder: Path) -> tuple[dict[str, Any], GoalGraph]:
             raise DataError(f"{path}: bad chunk entry {c!r}")
     if m.get("pairs") != sum(c["pairs"] for c in chunks):
         raise DataError(f"{path}: pairs {m.get('pairs')!r} is not the sum over its chunks")
-    rays = m.get("side_supersample", 1)
-    if type(rays) is not int or rays < 1:
-        raise DataError(f"{path}: side_supersample must be an integer >= 1, got {rays!r}")
+    try:
+        side_supersample(m)
+    except ValueError as exc:
+        raise DataError(f"{path}: {exc}") from None
     return m, graph
 
 
-def side_supersample(manifest: dict[str, Any]) -> int:
-    """Rays per side-view pixel side the images were rendered with (1 for data collected
-    before the setting was recorded, which had one ray per pixel)."""
-    return int(manifest.get("side_supersample", 1))
+def side_supersample(record: dict[str, Any]) -> int:
+    """Rays per side-view pixel side that a manifest's images (or a classifier's training
+    data, from its checkpoint meta) were rendered with: 1 when the record predates the
+    setting, which had one ray per pixel; ValueError unless an integer in range."""
+    return checked_supersample(record.get("side_supersample", 1))
+
+
+def checked_supersample(rays: object) -> int:
+    """``rays`` when it is an integer in 1..``SIDE_SUPERSAMPLE_MAX``, else ValueError."""
+    if type(rays) is not int or not 1 <= rays <= SIDE_SUPERSAMPLE_MAX:
+        raise ValueError(
+            f"side_supersample must be an integer in 1..{SIDE_SUPERSAMPLE_MAX}, got {rays!r}"
+        )
+    return rays
 
 
 def load_pairs(folder: Path) -> tuple[Pairs, dict[str, Any], GoalGraph]:

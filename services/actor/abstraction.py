@@ -53,6 +53,8 @@ distance, over every test that decided it (inside or over the platform's edge, a
 layer, a pair's distance and angle, a block's distance from the blocks below or the
 footprint, a single block's side), between the tested length and its threshold. An angle
 test counts as the sideways shift that would cross it (pair distance x angle difference).
+A flagged layer counts only the test that failed (the tests that passed in it would flag
+it too), and a block's layer counts up to the layer above the one where reading stopped.
 A reading within a millimetre or two of a boundary can flip with a nudge that a 2.5 mm
 side-view pixel barely shows.
 """
@@ -182,8 +184,16 @@ def _classify(
     alphabet: _Alphabet,
     near: list[float],
 ) -> tuple[str | None, str, _Frame]:
-    """(layer name, '', footprint) or (None, why the layer is flagged, footprint); appends
-    to ``near`` each tested length's distance from its threshold."""
+    """(layer name, '', footprint) or (None, why the layer is flagged, footprint). Appends
+    to ``near`` the distance of each tested length from its threshold when the layer is
+    read, and only the failed test's when it is flagged (the flagged state is the same
+    whichever test fails, so the tests that passed do not decide it)."""
+    passed: list[float] = []
+
+    def holds(ok: bool, distance: float) -> bool:
+        (passed if ok else near).append(distance)
+        return ok
+
     kinds = sorted({b.kind for b in blocks})
     if len(blocks) > 2:
         return None, f"{len(blocks)} blocks in one layer", frame
@@ -196,33 +206,29 @@ def _classify(
         if len(blocks) == 1:
             if len(below_xy) == 2:
                 gap = min(_dist(xy[0], s) for s in below_xy)
-                near.append(abs(gap - STACK_TOL))
-                if gap > STACK_TOL:
+                if not holds(gap <= STACK_TOL, abs(gap - STACK_TOL)):
                     return None, f"{kind} {gap * 1000:.1f} mm from the pair below (max 7.5)", frame
             elif len(below_xy) == 1:
                 off = _dist(xy[0], below_xy[0])
-                near.append(abs(off - CENTRE_TOL))
-                if off < CENTRE_TOL:
+                if not holds(off >= CENTRE_TOL, abs(off - CENTRE_TOL)):
                     why = f"{kind} {off * 1000:.1f} mm from the centre of the block below (min 15)"
                     return None, why, frame
             along = float(np.dot(xy[0] - frame.xy, frame.y_axis))
-            near.append(abs(along))
+            passed.append(abs(along))
             side = "left" if along < 0 else "right"
         else:
             offset = xy[1] - xy[0]
             dist = float(np.linalg.norm(offset))
-            near.append(min(abs(dist - PAIR_DISTANCE[0]), abs(dist - PAIR_DISTANCE[1])))
-            if not PAIR_DISTANCE[0] < dist < PAIR_DISTANCE[1]:
+            apart = min(abs(dist - PAIR_DISTANCE[0]), abs(dist - PAIR_DISTANCE[1]))
+            if not holds(PAIR_DISTANCE[0] < dist < PAIR_DISTANCE[1], apart):
                 return None, f"two {kind}s {dist * 1000:.1f} mm apart (needs 33..67.5)", frame
             angle = pair_angle(offset)
-            near.append(dist * abs(abs(angle) - PAIR_ANGLE_MAX))
-            if not abs(angle) < PAIR_ANGLE_MAX:
+            if not holds(abs(angle) < PAIR_ANGLE_MAX, dist * abs(abs(angle) - PAIR_ANGLE_MAX)):
                 return None, f"two {kind}s at {abs(angle):.2f} rad to y (max 0.4)", frame
             if len(below_xy) == 2:
                 for p in xy:
                     gap = min(_dist(p, s) for s in below_xy)
-                    near.append(abs(gap - STACK_TOL))
-                    if gap > STACK_TOL:
+                    if not holds(gap <= STACK_TOL, abs(gap - STACK_TOL)):
                         why = f"{kind} {gap * 1000:.1f} mm from the pair below (max 7.5)"
                         return None, why, frame
             if k == 0:
@@ -235,13 +241,13 @@ def _classify(
             frame = _Frame(xy[0], block_yaw(blocks[0]))
         else:
             off = _dist(xy[0], frame.xy)
-            near.append(abs(off - CENTRE_TOL))
-            if off > CENTRE_TOL:
+            if not holds(off <= CENTRE_TOL, abs(off - CENTRE_TOL)):
                 return None, f"{kind} {off * 1000:.1f} mm from the footprint (max 15)", frame
         side = "centre"
     name = alphabet.names.get((kind, side))
     if name is None:
         return None, f"no layer for {kind} ({side}) in this graph", frame
+    near.extend(passed)
     return name, "", frame
 
 
@@ -251,6 +257,7 @@ def read_structure(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> Reading:
     layers: dict[int, list[g.BlockPose]] = {}
     edge: list[g.BlockPose] = []
     near: list[float] = []
+    levels: list[tuple[int, float]] = []  # (layer, distance from its layer's boundary)
     for pose in poses:
         touch = _touch_slacks(pose)
         near.append(_all_margin(touch))
@@ -264,8 +271,9 @@ def read_structure(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> Reading:
         z = float(pose.position[2])
         level = (z - B / 2 - g.PLATFORM_TOP) / B  # layer boundaries at half-integers; any
         # level below 0.5 is layer 0
-        near.append(B * (0.5 - level if level < 0.5 else abs(0.5 - abs(level - round(level)))))
-        layers.setdefault(max(0, g.layer_of(z)), []).append(pose)
+        layer = max(0, g.layer_of(z))
+        levels.append((layer, B * (0.5 - level if level < 0.5 else abs(0.5 - abs(level - layer)))))
+        layers.setdefault(layer, []).append(pose)
     alphabet = _Alphabet(graph)
     frame = _Frame(np.array(g.PLATFORM_CENTER, dtype=float), 0.0)
     names: list[str] = []
@@ -293,6 +301,8 @@ def read_structure(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> Reading:
     if edge:
         more = f" and {len(edge) - 1} more" if len(edge) > 1 else ""
         reasons.append(f"{edge[0].kind}{more} over the platform edge")
+    # a block's layer decides the reading up to the layer above the one that stopped it
+    near.extend(m for k, m in levels if k <= len(names) + 1)
     state = AbstractState(graph.index(tuple(names)), bool(reasons))
     return Reading(state, tuple(names), "; ".join(reasons), min(near, default=math.inf))
 

@@ -24,7 +24,7 @@ from common.config import EnvConfig
 from common.goal_graph import GoalGraph, default_graph
 from services.actor import geometry as g
 from services.actor.env import BlockEnv
-from services.actor.heightmap import heightmap_view, heights, solid
+from services.actor.heightmap import SIDE_SUPERSAMPLE, heightmap_view, heights, solid
 from services.actor.oracle import Oracle
 
 RANDOM_MAX_STEPS = 25
@@ -108,6 +108,7 @@ def run_sim_bench(
         "reset_ms": round(reset_s / random_done * 1e3, 3),
         "render_ms": round(float(np.mean(render_s)) * 1e3, 3),
         "side_view_ms": round(float(np.mean(side_s)) * 1e3, 3),
+        "side_view_rays_per_pixel": SIDE_SUPERSAMPLE**2,
         "render_rgb_ms": round(rgb_ms, 1),
         "physics_steps_per_env_step": round(
             env.physics_steps / max(1, oracle_steps + random_steps), 1

@@ -38,6 +38,7 @@ SIDE_Y0 = g.PLATFORM_Y[0] - 0.03
 SIDE_TOP = 0.18
 SIDE_RES = SIDE_TOP / SIDE_SIZE
 SIDE_SUPERSAMPLE = 4  # rays per pixel side; see ``side_view``
+SIDE_SUPERSAMPLE_MAX = 16
 _PARALLEL = 1e-9
 
 Patch = tuple[int, int, np.ndarray]
@@ -173,8 +174,8 @@ class AreaSampledView:
 def side_view(supersample: int = SIDE_SUPERSAMPLE) -> AreaSampledView:
     """The 72x72 side view of the platform (see the module docstring), each pixel the mean of
     ``supersample`` x ``supersample`` rays over its square (1: one ray at its centre)."""
-    if supersample < 1:
-        raise ValueError(f"supersample must be >= 1, got {supersample}")
+    if not 1 <= supersample <= SIDE_SUPERSAMPLE_MAX:
+        raise ValueError(f"supersample must be in 1..{SIDE_SUPERSAMPLE_MAX}, got {supersample}")
     step = SIDE_RES / supersample
     fine = OrthoView(
         origin0=np.array([SIDE_PLANE_X, SIDE_Y0 + step / 2, SIDE_TOP - step / 2]),
