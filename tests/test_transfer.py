@@ -396,7 +396,7 @@ def test_the_lambda1_transfer_experiment_starts_its_pretrained_cell_from_the_h1_
 
 def test_the_novelty_experiment_starts_both_cells_from_the_lambda2_run() -> None:
     exp = load_experiment(ROOT / "experiments" / "transfer_novelty_lambda2.toml")
-    names = [f"ours-h2-s{s}-{v}" for s in (0, 1) for v in ("novelty_eps", "eps_everywhere")]
+    names = [f"ours-h2-s{s}-{v}" for s in range(4) for v in ("novelty_eps", "eps_everywhere")]
     assert [c.name for c in exp.cells] == names
     for cell in exp.cells:
         graph = run_graph(cell.cfg)
