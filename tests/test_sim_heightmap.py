@@ -77,7 +77,7 @@ def test_a_side_view_pixel_reads_the_mean_depth_over_its_area() -> None:
     assert four[row, col + 1] == pytest.approx(front) and four[row, col - 1] == SIDE_FAR
     assert np.allclose(one[:, : col - 1], four[:, : col - 1])  # the platform's face is flat
     for bad in (0, 17):
-        with pytest.raises(ValueError, match="supersample must be in 1..16"):
+        with pytest.raises(ValueError, match="side_supersample must be an integer in 1..16"):
             side_view(bad)
 
 

@@ -31,12 +31,8 @@ from common.atomic_file import atomic_write
 from common.episode import quantize
 from common.goal_graph import AbstractState
 from common.torch_file import load_plain
-from services.abstraction.dataset import (
-    IMAGE_MAX_M,
-    IMAGE_SIZE,
-    checked_supersample,
-    side_supersample,
-)
+from services.abstraction.dataset import IMAGE_MAX_M, IMAGE_SIZE, side_supersample
+from services.actor.heightmap import checked_supersample
 
 FORMAT = 1
 KIND = "gspl-abstraction-classifier"

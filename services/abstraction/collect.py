@@ -29,7 +29,7 @@ from common.goal_graph import AbstractState, GoalGraph
 from services.abstraction.dataset import ChunkWriter
 from services.actor import geometry as g
 from services.actor.env import BlockEnv
-from services.actor.heightmap import SIDE_SUPERSAMPLE
+from services.actor.heightmap import SIDE_SUPERSAMPLE, checked_supersample
 from services.actor.oracle import Oracle, Target, build_plan, target_xy
 
 
@@ -55,8 +55,7 @@ class CollectOptions:
             raise ValueError("placement noise, shifts and yaw noise must be >= 0")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
-        if self.side_supersample < 1:
-            raise ValueError(f"side_supersample must be >= 1, got {self.side_supersample}")
+        checked_supersample(self.side_supersample)
 
 
 @dataclass(frozen=True)

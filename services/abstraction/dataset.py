@@ -35,7 +35,7 @@ import numpy as np
 from common.atomic_file import atomic_write
 from common.episode import quantize
 from common.goal_graph import AbstractState, GoalGraph, novel_graph
-from services.actor.heightmap import SIDE_FAR, SIDE_SIZE, SIDE_SUPERSAMPLE_MAX
+from services.actor.heightmap import SIDE_FAR, SIDE_SIZE, checked_supersample
 
 FORMAT = 2
 READABLE_FORMATS = (1, 2)
@@ -52,7 +52,7 @@ _FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "scenes": (np.dtype(np.int32), ()),
     "margins": (np.dtype(np.float32), ()),
 }
-_FORMAT1_FIELDS = ("images", "structures", "flags", "scenes")
+_FORMAT1_FIELDS = tuple(name for name in _FIELDS if name != "margins")
 
 
 class DataError(ValueError):
@@ -225,15 +225,6 @@ def side_supersample(record: dict[str, Any]) -> int:
     data, from its checkpoint meta) were rendered with: 1 when the record predates the
     setting, which had one ray per pixel; ValueError unless an integer in range."""
     return checked_supersample(record.get("side_supersample", 1))
-
-
-def checked_supersample(rays: object) -> int:
-    """``rays`` when it is an integer in 1..``SIDE_SUPERSAMPLE_MAX``, else ValueError."""
-    if type(rays) is not int or not 1 <= rays <= SIDE_SUPERSAMPLE_MAX:
-        raise ValueError(
-            f"side_supersample must be an integer in 1..{SIDE_SUPERSAMPLE_MAX}, got {rays!r}"
-        )
-    return rays
 
 
 def load_pairs(folder: Path) -> tuple[Pairs, dict[str, Any], GoalGraph]:

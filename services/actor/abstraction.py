@@ -106,27 +106,15 @@ def footprint(pose: g.BlockPose) -> tuple[float, float, float, float]:
     return float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1])
 
 
-def _touch_slacks(pose: g.BlockPose) -> list[float]:
-    """How far (m) each side of the block's xy box is inside the overlap condition with the
-    platform shrunk by ``EDGE_MARGIN`` (all positive: it overlaps)."""
+def _platform_slacks(pose: g.BlockPose) -> tuple[list[float], list[float]]:
+    """How far (m) each side of the block's xy box is inside (positive) or outside two
+    conditions: overlapping the platform shrunk by ``EDGE_MARGIN`` (all positive: it
+    counts) and lying inside the platform (all >= 0: it is on the platform)."""
     x0, x1, y0, y1 = footprint(pose)
-    return [
-        g.PLATFORM_X[1] - EDGE_MARGIN - x0,
-        x1 - g.PLATFORM_X[0] - EDGE_MARGIN,
-        g.PLATFORM_Y[1] - EDGE_MARGIN - y0,
-        y1 - g.PLATFORM_Y[0] - EDGE_MARGIN,
-    ]
-
-
-def _inside_slacks(pose: g.BlockPose) -> list[float]:
-    """How far (m) each side of the block's xy box is inside the platform's."""
-    x0, x1, y0, y1 = footprint(pose)
-    return [
-        x0 - g.PLATFORM_X[0],
-        g.PLATFORM_X[1] - x1,
-        y0 - g.PLATFORM_Y[0],
-        g.PLATFORM_Y[1] - y1,
-    ]
+    (px0, px1), (py0, py1), m = g.PLATFORM_X, g.PLATFORM_Y, EDGE_MARGIN
+    touch = [px1 - m - x0, x1 - px0 - m, py1 - m - y0, y1 - py0 - m]
+    inside = [x0 - px0, px1 - x1, y0 - py0, py1 - y1]
+    return touch, inside
 
 
 def _all_margin(slacks: list[float]) -> float:
@@ -139,12 +127,12 @@ def _all_margin(slacks: list[float]) -> float:
 def touches_platform(pose: g.BlockPose) -> bool:
     """True when the block counts for the abstraction: its xy box overlaps the platform
     shrunk by ``EDGE_MARGIN`` on every side."""
-    return min(_touch_slacks(pose)) > 0
+    return min(_platform_slacks(pose)[0]) > 0
 
 
 def on_platform(pose: g.BlockPose) -> bool:
     """True when the block's xy box lies inside the platform's."""
-    return min(_inside_slacks(pose)) >= 0
+    return min(_platform_slacks(pose)[1]) >= 0
 
 
 def pair_angle(offset: np.ndarray) -> float:
@@ -259,11 +247,10 @@ def read_structure(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> Reading:
     near: list[float] = []
     levels: list[tuple[int, float]] = []  # (layer, distance from its layer's boundary)
     for pose in poses:
-        touch = _touch_slacks(pose)
+        touch, inside = _platform_slacks(pose)
         near.append(_all_margin(touch))
         if min(touch) <= 0:
             continue
-        inside = _inside_slacks(pose)
         near.append(_all_margin(inside))
         if min(inside) < 0:
             edge.append(pose)

@@ -171,11 +171,20 @@ class AreaSampledView:
         return depth.reshape(self.shape[0], k, self.shape[1], k).mean(axis=(1, 3))
 
 
+def checked_supersample(rays: object) -> int:
+    """``rays`` (rays per side-view pixel side) when it is an integer in
+    1..``SIDE_SUPERSAMPLE_MAX``, else ValueError."""
+    if type(rays) is not int or not 1 <= rays <= SIDE_SUPERSAMPLE_MAX:
+        raise ValueError(
+            f"side_supersample must be an integer in 1..{SIDE_SUPERSAMPLE_MAX}, got {rays!r}"
+        )
+    return rays
+
+
 def side_view(supersample: int = SIDE_SUPERSAMPLE) -> AreaSampledView:
     """The 72x72 side view of the platform (see the module docstring), each pixel the mean of
     ``supersample`` x ``supersample`` rays over its square (1: one ray at its centre)."""
-    if not 1 <= supersample <= SIDE_SUPERSAMPLE_MAX:
-        raise ValueError(f"supersample must be in 1..{SIDE_SUPERSAMPLE_MAX}, got {supersample}")
+    checked_supersample(supersample)
     step = SIDE_RES / supersample
     fine = OrthoView(
         origin0=np.array([SIDE_PLANE_X, SIDE_Y0 + step / 2, SIDE_TOP - step / 2]),

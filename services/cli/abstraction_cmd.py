@@ -21,7 +21,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from services.actor.heightmap import SIDE_SUPERSAMPLE
+from services.actor.heightmap import SIDE_SUPERSAMPLE, SIDE_SUPERSAMPLE_MAX
 from services.cli.graph import OBJECTS_HELP, graph_for
 
 abstraction_app = typer.Typer(
@@ -86,7 +86,10 @@ def collect(
     side_supersample: Annotated[
         int,
         typer.Option(
-            "--side-supersample", min=1, help="Rays per side-view pixel side (1: one ray)."
+            "--side-supersample",
+            min=1,
+            max=SIDE_SUPERSAMPLE_MAX,
+            help="Rays per side-view pixel side (1: one ray).",
         ),
     ] = SIDE_SUPERSAMPLE,
     objects: Annotated[str | None, typer.Option("--objects", help=OBJECTS_HELP)] = None,
