@@ -312,8 +312,13 @@ def test_learner_resumes_from_its_checkpoint_with_updates_and_version(cluster: C
     wait_until(
         lambda: learner.metric("gspl_learner_updates_total") > updates, 60.0, "a resumed update"
     )
-    ok, body = cluster.query_one(keys.weights_latest)
-    assert ok and cluster.weights("resume", body).version > version + 1
+
+    def published_after_the_resume() -> bool:
+        # the update counter moves before the update's weights are published
+        ok, body = cluster.query_one(keys.weights_latest)
+        return ok and cluster.weights("resume", body).version > version + 1
+
+    wait_until(published_after_the_resume, 60.0, "weights of a resumed update")
 
 
 def bad_episode_message(rng: np.random.Generator) -> bytes:
