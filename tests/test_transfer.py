@@ -44,35 +44,19 @@ from services.learner.transfer import (
 from services.local.evaluation import RunEvaluator
 from services.local.trainer import LocalTrainer
 from services.methods import training_goals
+from tests.tiny_run import TINY, train_tiny
 
 ROOT = Path(__file__).resolve().parent.parent
 SMOKE = ROOT / "experiments" / "transfer_smoke.toml"
 SMOKE_BASE = "runs/transfer-smoke-base/checkpoints/latest.pt"
 BASE, NOVEL = default_graph(), novel_graph("t,y")
 TRANSFER = ["run.objects=t,y", "run.goal_set=transfer", "run.max_height=3"]
-TINY = [
-    "run.env_steps=48",
-    "learner.learning_starts=16",
-    "learner.batch_size=4",
-    "learner.updates_per_env_step=0.25",
-    "learner.target_update_period=5",
-    "env.num_envs=2",
-    "run.torch_threads=1",
-    "eval.trials=1",
-    "model.heightmap_max_m=0.1",
-]
 
 
 @pytest.fixture(scope="module")
 def base_run(tmp_path_factory) -> Path:
     """A tiny trained run on the paper's graph; the path of its checkpoint."""
-    root = tmp_path_factory.mktemp("base")
-    trainer = LocalTrainer(load_config("smoke", overrides=TINY), RunDir("base", root))
-    try:
-        trainer.train()
-    finally:
-        trainer.close()
-    return root / "base" / "checkpoints" / "latest.pt"
+    return train_tiny(tmp_path_factory.mktemp("base"))
 
 
 def _inputs(graph, n: int, seed: int = 0) -> tuple[torch.Tensor, ...]:

@@ -68,7 +68,8 @@ class Frame:
     margin_m: float
 
 
-def _frame(env: BlockEnv, supersample: int) -> Frame:
+def read_frame(env: BlockEnv, supersample: int) -> Frame:
+    """The current scene's side view (``supersample`` rays per pixel side) and reading."""
     reading = env.reading()
     return Frame(env.side_view(supersample), reading.state, reading.margin_m)
 
@@ -109,7 +110,7 @@ def scene_frames(
     graph = env.graph
     bot = Oracle(env)
     env.reset(goal)
-    yield _frame(env, options.side_supersample)
+    yield read_frame(env, options.side_supersample)
     plan = shuffled_pairs(graph, build_plan(graph, goal), rng)
     shift = rng.uniform(-1.0, 1.0, 2) * np.array(options.footprint_shift_m)
     path = [t.structure for t in plan]
@@ -129,7 +130,7 @@ def scene_frames(
                 return
             pixel = found
         env.step(*pixel)
-        yield _frame(env, options.side_supersample)
+        yield read_frame(env, options.side_supersample)
         if env.left_workspace():
             return
         intent = target.structure if placing else path[done - 1] if done else graph.root
@@ -155,7 +156,8 @@ def collect(
     if pairs < 1:
         raise ValueError(f"pairs must be >= 1, got {pairs}")
     goals = graph.goals(options.max_height)
-    writer = ChunkWriter(out, graph, chunk, {**asdict(options), "goals": len(goals)})
+    settings = {**asdict(options), "source": "scripted", "goals": len(goals)}
+    writer = ChunkWriter(out, graph, chunk, settings)
     rng = np.random.default_rng([options.seed, 1])
     stored = scene = 0
     with BlockEnv(graph, seed=options.seed, reset_yaw_noise=options.yaw_noise_rad) as env:

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Annotated, Any, cast
 
@@ -78,8 +79,14 @@ def collect(
     seed: Annotated[int, typer.Option("--seed", min=0, help="Collection seed.")] = 0,
     chunk: Annotated[int, typer.Option("--chunk", min=1, help="Pairs per chunk file.")] = 5000,
     wrong_place_prob: Annotated[
-        float, typer.Option("--wrong-place-prob", min=0.0, max=1.0, help="Misplaced fraction.")
-    ] = 0.2,
+        float | None,
+        typer.Option(
+            "--wrong-place-prob",
+            min=0.0,
+            max=1.0,
+            help="Misplaced fraction of a scripted build's places [default: 0.2].",
+        ),
+    ] = None,
     yaw_noise: Annotated[
         float, typer.Option("--yaw-noise", min=0.0, help="Max yaw of spawned blocks, rad.")
     ] = 0.05,
@@ -93,20 +100,60 @@ def collect(
         ),
     ] = SIDE_SUPERSAMPLE,
     objects: Annotated[str | None, typer.Option("--objects", help=OBJECTS_HELP)] = None,
+    agent: Annotated[
+        Path | None,
+        typer.Option(
+            "--agent",
+            help="Collect the episodes of this trained checkpoint (the paper's way; its graph)"
+            " instead of scripted builds.",
+        ),
+    ] = None,
+    agent_policy: Annotated[
+        str, typer.Option("--agent-policy", help="greedy | final (training's end noise).")
+    ] = "final",
+    envs: Annotated[
+        int, typer.Option("--envs", min=1, help="Simulators the agent acts in at once.")
+    ] = 4,
+    device: DeviceOption = "auto",
+    threads: ThreadsOption = 0,
 ) -> None:
-    """Scripted builds of random goals: a side view and the privileged abstract state after
-    every action, with deliberately misplaced blocks and orientation noise on reset."""
+    """Pairs of side view and privileged abstract state after every action, from scripted
+    builds of random goals (deliberately misplaced blocks, orientation noise on reset) or,
+    with --agent, from a trained agent's own episodes over the goals of Λ_H."""
     from services.abstraction.collect import CollectOptions
     from services.abstraction.collect import collect as run_collect
 
-    graph = graph_for(objects)
-    options = CollectOptions(
-        max_height,
-        seed,
-        wrong_place_prob,
-        yaw_noise_rad=yaw_noise,
-        side_supersample=side_supersample,
-    )
+    if agent is None:
+        graph = graph_for(objects)
+        options = CollectOptions(
+            max_height,
+            seed,
+            0.2 if wrong_place_prob is None else wrong_place_prob,
+            yaw_noise_rad=yaw_noise,
+            side_supersample=side_supersample,
+        )
+
+        def run(on_pair: Callable[[Any, int], None]) -> dict:
+            return run_collect(out, graph, pairs, options, chunk, on_pair)
+
+    else:
+        if wrong_place_prob is not None or objects is not None:
+            raise _fail("--wrong-place-prob and --objects are for scripted builds, not --agent")
+        from services.abstraction.agent_collect import AgentCollectOptions
+
+        try:
+            agent_options = AgentCollectOptions(
+                str(agent),
+                max_height,
+                seed,
+                agent_policy,
+                yaw_noise_rad=yaw_noise,
+                num_envs=envs,
+                side_supersample=side_supersample,
+            )
+        except ValueError as exc:
+            raise _fail(str(exc)) from None
+        run = _agent_collection(out, pairs, chunk, agent_options, _torch(device, threads))
     counts = {"scenes": 0, "flagged": 0, "last": -1}
     start = time.perf_counter()
     with _bar("collect") as bar:
@@ -125,13 +172,53 @@ def collect(
             bar.update(task, advance=1, info=info)
 
         try:
-            manifest = run_collect(out, graph, pairs, options, chunk, on_pair)
+            manifest = run(on_pair)
         except FileExistsError as exc:
             raise _fail(str(exc)) from None
     elapsed = time.perf_counter() - start
     summary = {k: v for k, v in manifest.items() if k != "chunks"}
     summary.update(chunks=len(manifest["chunks"]), seconds=round(elapsed, 1))
     typer.echo(json.dumps(summary))
+
+
+def _agent_collection(
+    out: Path,
+    pairs: int,
+    chunk: int,
+    options: Any,
+    device: Any,
+) -> Callable[[Callable[[Any, int], None]], dict]:
+    """The collection of ``options`` (``AgentCollectOptions``) from its checkpoint's
+    episodes, everything checked before any work: a function of the progress hook that
+    runs it and returns the manifest."""
+    import numpy as np
+
+    from common.episode import check_heightmap_range
+    from common.run_graph import run_graph
+    from services.abstraction.agent_collect import collect_from_agent
+    from services.actor.env import BlockEnv
+    from services.local.evaluation import greedy_evaluation, policy_from_checkpoint
+
+    try:
+        model, cfg = policy_from_checkpoint(Path(options.checkpoint), device)
+        check_heightmap_range(model.heightmap_max_m, options.max_height)
+    except (ValueError, FileNotFoundError) as exc:
+        raise _fail(str(exc)) from None
+    graph = run_graph(cfg)
+    acting_cfg = replace(cfg, eval=replace(cfg.eval, policy=options.policy))
+    rng = np.random.default_rng([options.seed, 2])
+
+    def make_env(i: int) -> BlockEnv:
+        seed = options.seed * 1000 + i
+        return BlockEnv(graph, seed=seed, config=cfg.env, reset_yaw_noise=options.yaw_noise_rad)
+
+    def run_round(recording: Sequence[Any], goals: Sequence[int]) -> None:
+        greedy_evaluation(model, graph, acting_cfg, goals, 1, recording, device, rng=rng)
+
+    def run(on_pair: Callable[[Any, int], None]) -> dict:
+        return collect_from_agent(out, graph, pairs, options, make_env, run_round, chunk, on_pair)
+
+    return run
 
 
 @abstraction_app.command("train")

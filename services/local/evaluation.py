@@ -64,14 +64,17 @@ def greedy_evaluation(
     device: torch.device,
     on_episode: Callable[[EpisodeOutcome | None], None] | None = None,
     score: Score | None = None,
+    rng: np.random.Generator | None = None,
 ) -> list[GoalResult]:
     """Run the evaluation policy over ``goals``, ``trials`` episodes each: ``eval.policy``
     greedy is the pure argmax; final is the policy training ends with (epsilon 0: Gaussian
     noise of std ``policy.noise_std_end`` on the Q-map, no random pixels; h-DQN's
     meta-controller explores at ``policy.meta_eps_min``). ``score`` judges each
-    trial (``evaluate``'s hook: ``privileged_score`` on learned-abstraction envs)."""
+    trial (``evaluate``'s hook: ``privileged_score`` on learned-abstraction envs); the
+    policy's noise comes from ``rng`` (default: one seeded by ``run.seed``, the same at
+    every call)."""
     policy = Policy(model, graph, device, cfg.policy)
-    rng = np.random.default_rng([cfg.run.seed, 99])
+    rng = rng if rng is not None else np.random.default_rng([cfg.run.seed, 99])
     eps = None if cfg.eval.policy == "greedy" else 0.0
 
     def choose(inputs: Sequence[PolicyInput]) -> list[tuple[int, int]]:

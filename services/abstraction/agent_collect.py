@@ -1,0 +1,154 @@
+"""Collecting (side view, abstract state) pairs from a trained agent's own episodes.
+
+The paper trains its classifier on pairs "collected using the fully trained agent in the
+simulator". Here the agent is a Q-network checkpoint acting through the evaluation loop of
+`gspl eval` (the planner picks each subgoal, the network places the blocks), so the pairs
+are the states that acting with the classifier will meet: wherever the agent's own
+placements put the blocks, its failures and flagged states included. Every episode is a
+scene; its side view and privileged reading are recorded at reset and after every action.
+
+Episodes run in rounds, one per goal of Λ_H; the caller supplies the round (the agent and
+its policy), this module records and stores what the simulators show.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from common.episode import Observation
+from common.goal_graph import AbstractState, GoalGraph
+from services.abstraction.collect import Frame, read_frame
+from services.abstraction.dataset import ChunkWriter
+from services.actor.env import BlockEnv
+from services.actor.heightmap import SIDE_SUPERSAMPLE, checked_supersample
+
+AGENT_POLICIES = ("greedy", "final")
+
+
+@dataclass(frozen=True)
+class AgentCollectOptions:
+    """Settings of a collection from an agent (recorded in the manifest)."""
+
+    checkpoint: str
+    max_height: int = 2
+    seed: int = 0
+    policy: str = "final"  # gspl eval's policies: greedy (pure argmax) | final (end noise)
+    yaw_noise_rad: float = 0.05
+    num_envs: int = 4
+    side_supersample: int = SIDE_SUPERSAMPLE
+
+    def __post_init__(self) -> None:
+        if self.policy not in AGENT_POLICIES:
+            names = ", ".join(AGENT_POLICIES)
+            raise ValueError(f"policy must be one of {names}, got {self.policy!r}")
+        if self.yaw_noise_rad < 0:
+            raise ValueError(f"yaw_noise_rad must be >= 0, got {self.yaw_noise_rad}")
+        if self.num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
+        checked_supersample(self.side_supersample)
+
+
+class PairSink:
+    """Stores frames in a ``ChunkWriter`` until ``pairs`` are stored, numbering scenes;
+    frames past the last pair are dropped."""
+
+    def __init__(
+        self,
+        writer: ChunkWriter,
+        pairs: int,
+        on_pair: Callable[[Frame, int], None] | None = None,
+    ) -> None:
+        self.writer, self.pairs, self.on_pair = writer, pairs, on_pair
+        self.stored = self.scenes = 0
+
+    @property
+    def full(self) -> bool:
+        """Whether every pair asked for is stored."""
+        return self.stored >= self.pairs
+
+    def new_scene(self) -> int:
+        """The id of a scene that starts now."""
+        self.scenes += 1
+        return self.scenes - 1
+
+    def add(self, frame: Frame, scene: int) -> None:
+        """Store one frame of ``scene`` (dropped once full)."""
+        if self.full:
+            return
+        self.writer.add(frame.image, frame.state, scene, frame.margin_m)
+        self.stored += 1
+        if self.on_pair is not None:
+            self.on_pair(frame, scene)
+
+
+class RecordingEnv:
+    """A ``BlockEnv`` for the episode loop that sends a frame to ``sink`` at every reset
+    (a new scene) and after every step."""
+
+    def __init__(self, env: BlockEnv, sink: PairSink, supersample: int) -> None:
+        self.env, self.sink, self.supersample = env, sink, checked_supersample(supersample)
+        self.scene = -1
+
+    def _record(self) -> None:
+        if not self.sink.full:
+            self.sink.add(read_frame(self.env, self.supersample), self.scene)
+
+    def reset(self, goal: int) -> Observation:
+        obs = self.env.reset(goal)
+        self.scene = self.sink.new_scene()
+        self._record()
+        return obs
+
+    def step(self, px: int, py: int) -> Observation:
+        obs = self.env.step(px, py)
+        self._record()
+        return obs
+
+    def abstract_state(self) -> AbstractState:
+        return self.env.abstract_state()
+
+    def left_workspace(self) -> bool:
+        return self.env.left_workspace()
+
+    def progress(self, goal: int) -> float:
+        return self.env.progress(goal)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+Round = Callable[[Sequence[RecordingEnv], Sequence[int]], None]
+"""Runs one episode per goal on the environments (the agent acting)."""
+
+
+def collect_from_agent(
+    out: Path,
+    graph: GoalGraph,
+    pairs: int,
+    options: AgentCollectOptions,
+    make_env: Callable[[int], BlockEnv],
+    run_round: Round,
+    chunk: int = 5000,
+    on_pair: Callable[[Frame, int], None] | None = None,
+) -> dict:
+    """Collect ``pairs`` pairs into the data folder ``out`` from rounds of the agent's
+    episodes over the goals of Λ_H, on ``options.num_envs`` simulators from ``make_env``
+    (called with 0, 1, ...); returns the manifest. ``on_pair`` sees every stored frame."""
+    if pairs < 1:
+        raise ValueError(f"pairs must be >= 1, got {pairs}")
+    goals = graph.goals(options.max_height)
+    settings = {**asdict(options), "source": "agent", "goals": len(goals)}
+    writer = ChunkWriter(out, graph, chunk, settings)
+    sink = PairSink(writer, pairs, on_pair)
+    rays = options.side_supersample
+    envs = [RecordingEnv(make_env(i), sink, rays) for i in range(options.num_envs)]
+    try:
+        while not sink.full:
+            run_round(envs, goals)
+    finally:
+        for env in envs:
+            env.close()
+    writer.flush()
+    return writer.manifest
