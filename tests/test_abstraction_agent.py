@@ -129,3 +129,26 @@ def test_the_cli_names_a_missing_agent(tmp_path: Path) -> None:
     args = ["abstraction", "collect", "--out", str(tmp_path / "d"), "--pairs", "5"]
     result = CliRunner().invoke(app, [*args, "--agent", str(tmp_path / "none.pt")])
     assert result.exit_code == 2 and "none.pt" in result.output
+
+
+def test_the_agent_acts_with_a_classifier_of_its_own_episodes(agent: Path, tmp_path: Path) -> None:
+    runner = CliRunner()
+    data, classifier, out = tmp_path / "d", tmp_path / "c.pt", tmp_path / "eval"
+    args = ["abstraction", "collect", "--out", str(data), "--pairs", "40", "--max-height", "1"]
+    result = runner.invoke(app, [*args, "--agent", str(agent), "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    args = ["abstraction", "train", "--data", str(data), "--out", str(classifier), "--epochs", "1"]
+    result = runner.invoke(app, [*args, "--width", "4", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    args = ["eval", "--checkpoint", str(agent), "--max-height", "1", "--trials", "1"]
+    more = ["--envs", "1", "--device", "cpu", "--out", str(out), "--json"]
+    result = runner.invoke(app, [*args, *more, "--abstraction", f"learned:{classifier}"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.output.strip().splitlines()[-1])
+    assert doc["checkpoint"] == str(agent) and doc["trials"] == 1 and doc["classifier"]
+    acting = doc["learned"]["acting"]
+    assert acting["episodes"] == doc["learned"]["summary"]["goals"] == 3  # Λ1's end goals
+    assert acting["readings"] >= 3 and 0 <= acting["agreed"] <= acting["readings"]
+    assert json.loads((out / "comparison.json").read_text())["drop"] == doc["drop"]
+    result = runner.invoke(app, [*args, *more, "--abstraction", f"learnt:{classifier}"])
+    assert result.exit_code == 2 and "must be privileged or learned:CKPT" in result.output

@@ -8,7 +8,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Annotated, Any, cast
+from typing import TYPE_CHECKING, Annotated, Any, cast
 
 import typer
 from rich.console import Console
@@ -24,6 +24,10 @@ from rich.progress import (
 
 from services.actor.heightmap import SIDE_SUPERSAMPLE, SIDE_SUPERSAMPLE_MAX
 from services.cli.graph import OBJECTS_HELP, graph_for
+
+if TYPE_CHECKING:
+    from services.abstraction.agent_collect import AgentCollectOptions
+    from services.cli.train_progress import EvalRequest
 
 abstraction_app = typer.Typer(
     help="The learned abstraction: a side-view classifier of the abstract state.",
@@ -185,12 +189,11 @@ def _agent_collection(
     out: Path,
     pairs: int,
     chunk: int,
-    options: Any,
+    options: AgentCollectOptions,
     device: Any,
 ) -> Callable[[Callable[[Any, int], None]], dict]:
-    """The collection of ``options`` (``AgentCollectOptions``) from its checkpoint's
-    episodes, everything checked before any work: a function of the progress hook that
-    runs it and returns the manifest."""
+    """The collection of ``options`` from its checkpoint's episodes, everything checked
+    before any work: a function of the progress hook that runs it and returns the manifest."""
     import numpy as np
 
     from common.episode import check_heightmap_range
@@ -356,19 +359,7 @@ def evaluate(
     typer.echo(f"wrote {json_path} and {png_path}")
 
 
-def learned_evaluation(
-    abstraction: str,
-    checkpoint: Path,
-    max_height: int | None,
-    goal_set: str | None,
-    trials: int,
-    num_envs: int,
-    seed: int,
-    device_name: str,
-    out: Path | None,
-    quiet: bool,
-    policy: str | None = None,
-) -> tuple[dict[str, Any], str]:
+def learned_evaluation(abstraction: str, request: EvalRequest) -> tuple[dict[str, Any], str]:
     """`gspl eval --abstraction learned:CKPT`: the checkpoint's greedy policy over the goal
     set twice on the same simulator seeds, with the privileged abstraction and acting with
     the classifier (scored by the privileged one); writes privileged/ and learned/ reports
@@ -384,9 +375,8 @@ def learned_evaluation(
     kind, _, classifier_path = abstraction.partition(":")
     if kind != "learned" or not classifier_path:
         raise ValueError(f"--abstraction must be privileged or learned:CKPT, got {abstraction!r}")
-    model, cfg, graph, goals, device = evaluation_setup(
-        checkpoint, max_height, goal_set, device_name, policy
-    )
+    model, cfg, graph, goals, device = evaluation_setup(request)
+    seed, trials, num_envs = request.seed, request.trials, request.num_envs
     net, classifier_meta = load_classifier(Path(classifier_path), device, len(graph))
     classifier = LearnedAbstraction(net, device, side_supersample(classifier_meta))
     privileged_envs = [BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(num_envs)]
@@ -395,7 +385,7 @@ def learned_evaluation(
         for i in range(num_envs)
     ]
     try:
-        with _bar("eval", quiet) as bar:
+        with _bar("eval", request.quiet) as bar:
             task = bar.add_task("eval", total=2 * len(goals) * trials, info="privileged")
             privileged = greedy_evaluation(
                 model,
@@ -427,13 +417,8 @@ def learned_evaluation(
         for field in asdict(learned_envs[0].stats)
     }
     stats["agreement"] = round(stats["agreed"] / max(stats["readings"], 1), 4)
-    meta = {
-        "checkpoint": str(checkpoint),
-        "trials": trials,
-        "seed": seed,
-        "policy": cfg.eval.policy,
-    }
-    out_dir = out or checkpoint.parent.parent / "eval" / "abstraction"
+    meta = request.meta(cfg)
+    out_dir = request.out or request.checkpoint.parent.parent / "eval" / "abstraction"
     write_report(privileged, {**meta, "abstraction": "privileged"}, out_dir / "privileged")
     write_report(learned, {**meta, "abstraction": abstraction}, out_dir / "learned")
     p, q = summary(privileged), summary(learned)

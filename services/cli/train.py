@@ -109,15 +109,16 @@ def evaluate(
     if (max_height is None) == (goals is None):
         raise _fail("give exactly one of --max-height H or --goals SET")
     from services.cli.abstraction_cmd import learned_evaluation
-    from services.cli.train_progress import run_evaluation
+    from services.cli.train_progress import EvalRequest, run_evaluation
 
     run = (
         run_evaluation if abstraction == "privileged" else partial(learned_evaluation, abstraction)
     )
     try:
-        doc, md = run(
+        request = EvalRequest(
             checkpoint, max_height, goals, trials, envs, seed, device, out, as_json, policy
         )
+        doc, md = run(request)
     except (ValueError, FileNotFoundError) as exc:
         raise _fail(str(exc)) from None
     typer.echo(json.dumps(doc) if as_json else md)

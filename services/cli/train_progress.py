@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -70,6 +70,33 @@ def run_training(trainer: LocalTrainer) -> dict:
         trainer.close()
 
 
+@dataclass(frozen=True)
+class EvalRequest:
+    """What `gspl eval` was asked: a checkpoint, the goals (Λ_h's end goals or a goal set),
+    trials per goal, simulators and their first seed, device, report folder, whether to
+    show progress, and the policy (None: the run's ``eval.policy``)."""
+
+    checkpoint: Path
+    max_height: int | None
+    goal_set: str | None
+    trials: int
+    num_envs: int
+    seed: int
+    device_name: str
+    out: Path | None
+    quiet: bool
+    policy: str | None = None
+
+    def meta(self, cfg: Config) -> dict[str, Any]:
+        """The report's header fields for the evaluation with ``cfg``."""
+        return {
+            "checkpoint": str(self.checkpoint),
+            "trials": self.trials,
+            "seed": self.seed,
+            "policy": cfg.eval.policy,
+        }
+
+
 class EvaluationSetup(NamedTuple):
     """What ``gspl eval`` evaluates: a checkpoint's network and config (its
     ``eval.policy`` overridden when asked), the run's graph and the goals, on a device."""
@@ -81,49 +108,32 @@ class EvaluationSetup(NamedTuple):
     device: torch.device
 
 
-def evaluation_setup(
-    checkpoint: Path,
-    max_height: int | None,
-    goal_set: str | None,
-    device_name: str,
-    policy: str | None,
-) -> EvaluationSetup:
-    """Load ``checkpoint`` and pick the goals: Λ_h's end goals, else ``goal_set``; raises
-    ValueError naming a bad policy, checkpoint or goal set."""
-    device = torch_device(device_name)
-    model, cfg = policy_from_checkpoint(checkpoint, device)
+def evaluation_setup(request: EvalRequest) -> EvaluationSetup:
+    """Load the request's checkpoint and pick the goals: Λ_h's end goals, else the goal
+    set; raises ValueError naming a bad policy, checkpoint or goal set."""
+    device = torch_device(request.device_name)
+    model, cfg = policy_from_checkpoint(request.checkpoint, device)
     graph = run_graph(cfg)
+    policy = request.policy
     if policy is not None:
         if policy not in ("greedy", "final"):
             raise ValueError(f"--policy must be greedy or final, got {policy!r}")
         cfg = replace(cfg, eval=replace(cfg.eval, policy=policy))
-    if max_height is not None:
-        goals = graph.end_goals(max_height)
+    if request.max_height is not None:
+        goals = graph.end_goals(request.max_height)
     else:
-        goals = parse_goal_set(graph, goal_set or "")
+        goals = parse_goal_set(graph, request.goal_set or "")
     return EvaluationSetup(model, cfg, graph, goals, device)
 
 
-def run_evaluation(
-    checkpoint: Path,
-    max_height: int | None,
-    goal_set: str | None,
-    trials: int,
-    num_envs: int,
-    seed: int,
-    device_name: str,
-    out: Path | None,
-    quiet: bool,
-    policy: str | None = None,
-) -> tuple[dict[str, Any], str]:
-    """Evaluate a checkpoint with ``policy`` (default: its run's ``eval.policy``); saves
-    eval.json and eval.md and returns (JSON doc, markdown)."""
-    model, cfg, graph, goals, device = evaluation_setup(
-        checkpoint, max_height, goal_set, device_name, policy
-    )
-    envs = [BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(num_envs)]
+def run_evaluation(request: EvalRequest) -> tuple[dict[str, Any], str]:
+    """Evaluate a checkpoint as ``request`` asks; saves eval.json and eval.md and returns
+    (JSON doc, markdown)."""
+    model, cfg, graph, goals, device = evaluation_setup(request)
+    seed, trials = request.seed, request.trials
+    envs = [BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(request.num_envs)]
     try:
-        with _bar("eval", quiet) as bar:
+        with _bar("eval", request.quiet) as bar:
             task = bar.add_task("eval", total=len(goals) * trials, info="")
             results = greedy_evaluation(
                 model, graph, cfg, goals, trials, envs, device, lambda _: bar.advance(task)
@@ -131,11 +141,6 @@ def run_evaluation(
     finally:
         for env in envs:
             env.close()
-    meta = {
-        "checkpoint": str(checkpoint),
-        "trials": trials,
-        "seed": seed,
-        "policy": cfg.eval.policy,
-    }
-    write_report(results, meta, out or checkpoint.parent.parent / "eval")
+    meta = request.meta(cfg)
+    write_report(results, meta, request.out or request.checkpoint.parent.parent / "eval")
     return results_json(results, meta), markdown_table(results)
