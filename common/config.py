@@ -495,6 +495,10 @@ def _between(low: float, high: float) -> Rule:
     return lambda v: None if low <= v <= high else f"must be in [{low}, {high}], got {v!r}"
 
 
+EVAL_POLICIES = ("greedy", "final")
+"""``eval.policy``: greedy (pure argmax) | final (training's eps-0 policy: Q-map noise)."""
+
+
 def _one_of(*choices: str) -> Rule:
     return lambda v: None if v in choices else f"must be one of {'|'.join(choices)}, got {v!r}"
 
@@ -579,7 +583,7 @@ _RULES: dict[str, Rule] = {
     "replay.relabel_prob": _PROBABILITY,
     "eval.trials": _positive,
     "eval.every_env_steps": _at_least(0),
-    "eval.policy": _one_of("greedy", "final"),
+    "eval.policy": _one_of(*EVAL_POLICIES),
     "cluster.actors": _positive,
     "cluster.zenoh_listen": _endpoint,
     "cluster.zenoh_router": lambda v: None if v == "" else _endpoint(v),

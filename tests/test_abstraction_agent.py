@@ -13,9 +13,10 @@ import torch
 from typer.testing import CliRunner
 
 from common.episode import quantize
-from common.goal_graph import AbstractState, default_graph
+from common.goal_graph import default_graph
 from services.abstraction.agent_collect import AgentCollectOptions, collect_from_agent
-from services.abstraction.dataset import IMAGE_MAX_M, MANIFEST, load_pairs
+from services.abstraction.dataset import IMAGE_MAX_M, load_pairs
+from services.abstraction.train import fingerprint
 from services.actor.env import BlockEnv
 from services.actor.episode_loop import PolicyInput
 from services.actor.evaluate import evaluate
@@ -33,57 +34,102 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
+class _SeenEnv(BlockEnv):
+    """A simulator that notes which env returned each observation, so the oracle below can
+    act for several envs stepped in turn."""
+
+    owner: dict[int, BlockEnv] = {}
+
+    def reset(self, goal: int):
+        obs = super().reset(goal)
+        self.owner[id(obs)] = self
+        return obs
+
+    def step(self, px: int, py: int):
+        obs = super().step(px, py)
+        self.owner[id(obs)] = self
+        return obs
+
+
 def _oracle_round(envs, goals) -> None:
-    """One episode per goal on the single env, the scripted oracle acting as the agent."""
-    (env,) = envs
-    bot = Oracle(env.env)
+    """One episode per goal, the scripted oracle acting as the agent in every env."""
 
     def choose(inputs: list[PolicyInput]) -> list[tuple[int, int]]:
-        (p,) = inputs
-        target = build_plan(GRAPH, p.goal)[-1]
-        if p.observation.holding:
-            return [bot.place_pixel(target)]
-        return [bot.pick_pixel(target.kind) or (0, 0)]
+        pixels = []
+        for p in inputs:
+            bot = Oracle(_SeenEnv.owner[id(p.observation)])
+            target = build_plan(GRAPH, p.goal)[-1]
+            held = p.observation.holding
+            pixels.append(bot.place_pixel(target) if held else bot.pick_pixel(target.kind))
+        return pixels
 
     evaluate(envs, GRAPH, goals, 1, choose, acting_rule("ours"), heightmap_max_m=HM_MAX)
 
 
-def test_every_episode_is_a_scene_recorded_at_reset_and_after_every_action(tmp_path) -> None:
-    options = AgentCollectOptions("oracle", max_height=1, seed=3, num_envs=1, side_supersample=1)
-    rounds = []
+FRAMES = {"c__": 3, "c_c": 5, "_b_": 3, "_r_": 3}  # of an oracle episode: reset + actions
+
+
+def _collect(out: Path, pairs: int, num_envs: int):
+    options = AgentCollectOptions(
+        "oracle", max_height=1, seed=3, num_envs=num_envs, side_supersample=1
+    )
+    rounds: list[list[str]] = []
 
     def run_round(envs, goals) -> None:
-        rounds.append(list(goals))
+        rounds.append([GRAPH.name(g) for g in goals])
         _oracle_round(envs, goals)
 
     def make_env(i: int) -> BlockEnv:
-        return BlockEnv(GRAPH, seed=i, reset_yaw_noise=options.yaw_noise_rad)
+        return _SeenEnv(GRAPH, seed=i, reset_yaw_noise=options.yaw_noise_rad)
 
-    manifest = collect_from_agent(tmp_path / "d", GRAPH, 20, options, make_env, run_round, 8)
-    pairs, stored, _ = load_pairs(tmp_path / "d")
-    # Λ1's goals c__, c_c, _b_, _r_ take 2, 4, 2 and 2 actions: 14 frames a round, so the
-    # second round stops after 6 more, 3 of them c_c's.
-    assert [GRAPH.name(g) for g in rounds[0]] == ["c__", "c_c", "_b_", "_r_"] and len(rounds) == 2
+    manifest = collect_from_agent(out, GRAPH, pairs, options, make_env, run_round, 8)
+    pairs_back, stored, _ = load_pairs(out)
+    return manifest, stored, pairs_back, rounds
+
+
+def test_every_episode_is_a_scene_recorded_at_reset_and_after_every_action(tmp_path) -> None:
+    manifest, stored, pairs, rounds = _collect(tmp_path / "d", 20, num_envs=1)
+    # 14 frames a round: the second round stops at the 20th pair, inside its second episode.
+    assert sorted(rounds[0]) == sorted(FRAMES) and len(rounds) == 2
+    assert rounds[0] != rounds[1]  # each round in its own seeded order
     assert len(pairs) == manifest["pairs"] == 20 and stored["chunks"][-1]["pairs"] == 4
-    assert np.bincount(pairs.scenes).tolist() == [3, 5, 3, 3, 3, 3]
+    lengths = [FRAMES[name] for round_ in rounds for name in round_][:6]
+    assert np.bincount(pairs.scenes).tolist() == [*lengths[:5], 20 - sum(lengths[:5])]
     assert manifest["source"] == "agent" and manifest["checkpoint"] == "oracle"
     assert manifest["scenes"] == 6 and manifest["goals"] == 4
     starts = np.flatnonzero(np.diff(pairs.scenes, prepend=-1))
     assert (pairs.structures[starts] == GRAPH.root).all() and not pairs.flags.any()
-    names = [GRAPH.name(int(s)) for s in pairs.structures[pairs.scenes == 1]]
-    assert names == ["___", "___", "c__", "c__", "c_c"]
+    c_c = [GRAPH.name(int(s)) for s in pairs.structures[pairs.scenes == rounds[0].index("c_c")]]
+    assert c_c == ["___", "___", "c__", "c__", "c_c"]
     assert not np.isnan(pairs.margins).any()  # recorded (inf where no test ran)
-    with BlockEnv(GRAPH, seed=0, reset_yaw_noise=options.yaw_noise_rad) as env:
-        env.reset(rounds[0][0])  # the first scene's reset, rendered again
-        assert env.abstract_state() == AbstractState(GRAPH.root, False)
+    with BlockEnv(GRAPH, seed=0, reset_yaw_noise=0.05) as env:
+        env.reset(GRAPH.index(rounds[0][0]))  # the first scene's reset, rendered again
         assert np.array_equal(pairs.images[0], quantize(env.side_view(1), IMAGE_MAX_M))
+
+
+def test_scenes_of_envs_stepped_in_turn_stay_apart(tmp_path) -> None:
+    manifest, _, pairs, rounds = _collect(tmp_path / "d", 28, num_envs=3)  # two whole rounds
+    assert len(rounds) == 2 and manifest["scenes"] == 8 == len(np.unique(pairs.scenes))
+    # Each scene is one whole oracle build in the order of its states, whichever env ran it.
+    builds = sorted(
+        tuple(GRAPH.name(int(s)) for s in pairs.structures[pairs.scenes == k]) for k in range(8)
+    )
+    whole = [
+        ("___", "___", "_b_"),
+        ("___", "___", "_r_"),
+        ("___", "___", "c__"),
+        ("___", "___", "c__", "c__", "c_c"),
+    ]
+    assert builds == sorted(whole * 2)
 
 
 def test_bad_agent_options_are_refused() -> None:
     with pytest.raises(ValueError, match="policy must be one of greedy, final"):
         AgentCollectOptions("c.pt", policy="argmax")
-    with pytest.raises(ValueError, match="num_envs must be >= 1"):
+    with pytest.raises(ValueError, match="num_envs must be in 1..64"):
         AgentCollectOptions("c.pt", num_envs=0)
+    with pytest.raises(ValueError, match="max_height must be in 1..5"):
+        AgentCollectOptions("c.pt", max_height=0)
     with pytest.raises(ValueError, match="side_supersample must be an integer in 1..16"):
         AgentCollectOptions("c.pt", side_supersample=17)
 
@@ -113,6 +159,7 @@ def test_the_cli_collects_a_checkpoints_episodes(agent: Path, tmp_path: Path) ->
         (["--max-height", "5"], "the heightmap range is 0..0.1 m"),
         (["--wrong-place-prob", "0.1"], "are for scripted builds, not --agent"),
         (["--agent-policy", "argmax"], "policy must be one of greedy, final"),
+        (["--envs", "65"], "num_envs must be in 1..64"),
     ],
 )
 def test_the_cli_refuses_an_agent_it_cannot_use_before_any_work(
@@ -122,13 +169,16 @@ def test_the_cli_refuses_an_agent_it_cannot_use_before_any_work(
     args = ["abstraction", "collect", "--out", str(data), "--pairs", "5", "--agent", str(agent)]
     result = CliRunner().invoke(app, [*args, "--device", "cpu", *extra])
     assert result.exit_code == 2 and message in result.output, result.output
-    assert not (data / MANIFEST).exists()
+    assert not data.exists()
 
 
-def test_the_cli_names_a_missing_agent(tmp_path: Path) -> None:
+def test_the_cli_names_a_missing_agent_and_agent_options_without_one(tmp_path: Path) -> None:
     args = ["abstraction", "collect", "--out", str(tmp_path / "d"), "--pairs", "5"]
     result = CliRunner().invoke(app, [*args, "--agent", str(tmp_path / "none.pt")])
     assert result.exit_code == 2 and "none.pt" in result.output
+    result = CliRunner().invoke(app, [*args, "--agent-policy", "greedy"])
+    assert result.exit_code == 2 and "are for collecting from an --agent" in result.output
+    assert not (tmp_path / "d").exists()
 
 
 def test_the_agent_acts_with_a_classifier_of_its_own_episodes(agent: Path, tmp_path: Path) -> None:
@@ -152,3 +202,11 @@ def test_the_agent_acts_with_a_classifier_of_its_own_episodes(agent: Path, tmp_p
     assert json.loads((out / "comparison.json").read_text())["drop"] == doc["drop"]
     result = runner.invoke(app, [*args, *more, "--abstraction", f"learnt:{classifier}"])
     assert result.exit_code == 2 and "must be privileged or learned:CKPT" in result.output
+
+
+def test_a_data_set_is_told_apart_by_its_source() -> None:
+    base = {"graph": "paper", "seed": 1, "pairs": 10, "scenes": 3, "max_height": 1}
+    agent = {**base, "source": "agent", "checkpoint": "a.pt", "policy": "final"}
+    assert fingerprint(base) == {**base}  # a manifest from before sources: as recorded then
+    assert fingerprint(agent) != fingerprint({**base, "source": "scripted"})
+    assert fingerprint(agent) != fingerprint({**agent, "policy": "greedy"})

@@ -7,8 +7,9 @@ are the states that acting with the classifier will meet: wherever the agent's o
 placements put the blocks, its failures and flagged states included. Every episode is a
 scene; its side view and privileged reading are recorded at reset and after every action.
 
-Episodes run in rounds, one per goal of Λ_H; the caller supplies the round (the agent and
-its policy), this module records and stores what the simulators show.
+Episodes run in rounds, one per goal of Λ_H in a seeded random order; the caller supplies
+the round (the agent and its policy), this module records and stores what the simulators
+show, and stops the round where the last pair is stored.
 """
 
 from __future__ import annotations
@@ -17,6 +18,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
+
+from common.config import EVAL_POLICIES
 from common.episode import Observation
 from common.goal_graph import AbstractState, GoalGraph
 from services.abstraction.collect import Frame, read_frame
@@ -24,7 +28,7 @@ from services.abstraction.dataset import ChunkWriter
 from services.actor.env import BlockEnv
 from services.actor.heightmap import SIDE_SUPERSAMPLE, checked_supersample
 
-AGENT_POLICIES = ("greedy", "final")
+MAX_ENVS = 64
 
 
 @dataclass(frozen=True)
@@ -40,19 +44,24 @@ class AgentCollectOptions:
     side_supersample: int = SIDE_SUPERSAMPLE
 
     def __post_init__(self) -> None:
-        if self.policy not in AGENT_POLICIES:
-            names = ", ".join(AGENT_POLICIES)
+        if self.policy not in EVAL_POLICIES:
+            names = ", ".join(EVAL_POLICIES)
             raise ValueError(f"policy must be one of {names}, got {self.policy!r}")
+        if not 1 <= self.max_height <= 5:
+            raise ValueError(f"max_height must be in 1..5, got {self.max_height}")
         if self.yaw_noise_rad < 0:
             raise ValueError(f"yaw_noise_rad must be >= 0, got {self.yaw_noise_rad}")
-        if self.num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
+        if not 1 <= self.num_envs <= MAX_ENVS:
+            raise ValueError(f"num_envs must be in 1..{MAX_ENVS}, got {self.num_envs}")
         checked_supersample(self.side_supersample)
 
 
+class _Full(Exception):
+    """Raised out of a round once the last pair is stored."""
+
+
 class PairSink:
-    """Stores frames in a ``ChunkWriter`` until ``pairs`` are stored, numbering scenes;
-    frames past the last pair are dropped."""
+    """Stores frames in a ``ChunkWriter`` until ``pairs`` are stored, numbering scenes."""
 
     def __init__(
         self,
@@ -74,9 +83,9 @@ class PairSink:
         return self.scenes - 1
 
     def add(self, frame: Frame, scene: int) -> None:
-        """Store one frame of ``scene`` (dropped once full)."""
+        """Store one frame of ``scene``."""
         if self.full:
-            return
+            raise RuntimeError(f"all {self.pairs} pairs are stored")
         self.writer.add(frame.image, frame.state, scene, frame.margin_m)
         self.stored += 1
         if self.on_pair is not None:
@@ -85,15 +94,17 @@ class PairSink:
 
 class RecordingEnv:
     """A ``BlockEnv`` for the episode loop that sends a frame to ``sink`` at every reset
-    (a new scene) and after every step."""
+    (a new scene) and after every step; it raises ``_Full`` out of the loop once the sink
+    holds every pair."""
 
     def __init__(self, env: BlockEnv, sink: PairSink, supersample: int) -> None:
         self.env, self.sink, self.supersample = env, sink, checked_supersample(supersample)
         self.scene = -1
 
     def _record(self) -> None:
-        if not self.sink.full:
-            self.sink.add(read_frame(self.env, self.supersample), self.scene)
+        self.sink.add(read_frame(self.env, self.supersample), self.scene)
+        if self.sink.full:
+            raise _Full
 
     def reset(self, goal: int) -> Observation:
         obs = self.env.reset(goal)
@@ -139,16 +150,24 @@ def collect_from_agent(
     if pairs < 1:
         raise ValueError(f"pairs must be >= 1, got {pairs}")
     goals = graph.goals(options.max_height)
-    settings = {**asdict(options), "source": "agent", "goals": len(goals)}
-    writer = ChunkWriter(out, graph, chunk, settings)
-    sink = PairSink(writer, pairs, on_pair)
-    rays = options.side_supersample
-    envs = [RecordingEnv(make_env(i), sink, rays) for i in range(options.num_envs)]
+    order = np.random.default_rng([options.seed, 3])
+    envs: list[RecordingEnv] = []
     try:
-        while not sink.full:
-            run_round(envs, goals)
+        settings = {**asdict(options), "source": "agent", "goals": len(goals)}
+        sink = PairSink(ChunkWriter(out, graph, chunk, settings), pairs, on_pair)
+        envs.extend(
+            RecordingEnv(make_env(i), sink, options.side_supersample)
+            for i in range(options.num_envs)
+        )
+        while True:
+            before = sink.stored
+            run_round(envs, [goals[i] for i in order.permutation(len(goals))])
+            if sink.stored == before:
+                raise RuntimeError("a round of the agent's episodes recorded no frame")
+    except _Full:
+        pass
     finally:
         for env in envs:
             env.close()
-    writer.flush()
-    return writer.manifest
+    sink.writer.flush()
+    return sink.writer.manifest

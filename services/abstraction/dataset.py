@@ -7,7 +7,7 @@ arrays with one row per pair:
 - ``images``: uint8 (n, 72, 72), the side view quantised over 0..``IMAGE_MAX_M`` metres
 - ``structures``: int16 (n,), the structure index of the privileged abstraction
 - ``flags``: bool (n,), its clutter flag
-- ``scenes``: int32 (n,), the scene (one scripted build) the pair comes from
+- ``scenes``: int32 (n,), the scene (one scripted build or agent episode) the pair comes from
 - ``margins``: float32 (n,), the reading's distance in metres from a rule's boundary
   (``Reading.margin_m``; inf when no test ran)
 

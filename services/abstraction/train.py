@@ -28,6 +28,8 @@ LR_SCHEDULES: tuple[LrSchedule, ...] = ("cosine", "constant")
 
 FINGERPRINT_KEYS = ("graph", "seed", "pairs", "scenes", "max_height")
 """Manifest fields that identify a data set (to find the held-out split again)."""
+SOURCE_KEYS = ("source", "checkpoint", "policy")
+"""... and where its scenes came from, in manifests that record it (since agent collection)."""
 
 
 @dataclass(frozen=True)
@@ -68,7 +70,8 @@ class EpochRecord:
 
 def fingerprint(manifest: dict[str, Any]) -> dict[str, Any]:
     """The fields of a manifest that identify its data set."""
-    return {k: manifest.get(k) for k in FINGERPRINT_KEYS}
+    source = {k: manifest[k] for k in SOURCE_KEYS if k in manifest}
+    return {**{k: manifest.get(k) for k in FINGERPRINT_KEYS}, **source}
 
 
 def held_out_mask(scenes: np.ndarray, fraction: float, seed: int) -> np.ndarray:

@@ -26,7 +26,9 @@ from services.actor.heightmap import SIDE_SUPERSAMPLE, SIDE_SUPERSAMPLE_MAX
 from services.cli.graph import OBJECTS_HELP, graph_for
 
 if TYPE_CHECKING:
-    from services.abstraction.agent_collect import AgentCollectOptions
+    import torch
+
+    from services.abstraction.agent_collect import AgentCollectOptions, RecordingEnv
     from services.cli.train_progress import EvalRequest
 
 abstraction_app = typer.Typer(
@@ -113,11 +115,15 @@ def collect(
         ),
     ] = None,
     agent_policy: Annotated[
-        str, typer.Option("--agent-policy", help="greedy | final (training's end noise).")
-    ] = "final",
+        str | None,
+        typer.Option(
+            "--agent-policy", help="greedy | final (training's end noise) [default: final]."
+        ),
+    ] = None,
     envs: Annotated[
-        int, typer.Option("--envs", min=1, help="Simulators the agent acts in at once.")
-    ] = 4,
+        int | None,
+        typer.Option("--envs", min=1, help="Simulators the agent acts in (1..64) [default: 4]."),
+    ] = None,
     device: DeviceOption = "auto",
     threads: ThreadsOption = 0,
 ) -> None:
@@ -128,6 +134,8 @@ def collect(
     from services.abstraction.collect import collect as run_collect
 
     if agent is None:
+        if agent_policy is not None or envs is not None:
+            raise _fail("--agent-policy and --envs are for collecting from an --agent")
         graph = graph_for(objects)
         options = CollectOptions(
             max_height,
@@ -150,22 +158,21 @@ def collect(
                 str(agent),
                 max_height,
                 seed,
-                agent_policy,
+                agent_policy or "final",
                 yaw_noise_rad=yaw_noise,
-                num_envs=envs,
+                num_envs=envs or 4,
                 side_supersample=side_supersample,
             )
         except ValueError as exc:
             raise _fail(str(exc)) from None
         run = _agent_collection(out, pairs, chunk, agent_options, _torch(device, threads))
-    counts = {"scenes": 0, "flagged": 0, "last": -1}
+    counts = {"scenes": 0, "flagged": 0}
     start = time.perf_counter()
     with _bar("collect") as bar:
         task = bar.add_task("collect", total=pairs, info="")
 
         def on_pair(frame: Any, scene: int) -> None:
-            counts["scenes"] += scene != counts["last"]
-            counts["last"] = scene
+            counts["scenes"] = max(counts["scenes"], scene + 1)  # ids go in start order
             counts["flagged"] += frame.state.flag
             done = bar.tasks[0].completed + 1
             rate = done / max(time.perf_counter() - start, 1e-9)
@@ -190,7 +197,7 @@ def _agent_collection(
     pairs: int,
     chunk: int,
     options: AgentCollectOptions,
-    device: Any,
+    device: torch.device,
 ) -> Callable[[Callable[[Any, int], None]], dict]:
     """The collection of ``options`` from its checkpoint's episodes, everything checked
     before any work: a function of the progress hook that runs it and returns the manifest."""
@@ -215,7 +222,7 @@ def _agent_collection(
         seed = options.seed * 1000 + i
         return BlockEnv(graph, seed=seed, config=cfg.env, reset_yaw_noise=options.yaw_noise_rad)
 
-    def run_round(recording: Sequence[Any], goals: Sequence[int]) -> None:
+    def run_round(recording: Sequence[RecordingEnv], goals: Sequence[int]) -> None:
         greedy_evaluation(model, graph, acting_cfg, goals, 1, recording, device, rng=rng)
 
     def run(on_pair: Callable[[Any, int], None]) -> dict:

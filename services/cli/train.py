@@ -116,7 +116,16 @@ def evaluate(
     )
     try:
         request = EvalRequest(
-            checkpoint, max_height, goals, trials, envs, seed, device, out, as_json, policy
+            checkpoint=checkpoint,
+            max_height=max_height,
+            goal_set=goals,
+            trials=trials,
+            num_envs=envs,
+            seed=seed,
+            device_name=device,
+            out=out,
+            quiet=as_json,
+            policy=policy,
         )
         doc, md = run(request)
     except (ValueError, FileNotFoundError) as exc:

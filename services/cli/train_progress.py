@@ -10,7 +10,7 @@ import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from common.config import Config
+from common.config import EVAL_POLICIES, Config
 from common.goal_graph import GoalGraph
 from common.goal_sets import parse_goal_set
 from common.model import QNetwork, torch_device
@@ -70,7 +70,7 @@ def run_training(trainer: LocalTrainer) -> dict:
         trainer.close()
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class EvalRequest:
     """What `gspl eval` was asked: a checkpoint, the goals (Λ_h's end goals or a goal set),
     trials per goal, simulators and their first seed, device, report folder, whether to
@@ -116,8 +116,8 @@ def evaluation_setup(request: EvalRequest) -> EvaluationSetup:
     graph = run_graph(cfg)
     policy = request.policy
     if policy is not None:
-        if policy not in ("greedy", "final"):
-            raise ValueError(f"--policy must be greedy or final, got {policy!r}")
+        if policy not in EVAL_POLICIES:
+            raise ValueError(f"--policy must be one of {', '.join(EVAL_POLICIES)}, got {policy!r}")
         cfg = replace(cfg, eval=replace(cfg.eval, policy=policy))
     if request.max_height is not None:
         goals = graph.end_goals(request.max_height)
