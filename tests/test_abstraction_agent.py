@@ -16,7 +16,7 @@ from common.episode import quantize
 from common.goal_graph import default_graph
 from services.abstraction.agent_collect import AgentCollectOptions, collect_from_agent
 from services.abstraction.dataset import IMAGE_MAX_M, load_pairs
-from services.abstraction.train import fingerprint
+from services.abstraction.train import fingerprint, trained_on
 from services.actor.env import BlockEnv
 from services.actor.episode_loop import PolicyInput
 from services.actor.evaluate import evaluate
@@ -210,3 +210,6 @@ def test_a_data_set_is_told_apart_by_its_source() -> None:
     assert fingerprint(base) == {**base}  # a manifest from before sources: as recorded then
     assert fingerprint(agent) != fingerprint({**base, "source": "scripted"})
     assert fingerprint(agent) != fingerprint({**agent, "policy": "greedy"})
+    assert trained_on(fingerprint(agent), agent) and not trained_on(fingerprint(agent), base)
+    assert trained_on(base, {**base, "source": "scripted"})  # recorded before sources
+    assert not trained_on(base, {**base, "seed": 2}) and not trained_on({"seed": 1}, base)

@@ -23,7 +23,7 @@ from common.augment import augment
 from common.goal_graph import GoalGraph
 from services.abstraction.classifier import SideViewNet, predict
 from services.abstraction.dataset import Pairs, side_supersample
-from services.abstraction.train import fingerprint, held_out_mask
+from services.abstraction.train import held_out_mask, trained_on
 
 TOP_CONFUSIONS = 10
 MARGIN_EDGES_MM = (0.5, 1.0, 2.0, 5.0)
@@ -35,7 +35,7 @@ def evaluation_pairs(
 ) -> tuple[Pairs, str]:
     """The pairs to score and which they are: ``held-out`` scenes of the training data, or
     ``all`` for another data set."""
-    if meta.get("data") == fingerprint(manifest):
+    if trained_on(meta.get("data"), manifest):
         options = meta["options"]
         return pairs.take(held_out_mask(pairs.scenes, options["held_out"], options["seed"])), (
             "held-out"

@@ -74,6 +74,15 @@ def fingerprint(manifest: dict[str, Any]) -> dict[str, Any]:
     return {**{k: manifest.get(k) for k in FINGERPRINT_KEYS}, **source}
 
 
+def trained_on(recorded: Any, manifest: dict[str, Any]) -> bool:
+    """Whether the data fingerprint a classifier ``recorded`` is the manifest's; a record
+    from before sources were fingerprinted matches on the fields it has."""
+    if not isinstance(recorded, dict) or not set(FINGERPRINT_KEYS) <= recorded.keys():
+        return False
+    ours = fingerprint(manifest)
+    return all(ours.get(k) == v for k, v in recorded.items())
+
+
 def held_out_mask(scenes: np.ndarray, fraction: float, seed: int) -> np.ndarray:
     """True for the pairs of a seeded ``fraction`` of the scenes (at least one scene when
     ``fraction`` > 0 and there are two or more scenes)."""
