@@ -448,3 +448,17 @@ def test_a_wrong_classifier_fails_by_the_privileged_abstraction() -> None:
     learned, stats, outcomes = _run(lambda env: FixedClassifier(AbstractState(0, True)))
     assert stats.refused_starts == 4 and outcomes == [None] * 4
     assert all(r.successes == 0 and r.trials == 2 for r in learned)
+
+
+def test_augment_prob_leaves_the_rest_of_a_batch_clean() -> None:
+    from services.abstraction.train import augment_some
+
+    images = torch.rand(64, 1, 72, 72)
+    all_of_them = augment_some(images, torch.Generator().manual_seed(5), 1.0)
+    assert torch.equal(all_of_them, augment(images, torch.Generator().manual_seed(5)))
+    some = augment_some(images, torch.Generator().manual_seed(5), 0.5)
+    clean = (some == images).flatten(1).all(1)
+    assert 16 <= int(clean.sum()) <= 48  # about half, seeded
+    assert torch.equal(some[~clean], all_of_them[~clean])  # the others as augmented
+    with pytest.raises(ValueError, match=r"augment_prob must be in \(0, 1\]"):
+        TrainOptions(augment_prob=0.0)

@@ -2,11 +2,13 @@
 
 The held-out split is by scene: a seeded ``held_out`` fraction of the scene ids is kept
 out of training with all its frames, so no frame of a held-out build (nor a near copy of
-one, as consecutive frames of a scene often are) is trained on. With ``augment`` every
-training batch gets ``common.augment`` (Perlin noise of peak 0.05 on the 0..1 input, then
-a Gaussian blur with sigma uniform in 0.5..1); held-out accuracy is measured on clean
-images after every epoch. With the ``cosine`` schedule the learning rate falls from ``lr``
-to 0 over the run's batches (half a cosine, stepped per batch); ``constant`` keeps it.
+one, as consecutive frames of a scene often are) is trained on. With ``augment`` a random
+``augment_prob`` fraction of each training batch (all of it at 1, the default) gets
+``common.augment`` (Perlin noise of peak 0.05 on the 0..1 input, then a Gaussian blur with
+sigma uniform in 0.5..1); below 1 the network also sees clean images, as it does at test
+time. Held-out accuracy is measured on clean images after every epoch. With the ``cosine``
+schedule the learning rate falls from ``lr`` to 0 over the run's batches (half a cosine,
+stepped per batch); ``constant`` keeps it.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ class TrainOptions:
     batch_size: int = 64
     lr: float = 1e-3
     augment: bool = True
+    augment_prob: float = 1.0  # fraction of each batch augmented
     held_out: float = 0.1  # fraction of scenes
     seed: int = 0
     width: int = 16
@@ -54,6 +57,8 @@ class TrainOptions:
             )
         if not 0.0 <= self.held_out < 1.0:
             raise ValueError(f"held_out must be in [0, 1), got {self.held_out}")
+        if not 0.0 < self.augment_prob <= 1.0:
+            raise ValueError(f"augment_prob must be in (0, 1], got {self.augment_prob}")
 
 
 @dataclass(frozen=True)
@@ -66,6 +71,16 @@ class EpochRecord:
     train_accuracy: float
     held_out_accuracy: float | None
     seconds: float
+
+
+def augment_some(images: torch.Tensor, generator: torch.Generator, prob: float) -> torch.Tensor:
+    """``common.augment`` on a random ``prob`` fraction of the (B, 1, H, W) images, the
+    others unchanged; at ``prob`` 1 on all, drawing no selection (as before the option)."""
+    out = augment_images(images, generator)
+    if prob >= 1.0:
+        return out
+    chosen = torch.rand(images.shape[0], generator=generator, device=generator.device) < prob
+    return torch.where(chosen.to(images.device).view(-1, 1, 1, 1), out, images)
 
 
 def fingerprint(manifest: dict[str, Any]) -> dict[str, Any]:
@@ -135,7 +150,7 @@ def train_classifier(
             rows = order[first : first + options.batch_size]
             x = to_input(images[rows])
             if options.augment:
-                x = augment_images(x, noise)
+                x = augment_some(x, noise, options.augment_prob)
             logits = model(x)
             loss = loss_fn(logits, structures[rows], flags[rows])
             optimizer.zero_grad(set_to_none=True)

@@ -239,6 +239,10 @@ def train(
     augment: Annotated[
         bool, typer.Option("--augment/--no-augment", help="Perlin noise + blur on batches.")
     ] = True,
+    augment_prob: Annotated[
+        float,
+        typer.Option("--augment-prob", min=0.0, max=1.0, help="Fraction of each batch augmented."),
+    ] = 1.0,
     batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = 64,
     lr: Annotated[float, typer.Option("--lr", min=0.0, help="Adam learning rate.")] = 1e-3,
     lr_schedule: Annotated[
@@ -272,6 +276,7 @@ def train(
             batch_size=batch_size,
             lr=lr,
             augment=augment,
+            augment_prob=augment_prob,
             held_out=held_out,
             seed=seed,
             width=width,
