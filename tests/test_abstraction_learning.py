@@ -322,6 +322,10 @@ def test_cli_collect_train_eval(tmp_path: Path) -> None:
     assert report["split"] == "held-out" and report["noise"] is True
     assert sum(r["pairs"] for r in report["per_height"].values()) == report["pairs"]
     assert (tmp_path / "c-eval-noise.png").stat().st_size > 0
+    for out, written in (("p0.5", "p0.5.json"), ("r.json", "r.json")):  # a stem keeps its dots
+        args = ["abstraction", "eval", "--data", str(data), "--ckpt", str(ckpt), "--device", "cpu"]
+        assert runner.invoke(app, [*args, "--out", str(tmp_path / out)]).exit_code == 0
+        assert json.loads((tmp_path / written).read_text())["split"] == "held-out"
     bad = runner.invoke(app, ["abstraction", "eval", "--data", str(tmp_path), "--ckpt", str(ckpt)])
     assert bad.exit_code == 2 and "not a data folder" in bad.output
     one_ray = tmp_path / "d1"

@@ -351,7 +351,9 @@ def evaluate(
         raise _fail(str(exc)) from None
     report = {"checkpoint": str(ckpt), "data": str(data), **report}
     stem = out or ckpt.with_name(ckpt.stem + ("-eval-noise" if noise else "-eval"))
-    json_path, png_path = stem.with_suffix(".json"), stem.with_suffix(".png")
+    if stem.suffix in (".json", ".png"):
+        stem = stem.with_suffix("")
+    json_path, png_path = (stem.with_name(stem.name + ext) for ext in (".json", ".png"))
     write_report(report, json_path, png_path)
     if as_json:
         typer.echo(json.dumps(report))
