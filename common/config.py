@@ -499,6 +499,13 @@ EVAL_POLICIES = ("greedy", "final")
 """``eval.policy``: greedy (pure argmax) | final (training's eps-0 policy: Q-map noise)."""
 
 
+def checked_eval_policy(policy: str, what: str = "eval.policy") -> str:
+    """``policy`` when it is one of ``EVAL_POLICIES``, else ValueError naming ``what``."""
+    if policy not in EVAL_POLICIES:
+        raise ValueError(f"{what} must be one of {', '.join(EVAL_POLICIES)}, got {policy!r}")
+    return policy
+
+
 def _one_of(*choices: str) -> Rule:
     return lambda v: None if v in choices else f"must be one of {'|'.join(choices)}, got {v!r}"
 

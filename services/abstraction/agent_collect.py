@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import EVAL_POLICIES
+from common.config import checked_eval_policy
 from common.episode import Observation
 from common.goal_graph import AbstractState, GoalGraph
 from services.abstraction.collect import Frame, read_frame
@@ -44,9 +44,7 @@ class AgentCollectOptions:
     side_supersample: int = SIDE_SUPERSAMPLE
 
     def __post_init__(self) -> None:
-        if self.policy not in EVAL_POLICIES:
-            names = ", ".join(EVAL_POLICIES)
-            raise ValueError(f"policy must be one of {names}, got {self.policy!r}")
+        checked_eval_policy(self.policy, "policy")
         if not 1 <= self.max_height <= 5:
             raise ValueError(f"max_height must be in 1..5, got {self.max_height}")
         if self.yaw_noise_rad < 0:

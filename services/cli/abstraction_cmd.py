@@ -140,7 +140,7 @@ def collect(
         options = CollectOptions(
             max_height,
             seed,
-            0.2 if wrong_place_prob is None else wrong_place_prob,
+            CollectOptions.wrong_place_prob if wrong_place_prob is None else wrong_place_prob,
             yaw_noise_rad=yaw_noise,
             side_supersample=side_supersample,
         )
@@ -158,9 +158,9 @@ def collect(
                 str(agent),
                 max_height,
                 seed,
-                agent_policy or "final",
+                agent_policy or AgentCollectOptions.policy,
                 yaw_noise_rad=yaw_noise,
-                num_envs=envs or 4,
+                num_envs=envs or AgentCollectOptions.num_envs,
                 side_supersample=side_supersample,
             )
         except ValueError as exc:

@@ -10,7 +10,7 @@ import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from common.config import EVAL_POLICIES, Config
+from common.config import Config, checked_eval_policy
 from common.goal_graph import GoalGraph
 from common.goal_sets import parse_goal_set
 from common.model import QNetwork, torch_device
@@ -116,9 +116,7 @@ def evaluation_setup(request: EvalRequest) -> EvaluationSetup:
     graph = run_graph(cfg)
     policy = request.policy
     if policy is not None:
-        if policy not in EVAL_POLICIES:
-            raise ValueError(f"--policy must be one of {', '.join(EVAL_POLICIES)}, got {policy!r}")
-        cfg = replace(cfg, eval=replace(cfg.eval, policy=policy))
+        cfg = replace(cfg, eval=replace(cfg.eval, policy=checked_eval_policy(policy, "--policy")))
     if request.max_height is not None:
         goals = graph.end_goals(request.max_height)
     else:
