@@ -276,6 +276,14 @@ class GoalGraph:
             out.extend([layer.block] * layer.blocks)
         return out
 
+    @cached_property
+    def mirror_table(self) -> np.ndarray:
+        """int64 (N,): the index of each structure's mirror image left to right (y reflected
+        about the platform's centre), every layer read backwards (``c_c,c__`` <->
+        ``c_c,__c``; ``_b_`` and ``c_c`` are their own)."""
+        mirrored = (tuple(layer[::-1] for layer in s) for s in self.structures)
+        return np.array([self._index[s] for s in mirrored], dtype=np.int64)
+
     def children(self, index: int) -> list[int]:
         """Structures reached by adding one block."""
         return list(self._children[index])

@@ -267,7 +267,7 @@ def test_classifier_learns_lambda1_side_views(tmp_path: Path) -> None:
     options = TrainOptions(
         epochs=20, batch_size=16, held_out=0.25, width=8, augment=False, lr_schedule="constant"
     )
-    model, history = train_classifier(pairs, len(graph), options, torch.device("cpu"))
+    model, history = train_classifier(pairs, graph, options, torch.device("cpu"))
     assert history[0].held_out_accuracy < 0.9 and history[-1].held_out_accuracy >= 0.95
     held = held_out_mask(pairs.scenes, 0.25, 0)
     assert set(pairs.scenes[held]).isdisjoint(pairs.scenes[~held])

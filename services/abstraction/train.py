@@ -6,9 +6,13 @@ one, as consecutive frames of a scene often are) is trained on. With ``augment``
 ``augment_prob`` fraction of each training batch (all of it at 1, the default) gets
 ``common.augment`` (Perlin noise of peak 0.05 on the 0..1 input, then a Gaussian blur with
 sigma uniform in 0.5..1); below 1 the network also sees clean images, as it does at test
-time. Held-out accuracy is measured on clean images after every epoch. With the ``cosine``
-schedule the learning rate falls from ``lr`` to 0 over the run's batches (half a cosine,
-stepped per batch); ``constant`` keeps it.
+time. With ``mirror`` a random half of each training batch is flipped left to right, its
+structures mapped by ``GoalGraph.mirror_table``: the side view and the abstraction are
+exactly symmetric about the platform's centre (y), so a flipped pair is the pair of the
+mirrored scene and every pair also teaches its mirror image. Held-out accuracy is
+measured on clean images after every epoch. With the ``cosine`` schedule the learning rate
+falls from ``lr`` to 0 over the run's batches (half a cosine, stepped per batch);
+``constant`` keeps it.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import numpy as np
 import torch
 
 from common.augment import augment as augment_images
+from common.goal_graph import GoalGraph
 from services.abstraction.classifier import SideViewNet, loss_fn, predict, to_input
 from services.abstraction.dataset import Pairs, side_supersample
 
@@ -47,6 +52,7 @@ class TrainOptions:
     seed: int = 0
     width: int = 16
     lr_schedule: LrSchedule = "cosine"
+    mirror: bool = False  # flip half of each batch left to right, structures mirrored
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.width < 1 or not self.lr > 0:
@@ -81,6 +87,15 @@ def augment_some(images: torch.Tensor, generator: torch.Generator, prob: float) 
         return out
     chosen = torch.rand(images.shape[0], generator=generator, device=generator.device) < prob
     return torch.where(chosen.to(images.device).view(-1, 1, 1, 1), out, images)
+
+
+def mirror_some(
+    images: torch.Tensor, structures: torch.Tensor, flip: torch.Tensor, table: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, 1, H, W) images and (B,) structures with the rows where ``flip`` is True flipped
+    left to right and mapped by ``table`` (``GoalGraph.mirror_table``); flags keep."""
+    flipped = torch.where(flip.view(-1, 1, 1, 1), images.flip(-1), images)
+    return flipped, torch.where(flip, table[structures], structures)
 
 
 def fingerprint(manifest: dict[str, Any]) -> dict[str, Any]:
@@ -118,7 +133,7 @@ def state_accuracy(pairs: Pairs, structures: np.ndarray, flags: np.ndarray) -> f
 
 def train_classifier(
     pairs: Pairs,
-    num_structures: int,
+    graph: GoalGraph,
     options: TrainOptions,
     device: torch.device,
     on_batch: Callable[[int, int, float], None] | None = None,
@@ -131,7 +146,7 @@ def train_classifier(
     train, test = pairs.take(~test_rows), pairs.take(test_rows)
     if not len(train):
         raise ValueError("no training pairs outside the held-out scenes")
-    model = SideViewNet(num_structures, options.width).to(device)
+    model = SideViewNet(len(graph), options.width).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=options.lr)
     batches_per_epoch = -(-len(train) // options.batch_size)
     schedule = lr_schedule(optimizer, options.lr_schedule, options.epochs * batches_per_epoch)
@@ -141,6 +156,8 @@ def train_classifier(
     test_images = torch.from_numpy(test.images).to(device)
     order_rng = np.random.default_rng([options.seed, 3])
     noise = torch.Generator(device=device).manual_seed(options.seed)
+    mirror_rng = np.random.default_rng([options.seed, 4])
+    mirror_table = torch.from_numpy(graph.mirror_table).to(device)
     history: list[EpochRecord] = []
     for epoch in range(1, options.epochs + 1):
         start, total, batches, correct = time.perf_counter(), 0.0, 0, 0
@@ -148,16 +165,19 @@ def train_classifier(
         order = torch.from_numpy(order_rng.permutation(len(train))).to(device)
         for first in range(0, len(train), options.batch_size):
             rows = order[first : first + options.batch_size]
-            x = to_input(images[rows])
+            x, targets = to_input(images[rows]), structures[rows]
+            if options.mirror:
+                flip = torch.from_numpy(mirror_rng.random(len(rows)) < 0.5).to(device)
+                x, targets = mirror_some(x, targets, flip, mirror_table)
             if options.augment:
                 x = augment_some(x, noise, options.augment_prob)
             logits = model(x)
-            loss = loss_fn(logits, structures[rows], flags[rows])
+            loss = loss_fn(logits, targets, flags[rows])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             schedule.step()
-            right = (logits[0].argmax(1) == structures[rows]) & (logits[1].argmax(1) == flags[rows])
+            right = (logits[0].argmax(1) == targets) & (logits[1].argmax(1) == flags[rows])
             correct += int(right.sum())
             value = loss.item()
             total, batches = total + value, batches + 1

@@ -243,6 +243,13 @@ def train(
         float,
         typer.Option("--augment-prob", min=0.0, max=1.0, help="Fraction of each batch augmented."),
     ] = 1.0,
+    mirror: Annotated[
+        bool,
+        typer.Option(
+            "--mirror/--no-mirror",
+            help="Flip half of each batch left to right, structures mirrored.",
+        ),
+    ] = False,
     batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = 64,
     lr: Annotated[float, typer.Option("--lr", min=0.0, help="Adam learning rate.")] = 1e-3,
     lr_schedule: Annotated[
@@ -281,6 +288,7 @@ def train(
             seed=seed,
             width=width,
             lr_schedule=cast(LrSchedule, lr_schedule),
+            mirror=mirror,
         )
         pairs, manifest, graph = load_pairs(data)
     except (DataError, ValueError) as exc:
@@ -301,7 +309,7 @@ def train(
             last["epoch"] = f"(epoch {r.epoch}: train {r.train_accuracy:.2%}, held-out {held})"
             STDERR.print(f"epoch {r.epoch}: loss {r.loss:.4f}  {last['epoch']}  {r.seconds:.0f} s")
 
-        model, history = train_classifier(pairs, len(graph), options, dev, on_batch, on_epoch)
+        model, history = train_classifier(pairs, graph, options, dev, on_batch, on_epoch)
     save_classifier(out, model, checkpoint_meta(manifest, options, history))
     final = history[-1]
     typer.echo(

@@ -1,0 +1,105 @@
+"""Mirror symmetry of the side view and the abstraction, and the classifier training that
+uses it (``TrainOptions.mirror``): a pair flipped left to right is the pair of the mirrored
+scene, so a classifier learns a structure it only ever saw the mirror image of."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from common.goal_graph import GoalGraph, default_graph, novel_graph
+from services.abstraction.classifier import predict
+from services.abstraction.collect import CollectOptions, collect, scene_frames
+from services.abstraction.dataset import load_pairs
+from services.abstraction.train import TrainOptions, mirror_some, train_classifier
+from services.actor import geometry as g
+from services.actor.abstraction import read_structure
+from services.actor.env import BlockEnv
+from services.actor.heightmap import side_view, solid
+
+REFLECT_Y = np.diag([1.0, -1.0, 1.0])
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def mirrored(pose: g.BlockPose) -> g.BlockPose:
+    """The pose reflected in the vertical plane through the platform's centre along x."""
+    position = pose.position.copy()
+    position[1] = 2 * g.PLATFORM_CENTER[1] - position[1]
+    return g.BlockPose(pose.kind, position, REFLECT_Y @ pose.rotation @ REFLECT_Y)
+
+
+@pytest.mark.parametrize("graph", [default_graph(), novel_graph("t,y")], ids=["base", "t,y"])
+def test_a_mirrored_scene_shows_the_flipped_side_view_and_reads_the_mirrored_state(
+    graph: GoalGraph,
+) -> None:
+    view, options = side_view(4), CollectOptions(max_height=3, seed=3, wrong_place_prob=0.3)
+    rng = np.random.default_rng(0)
+    goals = graph.goals(3)
+    frames = changed = 0
+    with BlockEnv(graph, seed=3, reset_yaw_noise=0.05) as env:
+        for _ in range(10):
+            goal = goals[int(rng.integers(len(goals)))]
+            for frame in scene_frames(env, goal, rng, options):
+                poses = [mirrored(p) for p in env.poses()]
+                image = view.render([solid(p.kind, p.position, p.rotation) for p in poses])
+                np.testing.assert_allclose(image, frame.image[:, ::-1], atol=1e-6)
+                reading = read_structure(graph, poses)
+                expected = graph.mirror_table[frame.state.structure]
+                assert (reading.state.structure, reading.state.flag) == (expected, frame.state.flag)
+                assert reading.margin_m == pytest.approx(frame.margin_m, abs=1e-9)
+                frames, changed = frames + 1, changed + int(expected != frame.state.structure)
+    assert frames > 50 and changed > 5  # left and right single blocks were among them
+
+
+def test_the_mirror_table_reads_every_layer_backwards() -> None:
+    for graph in (default_graph(), novel_graph("t,y")):
+        table = graph.mirror_table
+        assert table.shape == (len(graph),)
+        np.testing.assert_array_equal(table[table], np.arange(len(graph)))
+        assert all(graph.height(int(table[i])) == graph.height(i) for i in range(len(graph)))
+    graph = novel_graph("t,y")
+    pairs = [("c__", "__c"), ("c_c,c__", "c_c,__c"), ("_b_,c_c,_r_", "_b_,c_c,_r_")]
+    pairs += [("t__", "__t"), ("y_y,__y", "y_y,y__"), ("___", "___")]
+    for name, image in pairs:
+        assert graph.name(int(graph.mirror_table[graph.index(name)])) == image
+
+
+def test_mirror_some_flips_the_chosen_rows_and_maps_their_structures() -> None:
+    table = torch.from_numpy(default_graph().mirror_table)
+    c_left, c_right = default_graph().index("c__"), default_graph().index("__c")
+    images = torch.rand(3, 1, 72, 72)
+    structures = torch.tensor([c_left, c_left, c_right])
+    flip = torch.tensor([True, False, True])
+    out, labels = mirror_some(images, structures, flip, table)
+    assert torch.equal(out[0], images[0].flip(-1)) and torch.equal(out[1], images[1])
+    assert torch.equal(out[2, 0, :, 0], images[2, 0, :, -1])
+    assert labels.tolist() == [c_right, c_left, c_left]
+
+
+def test_with_mirror_a_classifier_reads_a_structure_it_only_saw_mirrored(tmp_path: Path) -> None:
+    graph = default_graph()
+    collect(tmp_path / "d", graph, 400, CollectOptions(max_height=1, wrong_place_prob=0.0, seed=5))
+    pairs, _, graph = load_pairs(tmp_path / "d")
+    right = pairs.structures == graph.index("__c")
+    assert 15 <= int(right.sum()) <= 150  # pairs are built right block first half the time
+    unseen, train = pairs.take(right), pairs.take(~right)  # no __c at all in training
+    options = TrainOptions(
+        epochs=10, batch_size=16, held_out=0.0, width=8, augment=False, lr_schedule="constant"
+    )
+
+    def read_right(mirror: bool) -> float:
+        trained = replace(options, mirror=mirror)
+        model, _ = train_classifier(train, graph, trained, torch.device("cpu"))
+        structures, flags = predict(model, torch.from_numpy(unseen.images))
+        return float(np.mean((structures == unseen.structures) & (flags == unseen.flags)))
+
+    assert read_right(mirror=False) == 0.0  # never a target
+    assert read_right(mirror=True) >= 0.9
