@@ -313,8 +313,11 @@ def test_cli_collect_train_eval(tmp_path: Path) -> None:
     args = ["abstraction", "collect", "--out", str(data), "--pairs", "48", "--max-height", "1"]
     assert runner.invoke(app, args).exit_code == 0
     args = ["abstraction", "train", "--data", str(data), "--out", str(ckpt), "--epochs", "1"]
-    result = runner.invoke(app, [*args, "--width", "4", "--held-out", "0.3", "--device", "cpu"])
+    result = runner.invoke(
+        app, [*args, "--width", "4", "--held-out", "0.3", "--device", "cpu", "--mirror"]
+    )
     assert result.exit_code == 0, result.output
+    assert load_classifier(ckpt, torch.device("cpu"))[1]["options"]["mirror"] is True
     args = ["abstraction", "eval", "--data", str(data), "--ckpt", str(ckpt), "--noise"]
     result = runner.invoke(app, [*args, "--device", "cpu", "--json"])
     assert result.exit_code == 0, result.output
