@@ -499,15 +499,19 @@ EVAL_POLICIES = ("greedy", "final")
 """``eval.policy``: greedy (pure argmax) | final (training's eps-0 policy: Q-map noise)."""
 
 
-def checked_eval_policy(policy: str, what: str = "eval.policy") -> str:
-    """``policy`` when it is one of ``EVAL_POLICIES``, else ValueError naming ``what``."""
-    if policy not in EVAL_POLICIES:
-        raise ValueError(f"{what} must be one of {', '.join(EVAL_POLICIES)}, got {policy!r}")
-    return policy
-
-
 def _one_of(*choices: str) -> Rule:
     return lambda v: None if v in choices else f"must be one of {'|'.join(choices)}, got {v!r}"
+
+
+_EVAL_POLICY = _one_of(*EVAL_POLICIES)
+
+
+def checked_eval_policy(policy: str, what: str = "eval.policy") -> str:
+    """``policy`` when the ``eval.policy`` rule accepts it, else ValueError naming ``what``."""
+    error = _EVAL_POLICY(policy)
+    if error is not None:
+        raise ValueError(f"{what} {error}")
+    return policy
 
 
 _PROBABILITY = _between(0, 1)
@@ -590,7 +594,7 @@ _RULES: dict[str, Rule] = {
     "replay.relabel_prob": _PROBABILITY,
     "eval.trials": _positive,
     "eval.every_env_steps": _at_least(0),
-    "eval.policy": _one_of(*EVAL_POLICIES),
+    "eval.policy": _EVAL_POLICY,
     "cluster.actors": _positive,
     "cluster.zenoh_listen": _endpoint,
     "cluster.zenoh_router": lambda v: None if v == "" else _endpoint(v),

@@ -124,7 +124,7 @@ def test_scenes_of_envs_stepped_in_turn_stay_apart(tmp_path) -> None:
 
 
 def test_bad_agent_options_are_refused() -> None:
-    with pytest.raises(ValueError, match="policy must be one of greedy, final"):
+    with pytest.raises(ValueError, match=r"policy must be one of greedy\|final, got"):
         AgentCollectOptions("c.pt", policy="argmax")
     with pytest.raises(ValueError, match="num_envs must be in 1..64"):
         AgentCollectOptions("c.pt", num_envs=0)
@@ -158,7 +158,7 @@ def test_the_cli_collects_a_checkpoints_episodes(agent: Path, tmp_path: Path) ->
     [
         (["--max-height", "5"], "the heightmap range is 0..0.1 m"),
         (["--wrong-place-prob", "0.1"], "are for scripted builds, not --agent"),
-        (["--agent-policy", "argmax"], "policy must be one of greedy, final"),
+        (["--agent-policy", "argmax"], "policy must be one of greedy|final"),
         (["--envs", "65"], "num_envs must be in 1..64"),
     ],
 )

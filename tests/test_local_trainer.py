@@ -180,7 +180,7 @@ def test_eval_cli_takes_the_evaluation_policy(trained, tmp_path):
     assert final.exit_code == 0, final.output
     assert json.loads(final.stdout)["policy"] == "final"
     bad = CliRunner().invoke(app, [*args, "--policy", "noisy", "--out", str(tmp_path)])
-    assert bad.exit_code == 2 and "--policy must be one of greedy, final" in bad.stderr
+    assert bad.exit_code == 2 and "--policy must be one of greedy|final" in bad.stderr
 
 
 def test_the_checkpoint_records_the_heightmap_range(trained):
