@@ -16,7 +16,7 @@ from common.augment import augment, batch_augmenter, perlin_noise
 from common.batch import TensorBatch
 from common.episode import quantize
 from common.goal_graph import AbstractState, default_graph
-from services.abstraction.classifier import load_classifier, save_classifier
+from services.abstraction.classifier import SideViewNet, load_classifier, save_classifier
 from services.abstraction.collect import CollectOptions, collect, scene_frames, shuffled_pairs
 from services.abstraction.dataset import (
     MANIFEST,
@@ -286,6 +286,27 @@ def test_classifier_learns_lambda1_side_views(tmp_path: Path) -> None:
         load_classifier(tmp_path / "other.pt", torch.device("cpu"))
 
 
+def test_a_batch_norm_classifier_round_trips_with_its_running_statistics(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    model = SideViewNet(len(GRAPH), width=4, batch_norm=True)
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules()) == 6
+    model.train()(torch.rand(8, 1, 72, 72))  # moves the running statistics off their start
+    save_classifier(tmp_path / "bn.pt", model, {})
+    back, _ = load_classifier(tmp_path / "bn.pt", torch.device("cpu"), len(GRAPH))
+    x = torch.rand(3, 1, 72, 72)
+    assert back.batch_norm
+    assert all(torch.equal(p, q) for p, q in zip(model.eval()(x), back(x), strict=True))
+    payload = torch.load(tmp_path / "bn.pt", weights_only=True)
+    plain = SideViewNet(len(GRAPH), width=4)
+    old = {**payload, "weights": plain.state_dict()}
+    del old["batch_norm"]  # a checkpoint written before the option
+    torch.save(old, tmp_path / "old.pt")
+    assert not load_classifier(tmp_path / "old.pt", torch.device("cpu"))[0].batch_norm
+    torch.save({**payload, "batch_norm": "yes"}, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="bad.pt: batch_norm must be a bool, got 'yes'"):
+        load_classifier(tmp_path / "bad.pt", torch.device("cpu"))
+
+
 def test_the_cosine_schedule_falls_to_zero_over_the_run_and_constant_keeps_the_rate() -> None:
     def rates(kind: str) -> list[float]:
         optimizer = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=0.01)
@@ -314,10 +335,13 @@ def test_cli_collect_train_eval(tmp_path: Path) -> None:
     assert runner.invoke(app, args).exit_code == 0
     args = ["abstraction", "train", "--data", str(data), "--out", str(ckpt), "--epochs", "1"]
     result = runner.invoke(
-        app, [*args, "--width", "4", "--held-out", "0.3", "--device", "cpu", "--mirror"]
+        app,
+        [*args, "--width", "4", "--held-out", "0.3", "--device", "cpu", "--mirror", "--batch-norm"],
     )
     assert result.exit_code == 0, result.output
-    assert load_classifier(ckpt, torch.device("cpu"))[1]["options"]["mirror"] is True
+    model, meta = load_classifier(ckpt, torch.device("cpu"))
+    assert meta["options"]["mirror"] is True and meta["options"]["batch_norm"] is True
+    assert model.batch_norm
     args = ["abstraction", "eval", "--data", str(data), "--ckpt", str(ckpt), "--noise"]
     result = runner.invoke(app, [*args, "--device", "cpu", "--json"])
     assert result.exit_code == 0, result.output

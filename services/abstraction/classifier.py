@@ -9,8 +9,10 @@ sum of the two cross-entropies; the prediction is the argmax of each.
 
 Trunk: three stages of (3x3 conv + ReLU, 3x3 stride-2 conv + ReLU) with ``width``,
 2x and 4x channels (72 -> 36 -> 18 -> 9), then a 128-unit hidden layer over the
-flattened 9x9 map (positions matter: a left cube is not a right cube). Input: the uint8
-side view over 0..``IMAGE_MAX_M`` scaled to 0..1, which is how it is stored.
+flattened 9x9 map (positions matter: a left cube is not a right cube). With
+``batch_norm`` every conv is followed by batch normalisation (the conv then has no bias)
+before its ReLU. Input: the uint8 side view over 0..``IMAGE_MAX_M`` scaled to 0..1, which
+is how it is stored.
 
 Checkpoints are a plain dict of tensors and JSON values (``save_classifier``), loaded with
 ``torch.load(weights_only=True)``.
@@ -41,18 +43,19 @@ KIND = "gspl-abstraction-classifier"
 class SideViewNet(nn.Module):
     """The CNN of the module docstring; ``forward`` gives (structure logits, flag logits)."""
 
-    def __init__(self, num_structures: int, width: int = 16) -> None:
+    def __init__(self, num_structures: int, width: int = 16, batch_norm: bool = False) -> None:
         super().__init__()
         if num_structures < 1 or width < 1:
             raise ValueError(
                 f"num_structures and width must be >= 1, got {num_structures}, {width}"
             )
-        self.num_structures, self.width = num_structures, width
+        self.num_structures, self.width, self.batch_norm = num_structures, width, batch_norm
         layers: list[nn.Module] = []
         channels = 1
         for out in (width, 2 * width, 4 * width):
-            layers += [nn.Conv2d(channels, out, 3, padding=1), nn.ReLU()]
-            layers += [nn.Conv2d(out, out, 3, stride=2, padding=1), nn.ReLU()]
+            for source, stride in ((channels, 1), (out, 2)):
+                layers.append(nn.Conv2d(source, out, 3, stride, padding=1, bias=not batch_norm))
+                layers += [nn.BatchNorm2d(out), nn.ReLU()] if batch_norm else [nn.ReLU()]
             channels = out
         side = IMAGE_SIZE // 8
         self.trunk = nn.Sequential(
@@ -130,6 +133,7 @@ def save_classifier(path: Path, model: SideViewNet, meta: dict[str, Any]) -> Non
         "format": FORMAT,
         "num_structures": model.num_structures,
         "width": model.width,
+        "batch_norm": model.batch_norm,
         "weights": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "meta": meta,
     }
@@ -147,8 +151,11 @@ def load_classifier(
         raise ValueError(f"{path}: not a {KIND} checkpoint")
     if payload.get("format") != FORMAT:
         raise ValueError(f"{path}: format {payload.get('format')!r}, expected {FORMAT}")
+    batch_norm = payload.get("batch_norm", False)  # absent before the option existed
+    if not isinstance(batch_norm, bool):
+        raise ValueError(f"{path}: batch_norm must be a bool, got {batch_norm!r}")
     try:
-        model = SideViewNet(int(payload["num_structures"]), int(payload["width"]))
+        model = SideViewNet(int(payload["num_structures"]), int(payload["width"]), batch_norm)
         model.load_state_dict(payload["weights"])
     except (KeyError, TypeError, RuntimeError) as exc:
         raise ValueError(f"{path}: the classifier's weights do not fit: {exc}") from None

@@ -53,6 +53,7 @@ class TrainOptions:
     width: int = 16
     lr_schedule: LrSchedule = "cosine"
     mirror: bool = False  # flip half of each batch left to right, structures mirrored
+    batch_norm: bool = False  # batch normalisation after every conv of the trunk
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.width < 1 or not self.lr > 0:
@@ -146,7 +147,7 @@ def train_classifier(
     train, test = pairs.take(~test_rows), pairs.take(test_rows)
     if not len(train):
         raise ValueError("no training pairs outside the held-out scenes")
-    model = SideViewNet(len(graph), options.width).to(device)
+    model = SideViewNet(len(graph), options.width, options.batch_norm).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=options.lr)
     batches_per_epoch = -(-len(train) // options.batch_size)
     schedule = lr_schedule(optimizer, options.lr_schedule, options.epochs * batches_per_epoch)

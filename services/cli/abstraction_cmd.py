@@ -256,6 +256,10 @@ def train(
         str, typer.Option("--lr-schedule", help="cosine (to 0 over the run) | constant.")
     ] = "cosine",
     width: Annotated[int, typer.Option("--width", min=1, help="Channels of the first stage.")] = 16,
+    batch_norm: Annotated[
+        bool,
+        typer.Option("--batch-norm/--no-batch-norm", help="Batch normalisation after every conv."),
+    ] = False,
     held_out: Annotated[
         float, typer.Option("--held-out", min=0.0, max=0.9, help="Fraction of scenes held out.")
     ] = 0.1,
@@ -289,6 +293,7 @@ def train(
             width=width,
             lr_schedule=cast(LrSchedule, lr_schedule),
             mirror=mirror,
+            batch_norm=batch_norm,
         )
         pairs, manifest, graph = load_pairs(data)
     except (DataError, ValueError) as exc:
