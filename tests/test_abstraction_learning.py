@@ -32,6 +32,7 @@ from services.abstraction.train import (
     held_out_mask,
     lr_schedule,
     train_classifier,
+    training_mask,
 )
 from services.actor import geometry as g
 from services.actor.abstraction import touches_platform
@@ -307,6 +308,20 @@ def test_a_batch_norm_classifier_round_trips_with_its_running_statistics(tmp_pat
         load_classifier(tmp_path / "bad.pt", torch.device("cpu"))
 
 
+def test_a_train_fraction_trains_on_whole_scenes_of_the_rest_and_keeps_the_held_out_ones() -> None:
+    scenes = np.repeat(np.arange(40), 3)
+    held = held_out_mask(scenes, 0.25, 0)
+    assert np.array_equal(training_mask(scenes, TrainOptions(held_out=0.25)), ~held)
+    half = training_mask(scenes, TrainOptions(held_out=0.25, train_fraction=0.5))
+    assert len(np.unique(scenes[half])) == 15 and half.sum() == 45 and not (half & held).any()
+    other_seed = training_mask(scenes, TrainOptions(held_out=0.25, train_fraction=0.5, seed=1))
+    assert not np.array_equal(half, other_seed)
+    tiny = training_mask(scenes, TrainOptions(held_out=0.25, train_fraction=0.001))
+    assert tiny.sum() == 3 and not (tiny & held).any()
+    with pytest.raises(ValueError, match=r"train_fraction must be in \(0, 1\], got 0.0"):
+        TrainOptions(train_fraction=0.0)
+
+
 def test_the_cosine_schedule_falls_to_zero_over_the_run_and_constant_keeps_the_rate() -> None:
     def rates(kind: str) -> list[float]:
         optimizer = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=0.01)
@@ -342,6 +357,8 @@ def test_cli_collect_train_eval(tmp_path: Path) -> None:
     model, meta = load_classifier(ckpt, torch.device("cpu"))
     assert meta["options"]["mirror"] is True and meta["options"]["batch_norm"] is True
     assert model.batch_norm
+    result = runner.invoke(app, [*args, "--train-fraction", "0", "--device", "cpu"])
+    assert result.exit_code == 2 and "train_fraction must be in (0, 1], got 0.0" in result.output
     args = ["abstraction", "eval", "--data", str(data), "--ckpt", str(ckpt), "--noise"]
     result = runner.invoke(app, [*args, "--device", "cpu", "--json"])
     assert result.exit_code == 0, result.output

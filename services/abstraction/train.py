@@ -2,7 +2,10 @@
 
 The held-out split is by scene: a seeded ``held_out`` fraction of the scene ids is kept
 out of training with all its frames, so no frame of a held-out build (nor a near copy of
-one, as consecutive frames of a scene often are) is trained on. With ``augment`` a random
+one, as consecutive frames of a scene often are) is trained on. With ``train_fraction``
+below 1 only a seeded fraction of the other scenes is trained on, with the same held-out
+scenes, so runs on growing shares of one data set are scored alike (a data-size curve).
+With ``augment`` a random
 ``augment_prob`` fraction of each training batch (all of it at 1, the default) gets
 ``common.augment`` (Perlin noise of peak 0.05 on the 0..1 input, then a Gaussian blur with
 sigma uniform in 0.5..1); below 1 the network also sees clean images, as it does at test
@@ -54,6 +57,7 @@ class TrainOptions:
     lr_schedule: LrSchedule = "cosine"
     mirror: bool = False  # flip half of each batch left to right, structures mirrored
     batch_norm: bool = False  # batch normalisation after every conv of the trunk
+    train_fraction: float = 1.0  # of the scenes outside the held-out ones
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.width < 1 or not self.lr > 0:
@@ -66,6 +70,8 @@ class TrainOptions:
             raise ValueError(f"held_out must be in [0, 1), got {self.held_out}")
         if not 0.0 < self.augment_prob <= 1.0:
             raise ValueError(f"augment_prob must be in (0, 1], got {self.augment_prob}")
+        if not 0.0 < self.train_fraction <= 1.0:
+            raise ValueError(f"train_fraction must be in (0, 1], got {self.train_fraction}")
 
 
 @dataclass(frozen=True)
@@ -125,6 +131,18 @@ def held_out_mask(scenes: np.ndarray, fraction: float, seed: int) -> np.ndarray:
     return np.isin(scenes, chosen)
 
 
+def training_mask(scenes: np.ndarray, options: TrainOptions) -> np.ndarray:
+    """True for the pairs trained on: those of a seeded ``train_fraction`` (at least one) of
+    the scenes outside ``held_out_mask``."""
+    held = held_out_mask(scenes, options.held_out, options.seed)
+    if options.train_fraction == 1.0:
+        return ~held
+    rest = np.unique(scenes[~held])
+    count = max(1, round(options.train_fraction * len(rest)))
+    chosen = np.random.default_rng([options.seed, 5]).choice(rest, size=count, replace=False)
+    return np.isin(scenes, chosen)
+
+
 def state_accuracy(pairs: Pairs, structures: np.ndarray, flags: np.ndarray) -> float:
     """Fraction of pairs whose predicted structure and flag are both right."""
     if not len(pairs):
@@ -144,7 +162,7 @@ def train_classifier(
     (epoch, batches done in it, batch loss) and ``on_epoch`` each record."""
     torch.manual_seed(options.seed)
     test_rows = held_out_mask(pairs.scenes, options.held_out, options.seed)
-    train, test = pairs.take(~test_rows), pairs.take(test_rows)
+    train, test = pairs.take(training_mask(pairs.scenes, options)), pairs.take(test_rows)
     if not len(train):
         raise ValueError("no training pairs outside the held-out scenes")
     model = SideViewNet(len(graph), options.width, options.batch_norm).to(device)

@@ -263,6 +263,15 @@ def train(
     held_out: Annotated[
         float, typer.Option("--held-out", min=0.0, max=0.9, help="Fraction of scenes held out.")
     ] = 0.1,
+    train_fraction: Annotated[
+        float,
+        typer.Option(
+            "--train-fraction",
+            min=0.0,
+            max=1.0,
+            help="Seeded fraction of the other scenes to train on (same held-out scenes).",
+        ),
+    ] = 1.0,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Split, init and noise seed.")] = 0,
     device: DeviceOption = "auto",
     threads: ThreadsOption = 0,
@@ -276,8 +285,8 @@ def train(
         LrSchedule,
         TrainOptions,
         checkpoint_meta,
-        held_out_mask,
         train_classifier,
+        training_mask,
     )
 
     dev = _torch(device, threads)
@@ -294,11 +303,12 @@ def train(
             lr_schedule=cast(LrSchedule, lr_schedule),
             mirror=mirror,
             batch_norm=batch_norm,
+            train_fraction=train_fraction,
         )
         pairs, manifest, graph = load_pairs(data)
     except (DataError, ValueError) as exc:
         raise _fail(str(exc)) from None
-    train_pairs = int((~held_out_mask(pairs.scenes, held_out, seed)).sum())
+    train_pairs = int(training_mask(pairs.scenes, options).sum())
     batches = -(-train_pairs // batch_size)
     start = time.perf_counter()
     with _bar("train") as bar:
