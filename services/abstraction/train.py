@@ -5,17 +5,16 @@ out of training with all its frames, so no frame of a held-out build (nor a near
 one, as consecutive frames of a scene often are) is trained on. With ``train_fraction``
 below 1 only a seeded fraction of the other scenes is trained on, with the same held-out
 scenes, so runs on growing shares of one data set are scored alike (a data-size curve).
-With ``augment`` a random
-``augment_prob`` fraction of each training batch (all of it at 1, the default) gets
-``common.augment`` (Perlin noise of peak 0.05 on the 0..1 input, then a Gaussian blur with
-sigma uniform in 0.5..1); below 1 the network also sees clean images, as it does at test
-time. With ``mirror`` a random half of each training batch is flipped left to right, its
-structures mapped by ``GoalGraph.mirror_table``: the side view and the abstraction are
-exactly symmetric about the platform's centre (y), so a flipped pair is the pair of the
-mirrored scene and every pair also teaches its mirror image. Held-out accuracy is
-measured on clean images after every epoch. With the ``cosine`` schedule the learning rate
-falls from ``lr`` to 0 over the run's batches (half a cosine, stepped per batch);
-``constant`` keeps it.
+With ``augment`` a random ``augment_prob`` fraction of each training batch (all of it at 1,
+the default) gets ``common.augment`` (Perlin noise of peak 0.05 on the 0..1 input, then a
+Gaussian blur with sigma uniform in 0.5..1); below 1 the network also sees clean images,
+as it does at test time. With ``mirror`` a random half of each training batch is flipped
+left to right, its structures mapped by ``GoalGraph.mirror_table``: the side view and the
+abstraction are exactly symmetric about the platform's centre (y), so a flipped pair is
+the pair of the mirrored scene and every pair also teaches its mirror image. Held-out
+accuracy is measured on clean images after every epoch. With the ``cosine`` schedule the
+learning rate falls from ``lr`` to 0 over the run's batches (half a cosine, stepped per
+batch); ``constant`` keeps it.
 """
 
 from __future__ import annotations
