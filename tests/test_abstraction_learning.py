@@ -299,6 +299,11 @@ def test_a_batch_norm_classifier_round_trips_with_its_running_statistics(tmp_pat
     assert all(torch.equal(p, q) for p, q in zip(model.eval()(x), back(x), strict=True))
     payload = torch.load(tmp_path / "bn.pt", weights_only=True)
     plain = SideViewNet(len(GRAPH), width=4)
+    convs = [f"trunk.{i}.{p}" for i in range(0, 12, 2) for p in ("weight", "bias")]
+    heads = [
+        f"{h}.{p}" for h in ("trunk.13", "structure_head", "flag_head") for p in ("weight", "bias")
+    ]
+    assert list(plain.state_dict()) == convs + heads  # the keys of checkpoints before the option
     old = {**payload, "weights": plain.state_dict()}
     del old["batch_norm"]  # a checkpoint written before the option
     torch.save(old, tmp_path / "old.pt")
@@ -312,12 +317,13 @@ def test_a_train_fraction_trains_on_whole_scenes_of_the_rest_and_keeps_the_held_
     scenes = np.repeat(np.arange(40), 3)
     held = held_out_mask(scenes, 0.25, 0)
     assert np.array_equal(training_mask(scenes, TrainOptions(held_out=0.25)), ~held)
-    half = training_mask(scenes, TrainOptions(held_out=0.25, train_fraction=0.5))
-    assert len(np.unique(scenes[half])) == 15 and half.sum() == 45 and not (half & held).any()
-    other_seed = training_mask(scenes, TrainOptions(held_out=0.25, train_fraction=0.5, seed=1))
-    assert not np.array_equal(half, other_seed)
-    tiny = training_mask(scenes, TrainOptions(held_out=0.25, train_fraction=0.001))
-    assert tiny.sum() == 3 and not (tiny & held).any()
+    shares = [
+        training_mask(scenes, TrainOptions(held_out=0.25, train_fraction=f))
+        for f in (0.001, 0.2, 0.5, 0.8)
+    ]
+    assert [len(np.unique(scenes[m])) for m in shares] == [1, 6, 15, 24]
+    assert all(m.sum() == 3 * len(np.unique(scenes[m])) and not (m & held).any() for m in shares)
+    assert all(not (a & ~b).any() for a, b in zip(shares, shares[1:], strict=False))  # nested
     with pytest.raises(ValueError, match=r"train_fraction must be in \(0, 1\], got 0.0"):
         TrainOptions(train_fraction=0.0)
 

@@ -131,15 +131,15 @@ def held_out_mask(scenes: np.ndarray, fraction: float, seed: int) -> np.ndarray:
 
 
 def training_mask(scenes: np.ndarray, options: TrainOptions) -> np.ndarray:
-    """True for the pairs trained on: those of a seeded ``train_fraction`` (at least one) of
-    the scenes outside ``held_out_mask``."""
+    """True for the pairs trained on: those of a ``train_fraction`` share (at least one scene
+    when there is one) of the scenes outside ``held_out_mask``. A share is a prefix of one
+    seeded order of those scenes, so with one seed a smaller share lies inside a larger."""
     held = held_out_mask(scenes, options.held_out, options.seed)
     if options.train_fraction == 1.0:
         return ~held
-    rest = np.unique(scenes[~held])
+    rest = np.random.default_rng([options.seed, 5]).permutation(np.unique(scenes[~held]))
     count = max(1, round(options.train_fraction * len(rest)))
-    chosen = np.random.default_rng([options.seed, 5]).choice(rest, size=count, replace=False)
-    return np.isin(scenes, chosen)
+    return np.isin(scenes, rest[:count])
 
 
 def state_accuracy(pairs: Pairs, structures: np.ndarray, flags: np.ndarray) -> float:
@@ -157,7 +157,7 @@ def train_classifier(
     on_batch: Callable[[int, int, float], None] | None = None,
     on_epoch: Callable[[EpochRecord], None] | None = None,
 ) -> tuple[SideViewNet, list[EpochRecord]]:
-    """Train a classifier on the pairs outside the held-out scenes. ``on_batch`` gets
+    """Train a classifier on the pairs of ``training_mask``. ``on_batch`` gets
     (epoch, batches done in it, batch loss) and ``on_epoch`` each record."""
     torch.manual_seed(options.seed)
     test_rows = held_out_mask(pairs.scenes, options.held_out, options.seed)

@@ -277,7 +277,7 @@ def train(
     threads: ThreadsOption = 0,
 ) -> None:
     """Train the side-view classifier (structure and flag heads, cross-entropy) on the
-    pairs outside the held-out scenes; prints one JSON summary."""
+    pairs outside the held-out scenes (or a share of them); prints one JSON summary."""
     from services.abstraction.classifier import save_classifier
     from services.abstraction.dataset import DataError, load_pairs
     from services.abstraction.train import (
@@ -309,6 +309,8 @@ def train(
     except (DataError, ValueError) as exc:
         raise _fail(str(exc)) from None
     train_pairs = int(training_mask(pairs.scenes, options).sum())
+    if not train_pairs:
+        raise _fail(f"{data}: no training pairs outside the held-out scenes")
     batches = -(-train_pairs // batch_size)
     start = time.perf_counter()
     with _bar("train") as bar:
@@ -332,6 +334,7 @@ def train(
             {
                 "checkpoint": str(out),
                 "pairs": len(pairs),
+                "train_pairs": train_pairs,
                 "options": asdict(options),
                 "held_out_accuracy": final.held_out_accuracy,
                 "train_accuracy": final.train_accuracy,
