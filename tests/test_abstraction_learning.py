@@ -365,6 +365,13 @@ def test_cli_collect_train_eval(tmp_path: Path) -> None:
     assert model.batch_norm
     result = runner.invoke(app, [*args, "--train-fraction", "0", "--device", "cpu"])
     assert result.exit_code == 2 and "train_fraction must be in (0, 1], got 0.0" in result.output
+    one = tmp_path / "one-scene"
+    args1 = ["abstraction", "collect", "--out", str(one), "--pairs", "2", "--max-height", "1"]
+    assert runner.invoke(app, args1).exit_code == 0
+    args1 = ["abstraction", "train", "--data", str(one), "--out", str(tmp_path / "x.pt")]
+    result = runner.invoke(app, [*args1, "--held-out", "0.6", "--device", "cpu"])
+    assert result.exit_code == 2 and "no training pairs outside the held-out" in result.output
+    assert not (tmp_path / "x.pt").exists()
     args = ["abstraction", "eval", "--data", str(data), "--ckpt", str(ckpt), "--noise"]
     result = runner.invoke(app, [*args, "--device", "cpu", "--json"])
     assert result.exit_code == 0, result.output
