@@ -31,8 +31,8 @@ from services.abstraction.train import (
     TrainOptions,
     held_out_mask,
     lr_schedule,
+    scene_split,
     train_classifier,
-    training_mask,
 )
 from services.actor import geometry as g
 from services.actor.abstraction import touches_platform
@@ -316,11 +316,12 @@ def test_a_batch_norm_classifier_round_trips_with_its_running_statistics(tmp_pat
 def test_a_train_fraction_trains_on_whole_scenes_of_the_rest_and_keeps_the_held_out_ones() -> None:
     scenes = np.repeat(np.arange(40), 3)
     held = held_out_mask(scenes, 0.25, 0)
-    assert np.array_equal(training_mask(scenes, TrainOptions(held_out=0.25)), ~held)
-    shares = [
-        training_mask(scenes, TrainOptions(held_out=0.25, train_fraction=f))
-        for f in (0.001, 0.2, 0.5, 0.8)
-    ]
+    whole, held_back = scene_split(scenes, TrainOptions(held_out=0.25))
+    assert np.array_equal(whole, ~held) and np.array_equal(held_back, held)
+    fractions = (0.001, 0.2, 0.5, 0.8)
+    splits = [scene_split(scenes, TrainOptions(held_out=0.25, train_fraction=f)) for f in fractions]
+    assert all(np.array_equal(test, held) for _, test in splits)
+    shares = [train for train, _ in splits]
     assert [len(np.unique(scenes[m])) for m in shares] == [1, 6, 15, 24]
     assert all(m.sum() == 3 * len(np.unique(scenes[m])) and not (m & held).any() for m in shares)
     assert all(not (a & ~b).any() for a, b in zip(shares, shares[1:], strict=False))  # nested

@@ -130,16 +130,17 @@ def held_out_mask(scenes: np.ndarray, fraction: float, seed: int) -> np.ndarray:
     return np.isin(scenes, chosen)
 
 
-def training_mask(scenes: np.ndarray, options: TrainOptions) -> np.ndarray:
-    """True for the pairs trained on: those of a ``train_fraction`` share (at least one scene
-    when there is one) of the scenes outside ``held_out_mask``. A share is a prefix of one
-    seeded order of those scenes, so with one seed a smaller share lies inside a larger."""
+def scene_split(scenes: np.ndarray, options: TrainOptions) -> tuple[np.ndarray, np.ndarray]:
+    """(trained-on, held-out) row masks: the held-out rows are ``held_out_mask``'s, the
+    trained-on ones those of a ``train_fraction`` share (at least one scene when there is
+    one) of the other scenes. A share is a prefix of one seeded order of those scenes, so
+    with one seed a smaller share lies inside a larger."""
     held = held_out_mask(scenes, options.held_out, options.seed)
     if options.train_fraction == 1.0:
-        return ~held
+        return ~held, held
     rest = np.random.default_rng([options.seed, 5]).permutation(np.unique(scenes[~held]))
     count = max(1, round(options.train_fraction * len(rest)))
-    return np.isin(scenes, rest[:count])
+    return np.isin(scenes, rest[:count]), held
 
 
 def state_accuracy(pairs: Pairs, structures: np.ndarray, flags: np.ndarray) -> float:
@@ -157,11 +158,11 @@ def train_classifier(
     on_batch: Callable[[int, int, float], None] | None = None,
     on_epoch: Callable[[EpochRecord], None] | None = None,
 ) -> tuple[SideViewNet, list[EpochRecord]]:
-    """Train a classifier on the pairs of ``training_mask``. ``on_batch`` gets
+    """Train a classifier on the trained-on pairs of ``scene_split``. ``on_batch`` gets
     (epoch, batches done in it, batch loss) and ``on_epoch`` each record."""
     torch.manual_seed(options.seed)
-    test_rows = held_out_mask(pairs.scenes, options.held_out, options.seed)
-    train, test = pairs.take(training_mask(pairs.scenes, options)), pairs.take(test_rows)
+    train_rows, test_rows = scene_split(pairs.scenes, options)
+    train, test = pairs.take(train_rows), pairs.take(test_rows)
     if not len(train):
         raise ValueError("no training pairs outside the held-out scenes")
     model = SideViewNet(len(graph), options.width, options.batch_norm).to(device)

@@ -285,8 +285,8 @@ def train(
         LrSchedule,
         TrainOptions,
         checkpoint_meta,
+        scene_split,
         train_classifier,
-        training_mask,
     )
 
     dev = _torch(device, threads)
@@ -308,7 +308,7 @@ def train(
         pairs, manifest, graph = load_pairs(data)
     except (DataError, ValueError) as exc:
         raise _fail(str(exc)) from None
-    train_pairs = int(training_mask(pairs.scenes, options).sum())
+    train_pairs = int(scene_split(pairs.scenes, options)[0].sum())
     if not train_pairs:
         raise _fail(f"{data}: no training pairs outside the held-out scenes")
     batches = -(-train_pairs // batch_size)
