@@ -47,10 +47,11 @@ def max_episode_steps(subgoal_max_steps: int, max_height: int) -> int:
     return (subgoal_max_steps + 1) * max_height
 
 
-def quantize(depth_m: np.ndarray, max_m: float) -> np.ndarray:
-    """Metres to uint8 over 0..max_m (clipped)."""
-    scaled = np.clip(np.asarray(depth_m, dtype=np.float32) / max_m, 0.0, 1.0) * 255.0
-    return np.rint(scaled).astype(np.uint8)
+def quantize(depth_m: np.ndarray, max_m: float, dtype: type = np.uint8) -> np.ndarray:
+    """Metres to an unsigned integer ``dtype`` (uint8 unless given) over 0..max_m (clipped)."""
+    levels = float(np.iinfo(dtype).max)
+    scaled = np.clip(np.asarray(depth_m, dtype=np.float32) / max_m, 0.0, 1.0) * levels
+    return np.rint(scaled).astype(dtype)
 
 
 def dequantize(image: np.ndarray, max_m: float) -> np.ndarray:

@@ -24,7 +24,7 @@ from common.config import checked_eval_policy
 from common.episode import Observation
 from common.goal_graph import AbstractState, GoalGraph
 from services.abstraction.collect import Frame, read_frame
-from services.abstraction.dataset import ChunkWriter
+from services.abstraction.dataset import ChunkWriter, checked_depth_bits
 from services.actor.env import BlockEnv
 from services.actor.heightmap import SIDE_SUPERSAMPLE, checked_supersample
 
@@ -42,6 +42,7 @@ class AgentCollectOptions:
     yaw_noise_rad: float = 0.05
     num_envs: int = 4
     side_supersample: int = SIDE_SUPERSAMPLE
+    depth_bits: int = 8  # of the stored side views: 8 or 16
 
     def __post_init__(self) -> None:
         checked_eval_policy(self.policy, "policy")
@@ -52,6 +53,7 @@ class AgentCollectOptions:
         if not 1 <= self.num_envs <= MAX_ENVS:
             raise ValueError(f"num_envs must be in 1..{MAX_ENVS}, got {self.num_envs}")
         checked_supersample(self.side_supersample)
+        checked_depth_bits(self.depth_bits)
 
 
 class _Full(Exception):

@@ -11,8 +11,8 @@ Trunk: three stages of (3x3 conv + ReLU, 3x3 stride-2 conv + ReLU) with ``width`
 2x and 4x channels (72 -> 36 -> 18 -> 9), then a 128-unit hidden layer over the
 flattened 9x9 map (positions matter: a left cube is not a right cube). With
 ``batch_norm`` every conv is followed by batch normalisation (the conv then has no bias)
-before its ReLU. Input: the uint8 side view over 0..``IMAGE_MAX_M`` scaled to 0..1, which
-is how it is stored.
+before its ReLU. Input: the stored side view (uint8, or uint16 for 16-bit data) over
+0..``IMAGE_MAX_M`` scaled to 0..1, so one network reads either.
 
 Checkpoints are a plain dict of tensors and JSON values (``save_classifier``), loaded with
 ``torch.load(weights_only=True)``.
@@ -33,7 +33,14 @@ from common.atomic_file import atomic_write
 from common.episode import quantize
 from common.goal_graph import AbstractState
 from common.torch_file import load_plain
-from services.abstraction.dataset import IMAGE_MAX_M, IMAGE_SIZE, side_supersample
+from services.abstraction.dataset import (
+    DEPTH_BITS,
+    IMAGE_MAX_M,
+    IMAGE_SIZE,
+    checked_depth_bits,
+    depth_bits,
+    side_supersample,
+)
 from services.actor.heightmap import checked_supersample
 
 FORMAT = 1
@@ -69,14 +76,18 @@ class SideViewNet(nn.Module):
         return self.structure_head(h), self.flag_head(h)
 
 
+_LEVELS = {torch.uint8: 255.0, torch.uint16: 65535.0}
+
+
 def to_input(images: torch.Tensor) -> torch.Tensor:
-    """uint8 (N, 72, 72) stored images -> float (N, 1, 72, 72) in 0..1 (same device)."""
-    if images.dtype != torch.uint8 or tuple(images.shape[1:]) != (IMAGE_SIZE, IMAGE_SIZE):
+    """uint8 or uint16 (N, 72, 72) stored images -> float (N, 1, 72, 72) in 0..1 (same
+    device)."""
+    if images.dtype not in _LEVELS or tuple(images.shape[1:]) != (IMAGE_SIZE, IMAGE_SIZE):
         raise ValueError(
-            f"images must be uint8 (N, {IMAGE_SIZE}, {IMAGE_SIZE}), got {images.dtype} "
-            f"{tuple(images.shape)}"
+            f"images must be uint8 or uint16 (N, {IMAGE_SIZE}, {IMAGE_SIZE}), got "
+            f"{images.dtype} {tuple(images.shape)}"
         )
-    return images.unsqueeze(1).float().div_(255.0)
+    return images.unsqueeze(1).float().div_(_LEVELS[images.dtype])
 
 
 def loss_fn(
@@ -94,7 +105,7 @@ def predict(
     transform: Callable[[torch.Tensor], torch.Tensor] | None = None,
     batch: int = 512,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(structures int64, flags bool) predicted for uint8 (N, 72, 72) images on the model's
+    """(structures int64, flags bool) predicted for stored (N, 72, 72) images on the model's
     device, each input batch passed through ``transform`` first when given."""
     model.eval()
     structures, flags = [], []
@@ -111,16 +122,19 @@ def predict(
 class LearnedAbstraction:
     """A trained classifier as the abstraction function (``StateClassifier`` of
     ``services.actor.learned_abstraction``): side views in metres, rendered with
-    ``supersample`` rays per pixel side as its training data were, -> abstract states."""
+    ``supersample`` rays per pixel side and stored with ``bits`` depth bits as its training
+    data were, -> abstract states."""
 
-    def __init__(self, model: SideViewNet, device: torch.device, supersample: int) -> None:
+    def __init__(
+        self, model: SideViewNet, device: torch.device, supersample: int, bits: int = 8
+    ) -> None:
         checked_supersample(supersample)
         self.model, self.device = model.to(device).eval(), device
-        self.supersample = supersample
+        self.supersample, self.dtype = supersample, DEPTH_BITS[checked_depth_bits(bits)].type
 
     def predict(self, images: np.ndarray) -> list[AbstractState]:
         """States for (N, 72, 72) float depths in metres, quantised as the data were."""
-        stored = torch.from_numpy(quantize(images, IMAGE_MAX_M)).to(self.device)
+        stored = torch.from_numpy(quantize(images, IMAGE_MAX_M, self.dtype)).to(self.device)
         structures, flags = predict(self.model, stored)
         return [AbstractState(int(s), bool(f)) for s, f in zip(structures, flags, strict=True)]
 
@@ -168,6 +182,7 @@ def load_classifier(
         raise ValueError(f"{path}: meta is not a mapping")
     try:
         side_supersample(meta)
+        depth_bits(meta)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
     return model.to(device).eval(), meta

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from common.goal_graph import AbstractState, GoalGraph
-from services.abstraction.dataset import ChunkWriter
+from services.abstraction.dataset import ChunkWriter, checked_depth_bits
 from services.actor import geometry as g
 from services.actor.env import BlockEnv
 from services.actor.heightmap import SIDE_SUPERSAMPLE, checked_supersample
@@ -46,6 +46,7 @@ class CollectOptions:
     yaw_noise_rad: float = 0.05
     max_steps: int = 25  # per scene: the episode limit (m + 1) * H of PAPER.md
     side_supersample: int = SIDE_SUPERSAMPLE  # rays per side-view pixel side
+    depth_bits: int = 8  # of the stored side views: 8 or 16
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.wrong_place_prob <= 1.0:
@@ -56,6 +57,7 @@ class CollectOptions:
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         checked_supersample(self.side_supersample)
+        checked_depth_bits(self.depth_bits)
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,7 @@ numpy archive (written with ``savez_compressed``, read with ``allow_pickle=False
 arrays with one row per pair:
 
 - ``images``: uint8 (n, 72, 72), the side view quantised over 0..``IMAGE_MAX_M`` metres
+  (uint16 when collected with ``depth_bits`` 16: 1.8 µm a level against 0.47 mm)
 - ``structures``: int16 (n,), the structure index of the privileged abstraction
 - ``flags``: bool (n,), its clutter flag
 - ``scenes``: int32 (n,), the scene (one scripted build or agent episode) the pair comes from
@@ -15,9 +16,10 @@ Format 1 folders, written before margins were recorded, have the first four; the
 with every margin NaN (unknown).
 
 The manifest records the counts, the graph (novel objects and number of structures), the
-image size and range, and the collection's settings. Reading checks the manifest, then
-every chunk's member names and array headers (dtype, shape, size) before any array data is
-read, then the value ranges; anything else is refused with a message naming the file.
+image size, dtype and range, and the collection's settings (``depth_bits`` absent: 8).
+Reading checks the manifest, then every chunk's member names and array headers (dtype,
+shape, size) before any array data is read, then the value ranges; anything else is
+refused with a message naming the file.
 """
 
 from __future__ import annotations
@@ -45,6 +47,8 @@ IMAGE_SIZE = SIDE_SIZE
 IMAGE_MAX_M = SIDE_FAR
 MAX_MANIFEST_BYTES = 1 << 20
 _CHUNK_NAME = re.compile(r"pairs-\d{5}\.npz")
+DEPTH_BITS = {8: np.dtype(np.uint8), 16: np.dtype(np.uint16)}
+"""Side-view depth bits a data set may store, and the image dtype of each."""
 _FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "images": (np.dtype(np.uint8), (IMAGE_SIZE, IMAGE_SIZE)),
     "structures": (np.dtype(np.int16), ()),
@@ -53,6 +57,31 @@ _FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "margins": (np.dtype(np.float32), ()),
 }
 _FORMAT1_FIELDS = tuple(name for name in _FIELDS if name != "margins")
+
+
+def checked_depth_bits(bits: object) -> int:
+    """``bits`` when a side-view depth a data set may store (8 or 16), else ValueError."""
+    if type(bits) is not int or bits not in DEPTH_BITS:
+        raise ValueError(f"depth_bits must be 8 or 16, got {bits!r}")
+    return bits
+
+
+def depth_bits(record: dict[str, Any]) -> int:
+    """Side-view depth bits that a manifest's images (or a classifier's training data, from
+    its checkpoint meta) were stored with: 8 when the record predates the setting;
+    ValueError unless 8 or 16."""
+    return checked_depth_bits(record.get("depth_bits", 8))
+
+
+def image_record(bits: int) -> dict[str, Any]:
+    """The manifest's ``image`` entry for side views stored with ``bits`` depth bits."""
+    dtype = DEPTH_BITS[checked_depth_bits(bits)].name
+    return {"size": IMAGE_SIZE, "dtype": dtype, "min_m": 0.0, "max_m": IMAGE_MAX_M}
+
+
+def _fields(bits: int) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
+    """The chunk arrays' (dtype, trailing shape) for images of ``bits`` depth bits."""
+    return {**_FIELDS, "images": (DEPTH_BITS[bits], (IMAGE_SIZE, IMAGE_SIZE))}
 
 
 class DataError(ValueError):
@@ -90,10 +119,10 @@ def graph_name(graph: GoalGraph) -> str:
     return "paper" + (f"+{','.join(graph.objects)}" if graph.objects else "")
 
 
-def write_chunk(path: Path, pairs: Pairs) -> None:
-    """Write ``pairs`` as one chunk file (atomically)."""
+def write_chunk(path: Path, pairs: Pairs, bits: int = 8) -> None:
+    """Write ``pairs`` (images of ``bits`` depth bits) as one chunk file (atomically)."""
     arrays = {}
-    for name, (dtype, shape) in _FIELDS.items():
+    for name, (dtype, shape) in _fields(bits).items():
         arr = np.ascontiguousarray(getattr(pairs, name))
         if arr.dtype != dtype or arr.shape != (len(pairs), *shape):
             raise ValueError(
@@ -103,10 +132,11 @@ def write_chunk(path: Path, pairs: Pairs) -> None:
     atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
 
-def _check_member(zf: zipfile.ZipFile, path: Path, name: str, rows: int) -> None:
-    """Refuse a member whose header is not (dtype, shape) of ``rows`` pairs, or whose size
-    is not what that header implies, before its data is read."""
-    dtype, trailing = _FIELDS[name]
+def _check_member(zf: zipfile.ZipFile, path: Path, name: str, rows: int, bits: int) -> None:
+    """Refuse a member whose header is not (dtype, shape) of ``rows`` pairs (images of
+    ``bits`` depth bits), or whose size is not what that header implies, before its data is
+    read."""
+    dtype, trailing = _fields(bits)[name]
     want_shape = (rows, *trailing)
     info = zf.getinfo(f"{name}.npy")
     with zf.open(info) as f:
@@ -129,9 +159,11 @@ def _check_member(zf: zipfile.ZipFile, path: Path, name: str, rows: int) -> None
         raise DataError(f"{path}: {name} holds {info.file_size} bytes, not what its header says")
 
 
-def read_chunk(path: Path, rows: int, num_structures: int, data_format: int = FORMAT) -> Pairs:
-    """One chunk of ``rows`` pairs over a graph of ``num_structures`` structures, checked
-    (``data_format`` 1: no margins, read as NaN)."""
+def read_chunk(
+    path: Path, rows: int, num_structures: int, data_format: int = FORMAT, bits: int = 8
+) -> Pairs:
+    """One chunk of ``rows`` pairs over a graph of ``num_structures`` structures, its images
+    of ``bits`` depth bits, checked (``data_format`` 1: no margins, read as NaN)."""
     fields = tuple(_FIELDS) if data_format >= 2 else _FORMAT1_FIELDS
     try:
         with zipfile.ZipFile(path) as zf:
@@ -140,7 +172,7 @@ def read_chunk(path: Path, rows: int, num_structures: int, data_format: int = FO
             if members != want:
                 raise DataError(f"{path}: holds {members}, expected {want}")
             for name in fields:
-                _check_member(zf, path, name, rows)
+                _check_member(zf, path, name, rows, bits)
     except (zipfile.BadZipFile, OSError) as exc:
         raise DataError(f"{path}: not a readable chunk ({exc})") from None
     with np.load(path, allow_pickle=False) as npz:
@@ -171,7 +203,7 @@ def new_manifest(graph: GoalGraph, settings: dict[str, Any]) -> dict[str, Any]:
         "graph": graph_name(graph),
         "objects": ",".join(graph.objects),
         "structures": len(graph),
-        "image": {"size": IMAGE_SIZE, "dtype": "uint8", "min_m": 0.0, "max_m": IMAGE_MAX_M},
+        "image": image_record(depth_bits(settings)),
         **json.loads(json.dumps(settings)),
         "pairs": 0,
         "scenes": 0,
@@ -195,7 +227,10 @@ def read_manifest(folder: Path) -> tuple[dict[str, Any], GoalGraph]:
     if not ours or type(m.get("format")) is not int or m["format"] not in READABLE_FORMATS:
         formats = " or ".join(map(str, READABLE_FORMATS))
         raise DataError(f"{path}: not a {KIND} manifest of format {formats}")
-    want_image = {"size": IMAGE_SIZE, "dtype": "uint8", "min_m": 0.0, "max_m": IMAGE_MAX_M}
+    try:
+        want_image = image_record(depth_bits(m))
+    except ValueError as exc:
+        raise DataError(f"{path}: {exc}") from None
     if m.get("image") != want_image:
         raise DataError(f"{path}: image {m.get('image')!r}, expected {want_image!r}")
     try:
@@ -232,7 +267,9 @@ def load_pairs(folder: Path) -> tuple[Pairs, dict[str, Any], GoalGraph]:
     folder = Path(folder)
     manifest, graph = read_manifest(folder)
     parts = [
-        read_chunk(folder / c["file"], c["pairs"], len(graph), manifest["format"])
+        read_chunk(
+            folder / c["file"], c["pairs"], len(graph), manifest["format"], depth_bits(manifest)
+        )
         for c in manifest["chunks"]
     ]
     return Pairs.concat(parts), manifest, graph
@@ -252,13 +289,15 @@ class ChunkWriter:
             raise FileExistsError(f"{self.folder} already holds a data set ({MANIFEST})")
         self.folder.mkdir(parents=True, exist_ok=True)
         self.manifest = new_manifest(graph, settings)
+        self.bits = depth_bits(settings)
         self._rows: list[tuple[np.ndarray, AbstractState, int, float]] = []
         self._scenes: set[int] = set()
 
     def add(self, image_m: np.ndarray, state: AbstractState, scene: int, margin_m: float) -> None:
-        """One pair: a side view in metres (quantised here), its state, scene id and the
-        reading's margin from a rule boundary in metres."""
-        self._rows.append((quantize(image_m, IMAGE_MAX_M), state, scene, margin_m))
+        """One pair: a side view in metres (quantised here to the settings' depth bits), its
+        state, scene id and the reading's margin from a rule boundary in metres."""
+        image = quantize(image_m, IMAGE_MAX_M, DEPTH_BITS[self.bits].type)
+        self._rows.append((image, state, scene, margin_m))
         self._scenes.add(scene)
         if len(self._rows) >= self.chunk:
             self.flush()
@@ -277,7 +316,7 @@ class ChunkWriter:
         )
         m = self.manifest
         name = f"pairs-{len(m['chunks']):05d}.npz"
-        write_chunk(self.folder / name, pairs)
+        write_chunk(self.folder / name, pairs, self.bits)
         m["chunks"].append({"file": name, "pairs": n})
         m["pairs"] += n
         m["flagged"] += int(pairs.flags.sum())

@@ -22,7 +22,7 @@ import torch
 from common.augment import augment
 from common.goal_graph import GoalGraph
 from services.abstraction.classifier import SideViewNet, predict
-from services.abstraction.dataset import Pairs, side_supersample
+from services.abstraction.dataset import Pairs, depth_bits, side_supersample
 from services.abstraction.train import held_out_mask, trained_on
 
 TOP_CONFUSIONS = 10
@@ -115,12 +115,18 @@ def evaluate_classifier(
 ) -> dict[str, Any]:
     """``accuracy_report`` of ``model`` (checkpoint ``meta``) on the pairs of a data set
     (``evaluation_pairs``), clean or with the augmentation noise; ValueError when the data's
-    side views were rendered with another number of rays than the classifier's."""
+    side views were rendered with another number of rays or stored with another number of
+    depth bits than the classifier's."""
     trained, data = side_supersample(meta), side_supersample(manifest)
     if trained != data:
         raise ValueError(
             f"the classifier was trained on side views of {trained} rays per pixel side, the "
             f"data has {data}"
+        )
+    trained, data = depth_bits(meta), depth_bits(manifest)
+    if trained != data:
+        raise ValueError(
+            f"the classifier was trained on side views of {trained} depth bits, the data has {data}"
         )
     scored, split = evaluation_pairs(pairs, manifest, meta)
     if not len(scored):

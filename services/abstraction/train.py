@@ -30,7 +30,7 @@ import torch
 from common.augment import augment as augment_images
 from common.goal_graph import GoalGraph
 from services.abstraction.classifier import SideViewNet, loss_fn, predict, to_input
-from services.abstraction.dataset import Pairs, side_supersample
+from services.abstraction.dataset import Pairs, depth_bits, side_supersample
 
 LrSchedule = Literal["cosine", "constant"]
 LR_SCHEDULES: tuple[LrSchedule, ...] = ("cosine", "constant")
@@ -230,6 +230,7 @@ def checkpoint_meta(
         "graph": manifest["graph"],
         "objects": manifest["objects"],
         "side_supersample": side_supersample(manifest),
+        "depth_bits": depth_bits(manifest),
         "data": fingerprint(manifest),
         "options": asdict(options),
         "history": [asdict(r) for r in history],

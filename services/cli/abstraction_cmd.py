@@ -105,6 +105,13 @@ def collect(
             help="Rays per side-view pixel side (1: one ray).",
         ),
     ] = SIDE_SUPERSAMPLE,
+    depth_bits: Annotated[
+        int,
+        typer.Option(
+            "--depth-bits",
+            help="Bits a stored side-view depth has: 8 (0.47 mm a level) or 16 (1.8 µm).",
+        ),
+    ] = 8,
     objects: Annotated[str | None, typer.Option("--objects", help=OBJECTS_HELP)] = None,
     agent: Annotated[
         Path | None,
@@ -132,7 +139,12 @@ def collect(
     with --agent, from a trained agent's own episodes over the goals of Λ_H."""
     from services.abstraction.collect import CollectOptions
     from services.abstraction.collect import collect as run_collect
+    from services.abstraction.dataset import checked_depth_bits
 
+    try:
+        checked_depth_bits(depth_bits)
+    except ValueError as exc:
+        raise _fail(str(exc)) from None
     if agent is None:
         if agent_policy is not None or envs is not None:
             raise _fail("--agent-policy and --envs are for collecting from an --agent")
@@ -143,6 +155,7 @@ def collect(
             CollectOptions.wrong_place_prob if wrong_place_prob is None else wrong_place_prob,
             yaw_noise_rad=yaw_noise,
             side_supersample=side_supersample,
+            depth_bits=depth_bits,
         )
 
         def run(on_pair: Callable[[Any, int], None]) -> dict:
@@ -162,6 +175,7 @@ def collect(
                 yaw_noise_rad=yaw_noise,
                 num_envs=envs or AgentCollectOptions.num_envs,
                 side_supersample=side_supersample,
+                depth_bits=depth_bits,
             )
         except ValueError as exc:
             raise _fail(str(exc)) from None
@@ -405,7 +419,7 @@ def learned_evaluation(abstraction: str, request: EvalRequest) -> tuple[dict[str
     the classifier (scored by the privileged one); writes privileged/ and learned/ reports
     and comparison.json, returns (comparison, markdown)."""
     from services.abstraction.classifier import LearnedAbstraction, load_classifier
-    from services.abstraction.dataset import side_supersample
+    from services.abstraction.dataset import depth_bits, side_supersample
     from services.actor.env import BlockEnv
     from services.actor.evaluate import markdown_table, results_json, summary, write_report
     from services.actor.learned_abstraction import LearnedAbstractionEnv, privileged_score
@@ -418,7 +432,9 @@ def learned_evaluation(abstraction: str, request: EvalRequest) -> tuple[dict[str
     model, cfg, graph, goals, device = evaluation_setup(request)
     seed, trials, num_envs = request.seed, request.trials, request.num_envs
     net, classifier_meta = load_classifier(Path(classifier_path), device, len(graph))
-    classifier = LearnedAbstraction(net, device, side_supersample(classifier_meta))
+    classifier = LearnedAbstraction(
+        net, device, side_supersample(classifier_meta), depth_bits(classifier_meta)
+    )
     privileged_envs = [BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(num_envs)]
     learned_envs = [
         LearnedAbstractionEnv(BlockEnv(graph, seed=seed + i, config=cfg.env), classifier)
