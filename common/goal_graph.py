@@ -284,6 +284,16 @@ class GoalGraph:
         mirrored = (tuple(layer[::-1] for layer in s) for s in self.structures)
         return np.array([self._index[s] for s in mirrored], dtype=np.int64)
 
+    @cached_property
+    def layer_table(self) -> np.ndarray:
+        """int64 (N, max_height): layer k of each structure as 1 + its index in the layer
+        alphabet, 0 above the structure's top (``c_c,_b_`` -> [3, 4, 0, 0, 0] in the base
+        alphabet ``c__, __c, c_c, _b_, _r_``)."""
+        table = np.zeros((len(self.structures), self.max_height), dtype=np.int64)
+        for i, s in enumerate(self.structures):
+            table[i, : len(s)] = [1 + self._order[name] for name in s]
+        return table
+
     def children(self, index: int) -> list[int]:
         """Structures reached by adding one block."""
         return list(self._children[index])

@@ -11,8 +11,11 @@ Trunk: three stages of (3x3 conv + ReLU, 3x3 stride-2 conv + ReLU) with ``width`
 2x and 4x channels (72 -> 36 -> 18 -> 9), then a 128-unit hidden layer over the
 flattened 9x9 map (positions matter: a left cube is not a right cube). With
 ``batch_norm`` every conv is followed by batch normalisation (the conv then has no bias)
-before its ReLU. Input: the stored side view (uint8, or uint16 for 16-bit data) over
-0..``IMAGE_MAX_M`` scaled to 0..1, so one network reads either.
+before its ReLU. With a ``layer_head`` of (H, K) a third, auxiliary head gives K-way logits
+for each of the H layers (``GoalGraph.layer_table``: the layer's type, or none above the
+top); it is trained on and never predicts, so structures that share a layer also share
+what is learned about reading it. Input: the stored side view (uint8, or uint16 for
+16-bit data) over 0..``IMAGE_MAX_M`` scaled to 0..1, so one network reads either.
 
 Checkpoints are a plain dict of tensors and JSON values (``save_classifier``), loaded with
 ``torch.load(weights_only=True)``.
@@ -50,13 +53,22 @@ KIND = "gspl-abstraction-classifier"
 class SideViewNet(nn.Module):
     """The CNN of the module docstring; ``forward`` gives (structure logits, flag logits)."""
 
-    def __init__(self, num_structures: int, width: int = 16, batch_norm: bool = False) -> None:
+    def __init__(
+        self,
+        num_structures: int,
+        width: int = 16,
+        batch_norm: bool = False,
+        layer_head: tuple[int, int] | None = None,
+    ) -> None:
         super().__init__()
         if num_structures < 1 or width < 1:
             raise ValueError(
                 f"num_structures and width must be >= 1, got {num_structures}, {width}"
             )
+        if layer_head is not None and (len(layer_head) != 2 or min(layer_head) < 1):
+            raise ValueError(f"layer_head must be (layers, classes) >= 1, got {layer_head}")
         self.num_structures, self.width, self.batch_norm = num_structures, width, batch_norm
+        self.layer_head = None if layer_head is None else (int(layer_head[0]), int(layer_head[1]))
         layers: list[nn.Module] = []
         channels = 1
         for out in (width, 2 * width, 4 * width):
@@ -70,10 +82,16 @@ class SideViewNet(nn.Module):
         )
         self.structure_head = nn.Linear(128, num_structures)
         self.flag_head = nn.Linear(128, 2)
+        if self.layer_head is not None:
+            self.layers_head = nn.Linear(128, self.layer_head[0] * self.layer_head[1])
 
-    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """(structure logits, flag logits), and (B, H, K) layer logits with a layer head."""
         h = self.trunk(images)
-        return self.structure_head(h), self.flag_head(h)
+        if self.layer_head is None:
+            return self.structure_head(h), self.flag_head(h)
+        layers = self.layers_head(h).view(-1, *self.layer_head)
+        return self.structure_head(h), self.flag_head(h), layers
 
 
 _LEVELS = {torch.uint8: 255.0, torch.uint16: 65535.0}
@@ -91,11 +109,20 @@ def to_input(images: torch.Tensor) -> torch.Tensor:
 
 
 def loss_fn(
-    logits: tuple[torch.Tensor, torch.Tensor], structures: torch.Tensor, flags: torch.Tensor
+    logits: tuple[torch.Tensor, ...],
+    structures: torch.Tensor,
+    flags: torch.Tensor,
+    layers: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Cross-entropy of the structure head plus that of the flag head."""
+    """Cross-entropy of the structure head plus that of the flag head, plus, with a layer
+    head, its cross-entropy averaged over the layers against ``layers`` (B, H)."""
     ce = nn.functional.cross_entropy
-    return ce(logits[0], structures) + ce(logits[1], flags)
+    loss = ce(logits[0], structures) + ce(logits[1], flags)
+    if len(logits) == 3:
+        if layers is None:
+            raise ValueError("a layer head needs layer targets")
+        loss = loss + ce(logits[2].flatten(0, 1), layers.flatten())
+    return loss
 
 
 @torch.no_grad()
@@ -111,7 +138,7 @@ def predict(
     structures, flags = [], []
     for start in range(0, len(images), batch):
         x = to_input(images[start : start + batch])
-        s, f = model(x if transform is None else transform(x))
+        s, f = model(x if transform is None else transform(x))[:2]
         structures.append(s.argmax(1).cpu())
         flags.append(f.argmax(1).cpu().bool())
     if not structures:
@@ -148,6 +175,7 @@ def save_classifier(path: Path, model: SideViewNet, meta: dict[str, Any]) -> Non
         "num_structures": model.num_structures,
         "width": model.width,
         "batch_norm": model.batch_norm,
+        "layer_head": None if model.layer_head is None else list(model.layer_head),
         "weights": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "meta": meta,
     }
@@ -168,10 +196,24 @@ def load_classifier(
     batch_norm = payload.get("batch_norm", False)  # absent before the option existed
     if not isinstance(batch_norm, bool):
         raise ValueError(f"{path}: batch_norm must be a bool, got {batch_norm!r}")
+    layer_head = payload.get("layer_head")  # absent before the option existed
+    if layer_head is not None and not (
+        isinstance(layer_head, list)
+        and len(layer_head) == 2
+        and all(type(n) is int for n in layer_head)
+    ):
+        raise ValueError(
+            f"{path}: layer_head must be null or [layers, classes], got {layer_head!r}"
+        )
     try:
-        model = SideViewNet(int(payload["num_structures"]), int(payload["width"]), batch_norm)
+        model = SideViewNet(
+            int(payload["num_structures"]),
+            int(payload["width"]),
+            batch_norm,
+            None if layer_head is None else (layer_head[0], layer_head[1]),
+        )
         model.load_state_dict(payload["weights"])
-    except (KeyError, TypeError, RuntimeError) as exc:
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise ValueError(f"{path}: the classifier's weights do not fit: {exc}") from None
     if num_structures is not None and model.num_structures != num_structures:
         raise ValueError(

@@ -11,7 +11,8 @@ Gaussian blur with sigma uniform in 0.5..1); below 1 the network also sees clean
 as it does at test time. With ``mirror`` a random half of each training batch is flipped
 left to right, its structures mapped by ``GoalGraph.mirror_table``: the side view and the
 abstraction are exactly symmetric about the platform's centre (y), so a flipped pair is
-the pair of the mirrored scene and every pair also teaches its mirror image. Held-out
+the pair of the mirrored scene and every pair also teaches its mirror image. With ``layer_head`` the
+network also learns each layer's type (``SideViewNet``'s auxiliary head). Held-out
 accuracy is measured on clean images after every epoch. With the ``cosine`` schedule the
 learning rate falls from ``lr`` to 0 over the run's batches (half a cosine, stepped per
 batch); ``constant`` keeps it.
@@ -57,6 +58,7 @@ class TrainOptions:
     mirror: bool = False  # flip half of each batch left to right, structures mirrored
     batch_norm: bool = False  # batch normalisation after every conv of the trunk
     train_fraction: float = 1.0  # of the scenes outside the held-out ones
+    layer_head: bool = False  # an auxiliary head learns each layer's type
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.width < 1 or not self.lr > 0:
@@ -165,7 +167,9 @@ def train_classifier(
     train, test = pairs.take(train_rows), pairs.take(test_rows)
     if not len(train):
         raise ValueError("no training pairs outside the held-out scenes")
-    model = SideViewNet(len(graph), options.width, options.batch_norm).to(device)
+    layer_head = (graph.max_height, len(graph.layers) + 1) if options.layer_head else None
+    model = SideViewNet(len(graph), options.width, options.batch_norm, layer_head).to(device)
+    layer_table = torch.from_numpy(graph.layer_table).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=options.lr)
     batches_per_epoch = -(-len(train) // options.batch_size)
     schedule = lr_schedule(optimizer, options.lr_schedule, options.epochs * batches_per_epoch)
@@ -191,7 +195,8 @@ def train_classifier(
             if options.augment:
                 x = augment_some(x, noise, options.augment_prob)
             logits = model(x)
-            loss = loss_fn(logits, targets, flags[rows])
+            layers = layer_table[targets] if options.layer_head else None
+            loss = loss_fn(logits, targets, flags[rows], layers)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

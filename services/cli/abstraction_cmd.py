@@ -274,6 +274,13 @@ def train(
         bool,
         typer.Option("--batch-norm/--no-batch-norm", help="Batch normalisation after every conv."),
     ] = False,
+    layer_head: Annotated[
+        bool,
+        typer.Option(
+            "--layer-head/--no-layer-head",
+            help="Also learn each layer's type with an auxiliary head (structures share it).",
+        ),
+    ] = False,
     held_out: Annotated[
         float, typer.Option("--held-out", min=0.0, max=0.9, help="Fraction of scenes held out.")
     ] = 0.1,
@@ -317,6 +324,7 @@ def train(
             lr_schedule=cast(LrSchedule, lr_schedule),
             mirror=mirror,
             batch_norm=batch_norm,
+            layer_head=layer_head,
             train_fraction=train_fraction,
         )
         pairs, manifest, graph = load_pairs(data)
