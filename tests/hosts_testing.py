@@ -2,8 +2,9 @@
 pairs, with links that can be cut (a partition). Latency and loss come from
 ``latency_proxy`` instead of ``tc netem``, which many kernels (this one) lack.
 
-The test process stays in the root namespace, which plays the router's host: host ``i``
-is namespace ``<prefix><i>`` at 10.213.<i+1>.2, reaching the root at 10.213.<i+1>.1.
+The test process stays in the root namespace, which plays the router's host: each host is
+a namespace at 10.213.<k>.2, reaching the root at 10.213.<k>.1, where k is a subnet no
+link of this machine holds yet (links left by a killed run, or another run's, keep theirs).
 Needs root and ``ip``; ``available()`` says whether this machine can make them.
 """
 
@@ -12,6 +13,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -80,15 +82,28 @@ def in_host(host: Host, url: str, name: str) -> float:
     return float(json.loads(out.stdout))
 
 
+def free_subnets(count: int) -> list[int]:
+    """The ``count`` lowest k in 1..254 with no address of 10.213.k.0/24 on this machine's
+    links."""
+    out = subprocess.run(
+        ["ip", "-o", "-4", "addr", "show"], check=True, capture_output=True, text=True
+    ).stdout
+    used = {int(m) for m in re.findall(r"inet 10\.213\.(\d+)\.", out)}
+    free = [k for k in range(1, 255) if k not in used][:count]
+    if len(free) < count:
+        raise RuntimeError(f"fewer than {count} free subnets in 10.213.0.0/16")
+    return free
+
+
 @contextmanager
 def simulated_hosts(count: int) -> Iterator[list[Host]]:
     """``count`` hosts, removed (namespaces and links) on exit."""
     tag = uuid.uuid4().hex[:5]
     hosts: list[Host] = []
     try:
-        for i in range(count):
+        for i, k in enumerate(free_subnets(count)):
             netns, root_link = f"gspl{tag}h{i}", f"gs{tag}r{i}"
-            subnet = f"10.213.{i + 1}"
+            subnet = f"10.213.{k}"
             _ip("netns", "add", netns)
             hosts.append(Host(netns, f"{subnet}.2", f"{subnet}.1", root_link))
             _ip("link", "add", root_link, "type", "veth", "peer", "name", f"gs{tag}p{i}")

@@ -14,7 +14,10 @@ The measured rates are printed as one JSON line (run with ``-s`` to see it).
 from __future__ import annotations
 
 import json
+import socket
 import statistics
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -223,3 +226,16 @@ def test_training_survives_latency_a_partition_and_a_router_restart(tmp_path: Pa
         link.close()
     text = "".join(p.text() for p in procs.values())
     assert "Traceback" not in text, logs()
+
+
+def test_simulated_hosts_leave_a_stale_runs_subnet_alone() -> None:
+    connect = "import socket, sys; socket.create_connection((sys.argv[1], int(sys.argv[2])), 2)"
+    with ht.simulated_hosts(1) as (stale,):  # as a killed run leaves it: still holding 10.213.k
+        taken = int(stale.address.split(".")[2])
+        with ht.simulated_hosts(2) as hosts, socket.create_server(("0.0.0.0", 0)) as server:
+            port = str(server.getsockname()[1])
+            subnets = [int(h.address.split(".")[2]) for h in hosts]
+            assert taken not in subnets and len(set(subnets)) == 2
+            for host in hosts:  # each reaches this (the root) host over its own link
+                argv = host.command([sys.executable, "-c", connect, host.gateway, port])
+                assert subprocess.run(argv, capture_output=True, timeout=30).returncode == 0
