@@ -86,7 +86,7 @@ class PairSink:
         """Store one frame of ``scene``."""
         if self.full:
             raise RuntimeError(f"all {self.pairs} pairs are stored")
-        self.writer.add(frame.image, frame.state, scene, frame.margin_m)
+        self.writer.add(frame.image, frame.state, scene, frame.margin_m, frame.margin_rule)
         self.stored += 1
         if self.on_pair is not None:
             self.on_pair(frame, scene)

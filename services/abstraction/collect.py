@@ -62,18 +62,20 @@ class CollectOptions:
 
 @dataclass(frozen=True)
 class Frame:
-    """One recorded pair: the side view in metres, the privileged state and how far (m) its
-    reading sits from a rule's boundary (``Reading.margin_m``)."""
+    """One recorded pair: the side view in metres, the privileged state, how far (m) its
+    reading sits from a rule's boundary (``Reading.margin_m``) and which rule that is."""
 
     image: np.ndarray
     state: AbstractState
     margin_m: float
+    margin_rule: str = ""
 
 
 def read_frame(env: BlockEnv, supersample: int) -> Frame:
     """The current scene's side view (``supersample`` rays per pixel side) and reading."""
     reading = env.reading()
-    return Frame(env.side_view(supersample), reading.state, reading.margin_m)
+    image = env.side_view(supersample)
+    return Frame(image, reading.state, reading.margin_m, reading.margin_rule)
 
 
 def _moved(pixel: tuple[int, int], rng: np.random.Generator, reach: int) -> tuple[int, int]:
@@ -166,7 +168,7 @@ def collect(
         while stored < pairs:
             goal = goals[int(rng.integers(len(goals)))]
             for frame in scene_frames(env, goal, rng, options):
-                writer.add(frame.image, frame.state, scene, frame.margin_m)
+                writer.add(frame.image, frame.state, scene, frame.margin_m, frame.margin_rule)
                 stored += 1
                 if on_pair is not None:
                     on_pair(frame, scene)

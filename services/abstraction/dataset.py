@@ -1,7 +1,7 @@
 """Pairs of (side-view depth image, abstract state) on disk: chunked ``.npz`` files and a manifest.
 
 A data folder holds ``manifest.json`` and chunks ``pairs-00000.npz``, ... Each chunk is a
-numpy archive (written with ``savez_compressed``, read with ``allow_pickle=False``) of five
+numpy archive (written with ``savez_compressed``, read with ``allow_pickle=False``) of six
 arrays with one row per pair:
 
 - ``images``: uint8 (n, 72, 72), the side view quantised over 0..``IMAGE_MAX_M`` metres
@@ -11,9 +11,12 @@ arrays with one row per pair:
 - ``scenes``: int32 (n,), the scene (one scripted build or agent episode) the pair comes from
 - ``margins``: float32 (n,), the reading's distance in metres from a rule's boundary
   (``Reading.margin_m``; inf when no test ran)
+- ``rules``: int8 (n,), the rule that margin comes from, an index into
+  ``services.actor.abstraction.RULES`` (``Reading.margin_rule``; -1 when no test ran)
 
 Format 1 folders, written before margins were recorded, have the first four; they load
-with every margin NaN (unknown).
+with every margin NaN (unknown). Format 1 and 2 folders, written before rules were
+recorded, load with every rule -1.
 
 The manifest records the counts, the graph (novel objects and number of structures), the
 image size, dtype and range, and the collection's settings (``depth_bits`` absent: 8).
@@ -37,10 +40,11 @@ import numpy as np
 from common.atomic_file import atomic_write
 from common.episode import quantize
 from common.goal_graph import AbstractState, GoalGraph, novel_graph
+from services.actor.abstraction import RULES
 from services.actor.heightmap import SIDE_FAR, SIDE_SIZE, checked_supersample
 
-FORMAT = 2
-READABLE_FORMATS = (1, 2)
+FORMAT = 3
+READABLE_FORMATS = (1, 2, 3)
 KIND = "gspl-abstraction-pairs"
 MANIFEST = "manifest.json"
 IMAGE_SIZE = SIDE_SIZE
@@ -55,8 +59,13 @@ _FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "flags": (np.dtype(np.bool_), ()),
     "scenes": (np.dtype(np.int32), ()),
     "margins": (np.dtype(np.float32), ()),
+    "rules": (np.dtype(np.int8), ()),
 }
-_FORMAT1_FIELDS = tuple(name for name in _FIELDS if name != "margins")
+_FIELDS_OF_FORMAT = {
+    1: ("images", "structures", "flags", "scenes"),
+    2: ("images", "structures", "flags", "scenes", "margins"),
+    3: tuple(_FIELDS),
+}
 
 
 def checked_depth_bits(bits: object) -> int:
@@ -97,6 +106,7 @@ class Pairs:
     flags: np.ndarray
     scenes: np.ndarray
     margins: np.ndarray
+    rules: np.ndarray
 
     def __len__(self) -> int:
         return len(self.structures)
@@ -163,8 +173,9 @@ def read_chunk(
     path: Path, rows: int, num_structures: int, data_format: int = FORMAT, bits: int = 8
 ) -> Pairs:
     """One chunk of ``rows`` pairs over a graph of ``num_structures`` structures, its images
-    of ``bits`` depth bits, checked (``data_format`` 1: no margins, read as NaN)."""
-    fields = tuple(_FIELDS) if data_format >= 2 else _FORMAT1_FIELDS
+    of ``bits`` depth bits, checked (``data_format`` 1: no margins, read as NaN; 1 and 2:
+    no rules, read as -1)."""
+    fields = _FIELDS_OF_FORMAT[data_format]
     try:
         with zipfile.ZipFile(path) as zf:
             members = sorted(zf.namelist())
@@ -178,6 +189,7 @@ def read_chunk(
     with np.load(path, allow_pickle=False) as npz:
         arrays = {name: npz[name] for name in fields}
     arrays.setdefault("margins", np.full(rows, np.nan, np.float32))
+    arrays.setdefault("rules", np.full(rows, -1, np.int8))
     pairs = Pairs(**arrays)
     if rows and not (pairs.structures.min() >= 0 and pairs.structures.max() < num_structures):
         raise DataError(f"{path}: structures outside 0..{num_structures - 1}")
@@ -185,6 +197,8 @@ def read_chunk(
         raise DataError(f"{path}: negative scene ids")
     if data_format >= 2 and rows and not (pairs.margins >= 0).all():
         raise DataError(f"{path}: margins must be >= 0")
+    if rows and not (pairs.rules.min() >= -1 and pairs.rules.max() < len(RULES)):
+        raise DataError(f"{path}: rules outside -1..{len(RULES) - 1}")
     return pairs
 
 
@@ -290,14 +304,23 @@ class ChunkWriter:
         self.folder.mkdir(parents=True, exist_ok=True)
         self.manifest = new_manifest(graph, settings)
         self.bits = depth_bits(settings)
-        self._rows: list[tuple[np.ndarray, AbstractState, int, float]] = []
+        self._rows: list[tuple[np.ndarray, AbstractState, int, float, int]] = []
         self._scenes: set[int] = set()
 
-    def add(self, image_m: np.ndarray, state: AbstractState, scene: int, margin_m: float) -> None:
+    def add(
+        self,
+        image_m: np.ndarray,
+        state: AbstractState,
+        scene: int,
+        margin_m: float,
+        margin_rule: str = "",
+    ) -> None:
         """One pair: a side view in metres (quantised here to the settings' depth bits), its
-        state, scene id and the reading's margin from a rule boundary in metres."""
+        state, scene id, the reading's margin from a rule boundary in metres and that
+        rule (one of ``RULES``, "" when no test ran)."""
         image = quantize(image_m, IMAGE_MAX_M, DEPTH_BITS[self.bits].type)
-        self._rows.append((image, state, scene, margin_m))
+        rule = RULES.index(margin_rule) if margin_rule else -1
+        self._rows.append((image, state, scene, margin_m, rule))
         self._scenes.add(scene)
         if len(self._rows) >= self.chunk:
             self.flush()
@@ -313,6 +336,7 @@ class ChunkWriter:
             np.array([r[1].flag for r in self._rows], dtype=np.bool_),
             np.array([r[2] for r in self._rows], dtype=np.int32),
             np.array([r[3] for r in self._rows], dtype=np.float32),
+            np.array([r[4] for r in self._rows], dtype=np.int8),
         )
         m = self.manifest
         name = f"pairs-{len(m['chunks']):05d}.npz"

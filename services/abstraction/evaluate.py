@@ -1,5 +1,6 @@
 """Accuracy of a side-view classifier: overall, per height, per structure, by the reading's
-distance from a rule's boundary, and the confusions.
+distance from a rule's boundary and by the rule that distance comes from, and the
+confusions.
 
 A pair is right when the predicted structure and flag are both the privileged ones.
 On the data a classifier was trained on (same manifest fingerprint) only the held-out
@@ -24,10 +25,13 @@ from common.goal_graph import GoalGraph
 from services.abstraction.classifier import SideViewNet, predict
 from services.abstraction.dataset import Pairs, depth_bits, side_supersample
 from services.abstraction.train import held_out_mask, trained_on
+from services.actor.abstraction import RULES
 
 TOP_CONFUSIONS = 10
 MARGIN_EDGES_MM = (0.5, 1.0, 2.0, 5.0)
 """Bins of ``per_margin``: 0-0.5, 0.5-1, 1-2, 2-5 and 5+ mm from a rule's boundary."""
+NEAR_MM = 2.0
+"""``per_rule`` also scores the pairs within this distance of their rule's boundary."""
 
 
 def evaluation_pairs(
@@ -73,6 +77,17 @@ def margin_report(right: np.ndarray, pairs: Pairs) -> dict[str, Any]:
     return {"per_margin": bins, "margin_at_least": at_least}
 
 
+def rule_report(right: np.ndarray, pairs: Pairs) -> dict[str, Any]:
+    """Accuracy by the rule whose boundary each reading is nearest (``Pairs.rules``), over
+    all its pairs and (``near``) those within ``NEAR_MM``; empty for data without rules."""
+    near = pairs.margins * 1000.0 < NEAR_MM
+    return {
+        rule: {**_rate(right[rows]), "near": _rate(right[rows & near])}
+        for i, rule in enumerate(RULES)
+        if (rows := pairs.rules == i).any()
+    }
+
+
 def accuracy_report(
     graph: GoalGraph, pairs: Pairs, structures: np.ndarray, flags: np.ndarray
 ) -> dict[str, Any]:
@@ -96,6 +111,7 @@ def accuracy_report(
             for s in np.unique(pairs.structures)
         },
         **margin_report(right, pairs),
+        "per_rule": rule_report(right, pairs),
         "confusions": [
             {"true": t, "predicted": p, "count": n}
             for (t, p), n in confusions.most_common(TOP_CONFUSIONS)

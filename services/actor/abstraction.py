@@ -56,7 +56,8 @@ test counts as the sideways shift that would cross it (pair distance x angle dif
 A flagged layer counts only the test that failed (the tests that passed in it would flag
 it too), and a block's layer counts up to the layer above the one where reading stopped.
 A reading within a millimetre or two of a boundary can flip with a nudge that a 2.5 mm
-side-view pixel barely shows.
+side-view pixel barely shows. ``Reading.margin_rule`` names the test that margin comes
+from, one of ``RULES``.
 """
 
 from __future__ import annotations
@@ -76,6 +77,18 @@ STACK_TOL = 0.25 * B  # a cube above a pair: within this of a cube below
 CENTRE_TOL = 0.5 * B  # brick/roof to the footprint; single cube away from a brick's centre
 PAIR_DISTANCE = (1.1 * B, 2.25 * B)  # exclusive bounds
 PAIR_ANGLE_MAX = 0.4  # rad, exclusive
+RULES = (
+    "platform edge",  # the xy box against the platform, shrunk by 7.5 mm or not
+    "layer",  # a block's height between two layers
+    "over a pair",  # a block above a pair within 7.5 mm of a block below
+    "off a centre",  # a single block above a single block at least 15 mm off its centre
+    "side",  # a single block's side (left or right) of the footprint
+    "pair spacing",  # two blocks 33..67.5 mm apart
+    "pair angle",  # a pair's offset within 0.4 rad of y
+    "footprint",  # a brick or roof within 15 mm of the footprint
+)
+"""The tests a margin can come from (``Reading.margin_rule``); data sets store an index
+into this tuple, so names are only ever appended."""
 
 
 @dataclass(frozen=True)
@@ -86,6 +99,7 @@ class Reading:
     layers: tuple[str, ...]
     reason: str = ""
     margin_m: float = math.inf  # see the module docstring; inf when no test ran
+    margin_rule: str = ""  # the test of margin_m, one of RULES; "" when no test ran
 
 
 @dataclass(frozen=True)
@@ -170,16 +184,16 @@ def _classify(
     below: list[g.BlockPose],
     frame: _Frame,
     alphabet: _Alphabet,
-    near: list[float],
+    near: list[tuple[float, str]],
 ) -> tuple[str | None, str, _Frame]:
     """(layer name, '', footprint) or (None, why the layer is flagged, footprint). Appends
-    to ``near`` the distance of each tested length from its threshold when the layer is
-    read, and only the failed test's when it is flagged (the flagged state is the same
-    whichever test fails, so the tests that passed do not decide it)."""
-    passed: list[float] = []
+    to ``near`` (the distance of each tested length from its threshold, the test's name)
+    when the layer is read, and only the failed test's when it is flagged (the flagged
+    state is the same whichever test fails, so the tests that passed do not decide it)."""
+    passed: list[tuple[float, str]] = []
 
-    def holds(ok: bool, distance: float) -> bool:
-        (passed if ok else near).append(distance)
+    def holds(ok: bool, distance: float, rule: str) -> bool:
+        (passed if ok else near).append((distance, rule))
         return ok
 
     kinds = sorted({b.kind for b in blocks})
@@ -194,29 +208,30 @@ def _classify(
         if len(blocks) == 1:
             if len(below_xy) == 2:
                 gap = min(_dist(xy[0], s) for s in below_xy)
-                if not holds(gap <= STACK_TOL, abs(gap - STACK_TOL)):
+                if not holds(gap <= STACK_TOL, abs(gap - STACK_TOL), "over a pair"):
                     return None, f"{kind} {gap * 1000:.1f} mm from the pair below (max 7.5)", frame
             elif len(below_xy) == 1:
                 off = _dist(xy[0], below_xy[0])
-                if not holds(off >= CENTRE_TOL, abs(off - CENTRE_TOL)):
+                if not holds(off >= CENTRE_TOL, abs(off - CENTRE_TOL), "off a centre"):
                     why = f"{kind} {off * 1000:.1f} mm from the centre of the block below (min 15)"
                     return None, why, frame
             along = float(np.dot(xy[0] - frame.xy, frame.y_axis))
-            passed.append(abs(along))
+            passed.append((abs(along), "side"))
             side = "left" if along < 0 else "right"
         else:
             offset = xy[1] - xy[0]
             dist = float(np.linalg.norm(offset))
             apart = min(abs(dist - PAIR_DISTANCE[0]), abs(dist - PAIR_DISTANCE[1]))
-            if not holds(PAIR_DISTANCE[0] < dist < PAIR_DISTANCE[1], apart):
+            if not holds(PAIR_DISTANCE[0] < dist < PAIR_DISTANCE[1], apart, "pair spacing"):
                 return None, f"two {kind}s {dist * 1000:.1f} mm apart (needs 33..67.5)", frame
             angle = pair_angle(offset)
-            if not holds(abs(angle) < PAIR_ANGLE_MAX, dist * abs(abs(angle) - PAIR_ANGLE_MAX)):
+            turn = dist * abs(abs(angle) - PAIR_ANGLE_MAX)
+            if not holds(abs(angle) < PAIR_ANGLE_MAX, turn, "pair angle"):
                 return None, f"two {kind}s at {abs(angle):.2f} rad to y (max 0.4)", frame
             if len(below_xy) == 2:
                 for p in xy:
                     gap = min(_dist(p, s) for s in below_xy)
-                    if not holds(gap <= STACK_TOL, abs(gap - STACK_TOL)):
+                    if not holds(gap <= STACK_TOL, abs(gap - STACK_TOL), "over a pair"):
                         why = f"{kind} {gap * 1000:.1f} mm from the pair below (max 7.5)"
                         return None, why, frame
             if k == 0:
@@ -229,7 +244,7 @@ def _classify(
             frame = _Frame(xy[0], block_yaw(blocks[0]))
         else:
             off = _dist(xy[0], frame.xy)
-            if not holds(off <= CENTRE_TOL, abs(off - CENTRE_TOL)):
+            if not holds(off <= CENTRE_TOL, abs(off - CENTRE_TOL), "footprint"):
                 return None, f"{kind} {off * 1000:.1f} mm from the footprint (max 15)", frame
         side = "centre"
     name = alphabet.names.get((kind, side))
@@ -244,14 +259,14 @@ def read_structure(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> Reading:
     limit = graph.max_height
     layers: dict[int, list[g.BlockPose]] = {}
     edge: list[g.BlockPose] = []
-    near: list[float] = []
+    near: list[tuple[float, str]] = []
     levels: list[tuple[int, float]] = []  # (layer, distance from its layer's boundary)
     for pose in poses:
         touch, inside = _platform_slacks(pose)
-        near.append(_all_margin(touch))
+        near.append((_all_margin(touch), "platform edge"))
         if min(touch) <= 0:
             continue
-        near.append(_all_margin(inside))
+        near.append((_all_margin(inside), "platform edge"))
         if min(inside) < 0:
             edge.append(pose)
             continue
@@ -289,9 +304,10 @@ def read_structure(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> Reading:
         more = f" and {len(edge) - 1} more" if len(edge) > 1 else ""
         reasons.append(f"{edge[0].kind}{more} over the platform edge")
     # a block's layer decides the reading up to the layer above the one that stopped it
-    near.extend(m for k, m in levels if k <= len(names) + 1)
+    near.extend((m, "layer") for k, m in levels if k <= len(names) + 1)
     state = AbstractState(graph.index(tuple(names)), bool(reasons))
-    return Reading(state, tuple(names), "; ".join(reasons), min(near, default=math.inf))
+    margin, rule = min(near, key=lambda m: m[0], default=(math.inf, ""))
+    return Reading(state, tuple(names), "; ".join(reasons), margin, rule)
 
 
 def abstract_state(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> AbstractState:

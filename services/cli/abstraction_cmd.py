@@ -388,7 +388,7 @@ def evaluate(
     writes STEM.json and STEM.png."""
     from services.abstraction.classifier import load_classifier
     from services.abstraction.dataset import DataError, load_pairs
-    from services.abstraction.evaluate import evaluate_classifier, write_report
+    from services.abstraction.evaluate import NEAR_MM, evaluate_classifier, write_report
 
     dev = _torch(device, threads)
     try:
@@ -416,6 +416,12 @@ def evaluate(
     for label, r in report["per_margin"].items():
         if r["pairs"]:
             typer.echo(f"  {label} from a rule's boundary: {r['accuracy']:.2%} of {r['pairs']}")
+    for rule, r in report["per_rule"].items():
+        near = r["near"]
+        close = ""
+        if near["pairs"]:
+            close = f", {near['accuracy']:.2%} of {near['pairs']} within {NEAR_MM:g} mm"
+        typer.echo(f"  nearest rule {rule}: {r['accuracy']:.2%} of {r['pairs']}{close}")
     for c in report["confusions"][:5]:
         typer.echo(f"  {c['true']} -> {c['predicted']}: {c['count']}")
     typer.echo(f"wrote {json_path} and {png_path}")
