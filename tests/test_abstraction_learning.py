@@ -26,7 +26,7 @@ from services.abstraction.dataset import (
     read_chunk,
     write_chunk,
 )
-from services.abstraction.evaluate import margin_report
+from services.abstraction.evaluate import margin_report, rule_report
 from services.abstraction.train import (
     TrainOptions,
     held_out_mask,
@@ -35,7 +35,7 @@ from services.abstraction.train import (
     train_classifier,
 )
 from services.actor import geometry as g
-from services.actor.abstraction import touches_platform
+from services.actor.abstraction import RULES, touches_platform
 from services.actor.env import BlockEnv
 from services.actor.episode_loop import PolicyInput
 from services.actor.evaluate import evaluate
@@ -97,14 +97,14 @@ def test_reset_yaw_noise_is_bounded_and_off_by_default() -> None:
 
 
 def test_collect_writes_chunks_that_load_back_as_recorded(tmp_path: Path) -> None:
-    seen: list[tuple[np.ndarray, AbstractState, int, float]] = []
+    seen: list[tuple[np.ndarray, AbstractState, int, float, str]] = []
     manifest = collect(
         tmp_path / "d",
         GRAPH,
         40,
         CollectOptions(max_height=2, seed=3),
         chunk=16,
-        on_pair=lambda f, scene: seen.append((f.image, f.state, scene, f.margin_m)),
+        on_pair=lambda f, scene: seen.append((f.image, f.state, scene, f.margin_m, f.margin_rule)),
     )
     assert manifest["pairs"] == 40 and [c["pairs"] for c in manifest["chunks"]] == [16, 16, 8]
     pairs, on_disk, graph = load_pairs(tmp_path / "d")
@@ -115,7 +115,9 @@ def test_collect_writes_chunks_that_load_back_as_recorded(tmp_path: Path) -> Non
     assert [AbstractState(int(s), bool(f)) for s, f in stored] == [s[1] for s in seen]
     assert pairs.scenes.tolist() == [s[2] for s in seen]
     assert np.array_equal(pairs.margins, np.array([s[3] for s in seen], np.float32))
-    assert manifest["format"] == 2 and (pairs.margins > 0).all()
+    assert [RULES[r] if r >= 0 else "" for r in pairs.rules] == [s[4] for s in seen]
+    assert manifest["format"] == 3 and (pairs.margins > 0).all()
+    assert np.array_equal(pairs.rules == -1, np.isinf(pairs.margins))  # -1: no test ran
     with pytest.raises(FileExistsError):
         collect(tmp_path / "d", GRAPH, 5, CollectOptions())
 
@@ -131,6 +133,7 @@ def _pairs(n: int) -> Pairs:
         rng.random(n) < 0.2,
         np.arange(n, dtype=np.int32) // 3,
         rng.uniform(0.0, 0.01, n).astype(np.float32),
+        rng.integers(-1, len(RULES), n).astype(np.int8),
     )
 
 
@@ -138,24 +141,31 @@ def test_chunk_round_trip(tmp_path: Path) -> None:
     pairs = _pairs(7)
     write_chunk(tmp_path / "pairs-00000.npz", pairs)
     back = read_chunk(tmp_path / "pairs-00000.npz", 7, len(GRAPH))
-    for name in ("images", "structures", "flags", "scenes", "margins"):
+    for name in ("images", "structures", "flags", "scenes", "margins", "rules"):
         assert np.array_equal(getattr(back, name), getattr(pairs, name))
         assert getattr(back, name).dtype == getattr(pairs, name).dtype
 
 
-def test_a_format_1_folder_loads_with_unknown_margins(tmp_path: Path) -> None:
+def test_format_1_and_2_folders_load_with_unknown_margins_and_rules(tmp_path: Path) -> None:
     collect(tmp_path, GRAPH, 6, CollectOptions(max_height=1))
     manifest = json.loads((tmp_path / MANIFEST).read_text())
     path = tmp_path / manifest["chunks"][0]["file"]
     with np.load(path) as npz:
-        old = {n: npz[n] for n in ("images", "structures", "flags", "scenes")}
-    np.savez_compressed(path, **old)
-    with pytest.raises(DataError, match="holds"):
-        load_pairs(tmp_path)  # format 2 needs its margins
-    (tmp_path / MANIFEST).write_text(json.dumps({**manifest, "format": 1}))
-    pairs, _, _ = load_pairs(tmp_path)
-    assert len(pairs) == 6 and np.isnan(pairs.margins).all()
-    assert np.array_equal(pairs.images, old["images"])
+        now = {n: npz[n] for n in npz.files}
+    for data_format, names in ((2, ("margins",)), (1, ())):
+        old = {n: now[n] for n in ("images", "structures", "flags", "scenes", *names)}
+        np.savez_compressed(path, **old)
+        (tmp_path / MANIFEST).write_text(json.dumps({**manifest, "format": data_format + 1}))
+        with pytest.raises(DataError, match="holds"):
+            load_pairs(tmp_path)  # the next format needs its next field
+        (tmp_path / MANIFEST).write_text(json.dumps({**manifest, "format": data_format}))
+        pairs, _, _ = load_pairs(tmp_path)
+        assert len(pairs) == 6 and (pairs.rules == -1).all()
+        assert np.array_equal(pairs.images, now["images"])
+        if data_format == 2:
+            assert np.array_equal(pairs.margins, now["margins"])
+        else:
+            assert np.isnan(pairs.margins).all()
 
 
 @pytest.mark.parametrize(
@@ -168,10 +178,12 @@ def test_a_format_1_folder_loads_with_unknown_margins(tmp_path: Path) -> None:
         ("scenes", np.array([None] * 7, dtype=object), "scenes is object"),
         ("structures", np.full(7, 999, np.int16), "structures outside"),
         ("margins", np.full(7, np.nan, np.float32), "margins must be >= 0"),
+        ("rules", np.full(7, len(RULES), np.int8), "rules outside -1..7"),
+        ("rules", np.zeros(7, np.int16), "rules is int16"),
     ],
 )
 def test_a_tampered_chunk_is_refused(tmp_path: Path, field: str, bad: np.ndarray, message: str):
-    names = ("images", "structures", "flags", "scenes", "margins")
+    names = ("images", "structures", "flags", "scenes", "margins", "rules")
     arrays = {n: getattr(_pairs(7), n) for n in names}
     arrays[field] = bad
     path = tmp_path / "pairs-00000.npz"
@@ -191,7 +203,7 @@ def test_a_bad_manifest_is_refused(tmp_path: Path) -> None:
         "side-view rays": ({"side_supersample": 0}, "side_supersample must be an integer"),
         "side-view rays, too many": ({"side_supersample": 10**5}, "in 1..16, got 100000"),
         "side-view rays, not an integer": ({"side_supersample": "4"}, "got '4'"),
-        "format": ({"format": True}, "manifest of format 1 or 2"),
+        "format": ({"format": True}, "manifest of format 1 or 2 or 3"),
     }
     for edit, match in edits.values():
         (tmp_path / MANIFEST).write_text(json.dumps({**good, **edit}))
@@ -220,8 +232,16 @@ def test_accuracy_is_reported_by_distance_from_a_rule_boundary() -> None:
     ]
     assert report["margin_at_least"]["1 mm"] == {"pairs": 4, "accuracy": 0.75}
     assert report["margin_at_least"]["2 mm"] == {"pairs": 3, "accuracy": 1.0}
+    pairs.rules[:] = [RULES.index("side"), RULES.index("layer"), RULES.index("side"), -1, 1, 1]
+    by_rule = rule_report(right, pairs)
+    assert by_rule == {
+        "layer": {"pairs": 3, "accuracy": 1.0, "near": {"pairs": 1, "accuracy": 1.0}},
+        "side": {"pairs": 2, "accuracy": 0.0, "near": {"pairs": 2, "accuracy": 0.0}},
+    }
     pairs.margins[:] = np.nan  # format-1 data
     assert margin_report(right, pairs) == {"per_margin": {}, "margin_at_least": {}}
+    pairs.rules[:] = -1  # format-1 or 2 data
+    assert rule_report(right, pairs) == {}
 
 
 # --- augmentation ------------------------------------------------------------------------------

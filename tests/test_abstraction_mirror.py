@@ -55,6 +55,7 @@ def test_a_mirrored_scene_shows_the_flipped_side_view_and_reads_the_mirrored_sta
                 expected = graph.mirror_table[frame.state.structure]
                 assert (reading.state.structure, reading.state.flag) == (expected, frame.state.flag)
                 assert reading.margin_m == pytest.approx(frame.margin_m, abs=1e-9)
+                assert reading.margin_rule == frame.margin_rule
                 frames, changed = frames + 1, changed + int(expected != frame.state.structure)
     assert frames > 50 and changed > 5  # left and right single blocks were among them
 

@@ -9,6 +9,7 @@ import pytest
 from common.goal_graph import AbstractState, GoalGraph, default_graph
 from services.actor import geometry as g
 from services.actor.abstraction import (
+    RULES,
     abstract_state,
     block_yaw,
     on_platform,
@@ -276,28 +277,34 @@ def test_progress_counts_the_clean_prefix() -> None:
 
 
 @pytest.mark.parametrize(
-    ("blocks", "flag", "margin_mm"),
+    ("blocks", "flag", "margin_mm", "rule"),
     [
         # a pair 45 mm apart: its distance test, 12 mm above the 33 mm bound, is the closest
-        (pair(), False, 12.0),
-        (pair(dist=0.040), False, 7.0),
+        (pair(), False, 12.0, "pair spacing"),
+        (pair(dist=0.040), False, 7.0, "pair spacing"),
         # a cube 7 or 8 mm from the left cube below: half a millimetre from the 7.5 mm bound
-        ([*pair(), on("cube", -D + 0.007, layer=1)], False, 0.5),
-        ([*pair(), on("cube", -D + 0.008, layer=1)], True, 0.5),
+        ([*pair(), on("cube", -D + 0.007, layer=1)], False, 0.5, "over a pair"),
+        ([*pair(), on("cube", -D + 0.008, layer=1)], True, 0.5, "over a pair"),
         # a brick whose box ends 1 mm past the platform's front edge: over the edge
-        ([on("brick", dx=-(g.PLATFORM_HALF[0] - 0.015) - 0.001)], True, 1.0),
+        ([on("brick", dx=-(g.PLATFORM_HALF[0] - 0.015) - 0.001)], True, 1.0, "platform edge"),
         # a pair at 0.7 rad: only the failed angle test counts, not the distance test that
         # passed by 0.5 mm (a pair under 33 mm apart would be flagged the same)
-        (pair(angle=0.7, dist=0.0335), True, 0.0335 * 0.3 * 1000),
+        (pair(angle=0.7, dist=0.0335), True, 0.0335 * 0.3 * 1000, "pair angle"),
         # a brick raised to 0.45 of a layer: 1.5 mm below layer 1's boundary
-        ([g.block_pose("brick", XC, YC, TOP + 0.015 + 0.45 * g.LAYER_HEIGHT)], False, 1.5),
+        ([g.block_pose("brick", XC, YC, TOP + 0.015 + 0.45 * g.LAYER_HEIGHT)], False, 1.5, "layer"),
         # a single cube 2 mm left of the centre line: 2 mm from reading as right
-        ([on("cube", -0.002)], False, 2.0),
+        ([on("cube", -0.002)], False, 2.0, "side"),
+        # a cube on a brick 16 mm off its centre: 1 mm from the 15 mm minimum
+        ([on("brick"), on("cube", 0.016, layer=1)], False, 1.0, "off a centre"),
+        # a roof on a brick 14 mm off the footprint: 1 mm inside the 15 mm maximum
+        ([on("brick"), on("roof", 0.014, layer=1)], False, 1.0, "footprint"),
     ],
 )
 def test_the_reading_records_its_distance_from_the_nearest_rule_boundary(
-    blocks: list, flag: bool, margin_mm: float
+    blocks: list, flag: bool, margin_mm: float, rule: str
 ) -> None:
     reading = read_structure(G, blocks)
     assert reading.state.flag is flag
     assert reading.margin_m * 1000 == pytest.approx(margin_mm, abs=1e-6)
+    assert reading.margin_rule == rule and rule in RULES
+    assert read_structure(G, []).margin_rule == ""  # no test ran
