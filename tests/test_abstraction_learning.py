@@ -178,7 +178,7 @@ def test_format_1_and_2_folders_load_with_unknown_margins_and_rules(tmp_path: Pa
         ("scenes", np.array([None] * 7, dtype=object), "scenes is object"),
         ("structures", np.full(7, 999, np.int16), "structures outside"),
         ("margins", np.full(7, np.nan, np.float32), "margins must be >= 0"),
-        ("rules", np.full(7, len(RULES), np.int8), "rules outside -1..7"),
+        ("rules", np.full(7, len(RULES), np.int8), f"rules outside -1..{len(RULES) - 1}"),
         ("rules", np.zeros(7, np.int16), "rules is int16"),
     ],
 )
@@ -232,7 +232,8 @@ def test_accuracy_is_reported_by_distance_from_a_rule_boundary() -> None:
     ]
     assert report["margin_at_least"]["1 mm"] == {"pairs": 4, "accuracy": 0.75}
     assert report["margin_at_least"]["2 mm"] == {"pairs": 3, "accuracy": 1.0}
-    pairs.rules[:] = [RULES.index("side"), RULES.index("layer"), RULES.index("side"), -1, 1, 1]
+    side, layer = RULES.index("side"), RULES.index("layer")
+    pairs.rules[:] = [side, layer, side, -1, layer, layer]
     by_rule = rule_report(right, pairs)
     assert by_rule == {
         "layer": {"pairs": 3, "accuracy": 1.0, "near": {"pairs": 1, "accuracy": 1.0}},

@@ -286,7 +286,9 @@ def test_progress_counts_the_clean_prefix() -> None:
         ([*pair(), on("cube", -D + 0.007, layer=1)], False, 0.5, "over a pair"),
         ([*pair(), on("cube", -D + 0.008, layer=1)], True, 0.5, "over a pair"),
         # a brick whose box ends 1 mm past the platform's front edge: over the edge
-        ([on("brick", dx=-(g.PLATFORM_HALF[0] - 0.015) - 0.001)], True, 1.0, "platform edge"),
+        ([on("brick", dx=-(g.PLATFORM_HALF[0] - 0.015) - 0.001)], True, 1.0, "platform edge x"),
+        # a cube whose box ends 1 mm past the platform's left edge: over the edge, across
+        ([on("cube", -(g.PLATFORM_HALF[1] - 0.015) - 0.001)], True, 1.0, "platform edge y"),
         # a pair at 0.7 rad: only the failed angle test counts, not the distance test that
         # passed by 0.5 mm (a pair under 33 mm apart would be flagged the same)
         (pair(angle=0.7, dist=0.0335), True, 0.0335 * 0.3 * 1000, "pair angle"),

@@ -78,7 +78,9 @@ CENTRE_TOL = 0.5 * B  # brick/roof to the footprint; single cube away from a bri
 PAIR_DISTANCE = (1.1 * B, 2.25 * B)  # exclusive bounds
 PAIR_ANGLE_MAX = 0.4  # rad, exclusive
 RULES = (
-    "platform edge",  # the xy box against the platform, shrunk by 7.5 mm or not
+    "platform edge x",  # the xy box against the platform's (or the 7.5 mm shrunk one's)
+    # front or back edge: along the side view's depth axis
+    "platform edge y",  # ... against its left or right edge: across the side view
     "layer",  # a block's height between two layers
     "over a pair",  # a block above a pair within 7.5 mm of a block below
     "off a centre",  # a single block above a single block at least 15 mm off its centre
@@ -131,11 +133,12 @@ def _platform_slacks(pose: g.BlockPose) -> tuple[list[float], list[float]]:
     return touch, inside
 
 
-def _all_margin(slacks: list[float]) -> float:
-    """Distance to the boundary of 'every slack positive': the smallest slack when all hold,
-    else the largest violation."""
-    low = min(slacks)
-    return low if low > 0 else max(-s for s in slacks if s <= 0)
+def _all_margin(slacks: list[float]) -> tuple[float, str]:
+    """Distance to the boundary of 'every slack positive' (the smallest slack when all hold,
+    else the largest violation) for ``_platform_slacks``' x, x, y, y slacks, and the rule
+    of the edge that decides it."""
+    side = min(range(len(slacks)), key=slacks.__getitem__)  # the least slack decides both ways
+    return abs(slacks[side]), "platform edge x" if side < 2 else "platform edge y"
 
 
 def touches_platform(pose: g.BlockPose) -> bool:
@@ -263,10 +266,10 @@ def read_structure(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> Reading:
     levels: list[tuple[int, float]] = []  # (layer, distance from its layer's boundary)
     for pose in poses:
         touch, inside = _platform_slacks(pose)
-        near.append((_all_margin(touch), "platform edge"))
+        near.append(_all_margin(touch))
         if min(touch) <= 0:
             continue
-        near.append((_all_margin(inside), "platform edge"))
+        near.append(_all_margin(inside))
         if min(inside) < 0:
             edge.append(pose)
             continue
