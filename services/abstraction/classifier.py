@@ -51,7 +51,8 @@ KIND = "gspl-abstraction-classifier"
 
 
 class SideViewNet(nn.Module):
-    """The CNN of the module docstring; ``forward`` gives (structure logits, flag logits)."""
+    """The CNN of the module docstring; ``forward`` gives (structure logits, flag logits),
+    then the layer logits when it has a layer head."""
 
     def __init__(
         self,

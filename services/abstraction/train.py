@@ -169,7 +169,7 @@ def train_classifier(
         raise ValueError("no training pairs outside the held-out scenes")
     layer_head = (graph.max_height, len(graph.layers) + 1) if options.layer_head else None
     model = SideViewNet(len(graph), options.width, options.batch_norm, layer_head).to(device)
-    layer_table = torch.from_numpy(graph.layer_table).to(device)
+    layer_table = torch.from_numpy(graph.layer_table).to(device) if layer_head else None
     optimizer = torch.optim.Adam(model.parameters(), lr=options.lr)
     batches_per_epoch = -(-len(train) // options.batch_size)
     schedule = lr_schedule(optimizer, options.lr_schedule, options.epochs * batches_per_epoch)
@@ -195,7 +195,7 @@ def train_classifier(
             if options.augment:
                 x = augment_some(x, noise, options.augment_prob)
             logits = model(x)
-            layers = layer_table[targets] if options.layer_head else None
+            layers = None if layer_table is None else layer_table[targets]
             loss = loss_fn(logits, targets, flags[rows], layers)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
