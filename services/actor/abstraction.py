@@ -137,8 +137,8 @@ def _all_margin(slacks: list[float]) -> tuple[float, str]:
     """Distance to the boundary of 'every slack positive' (the smallest slack when all hold,
     else the largest violation) for ``_platform_slacks``' x, x, y, y slacks, and the rule
     of the edge that decides it."""
-    side = min(range(len(slacks)), key=slacks.__getitem__)  # the least slack decides both ways
-    return abs(slacks[side]), "platform edge x" if side < 2 else "platform edge y"
+    low = min(slacks)  # the least slack decides both ways
+    return abs(low), "platform edge x" if slacks.index(low) < 2 else "platform edge y"
 
 
 def touches_platform(pose: g.BlockPose) -> bool:
@@ -309,7 +309,7 @@ def read_structure(graph: GoalGraph, poses: Sequence[g.BlockPose]) -> Reading:
     # a block's layer decides the reading up to the layer above the one that stopped it
     near.extend((m, "layer") for k, m in levels if k <= len(names) + 1)
     state = AbstractState(graph.index(tuple(names)), bool(reasons))
-    margin, rule = min(near, key=lambda m: m[0], default=(math.inf, ""))
+    margin, rule = min(near, default=(math.inf, ""))  # on a tie, the first rule by name
     return Reading(state, tuple(names), "; ".join(reasons), margin, rule)
 
 
