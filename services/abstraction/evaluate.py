@@ -133,17 +133,12 @@ def evaluate_classifier(
     (``evaluation_pairs``), clean or with the augmentation noise; ValueError when the data's
     side views were rendered with another number of rays or stored with another number of
     depth bits than the classifier's."""
-    trained, data = side_supersample(meta), side_supersample(manifest)
-    if trained != data:
-        raise ValueError(
-            f"the classifier was trained on side views of {trained} rays per pixel side, the "
-            f"data has {data}"
-        )
-    trained, data = depth_bits(meta), depth_bits(manifest)
-    if trained != data:
-        raise ValueError(
-            f"the classifier was trained on side views of {trained} depth bits, the data has {data}"
-        )
+    for setting, unit in ((side_supersample, "rays per pixel side"), (depth_bits, "depth bits")):
+        trained, data = setting(meta), setting(manifest)
+        if trained != data:
+            raise ValueError(
+                f"the classifier was trained on side views of {trained} {unit}, the data has {data}"
+            )
     scored, split = evaluation_pairs(pairs, manifest, meta)
     if not len(scored):
         raise ValueError(f"no {split} pairs to score")

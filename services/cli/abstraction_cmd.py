@@ -139,24 +139,22 @@ def collect(
     with --agent, from a trained agent's own episodes over the goals of Λ_H."""
     from services.abstraction.collect import CollectOptions
     from services.abstraction.collect import collect as run_collect
-    from services.abstraction.dataset import checked_depth_bits
 
-    try:
-        checked_depth_bits(depth_bits)
-    except ValueError as exc:
-        raise _fail(str(exc)) from None
     if agent is None:
         if agent_policy is not None or envs is not None:
             raise _fail("--agent-policy and --envs are for collecting from an --agent")
         graph = graph_for(objects)
-        options = CollectOptions(
-            max_height,
-            seed,
-            CollectOptions.wrong_place_prob if wrong_place_prob is None else wrong_place_prob,
-            yaw_noise_rad=yaw_noise,
-            side_supersample=side_supersample,
-            depth_bits=depth_bits,
-        )
+        try:
+            options = CollectOptions(
+                max_height,
+                seed,
+                CollectOptions.wrong_place_prob if wrong_place_prob is None else wrong_place_prob,
+                yaw_noise_rad=yaw_noise,
+                side_supersample=side_supersample,
+                depth_bits=depth_bits,
+            )
+        except ValueError as exc:
+            raise _fail(str(exc)) from None
 
         def run(on_pair: Callable[[Any, int], None]) -> dict:
             return run_collect(out, graph, pairs, options, chunk, on_pair)
