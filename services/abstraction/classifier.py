@@ -17,6 +17,15 @@ top); it is trained on and never predicts, so structures that share a layer also
 what is learned about reading it. Input: the stored side view (uint8, or uint16 for
 16-bit data) over 0..``IMAGE_MAX_M`` scaled to 0..1, so one network reads either.
 
+With ``depth_octaves`` n > 0 the first conv also sees Fourier features of each pixel's
+depth d (metres): sin and cos of 2 pi d / P for the n periods P = 48 mm, 24 mm, ... halving
+(``depth_periods``). A position across the view shows as an edge pixel's partial coverage,
+a centimetres-deep step, so a millimetre across moves a pixel by about a tenth of the input
+range; a millimetre along the depth axis moves it by 1/120 of it. The features give a depth
+shift the gain of a shift across: at P = 6 mm a millimetre turns the phase by a sixth of a
+turn. They are computed in ``forward``, after any augmentation, so noise shifts their phase
+as it shifts the depth.
+
 Checkpoints are a plain dict of tensors and JSON values (``save_classifier``), loaded with
 ``torch.load(weights_only=True)``.
 """
@@ -24,6 +33,7 @@ Checkpoints are a plain dict of tensors and JSON values (``save_classifier``), l
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -48,6 +58,15 @@ from services.actor.heightmap import checked_supersample
 
 FORMAT = 1
 KIND = "gspl-abstraction-classifier"
+COARSEST_PERIOD_M = 0.048  # of the depth Fourier features; each next octave halves it
+MAX_DEPTH_OCTAVES = 8  # the finest period then 0.375 mm, below an 8-bit level (0.47 mm)
+
+
+def depth_periods(octaves: int) -> list[float]:
+    """The ``octaves`` periods (metres) of the depth Fourier features, coarsest first."""
+    if not 0 <= octaves <= MAX_DEPTH_OCTAVES:
+        raise ValueError(f"depth_octaves must be in 0..{MAX_DEPTH_OCTAVES}, got {octaves}")
+    return [COARSEST_PERIOD_M / 2**k for k in range(octaves)]
 
 
 class SideViewNet(nn.Module):
@@ -60,6 +79,7 @@ class SideViewNet(nn.Module):
         width: int = 16,
         batch_norm: bool = False,
         layer_head: tuple[int, int] | None = None,
+        depth_octaves: int = 0,
     ) -> None:
         super().__init__()
         if num_structures < 1 or width < 1:
@@ -70,8 +90,14 @@ class SideViewNet(nn.Module):
             raise ValueError(f"layer_head must be (layers, classes) >= 1, got {layer_head}")
         self.num_structures, self.width, self.batch_norm = num_structures, width, batch_norm
         self.layer_head = None if layer_head is None else (int(layer_head[0]), int(layer_head[1]))
+        self.depth_octaves = depth_octaves
+        frequencies = [2 * math.pi * IMAGE_MAX_M / p for p in depth_periods(depth_octaves)]
+        # radians per unit of the 0..1 input; a buffer so it moves with the model's device
+        self.register_buffer(
+            "frequencies", torch.tensor(frequencies).view(1, -1, 1, 1), persistent=False
+        )
         layers: list[nn.Module] = []
-        channels = 1
+        channels = 1 + 2 * depth_octaves
         for out in (width, 2 * width, 4 * width):
             for source, stride in ((channels, 1), (out, 2)):
                 layers.append(nn.Conv2d(source, out, 3, stride, padding=1, bias=not batch_norm))
@@ -88,6 +114,9 @@ class SideViewNet(nn.Module):
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """(structure logits, flag logits), and (B, H, K) layer logits with a layer head."""
+        if self.depth_octaves:
+            phases = images * self.frequencies
+            images = torch.cat((images, phases.sin(), phases.cos()), dim=1)
         h = self.trunk(images)
         if self.layer_head is None:
             return self.structure_head(h), self.flag_head(h)
@@ -177,6 +206,7 @@ def save_classifier(path: Path, model: SideViewNet, meta: dict[str, Any]) -> Non
         "width": model.width,
         "batch_norm": model.batch_norm,
         "layer_head": None if model.layer_head is None else list(model.layer_head),
+        "depth_octaves": model.depth_octaves,
         "weights": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "meta": meta,
     }
@@ -206,12 +236,18 @@ def load_classifier(
         raise ValueError(
             f"{path}: layer_head must be null or [layers, classes], got {layer_head!r}"
         )
+    octaves = payload.get("depth_octaves", 0)  # absent before the option existed
+    if type(octaves) is not int or not 0 <= octaves <= MAX_DEPTH_OCTAVES:
+        raise ValueError(
+            f"{path}: depth_octaves must be an int in 0..{MAX_DEPTH_OCTAVES}, got {octaves!r}"
+        )
     try:
         model = SideViewNet(
             int(payload["num_structures"]),
             int(payload["width"]),
             batch_norm,
             None if layer_head is None else (layer_head[0], layer_head[1]),
+            octaves,
         )
         model.load_state_dict(payload["weights"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:

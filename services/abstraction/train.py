@@ -12,7 +12,8 @@ as it does at test time. With ``mirror`` a random half of each training batch is
 left to right, its structures mapped by ``GoalGraph.mirror_table``: the side view and the
 abstraction are exactly symmetric about the platform's centre (y), so a flipped pair is
 the pair of the mirrored scene and every pair also teaches its mirror image. With ``layer_head`` the
-network also learns each layer's type (``SideViewNet``'s auxiliary head). Held-out
+network also learns each layer's type (``SideViewNet``'s auxiliary head); with
+``depth_octaves`` it also reads Fourier features of the depth. Held-out
 accuracy is measured on clean images after every epoch. With the ``cosine`` schedule the
 learning rate falls from ``lr`` to 0 over the run's batches (half a cosine, stepped per
 batch); ``constant`` keeps it.
@@ -30,7 +31,13 @@ import torch
 
 from common.augment import augment as augment_images
 from common.goal_graph import GoalGraph
-from services.abstraction.classifier import SideViewNet, loss_fn, predict, to_input
+from services.abstraction.classifier import (
+    SideViewNet,
+    depth_periods,
+    loss_fn,
+    predict,
+    to_input,
+)
 from services.abstraction.dataset import Pairs, depth_bits, side_supersample
 
 LrSchedule = Literal["cosine", "constant"]
@@ -59,6 +66,7 @@ class TrainOptions:
     batch_norm: bool = False  # batch normalisation after every conv of the trunk
     train_fraction: float = 1.0  # of the scenes outside the held-out ones
     layer_head: bool = False  # an auxiliary head learns each layer's type
+    depth_octaves: int = 0  # Fourier features of the depth (``SideViewNet``), 0 for none
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.width < 1 or not self.lr > 0:
@@ -73,6 +81,7 @@ class TrainOptions:
             raise ValueError(f"augment_prob must be in (0, 1], got {self.augment_prob}")
         if not 0.0 < self.train_fraction <= 1.0:
             raise ValueError(f"train_fraction must be in (0, 1], got {self.train_fraction}")
+        depth_periods(self.depth_octaves)  # ValueError naming the option when out of range
 
 
 @dataclass(frozen=True)
@@ -168,7 +177,9 @@ def train_classifier(
     if not len(train):
         raise ValueError("no training pairs outside the held-out scenes")
     layer_head = (graph.max_height, len(graph.layers) + 1) if options.layer_head else None
-    model = SideViewNet(len(graph), options.width, options.batch_norm, layer_head).to(device)
+    model = SideViewNet(
+        len(graph), options.width, options.batch_norm, layer_head, options.depth_octaves
+    ).to(device)
     layer_table = torch.from_numpy(graph.layer_table).to(device) if layer_head else None
     optimizer = torch.optim.Adam(model.parameters(), lr=options.lr)
     batches_per_epoch = -(-len(train) // options.batch_size)

@@ -279,6 +279,13 @@ def train(
             help="Also learn each layer's type with an auxiliary head (structures share it).",
         ),
     ] = False,
+    depth_octaves: Annotated[
+        int,
+        typer.Option(
+            "--depth-octaves",
+            help="Fourier features of the depth at this many periods (48 mm, halving); 0: none.",
+        ),
+    ] = 0,
     held_out: Annotated[
         float, typer.Option("--held-out", min=0.0, max=0.9, help="Fraction of scenes held out.")
     ] = 0.1,
@@ -323,6 +330,7 @@ def train(
             mirror=mirror,
             batch_norm=batch_norm,
             layer_head=layer_head,
+            depth_octaves=depth_octaves,
             train_fraction=train_fraction,
         )
         pairs, manifest, graph = load_pairs(data)
