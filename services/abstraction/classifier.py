@@ -24,7 +24,9 @@ a centimetres-deep step, so a millimetre across moves a pixel by about a tenth o
 range; a millimetre along the depth axis moves it by 1/120 of it. The features give a depth
 shift the gain of a shift across: at P = 6 mm a millimetre turns the phase by a sixth of a
 turn. They are computed in ``forward``, after any augmentation, so noise shifts their phase
-as it shifts the depth.
+as it shifts the depth. With ``coordinates`` the first conv also sees each pixel's column
+and row scaled to 0..1 (CoordConv): a conv is blind to where it is, and a rule such as a
+block over the platform's left edge is a threshold on a position across the view.
 
 Checkpoints are a plain dict of tensors and JSON values (``save_classifier``), loaded with
 ``torch.load(weights_only=True)``.
@@ -80,6 +82,7 @@ class SideViewNet(nn.Module):
         batch_norm: bool = False,
         layer_head: tuple[int, int] | None = None,
         depth_octaves: int = 0,
+        coordinates: bool = False,
     ) -> None:
         super().__init__()
         if num_structures < 1 or width < 1:
@@ -97,7 +100,13 @@ class SideViewNet(nn.Module):
             "frequencies", torch.tensor(frequencies).view(1, -1, 1, 1), persistent=False
         )
         layers: list[nn.Module] = []
-        channels = 1 + 2 * depth_octaves
+        self.coordinates = coordinates
+        ramp = torch.linspace(0.0, 1.0, IMAGE_SIZE)
+        grid = torch.stack(
+            (ramp.view(1, -1).expand(IMAGE_SIZE, -1), ramp.view(-1, 1).expand(-1, IMAGE_SIZE))
+        )
+        self.register_buffer("grid", grid.unsqueeze(0), persistent=False)  # (1, 2, H, W)
+        channels = 1 + 2 * depth_octaves + 2 * coordinates
         for out in (width, 2 * width, 4 * width):
             for source, stride in ((channels, 1), (out, 2)):
                 layers.append(nn.Conv2d(source, out, 3, stride, padding=1, bias=not batch_norm))
@@ -117,6 +126,8 @@ class SideViewNet(nn.Module):
         if self.depth_octaves:
             phases = images * self.frequencies
             images = torch.cat((images, phases.sin(), phases.cos()), dim=1)
+        if self.coordinates:
+            images = torch.cat((images, self.grid.expand(images.shape[0], -1, -1, -1)), dim=1)
         h = self.trunk(images)
         if self.layer_head is None:
             return self.structure_head(h), self.flag_head(h)
@@ -207,6 +218,7 @@ def save_classifier(path: Path, model: SideViewNet, meta: dict[str, Any]) -> Non
         "batch_norm": model.batch_norm,
         "layer_head": None if model.layer_head is None else list(model.layer_head),
         "depth_octaves": model.depth_octaves,
+        "coordinates": model.coordinates,
         "weights": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "meta": meta,
     }
@@ -241,6 +253,9 @@ def load_classifier(
         raise ValueError(
             f"{path}: depth_octaves must be an int in 0..{MAX_DEPTH_OCTAVES}, got {octaves!r}"
         )
+    coordinates = payload.get("coordinates", False)  # absent before the option existed
+    if not isinstance(coordinates, bool):
+        raise ValueError(f"{path}: coordinates must be a bool, got {coordinates!r}")
     try:
         model = SideViewNet(
             int(payload["num_structures"]),
@@ -248,6 +263,7 @@ def load_classifier(
             batch_norm,
             None if layer_head is None else (layer_head[0], layer_head[1]),
             octaves,
+            coordinates,
         )
         model.load_state_dict(payload["weights"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:

@@ -13,7 +13,8 @@ left to right, its structures mapped by ``GoalGraph.mirror_table``: the side vie
 abstraction are exactly symmetric about the platform's centre (y), so a flipped pair is
 the pair of the mirrored scene and every pair also teaches its mirror image. With ``layer_head`` the
 network also learns each layer's type (``SideViewNet``'s auxiliary head); with
-``depth_octaves`` it also reads Fourier features of the depth. Held-out
+``depth_octaves`` it also reads Fourier features of the depth, with ``coordinates`` each
+pixel's column and row. Held-out
 accuracy is measured on clean images after every epoch. With the ``cosine`` schedule the
 learning rate falls from ``lr`` to 0 over the run's batches (half a cosine, stepped per
 batch); ``constant`` keeps it.
@@ -67,6 +68,7 @@ class TrainOptions:
     train_fraction: float = 1.0  # of the scenes outside the held-out ones
     layer_head: bool = False  # an auxiliary head learns each layer's type
     depth_octaves: int = 0  # Fourier features of the depth (``SideViewNet``), 0 for none
+    coordinates: bool = False  # each pixel's column and row as two more input channels
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.width < 1 or not self.lr > 0:
@@ -178,7 +180,12 @@ def train_classifier(
         raise ValueError("no training pairs outside the held-out scenes")
     layer_head = (graph.max_height, len(graph.layers) + 1) if options.layer_head else None
     model = SideViewNet(
-        len(graph), options.width, options.batch_norm, layer_head, options.depth_octaves
+        len(graph),
+        options.width,
+        options.batch_norm,
+        layer_head,
+        options.depth_octaves,
+        options.coordinates,
     ).to(device)
     layer_table = torch.from_numpy(graph.layer_table).to(device) if layer_head else None
     optimizer = torch.optim.Adam(model.parameters(), lr=options.lr)

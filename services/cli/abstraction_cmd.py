@@ -286,6 +286,13 @@ def train(
             help="Fourier features of the depth at this many periods (48 mm, halving); 0: none.",
         ),
     ] = 0,
+    coordinates: Annotated[
+        bool,
+        typer.Option(
+            "--coordinates/--no-coordinates",
+            help="Each pixel's column and row as two more input channels (CoordConv).",
+        ),
+    ] = False,
     held_out: Annotated[
         float, typer.Option("--held-out", min=0.0, max=0.9, help="Fraction of scenes held out.")
     ] = 0.1,
@@ -331,6 +338,7 @@ def train(
             batch_norm=batch_norm,
             layer_head=layer_head,
             depth_octaves=depth_octaves,
+            coordinates=coordinates,
             train_fraction=train_fraction,
         )
         pairs, manifest, graph = load_pairs(data)
