@@ -26,7 +26,12 @@ shift the gain of a shift across: at P = 6 mm a millimetre turns the phase by a 
 turn. They are computed in ``forward``, after any augmentation, so noise shifts their phase
 as it shifts the depth. With ``coordinates`` the first conv also sees each pixel's column
 and row scaled to 0..1 (CoordConv): a conv is blind to where it is, and a rule such as a
-block over the platform's left edge is a threshold on a position across the view.
+block over the platform's left edge is a threshold on a position across the view. With
+``margin_head`` a fourth, auxiliary output regresses how far the scene's reading sits from
+a rule's boundary (``Reading.margin_m``, in centimetres, clipped at ``MARGIN_CLIP_M``), with
+an L1 loss: a label says only which side of every threshold a scene is on, the margin says
+how far, so every pair, not only those that straddle a threshold, teaches the trunk to
+measure the lengths the rules test. Like the layer head it is trained on and never predicts.
 
 Checkpoints are a plain dict of tensors and JSON values (``save_classifier``), loaded with
 ``torch.load(weights_only=True)``.
@@ -62,6 +67,7 @@ FORMAT = 1
 KIND = "gspl-abstraction-classifier"
 COARSEST_PERIOD_M = 0.048  # of the depth Fourier features; each next octave halves it
 MAX_DEPTH_OCTAVES = 8  # the finest period then 0.375 mm, below an 8-bit level (0.47 mm)
+MARGIN_CLIP_M = 0.01  # the margin head's target: the margin up to this (farther is far)
 
 
 def depth_periods(octaves: int) -> list[float]:
@@ -73,7 +79,7 @@ def depth_periods(octaves: int) -> list[float]:
 
 class SideViewNet(nn.Module):
     """The CNN of the module docstring; ``forward`` gives (structure logits, flag logits),
-    then the layer logits when it has a layer head."""
+    then the outputs of the auxiliary heads it has."""
 
     def __init__(
         self,
@@ -83,6 +89,7 @@ class SideViewNet(nn.Module):
         layer_head: tuple[int, int] | None = None,
         depth_octaves: int = 0,
         coordinates: bool = False,
+        margin_head: bool = False,
     ) -> None:
         super().__init__()
         if num_structures < 1 or width < 1:
@@ -120,19 +127,25 @@ class SideViewNet(nn.Module):
         self.flag_head = nn.Linear(128, 2)
         if self.layer_head is not None:
             self.layers_head = nn.Linear(128, self.layer_head[0] * self.layer_head[1])
+        self.margin_head = margin_head
+        if margin_head:
+            self.margins_head = nn.Linear(128, 1)
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """(structure logits, flag logits), and (B, H, K) layer logits with a layer head."""
+        """(structure logits, flag logits), then (B, H, K) layer logits with a layer head,
+        then (B,) margins in centimetres with a margin head."""
         if self.depth_octaves:
             phases = images * self.frequencies
             images = torch.cat((images, phases.sin(), phases.cos()), dim=1)
         if self.coordinates:
             images = torch.cat((images, self.grid.expand(images.shape[0], -1, -1, -1)), dim=1)
         h = self.trunk(images)
-        if self.layer_head is None:
-            return self.structure_head(h), self.flag_head(h)
-        layers = self.layers_head(h).view(-1, *self.layer_head)
-        return self.structure_head(h), self.flag_head(h), layers
+        outputs: tuple[torch.Tensor, ...] = (self.structure_head(h), self.flag_head(h))
+        if self.layer_head is not None:
+            outputs += (self.layers_head(h).view(-1, *self.layer_head),)
+        if self.margin_head:
+            outputs += (self.margins_head(h).squeeze(1),)
+        return outputs
 
 
 _LEVELS = {torch.uint8: 255.0, torch.uint16: 65535.0}
@@ -149,20 +162,35 @@ def to_input(images: torch.Tensor) -> torch.Tensor:
     return images.unsqueeze(1).float().div_(_LEVELS[images.dtype])
 
 
+def margin_target(margins_m: torch.Tensor) -> torch.Tensor:
+    """The margin head's target for readings' margins in metres (inf where no test ran):
+    centimetres, clipped at ``MARGIN_CLIP_M``."""
+    return margins_m.clamp(max=MARGIN_CLIP_M) * 100.0
+
+
 def loss_fn(
-    logits: tuple[torch.Tensor, ...],
+    outputs: tuple[torch.Tensor, ...],
     structures: torch.Tensor,
     flags: torch.Tensor,
     layers: torch.Tensor | None = None,
+    margins_m: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Cross-entropy of the structure head plus that of the flag head, plus, with a layer
-    head, its cross-entropy averaged over the layers against ``layers`` (B, H)."""
+    """Cross-entropy of the structure head plus that of the flag head; with a layer head,
+    plus its cross-entropy averaged over the layers against ``layers`` (B, H); with a
+    margin head, plus its L1 error against ``margin_target(margins_m)``."""
     ce = nn.functional.cross_entropy
-    loss = ce(logits[0], structures) + ce(logits[1], flags)
-    if len(logits) == 3:
-        if layers is None:
-            raise ValueError("a layer head needs layer targets")
-        loss = loss + ce(logits[2].flatten(0, 1), layers.flatten())
+    loss = ce(outputs[0], structures) + ce(outputs[1], flags)
+    auxiliary = list(outputs[2:])
+    targets = [t for t in (layers, margins_m) if t is not None]
+    if len(auxiliary) != len(targets):
+        raise ValueError(
+            f"{len(auxiliary)} auxiliary outputs for {len(targets)} targets: a layer head "
+            "needs layer targets, a margin head margin targets"
+        )
+    if layers is not None:
+        loss = loss + ce(auxiliary.pop(0).flatten(0, 1), layers.flatten())
+    if margins_m is not None:
+        loss = loss + nn.functional.l1_loss(auxiliary.pop(0), margin_target(margins_m))
     return loss
 
 
@@ -219,6 +247,7 @@ def save_classifier(path: Path, model: SideViewNet, meta: dict[str, Any]) -> Non
         "layer_head": None if model.layer_head is None else list(model.layer_head),
         "depth_octaves": model.depth_octaves,
         "coordinates": model.coordinates,
+        "margin_head": model.margin_head,
         "weights": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "meta": meta,
     }
@@ -253,9 +282,11 @@ def load_classifier(
         raise ValueError(
             f"{path}: depth_octaves must be an int in 0..{MAX_DEPTH_OCTAVES}, got {octaves!r}"
         )
-    coordinates = payload.get("coordinates", False)  # absent before the option existed
-    if not isinstance(coordinates, bool):
-        raise ValueError(f"{path}: coordinates must be a bool, got {coordinates!r}")
+    flags = {}
+    for name in ("coordinates", "margin_head"):
+        flags[name] = payload.get(name, False)  # absent before the option existed
+        if not isinstance(flags[name], bool):
+            raise ValueError(f"{path}: {name} must be a bool, got {flags[name]!r}")
     try:
         model = SideViewNet(
             int(payload["num_structures"]),
@@ -263,7 +294,8 @@ def load_classifier(
             batch_norm,
             None if layer_head is None else (layer_head[0], layer_head[1]),
             octaves,
-            coordinates,
+            flags["coordinates"],
+            flags["margin_head"],
         )
         model.load_state_dict(payload["weights"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:

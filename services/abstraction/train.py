@@ -14,7 +14,7 @@ abstraction are exactly symmetric about the platform's centre (y), so a flipped 
 the pair of the mirrored scene and every pair also teaches its mirror image. With ``layer_head`` the
 network also learns each layer's type (``SideViewNet``'s auxiliary head); with
 ``depth_octaves`` it also reads Fourier features of the depth, with ``coordinates`` each
-pixel's column and row. Held-out
+pixel's column and row; with ``margin_head`` it also regresses each reading's margin. Held-out
 accuracy is measured on clean images after every epoch. With the ``cosine`` schedule the
 learning rate falls from ``lr`` to 0 over the run's batches (half a cosine, stepped per
 batch); ``constant`` keeps it.
@@ -69,6 +69,7 @@ class TrainOptions:
     layer_head: bool = False  # an auxiliary head learns each layer's type
     depth_octaves: int = 0  # Fourier features of the depth (``SideViewNet``), 0 for none
     coordinates: bool = False  # each pixel's column and row as two more input channels
+    margin_head: bool = False  # an auxiliary head regresses each reading's margin
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.width < 1 or not self.lr > 0:
@@ -156,6 +157,17 @@ def scene_split(scenes: np.ndarray, options: TrainOptions) -> tuple[np.ndarray, 
     return np.isin(scenes, rest[:count]), held
 
 
+def trainable_split(pairs: Pairs, options: TrainOptions) -> tuple[np.ndarray, np.ndarray]:
+    """``scene_split``'s row masks, or ValueError when there is nothing to train on or the
+    options need what the data lack."""
+    train_rows, test_rows = scene_split(pairs.scenes, options)
+    if not train_rows.any():
+        raise ValueError("no training pairs outside the held-out scenes")
+    if options.margin_head and np.isnan(pairs.margins).any():
+        raise ValueError("a margin head needs data with margins (format 2 or later)")
+    return train_rows, test_rows
+
+
 def state_accuracy(pairs: Pairs, structures: np.ndarray, flags: np.ndarray) -> float:
     """Fraction of pairs whose predicted structure and flag are both right."""
     if not len(pairs):
@@ -174,10 +186,8 @@ def train_classifier(
     """Train a classifier on the trained-on pairs of ``scene_split``. ``on_batch`` gets
     (epoch, batches done in it, batch loss) and ``on_epoch`` each record."""
     torch.manual_seed(options.seed)
-    train_rows, test_rows = scene_split(pairs.scenes, options)
+    train_rows, test_rows = trainable_split(pairs, options)
     train, test = pairs.take(train_rows), pairs.take(test_rows)
-    if not len(train):
-        raise ValueError("no training pairs outside the held-out scenes")
     layer_head = (graph.max_height, len(graph.layers) + 1) if options.layer_head else None
     model = SideViewNet(
         len(graph),
@@ -186,6 +196,7 @@ def train_classifier(
         layer_head,
         options.depth_octaves,
         options.coordinates,
+        options.margin_head,
     ).to(device)
     layer_table = torch.from_numpy(graph.layer_table).to(device) if layer_head else None
     optimizer = torch.optim.Adam(model.parameters(), lr=options.lr)
@@ -194,6 +205,7 @@ def train_classifier(
     images = torch.from_numpy(train.images).to(device)
     structures = torch.from_numpy(train.structures.astype(np.int64)).to(device)
     flags = torch.from_numpy(train.flags.astype(np.int64)).to(device)
+    margins = torch.from_numpy(train.margins).to(device) if options.margin_head else None
     test_images = torch.from_numpy(test.images).to(device)
     order_rng = np.random.default_rng([options.seed, 3])
     noise = torch.Generator(device=device).manual_seed(options.seed)
@@ -214,7 +226,8 @@ def train_classifier(
                 x = augment_some(x, noise, options.augment_prob)
             logits = model(x)
             layers = None if layer_table is None else layer_table[targets]
-            loss = loss_fn(logits, targets, flags[rows], layers)
+            margin = None if margins is None else margins[rows]
+            loss = loss_fn(logits, targets, flags[rows], layers, margin)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

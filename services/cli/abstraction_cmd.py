@@ -293,6 +293,13 @@ def train(
             help="Each pixel's column and row as two more input channels (CoordConv).",
         ),
     ] = False,
+    margin_head: Annotated[
+        bool,
+        typer.Option(
+            "--margin-head/--no-margin-head",
+            help="Also regress each reading's distance from a rule's boundary (auxiliary).",
+        ),
+    ] = False,
     held_out: Annotated[
         float, typer.Option("--held-out", min=0.0, max=0.9, help="Fraction of scenes held out.")
     ] = 0.1,
@@ -318,8 +325,8 @@ def train(
         LrSchedule,
         TrainOptions,
         checkpoint_meta,
-        scene_split,
         train_classifier,
+        trainable_split,
     )
 
     dev = _torch(device, threads)
@@ -339,14 +346,16 @@ def train(
             layer_head=layer_head,
             depth_octaves=depth_octaves,
             coordinates=coordinates,
+            margin_head=margin_head,
             train_fraction=train_fraction,
         )
         pairs, manifest, graph = load_pairs(data)
     except (DataError, ValueError) as exc:
         raise _fail(str(exc)) from None
-    train_pairs = int(scene_split(pairs.scenes, options)[0].sum())
-    if not train_pairs:
-        raise _fail(f"{data}: no training pairs outside the held-out scenes")
+    try:
+        train_pairs = int(trainable_split(pairs, options)[0].sum())
+    except ValueError as exc:
+        raise _fail(f"{data}: {exc}") from None
     batches = -(-train_pairs // batch_size)
     start = time.perf_counter()
     with _bar("train") as bar:
