@@ -215,6 +215,26 @@ def predict(
     return torch.cat(structures).numpy(), torch.cat(flags).numpy()
 
 
+@torch.no_grad()
+def predict_margins(
+    model: SideViewNet,
+    images: torch.Tensor,
+    transform: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    batch: int = 512,
+) -> np.ndarray:
+    """The margin head's float32 (N,) margins in metres (``margin_target``'s scale undone)
+    for stored images, batched and transformed as ``predict`` does; ValueError without the
+    head."""
+    if not model.margin_head:
+        raise ValueError("the classifier has no margin head")
+    model.eval()
+    margins = [
+        model(x if transform is None else transform(x))[-1].cpu()
+        for x in (to_input(images[i : i + batch]) for i in range(0, len(images), batch))
+    ]
+    return (torch.cat(margins) / 100.0).numpy() if margins else np.zeros(0, np.float32)
+
+
 class LearnedAbstraction:
     """A trained classifier as the abstraction function (``StateClassifier`` of
     ``services.actor.learned_abstraction``): side views in metres, rendered with

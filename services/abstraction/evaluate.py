@@ -1,6 +1,8 @@
 """Accuracy of a side-view classifier: overall, per height, per structure, by the reading's
 distance from a rule's boundary and by the rule that distance comes from, and the
-confusions.
+confusions. For a classifier with a margin head, also how far its regressed margins are
+from the true ones (``margin_head_report``): how precisely the trunk measures the lengths
+the rules test.
 
 A pair is right when the predicted structure and flag are both the privileged ones.
 On the data a classifier was trained on (same manifest fingerprint) only the held-out
@@ -22,7 +24,12 @@ import torch
 
 from common.augment import augment
 from common.goal_graph import GoalGraph
-from services.abstraction.classifier import SideViewNet, predict
+from services.abstraction.classifier import (
+    MARGIN_CLIP_M,
+    SideViewNet,
+    predict,
+    predict_margins,
+)
 from services.abstraction.dataset import Pairs, depth_bits, side_supersample
 from services.abstraction.train import held_out_mask, trained_on
 from services.actor.abstraction import RULES
@@ -88,6 +95,29 @@ def rule_report(right: np.ndarray, pairs: Pairs) -> dict[str, Any]:
     }
 
 
+def margin_head_report(predicted_m: np.ndarray, pairs: Pairs) -> dict[str, Any]:
+    """Mean absolute error (mm) of a margin head's margins against the true ones clipped
+    at ``MARGIN_CLIP_M`` (the head's target), over the pairs whose true margin is below
+    the clip, and per ``MARGIN_EDGES_MM`` bin up to it; pairs of unknown margin are left out."""
+    known = ~np.isnan(pairs.margins)
+    truth = np.minimum(pairs.margins[known], MARGIN_CLIP_M) * 1000.0
+    error = np.abs(predicted_m[known] * 1000.0 - truth)
+    clip = MARGIN_CLIP_M * 1000.0
+    edges = (0.0, *(e for e in MARGIN_EDGES_MM if e < clip), clip)
+
+    def mae(rows: np.ndarray) -> dict[str, Any]:
+        value = round(float(error[rows].mean()), 3) if rows.any() else None
+        return {"pairs": int(rows.sum()), "error_mm": value}
+
+    return {
+        "within_clip": mae(truth < clip),
+        "per_margin": {
+            f"{lo:g}-{hi:g} mm": mae((truth >= lo) & (truth < hi))
+            for lo, hi in itertools.pairwise(edges)
+        },
+    }
+
+
 def accuracy_report(
     graph: GoalGraph, pairs: Pairs, structures: np.ndarray, flags: np.ndarray
 ) -> dict[str, Any]:
@@ -142,16 +172,19 @@ def evaluate_classifier(
     scored, split = evaluation_pairs(pairs, manifest, meta)
     if not len(scored):
         raise ValueError(f"no {split} pairs to score")
-    transform = None
-    if noise:
-        generator = torch.Generator(device=device).manual_seed(seed)
 
-        def transform(x: torch.Tensor) -> torch.Tensor:
-            return augment(x, generator)
+    def noisy() -> Any:  # the same noise on every pass: one generator per pass, one seed
+        if not noise:
+            return None
+        generator = torch.Generator(device=device).manual_seed(seed)
+        return lambda x: augment(x, generator)
 
     images = torch.from_numpy(scored.images).to(device)
-    structures, flags = predict(model.to(device), images, transform)
-    return {"split": split, "noise": noise, **accuracy_report(graph, scored, structures, flags)}
+    structures, flags = predict(model.to(device), images, noisy())
+    report = {"split": split, "noise": noise, **accuracy_report(graph, scored, structures, flags)}
+    if model.margin_head:
+        report["margin_head"] = margin_head_report(predict_margins(model, images, noisy()), scored)
+    return report
 
 
 def _accuracy_bars(ax: Any, rates: dict[str, dict[str, Any]], color: str) -> None:

@@ -409,7 +409,7 @@ def evaluate(
 ) -> None:
     """Accuracy overall, per height and per structure, and the most-confused pairs;
     writes STEM.json and STEM.png."""
-    from services.abstraction.classifier import load_classifier
+    from services.abstraction.classifier import MARGIN_CLIP_M, load_classifier
     from services.abstraction.dataset import DataError, load_pairs
     from services.abstraction.evaluate import NEAR_MM, evaluate_classifier, write_report
 
@@ -445,6 +445,12 @@ def evaluate(
         if near["pairs"]:
             close = f", {near['accuracy']:.2%} of {near['pairs']} within {NEAR_MM:g} mm"
         typer.echo(f"  nearest rule {rule}: {r['accuracy']:.2%} of {r['pairs']}{close}")
+    if "margin_head" in report:
+        head = report["margin_head"]["within_clip"]
+        typer.echo(
+            f"  margin head: {head['error_mm']} mm mean error over the {head['pairs']} pairs"
+            f" within {MARGIN_CLIP_M * 1000:g} mm of a boundary"
+        )
     for c in report["confusions"][:5]:
         typer.echo(f"  {c['true']} -> {c['predicted']}: {c['count']}")
     typer.echo(f"wrote {json_path} and {png_path}")
