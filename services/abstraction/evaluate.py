@@ -203,8 +203,8 @@ def _accuracy_bars(ax: Any, rates: dict[str, dict[str, Any]], color: str) -> Non
 
 
 def write_report(report: dict[str, Any], json_path: Path, png_path: Path) -> None:
-    """The report as JSON and as a PNG: accuracy per height and by margin, and the top
-    confusions."""
+    """The report as JSON and as a PNG: accuracy per height, by margin and by rule, and the
+    top confusions."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -213,7 +213,9 @@ def write_report(report: dict[str, Any], json_path: Path, png_path: Path) -> Non
 
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(report, indent=2) + "\n")
-    fig, (left, middle, right) = plt.subplots(1, 3, figsize=(15, 4.2), width_ratios=(1, 1, 1.4))
+    fig, (left, middle, rules, right) = plt.subplots(
+        1, 4, figsize=(20, 4.6), width_ratios=(1, 1, 1.3, 1.4)
+    )
     _accuracy_bars(left, report["per_height"], "tab:blue")
     left.set_xlabel("height of the true structure (layers)")
     left.set_ylabel("accuracy (structure and flag) %")
@@ -225,6 +227,12 @@ def write_report(report: dict[str, Any], json_path: Path, png_path: Path) -> Non
         middle.text(0.5, 0.5, "no margins in this data", ha="center", va="center")
     middle.set_xlabel("distance of the reading from a rule's boundary")
     middle.set_title("by margin")
+    if report["per_rule"]:
+        _accuracy_bars(rules, report["per_rule"], "tab:purple")
+        rules.tick_params(axis="x", labelsize=7, labelrotation=60)
+    else:
+        rules.text(0.5, 0.5, "no rules in this data", ha="center", va="center")
+    rules.set_title("by the rule of the nearest boundary")
     confusions = report["confusions"][::-1]
     if confusions:
         labels = [f"{c['true']} -> {c['predicted']}" for c in confusions]
