@@ -43,6 +43,7 @@ class AgentCollectOptions:
     num_envs: int = 4
     side_supersample: int = SIDE_SUPERSAMPLE
     depth_bits: int = 8  # of the stored side views: 8 or 16
+    distinct_frames: bool = False  # skip a frame that repeats its scene's previous one
 
     def __post_init__(self) -> None:
         checked_eval_policy(self.policy, "policy")
@@ -83,10 +84,11 @@ class PairSink:
         return self.scenes - 1
 
     def add(self, frame: Frame, scene: int) -> None:
-        """Store one frame of ``scene``."""
+        """Store one frame of ``scene`` (unless the writer skips it as a repeat)."""
         if self.full:
             raise RuntimeError(f"all {self.pairs} pairs are stored")
-        self.writer.add(frame.image, frame.state, scene, frame.margin_m, frame.margin_rule)
+        if not self.writer.add(frame.image, frame.state, scene, frame.margin_m, frame.margin_rule):
+            return
         self.stored += 1
         if self.on_pair is not None:
             self.on_pair(frame, scene)

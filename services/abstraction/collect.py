@@ -10,7 +10,9 @@ the side view sees an x shift as depth), each pair is built right block first wi
 probability 1/2, and every place pixel is moved by up to ``place_jitter_px`` in x and y.
 With probability ``wrong_place_prob`` a place is moved by up to ``wrong_place_px``
 instead, which gives misaligned, cluttered, fallen and over-the-edge (flagged) states.
-The upper layers follow the blocks actually below. The build follows
+The upper layers follow the blocks actually below. With ``distinct_frames`` a frame that
+repeats its scene's previous one (after a pick, the platform is as it was) is not stored,
+so every pair asked for is a new image. The build follows
 the oracle's rules: it carries on from a state it reads on its path and ends the scene at a
 flagged state, a structure off its path, a block out of the workspace, the goal or the step
 limit, so every scene ends in the state that stopped it.
@@ -47,6 +49,7 @@ class CollectOptions:
     max_steps: int = 25  # per scene: the episode limit (m + 1) * H of PAPER.md
     side_supersample: int = SIDE_SUPERSAMPLE  # rays per side-view pixel side
     depth_bits: int = 8  # of the stored side views: 8 or 16
+    distinct_frames: bool = False  # skip a frame that repeats its scene's previous one
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.wrong_place_prob <= 1.0:
@@ -168,7 +171,10 @@ def collect(
         while stored < pairs:
             goal = goals[int(rng.integers(len(goals)))]
             for frame in scene_frames(env, goal, rng, options):
-                writer.add(frame.image, frame.state, scene, frame.margin_m, frame.margin_rule)
+                if not writer.add(
+                    frame.image, frame.state, scene, frame.margin_m, frame.margin_rule
+                ):
+                    continue
                 stored += 1
                 if on_pair is not None:
                     on_pair(frame, scene)

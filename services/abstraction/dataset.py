@@ -20,6 +20,9 @@ recorded, load with every rule -1.
 
 The manifest records the counts, the graph (novel objects and number of structures), the
 image size, dtype and range, and the collection's settings (``depth_bits`` absent: 8).
+Collected with ``distinct_frames``, a frame whose stored image and state are those of its
+scene's previous stored frame is skipped (a pick off the platform leaves the side view as
+it was), and the manifest counts the skipped frames as ``repeats_skipped``.
 Reading checks the manifest, then every chunk's member names and array headers (dtype,
 shape, size) before any array data is read, then the value ranges; anything else is
 refused with a message naming the file.
@@ -27,6 +30,7 @@ refused with a message naming the file.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import zipfile
@@ -304,8 +308,12 @@ class ChunkWriter:
         self.folder.mkdir(parents=True, exist_ok=True)
         self.manifest = new_manifest(graph, settings)
         self.bits = depth_bits(settings)
+        self.distinct = settings.get("distinct_frames", False) is True
+        if self.distinct:
+            self.manifest["repeats_skipped"] = 0
         self._rows: list[tuple[np.ndarray, AbstractState, int, float, int]] = []
         self._scenes: set[int] = set()
+        self._last: dict[int, tuple[bytes, AbstractState]] = {}  # per scene: digest, state
 
     def add(
         self,
@@ -314,16 +322,24 @@ class ChunkWriter:
         scene: int,
         margin_m: float,
         margin_rule: str = "",
-    ) -> None:
+    ) -> bool:
         """One pair: a side view in metres (quantised here to the settings' depth bits), its
         state, scene id, the reading's margin from a rule boundary in metres and that
-        rule (one of ``RULES``, "" when no test ran)."""
+        rule (one of ``RULES``, "" when no test ran). False, storing nothing, for a repeat
+        of the scene's previous frame when collecting distinct frames."""
         image = quantize(image_m, IMAGE_MAX_M, DEPTH_BITS[self.bits].type)
+        if self.distinct:
+            seen = (hashlib.blake2b(image.tobytes(), digest_size=16).digest(), state)
+            if self._last.get(scene) == seen:
+                self.manifest["repeats_skipped"] += 1
+                return False
+            self._last[scene] = seen
         rule = RULES.index(margin_rule) if margin_rule else -1
         self._rows.append((image, state, scene, margin_m, rule))
         self._scenes.add(scene)
         if len(self._rows) >= self.chunk:
             self.flush()
+        return True
 
     def flush(self) -> None:
         """Write the pending pairs as a chunk and update the manifest."""

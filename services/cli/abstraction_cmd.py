@@ -112,6 +112,13 @@ def collect(
             help="Bits a stored side-view depth has: 8 (0.47 mm a level) or 16 (1.8 µm).",
         ),
     ] = 8,
+    distinct_frames: Annotated[
+        bool,
+        typer.Option(
+            "--distinct-frames/--all-frames",
+            help="Skip a frame that repeats its scene's previous one (after a pick).",
+        ),
+    ] = False,
     objects: Annotated[str | None, typer.Option("--objects", help=OBJECTS_HELP)] = None,
     agent: Annotated[
         Path | None,
@@ -152,6 +159,7 @@ def collect(
                 yaw_noise_rad=yaw_noise,
                 side_supersample=side_supersample,
                 depth_bits=depth_bits,
+                distinct_frames=distinct_frames,
             )
         except ValueError as exc:
             raise _fail(str(exc)) from None
@@ -174,6 +182,7 @@ def collect(
                 num_envs=envs or AgentCollectOptions.num_envs,
                 side_supersample=side_supersample,
                 depth_bits=depth_bits,
+                distinct_frames=distinct_frames,
             )
         except ValueError as exc:
             raise _fail(str(exc)) from None
