@@ -59,7 +59,7 @@ def test_distinct_frames_are_the_all_frames_collection_without_its_repeats(tmp_p
     every, _, _ = load_pairs(tmp_path / "all")
     keep = _first_of_runs(every)
     assert 0.3 < 1 - keep.mean() < 0.6  # picks: about every other frame repeats
-    wanted = int(keep[: np.flatnonzero(keep)[99] + 1].sum())  # 100 distinct frames
+    wanted = 100
     manifest = collect(
         tmp_path / "new",
         GRAPH,

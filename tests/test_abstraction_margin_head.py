@@ -22,9 +22,8 @@ from services.abstraction.classifier import (
     loss_fn,
     margin_target,
     predict,
-    predict_margins,
+    predict_all,
     save_classifier,
-    to_input,
 )
 from services.abstraction.collect import CollectOptions, collect
 from services.abstraction.dataset import MANIFEST, Pairs, load_pairs
@@ -54,6 +53,7 @@ def test_the_margin_head_adds_its_l1_error_to_the_loss() -> None:
     torch.manual_seed(0)
     model = SideViewNet(len(GRAPH), width=4, layer_head=(5, 6), margin_head=True)
     s, f, layers, margins = model(torch.rand(8, 1, 72, 72))
+    s8, f8 = s, f
     assert margins.shape == (8,) and layers.shape == (8, 5, 6)
     structures, flags = torch.randint(0, 156, (8,)), torch.randint(0, 2, (8,))
     targets = torch.from_numpy(GRAPH.layer_table)[structures]
@@ -71,6 +71,10 @@ def test_the_margin_head_adds_its_l1_error_to_the_loss() -> None:
     )
     with pytest.raises(ValueError, match="1 auxiliary outputs for 0 targets.*margin targets"):
         loss_fn((s, f, margins), structures[:3], flags[:3])
+    with pytest.raises(ValueError, match="layer logits must be \\(B, H, K\\), got \\(3,\\)"):
+        loss_fn((s, f, margins), structures[:3], flags[:3], targets[:3])
+    with pytest.raises(ValueError, match="margins \\(8, 5, 6\\) for targets \\(8,\\)"):
+        loss_fn((s8, f8, layers), structures, flags, margins_m=truth)
     # the structure and flag heads predict as a network without the head does
     stored = torch.randint(0, 256, (3, 72, 72), dtype=torch.uint8)
     plain = SideViewNet(len(GRAPH), width=4)
@@ -104,12 +108,16 @@ def test_the_margin_head_learns_how_far_a_reading_is_from_a_boundary(tmp_path: P
     train = TrainOptions(
         epochs=10, batch_size=16, width=8, augment=False, lr_schedule="constant", margin_head=True
     )
-    model, _ = train_classifier(pairs, graph, train, torch.device("cpu"))
     rows = scene_split(pairs.scenes, train)[0]
-    with torch.no_grad():
-        got = model.eval()(to_input(torch.from_numpy(pairs.images[rows])))[2].numpy()
-    truth = margin_target(torch.from_numpy(pairs.margins[rows])).numpy()
-    assert np.corrcoef(got, truth)[0, 1] > 0.5  # 0.6 here; an untrained head's is about 0
+    images = torch.from_numpy(pairs.images[rows])
+    truth = pairs.margins[rows].clip(max=MARGIN_CLIP_M)
+    torch.manual_seed(train.seed)  # the network training starts from
+    untrained = predict_all(SideViewNet(len(graph), 8, margin_head=True), images).margins
+    model, _ = train_classifier(pairs, graph, train, torch.device("cpu"))
+    got = predict_all(model, images).margins
+    assert abs(np.corrcoef(untrained, truth)[0, 1]) < 0.3
+    assert np.corrcoef(got, truth)[0, 1] > 0.5  # 0.6 here
+    assert np.abs(got - truth).mean() < 0.5 * np.abs(untrained - truth).mean()
 
 
 def test_train_refuses_a_margin_head_on_data_without_margins(tmp_path: Path) -> None:
@@ -165,14 +173,21 @@ def test_eval_reports_the_margin_head_clean_and_with_noise(tmp_path: Path) -> No
         )
         generator = torch.Generator().manual_seed(2)
         transform = partial(augment, generator=generator) if noise else None
-        expected = predict_margins(model, torch.from_numpy(held.images), transform)
+        expected = predict_all(model, torch.from_numpy(held.images), transform).margins
         assert report["margin_head"] == margin_head_report(expected, held)
         assert report["margin_head"]["within_clip"]["pairs"] == int(
             (held.margins < MARGIN_CLIP_M).sum()
         )
+    save_classifier(tmp_path / "c.pt", model, meta)
+    args = ["abstraction", "eval", "--data", str(tmp_path / "d"), "--ckpt", str(tmp_path / "c.pt")]
+    printed = CliRunner().invoke(app, [*args, "--device", "cpu"])
+    assert printed.exit_code == 0, printed.output
+    within = report["margin_head"]["within_clip"]  # the noisy report's pairs are the same
+    assert f"over the {within['pairs']} pairs within 10 mm of a boundary" in printed.output
+    saved = json.loads((tmp_path / "c-eval.json").read_text())["margin_head"]
+    assert saved["within_clip"]["pairs"] == within["pairs"] and "beyond_clip" in saved
     plain = SideViewNet(len(GRAPH), width=4)
     assert "margin_head" not in evaluate_classifier(
         plain, graph, pairs, manifest, meta, torch.device("cpu")
     )
-    with pytest.raises(ValueError, match="the classifier has no margin head"):
-        predict_margins(plain, torch.from_numpy(held.images))
+    assert predict_all(plain, torch.from_numpy(held.images)).margins is None

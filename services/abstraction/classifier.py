@@ -27,11 +27,13 @@ turn. They are computed in ``forward``, after any augmentation, so noise shifts 
 as it shifts the depth. With ``coordinates`` the first conv also sees each pixel's column
 and row scaled to 0..1 (CoordConv): a conv is blind to where it is, and a rule such as a
 block over the platform's left edge is a threshold on a position across the view. With
-``margin_head`` a fourth, auxiliary output regresses how far the scene's reading sits from
-a rule's boundary (``Reading.margin_m``, in centimetres, clipped at ``MARGIN_CLIP_M``), with
-an L1 loss: a label says only which side of every threshold a scene is on, the margin says
-how far, so every pair, not only those that straddle a threshold, teaches the trunk to
-measure the lengths the rules test. Like the layer head it is trained on and never predicts.
+``margin_head`` a last auxiliary output (after the layer head's) regresses how far the
+scene's reading sits from a rule's boundary (``Reading.margin_m``, in centimetres, clipped
+at ``MARGIN_CLIP_M``), with an L1 loss: a label says only which side of every threshold a
+scene is on, the margin says how far, so every pair, not only those that straddle a
+threshold, teaches the trunk to measure the lengths the rules test. Like the layer head it
+is trained on; ``predict_all`` reports its margins, and the structure and flag are read as
+without it.
 
 Checkpoints are a plain dict of tensors and JSON values (``save_classifier``), loaded with
 ``torch.load(weights_only=True)``.
@@ -42,6 +44,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -72,8 +75,8 @@ MARGIN_CLIP_M = 0.01  # the margin head's target: the margin up to this (farther
 
 def depth_periods(octaves: int) -> list[float]:
     """The ``octaves`` periods (metres) of the depth Fourier features, coarsest first."""
-    if not 0 <= octaves <= MAX_DEPTH_OCTAVES:
-        raise ValueError(f"depth_octaves must be in 0..{MAX_DEPTH_OCTAVES}, got {octaves}")
+    if type(octaves) is not int or not 0 <= octaves <= MAX_DEPTH_OCTAVES:
+        raise ValueError(f"depth_octaves must be in 0..{MAX_DEPTH_OCTAVES}, got {octaves!r}")
     return [COARSEST_PERIOD_M / 2**k for k in range(octaves)]
 
 
@@ -100,19 +103,25 @@ class SideViewNet(nn.Module):
             raise ValueError(f"layer_head must be (layers, classes) >= 1, got {layer_head}")
         self.num_structures, self.width, self.batch_norm = num_structures, width, batch_norm
         self.layer_head = None if layer_head is None else (int(layer_head[0]), int(layer_head[1]))
-        self.depth_octaves = depth_octaves
-        frequencies = [2 * math.pi * IMAGE_MAX_M / p for p in depth_periods(depth_octaves)]
-        # radians per unit of the 0..1 input; a buffer so it moves with the model's device
-        self.register_buffer(
-            "frequencies", torch.tensor(frequencies).view(1, -1, 1, 1), persistent=False
-        )
+        if not isinstance(coordinates, bool) or not isinstance(margin_head, bool):
+            raise ValueError(
+                f"coordinates and margin_head must be bools, got {coordinates!r}, {margin_head!r}"
+            )
+        self.depth_octaves, self.coordinates = depth_octaves, coordinates
+        if depth_octaves:  # radians per unit of the 0..1 input, moving with the model's device
+            frequencies = [2 * math.pi * IMAGE_MAX_M / p for p in depth_periods(depth_octaves)]
+            self.register_buffer(
+                "frequencies", torch.tensor(frequencies).view(1, -1, 1, 1), persistent=False
+            )
+        else:
+            depth_periods(depth_octaves)  # ValueError for a bad count
+        if coordinates:
+            ramp = torch.linspace(0.0, 1.0, IMAGE_SIZE)
+            grid = torch.stack(
+                (ramp.view(1, -1).expand(IMAGE_SIZE, -1), ramp.view(-1, 1).expand(-1, IMAGE_SIZE))
+            )
+            self.register_buffer("grid", grid.unsqueeze(0), persistent=False)  # (1, 2, H, W)
         layers: list[nn.Module] = []
-        self.coordinates = coordinates
-        ramp = torch.linspace(0.0, 1.0, IMAGE_SIZE)
-        grid = torch.stack(
-            (ramp.view(1, -1).expand(IMAGE_SIZE, -1), ramp.view(-1, 1).expand(-1, IMAGE_SIZE))
-        )
-        self.register_buffer("grid", grid.unsqueeze(0), persistent=False)  # (1, 2, H, W)
         channels = 1 + 2 * depth_octaves + 2 * coordinates
         for out in (width, 2 * width, 4 * width):
             for source, stride in ((channels, 1), (out, 2)):
@@ -188,51 +197,65 @@ def loss_fn(
             "needs layer targets, a margin head margin targets"
         )
     if layers is not None:
-        loss = loss + ce(auxiliary.pop(0).flatten(0, 1), layers.flatten())
+        logits = auxiliary.pop(0)
+        if logits.dim() != 3:
+            raise ValueError(f"layer logits must be (B, H, K), got {tuple(logits.shape)}")
+        loss = loss + ce(logits.flatten(0, 1), layers.flatten())
     if margins_m is not None:
-        loss = loss + nn.functional.l1_loss(auxiliary.pop(0), margin_target(margins_m))
+        margins = auxiliary.pop(0)
+        if margins.shape != margins_m.shape:
+            raise ValueError(f"margins {tuple(margins.shape)} for targets {tuple(margins_m.shape)}")
+        loss = loss + nn.functional.l1_loss(margins, margin_target(margins_m))
     return loss
 
 
+@dataclass(frozen=True)
+class Predictions:
+    """What a classifier reads from stored images: structures (int64), flags (bool) and,
+    with a margin head, margins (float32, metres; ``margin_target``'s scale undone)."""
+
+    structures: np.ndarray
+    flags: np.ndarray
+    margins: np.ndarray | None
+
+
 @torch.no_grad()
+def predict_all(
+    model: SideViewNet,
+    images: torch.Tensor,
+    transform: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    batch: int = 512,
+) -> Predictions:
+    """``Predictions`` for stored (N, 72, 72) images on the model's device, in one pass of
+    batches, each passed through ``transform`` first when given."""
+    model.eval()
+    structures, flags, margins = [], [], []
+    for start in range(0, len(images), batch):
+        x = to_input(images[start : start + batch])
+        outputs = model(x if transform is None else transform(x))
+        structures.append(outputs[0].argmax(1).cpu())
+        flags.append(outputs[1].argmax(1).cpu().bool())
+        if model.margin_head:
+            margins.append(outputs[-1].cpu() / 100.0)
+    if not structures:
+        empty = np.zeros(0, np.float32) if model.margin_head else None
+        return Predictions(np.zeros(0, np.int64), np.zeros(0, np.bool_), empty)
+    return Predictions(
+        torch.cat(structures).numpy(),
+        torch.cat(flags).numpy(),
+        torch.cat(margins).numpy() if model.margin_head else None,
+    )
+
+
 def predict(
     model: SideViewNet,
     images: torch.Tensor,
     transform: Callable[[torch.Tensor], torch.Tensor] | None = None,
     batch: int = 512,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(structures int64, flags bool) predicted for stored (N, 72, 72) images on the model's
-    device, each input batch passed through ``transform`` first when given."""
-    model.eval()
-    structures, flags = [], []
-    for start in range(0, len(images), batch):
-        x = to_input(images[start : start + batch])
-        s, f = model(x if transform is None else transform(x))[:2]
-        structures.append(s.argmax(1).cpu())
-        flags.append(f.argmax(1).cpu().bool())
-    if not structures:
-        return np.zeros(0, np.int64), np.zeros(0, np.bool_)
-    return torch.cat(structures).numpy(), torch.cat(flags).numpy()
-
-
-@torch.no_grad()
-def predict_margins(
-    model: SideViewNet,
-    images: torch.Tensor,
-    transform: Callable[[torch.Tensor], torch.Tensor] | None = None,
-    batch: int = 512,
-) -> np.ndarray:
-    """The margin head's float32 (N,) margins in metres (``margin_target``'s scale undone)
-    for stored images, batched and transformed as ``predict`` does; ValueError without the
-    head."""
-    if not model.margin_head:
-        raise ValueError("the classifier has no margin head")
-    model.eval()
-    margins = [
-        model(x if transform is None else transform(x))[-1].cpu()
-        for x in (to_input(images[i : i + batch]) for i in range(0, len(images), batch))
-    ]
-    return (torch.cat(margins) / 100.0).numpy() if margins else np.zeros(0, np.float32)
+    """(structures int64, flags bool) of ``predict_all``."""
+    read = predict_all(model, images, transform, batch)
+    return read.structures, read.flags
 
 
 class LearnedAbstraction:

@@ -12,7 +12,7 @@ With probability ``wrong_place_prob`` a place is moved by up to ``wrong_place_px
 instead, which gives misaligned, cluttered, fallen and over-the-edge (flagged) states.
 The upper layers follow the blocks actually below. With ``distinct_frames`` a frame that
 repeats its scene's previous one (after a pick, the platform is as it was) is not stored,
-so every pair asked for is a new image. The build follows
+so the pairs asked for are the all-frames sequence without those repeats. The build follows
 the oracle's rules: it carries on from a state it reads on its path and ends the scene at a
 flagged state, a structure off its path, a block out of the workspace, the goal or the step
 limit, so every scene ends in the state that stopped it.

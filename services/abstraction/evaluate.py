@@ -24,12 +24,7 @@ import torch
 
 from common.augment import augment
 from common.goal_graph import GoalGraph
-from services.abstraction.classifier import (
-    MARGIN_CLIP_M,
-    SideViewNet,
-    predict,
-    predict_margins,
-)
+from services.abstraction.classifier import MARGIN_CLIP_M, SideViewNet, predict_all
 from services.abstraction.dataset import Pairs, depth_bits, side_supersample
 from services.abstraction.train import held_out_mask, trained_on
 from services.actor.abstraction import RULES
@@ -98,7 +93,10 @@ def rule_report(right: np.ndarray, pairs: Pairs) -> dict[str, Any]:
 def margin_head_report(predicted_m: np.ndarray, pairs: Pairs) -> dict[str, Any]:
     """Mean absolute error (mm) of a margin head's margins against the true ones clipped
     at ``MARGIN_CLIP_M`` (the head's target), over the pairs whose true margin is below
-    the clip, and per ``MARGIN_EDGES_MM`` bin up to it; pairs of unknown margin are left out."""
+    the clip, per ``MARGIN_EDGES_MM`` bin up to it, and over the pairs at or beyond it;
+    pairs of unknown margin are left out."""
+    if len(predicted_m) != len(pairs):
+        raise ValueError(f"{len(predicted_m)} margins for {len(pairs)} pairs")
     known = ~np.isnan(pairs.margins)
     truth = np.minimum(pairs.margins[known], MARGIN_CLIP_M) * 1000.0
     error = np.abs(predicted_m[known] * 1000.0 - truth)
@@ -111,6 +109,7 @@ def margin_head_report(predicted_m: np.ndarray, pairs: Pairs) -> dict[str, Any]:
 
     return {
         "within_clip": mae(truth < clip),
+        "beyond_clip": mae(truth >= clip),
         "per_margin": {
             f"{lo:g}-{hi:g} mm": mae((truth >= lo) & (truth < hi))
             for lo, hi in itertools.pairwise(edges)
@@ -173,17 +172,19 @@ def evaluate_classifier(
     if not len(scored):
         raise ValueError(f"no {split} pairs to score")
 
-    def noisy() -> Any:  # the same noise on every pass: one generator per pass, one seed
-        if not noise:
-            return None
+    transform = None
+    if noise:
         generator = torch.Generator(device=device).manual_seed(seed)
-        return lambda x: augment(x, generator)
+
+        def transform(x: torch.Tensor) -> torch.Tensor:
+            return augment(x, generator)
 
     images = torch.from_numpy(scored.images).to(device)
-    structures, flags = predict(model.to(device), images, noisy())
-    report = {"split": split, "noise": noise, **accuracy_report(graph, scored, structures, flags)}
-    if model.margin_head:
-        report["margin_head"] = margin_head_report(predict_margins(model, images, noisy()), scored)
+    read = predict_all(model.to(device), images, transform)
+    report = accuracy_report(graph, scored, read.structures, read.flags)
+    report = {"split": split, "noise": noise, **report}
+    if read.margins is not None:
+        report["margin_head"] = margin_head_report(read.margins, scored)
     return report
 
 

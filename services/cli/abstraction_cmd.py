@@ -454,8 +454,8 @@ def evaluate(
         if near["pairs"]:
             close = f", {near['accuracy']:.2%} of {near['pairs']} within {NEAR_MM:g} mm"
         typer.echo(f"  nearest rule {rule}: {r['accuracy']:.2%} of {r['pairs']}{close}")
-    if "margin_head" in report:
-        head = report["margin_head"]["within_clip"]
+    head = report.get("margin_head", {}).get("within_clip", {"pairs": 0})
+    if head["pairs"]:
         typer.echo(
             f"  margin head: {head['error_mm']} mm mean error over the {head['pairs']} pairs"
             f" within {MARGIN_CLIP_M * 1000:g} mm of a boundary"
