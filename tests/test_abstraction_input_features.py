@@ -24,6 +24,7 @@ from services.abstraction.collect import CollectOptions, collect
 from services.abstraction.dataset import IMAGE_MAX_M
 from services.abstraction.train import TrainOptions
 from services.cli.main import app
+from tests.classifier_files import round_trip
 
 GRAPH = default_graph()
 
@@ -110,12 +111,8 @@ def test_without_the_options_the_network_is_the_one_before_them(tmp_path: Path) 
 def test_a_checkpoint_with_both_round_trips_and_a_bad_one_is_refused(tmp_path: Path) -> None:
     torch.manual_seed(3)
     model = SideViewNet(len(GRAPH), width=4, depth_octaves=5, coordinates=True)
-    save_classifier(tmp_path / "f.pt", model, {})
-    back, _ = load_classifier(tmp_path / "f.pt", torch.device("cpu"), len(GRAPH))
-    x = torch.rand(2, 1, 72, 72)
+    back, payload = round_trip(model, tmp_path / "f.pt")
     assert back.depth_octaves == 5 and back.coordinates
-    assert all(torch.equal(p, q) for p, q in zip(model.eval()(x), back(x), strict=True))
-    payload = torch.load(tmp_path / "f.pt", weights_only=True)
     for bad in (9, "4", True, 4.0):
         torch.save({**payload, "depth_octaves": bad}, tmp_path / "bad.pt")
         with pytest.raises(ValueError, match="bad.pt: depth_octaves must be an int in 0..8, got"):

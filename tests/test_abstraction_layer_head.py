@@ -15,12 +15,12 @@ from services.abstraction.classifier import (
     load_classifier,
     loss_fn,
     predict,
-    save_classifier,
     to_input,
 )
 from services.abstraction.collect import CollectOptions, collect
 from services.abstraction.dataset import load_pairs
 from services.abstraction.train import TrainOptions, scene_split, train_classifier
+from tests.classifier_files import round_trip
 
 GRAPH = default_graph()
 
@@ -71,12 +71,8 @@ def test_the_layer_head_adds_its_mean_cross_entropy_to_the_loss() -> None:
 def test_a_layer_head_checkpoint_round_trips_and_a_bad_one_is_refused(tmp_path: Path) -> None:
     torch.manual_seed(1)
     model = SideViewNet(len(GRAPH), width=4, layer_head=(5, 6))
-    save_classifier(tmp_path / "l.pt", model, {})
-    back, _ = load_classifier(tmp_path / "l.pt", torch.device("cpu"), len(GRAPH))
-    x = torch.rand(2, 1, 72, 72)
+    back, payload = round_trip(model, tmp_path / "l.pt")
     assert back.layer_head == (5, 6)
-    assert all(torch.equal(p, q) for p, q in zip(model.eval()(x), back(x), strict=True))
-    payload = torch.load(tmp_path / "l.pt", weights_only=True)
     for bad, message in (
         ([5], "layer_head must be null or \\[layers, classes\\], got \\[5\\]"),
         ([5, 0], "layer_head must be \\(layers, classes\\) >= 1"),

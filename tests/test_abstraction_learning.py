@@ -42,6 +42,7 @@ from services.actor.evaluate import evaluate
 from services.actor.learned_abstraction import LearnedAbstractionEnv, privileged_score
 from services.actor.oracle import Oracle, build_plan
 from services.methods import acting_rule
+from tests.classifier_files import round_trip
 
 GRAPH = default_graph()
 HM_MAX = 0.04  # heightmap range of Λ1
@@ -313,12 +314,8 @@ def test_a_batch_norm_classifier_round_trips_with_its_running_statistics(tmp_pat
     model = SideViewNet(len(GRAPH), width=4, batch_norm=True)
     assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules()) == 6
     model.train()(torch.rand(8, 1, 72, 72))  # moves the running statistics off their start
-    save_classifier(tmp_path / "bn.pt", model, {})
-    back, _ = load_classifier(tmp_path / "bn.pt", torch.device("cpu"), len(GRAPH))
-    x = torch.rand(3, 1, 72, 72)
+    back, payload = round_trip(model, tmp_path / "bn.pt")
     assert back.batch_norm
-    assert all(torch.equal(p, q) for p, q in zip(model.eval()(x), back(x), strict=True))
-    payload = torch.load(tmp_path / "bn.pt", weights_only=True)
     plain = SideViewNet(len(GRAPH), width=4)
     convs = [f"trunk.{i}.{p}" for i in range(0, 12, 2) for p in ("weight", "bias")]
     heads = [

@@ -35,6 +35,7 @@ from services.abstraction.train import (
     train_classifier,
 )
 from services.cli.main import app
+from tests.classifier_files import round_trip
 
 GRAPH = default_graph()
 
@@ -86,12 +87,8 @@ def test_the_margin_head_adds_its_l1_error_to_the_loss() -> None:
 def test_a_margin_head_checkpoint_round_trips_and_a_bad_one_is_refused(tmp_path: Path) -> None:
     torch.manual_seed(1)
     model = SideViewNet(len(GRAPH), width=4, margin_head=True)
-    save_classifier(tmp_path / "m.pt", model, {})
-    back, _ = load_classifier(tmp_path / "m.pt", torch.device("cpu"), len(GRAPH))
-    x = torch.rand(2, 1, 72, 72)
+    back, payload = round_trip(model, tmp_path / "m.pt")
     assert back.margin_head
-    assert all(torch.equal(p, q) for p, q in zip(model.eval()(x), back(x), strict=True))
-    payload = torch.load(tmp_path / "m.pt", weights_only=True)
     torch.save({**payload, "margin_head": "no"}, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="bad.pt: margin_head must be a bool, got 'no'"):
         load_classifier(tmp_path / "bad.pt", torch.device("cpu"))
