@@ -108,13 +108,12 @@ class SideViewNet(nn.Module):
                 f"coordinates and margin_head must be bools, got {coordinates!r}, {margin_head!r}"
             )
         self.depth_octaves, self.coordinates = depth_octaves, coordinates
-        if depth_octaves:  # radians per unit of the 0..1 input, moving with the model's device
-            frequencies = [2 * math.pi * IMAGE_MAX_M / p for p in depth_periods(depth_octaves)]
+        periods = depth_periods(depth_octaves)
+        if periods:  # radians per unit of the 0..1 input, moving with the model's device
+            frequencies = [2 * math.pi * IMAGE_MAX_M / p for p in periods]
             self.register_buffer(
                 "frequencies", torch.tensor(frequencies).view(1, -1, 1, 1), persistent=False
             )
-        else:
-            depth_periods(depth_octaves)  # ValueError for a bad count
         if coordinates:
             ramp = torch.linspace(0.0, 1.0, IMAGE_SIZE)
             grid = torch.stack(
