@@ -39,9 +39,9 @@ def test_the_periods_halve_from_48_mm_and_a_bad_count_is_refused() -> None:
     assert depth_periods(4) == pytest.approx([0.048, 0.024, 0.012, 0.006])
     assert depth_periods(8)[-1] == pytest.approx(0.375e-3)
     for bad in (-1, 9):
-        with pytest.raises(ValueError, match=f"depth_octaves must be in 0..8, got {bad}"):
+        with pytest.raises(ValueError, match=f"depth_octaves must be an int in 0..8, got {bad}"):
             SideViewNet(len(GRAPH), width=4, depth_octaves=bad)
-        with pytest.raises(ValueError, match=f"depth_octaves must be in 0..8, got {bad}"):
+        with pytest.raises(ValueError, match=f"depth_octaves must be an int in 0..8, got {bad}"):
             TrainOptions(depth_octaves=bad)
 
 
@@ -140,5 +140,5 @@ def test_train_with_both_from_the_command_line(tmp_path: Path) -> None:
     assert meta["options"]["depth_octaves"] == 3 and meta["options"]["coordinates"] is True
     refused = runner.invoke(app, [*args, "--out", str(tmp_path / "x.pt"), "--depth-octaves", "9"])
     assert refused.exit_code == 2
-    assert "depth_octaves must be in 0..8, got 9" in refused.output
+    assert "depth_octaves must be an int in 0..8, got 9" in refused.output
     assert not (tmp_path / "x.pt").exists()

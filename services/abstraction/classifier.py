@@ -76,7 +76,7 @@ MARGIN_CLIP_M = 0.01  # the margin head's target: the margin up to this (farther
 def depth_periods(octaves: int) -> list[float]:
     """The ``octaves`` periods (metres) of the depth Fourier features, coarsest first."""
     if type(octaves) is not int or not 0 <= octaves <= MAX_DEPTH_OCTAVES:
-        raise ValueError(f"depth_octaves must be in 0..{MAX_DEPTH_OCTAVES}, got {octaves!r}")
+        raise ValueError(f"depth_octaves must be an int in 0..{MAX_DEPTH_OCTAVES}, got {octaves!r}")
     return [COARSEST_PERIOD_M / 2**k for k in range(octaves)]
 
 
@@ -320,10 +320,10 @@ def load_classifier(
             f"{path}: layer_head must be null or [layers, classes], got {layer_head!r}"
         )
     octaves = payload.get("depth_octaves", 0)  # absent before the option existed
-    if type(octaves) is not int or not 0 <= octaves <= MAX_DEPTH_OCTAVES:
-        raise ValueError(
-            f"{path}: depth_octaves must be an int in 0..{MAX_DEPTH_OCTAVES}, got {octaves!r}"
-        )
+    try:
+        depth_periods(octaves)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
     flags = {}
     for name in ("coordinates", "margin_head"):
         flags[name] = payload.get(name, False)  # absent before the option existed
