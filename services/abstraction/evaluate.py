@@ -16,6 +16,7 @@ from __future__ import annotations
 import itertools
 import json
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +62,16 @@ def _rate(right: np.ndarray) -> dict[str, Any]:
     }
 
 
+def margin_bins(mm: np.ndarray, edges: tuple[float, ...]) -> Iterator[tuple[str, np.ndarray]]:
+    """(label, row mask) of each bin between consecutive ``edges`` (mm); a last edge of inf
+    makes an open bin that holds inf margins too."""
+    for lo, hi in itertools.pairwise(edges):
+        if np.isfinite(hi):
+            yield f"{lo:g}-{hi:g} mm", (mm >= lo) & (mm < hi)
+        else:
+            yield f"{lo:g}+ mm", mm >= lo
+
+
 def margin_report(right: np.ndarray, pairs: Pairs) -> dict[str, Any]:
     """Accuracy by the reading's distance from a rule's boundary (``Pairs.margins``), in
     ``MARGIN_EDGES_MM`` bins and at or above each edge, over the pairs whose margin is known
@@ -69,12 +80,10 @@ def margin_report(right: np.ndarray, pairs: Pairs) -> dict[str, Any]:
     mm, right, flagged = pairs.margins[known] * 1000.0, right[known], pairs.flags[known]
     if not mm.size:
         return {"per_margin": {}, "margin_at_least": {}}
-    edges = (0.0, *MARGIN_EDGES_MM, np.inf)
-    bins = {}
-    for lo, hi in itertools.pairwise(edges):
-        rows = (mm >= lo) & ((mm < hi) | np.isinf(hi))  # the last bin holds inf
-        label = f"{lo:g}-{hi:g} mm" if np.isfinite(hi) else f"{lo:g}+ mm"
-        bins[label] = {**_rate(right[rows]), "flagged": int(flagged[rows].sum())}
+    bins = {
+        label: {**_rate(right[rows]), "flagged": int(flagged[rows].sum())}
+        for label, rows in margin_bins(mm, (0.0, *MARGIN_EDGES_MM, np.inf))
+    }
     at_least = {f"{e:g} mm": _rate(right[mm >= e]) for e in MARGIN_EDGES_MM}
     return {"per_margin": bins, "margin_at_least": at_least}
 
@@ -110,10 +119,7 @@ def margin_head_report(predicted_m: np.ndarray, pairs: Pairs) -> dict[str, Any]:
     return {
         "within_clip": mae(truth < clip),
         "beyond_clip": mae(truth >= clip),
-        "per_margin": {
-            f"{lo:g}-{hi:g} mm": mae((truth >= lo) & (truth < hi))
-            for lo, hi in itertools.pairwise(edges)
-        },
+        "per_margin": {label: mae(rows) for label, rows in margin_bins(truth, edges)},
     }
 
 
@@ -171,7 +177,6 @@ def evaluate_classifier(
     scored, split = evaluation_pairs(pairs, manifest, meta)
     if not len(scored):
         raise ValueError(f"no {split} pairs to score")
-
     transform = None
     if noise:
         generator = torch.Generator(device=device).manual_seed(seed)
