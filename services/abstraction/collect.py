@@ -110,14 +110,15 @@ def shuffled_pairs(graph: GoalGraph, plan: list[Target], rng: np.random.Generato
     return out
 
 
-def scene_frames(
+def scene_steps(
     env: BlockEnv, goal: int, rng: np.random.Generator, options: CollectOptions
-) -> Iterator[Frame]:
-    """The frames of one scripted build of ``goal`` (see the module docstring)."""
+) -> Iterator[None]:
+    """One scripted build of ``goal`` (see the module docstring), yielding at reset and
+    after every action, when ``env`` holds the state to record."""
     graph = env.graph
     bot = Oracle(env)
     env.reset(goal)
-    yield read_frame(env, options.side_supersample)
+    yield
     plan = shuffled_pairs(graph, build_plan(graph, goal), rng)
     shift = rng.uniform(-1.0, 1.0, 2) * np.array(options.footprint_shift_m)
     path = [t.structure for t in plan]
@@ -137,7 +138,7 @@ def scene_frames(
                 return
             pixel = found
         env.step(*pixel)
-        yield read_frame(env, options.side_supersample)
+        yield
         if env.left_workspace():
             return
         intent = target.structure if placing else path[done - 1] if done else graph.root
@@ -148,6 +149,25 @@ def scene_frames(
         if state.flag or (state.structure not in path and state.structure != graph.root):
             return
         done = path.index(state.structure) + 1 if state.structure in path else 0
+
+
+def scene_frames(
+    env: BlockEnv, goal: int, rng: np.random.Generator, options: CollectOptions
+) -> Iterator[Frame]:
+    """The frames of one scripted build of ``goal`` (``scene_steps``)."""
+    for _ in scene_steps(env, goal, rng, options):
+        yield read_frame(env, options.side_supersample)
+
+
+def scripted_states(env: BlockEnv, options: CollectOptions) -> Iterator[int]:
+    """The scripted builds of random goals that ``collect`` records, without end: yields
+    the scene id at every state to record (all frames), when ``env`` holds it."""
+    goals = env.graph.goals(options.max_height)
+    rng = np.random.default_rng([options.seed, 1])
+    for scene in itertools.count():
+        goal = goals[int(rng.integers(len(goals)))]
+        for _ in scene_steps(env, goal, rng, options):
+            yield scene
 
 
 def collect(
@@ -165,21 +185,16 @@ def collect(
     goals = graph.goals(options.max_height)
     settings = {**asdict(options), "source": "scripted", "goals": len(goals)}
     writer = ChunkWriter(out, graph, chunk, settings)
-    rng = np.random.default_rng([options.seed, 1])
-    stored = scene = 0
+    stored = 0
     with BlockEnv(graph, seed=options.seed, reset_yaw_noise=options.yaw_noise_rad) as env:
-        while stored < pairs:
-            goal = goals[int(rng.integers(len(goals)))]
-            for frame in scene_frames(env, goal, rng, options):
-                if not writer.add(
-                    frame.image, frame.state, scene, frame.margin_m, frame.margin_rule
-                ):
-                    continue
-                stored += 1
-                if on_pair is not None:
-                    on_pair(frame, scene)
-                if stored == pairs:
-                    break
-            scene += 1
+        for scene in scripted_states(env, options):
+            frame = read_frame(env, options.side_supersample)
+            if not writer.add(frame.image, frame.state, scene, frame.margin_m, frame.margin_rule):
+                continue
+            stored += 1
+            if on_pair is not None:
+                on_pair(frame, scene)
+            if stored == pairs:
+                break
     writer.flush()
     return writer.manifest
