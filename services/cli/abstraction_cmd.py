@@ -465,6 +465,59 @@ def evaluate(
     typer.echo(f"wrote {json_path} and {png_path}")
 
 
+@abstraction_app.command("pose-noise")
+def pose_noise(
+    pairs: Annotated[int, typer.Option("--pairs", min=1, help="States to read, as `collect`.")],
+    sigma_mm: Annotated[
+        str,
+        typer.Option("--sigma-mm", help="Comma-separated position errors (mm, on x, y and z)."),
+    ] = "0,0.1,0.2,0.5,1,2",
+    yaw_sigma: Annotated[
+        float, typer.Option("--yaw-sigma", min=0.0, help="Yaw error of every block, rad.")
+    ] = 0.0,
+    max_height: Annotated[
+        int, typer.Option("--max-height", min=1, max=5, help="Goals of Λ_H.")
+    ] = 2,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Collection seed.")] = 0,
+    noise_seed: Annotated[int, typer.Option("--noise-seed", min=0, help="Pose-error seed.")] = 0,
+    objects: Annotated[str | None, typer.Option("--objects", help=OBJECTS_HELP)] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Write the full reports (JSON).")
+    ] = None,
+) -> None:
+    """The exact rules read on the true poses of `collect`'s scripted states (same
+    options, all frames) with a Gaussian error per block: the accuracy a pose-regressing
+    reader of that precision would have. Prints one JSON summary."""
+    from services.abstraction.collect import CollectOptions
+    from services.abstraction.pose_noise import PoseError
+    from services.abstraction.pose_noise import pose_noise as run_pose_noise
+
+    try:
+        sigmas = [float(v) for v in sigma_mm.split(",")]
+        errors = [PoseError(s / 1000.0, yaw_sigma) for s in sigmas]
+        options = CollectOptions(max_height, seed)
+    except ValueError as exc:
+        raise _fail(f"--sigma-mm {sigma_mm!r}: {exc}") from None
+    graph = graph_for(objects)
+    start = time.perf_counter()
+    with _bar("read") as bar:
+        task = bar.add_task("read", total=pairs, info="")
+        reports = run_pose_noise(
+            graph, pairs, options, errors, noise_seed, lambda n: bar.update(task, completed=n)
+        )
+    if out is not None:
+        out.write_text(json.dumps(reports, indent=1) + "\n")
+    keys = ("sigma_mm", "yaw_sigma_rad", "accuracy", "flagged", "margin_at_least")
+    summary = {
+        "states": pairs,
+        "max_height": max_height,
+        "seed": seed,
+        "errors": [{k: r[k] for k in keys} for r in reports],
+        "seconds": round(time.perf_counter() - start, 1),
+    }
+    typer.echo(json.dumps(summary))
+
+
 def learned_evaluation(abstraction: str, request: EvalRequest) -> tuple[dict[str, Any], str]:
     """`gspl eval --abstraction learned:CKPT`: the checkpoint's greedy policy over the goal
     set twice on the same simulator seeds, with the privileged abstraction and acting with
