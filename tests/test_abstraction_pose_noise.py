@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from common.goal_graph import default_graph
 from services.abstraction.collect import CollectOptions, collect
 from services.abstraction.dataset import load_pairs
 from services.abstraction.evaluate import accuracy_report
-from services.abstraction.pose_noise import PoseError, perturbed, pose_noise
+from services.abstraction.pose_noise import PoseError, perturbed, pose_noise, unit_draws
 from services.actor import geometry as g
 from services.cli.main import app
 
@@ -43,12 +44,21 @@ def test_yaw_error_alone_changes_readings() -> None:
     assert report["accuracy"] < 1.0 and report["yaw_sigma_rad"] == 0.3
 
 
+def test_a_sigma_reads_the_same_wherever_it_sits_in_the_list() -> None:
+    alone = pose_noise(GRAPH, 200, OPTIONS, [PoseError(0.001)], seed=3)[0]
+    listed = pose_noise(GRAPH, 200, OPTIONS, [PoseError(0.0005), PoseError(0.001)], seed=3)[1]
+    assert alone == listed and alone["accuracy"] < 1.0
+    other = pose_noise(GRAPH, 200, OPTIONS, [PoseError(0.001)], seed=4)[0]
+    assert other["accuracy"] != alone["accuracy"] or other["confusions"] != alone["confusions"]
+
+
 def test_perturbed_poses_move_by_the_drawn_error_and_nothing_else() -> None:
     pose = g.BlockPose("cube", np.array([0.1, 0.0, 0.025]), g.euler_matrix(yaw=0.2))
-    same = perturbed([pose], PoseError(0.0), np.random.default_rng(0))[0]
+    same = perturbed([pose], PoseError(0.0), unit_draws(1, np.random.default_rng(0)))[0]
     assert np.array_equal(same.position, pose.position)
     assert np.array_equal(same.rotation, pose.rotation)
-    moved = perturbed([pose] * 4000, PoseError(0.001, 0.01), np.random.default_rng(1))
+    draws = unit_draws(4000, np.random.default_rng(1))
+    moved = perturbed([pose] * 4000, PoseError(0.001, 0.01), draws)
     shifts = np.array([m.position - pose.position for m in moved])
     assert np.allclose(shifts.std(axis=0), 0.001, rtol=0.05)
     assert np.allclose(shifts.mean(axis=0), 0.0, atol=1e-4)
@@ -58,8 +68,15 @@ def test_perturbed_poses_move_by_the_drawn_error_and_nothing_else() -> None:
 
 
 def test_bad_errors_are_refused() -> None:
-    with pytest.raises(ValueError, match="sigmas must be >= 0"):
-        PoseError(-0.001)
+    for sigma, yaw in ((-0.001, 0.0), (math.nan, 0.0), (0.0, math.inf)):
+        with pytest.raises(ValueError, match="finite and >= 0"):
+            PoseError(sigma, yaw)
+    with pytest.raises(ValueError, match="distinct_frames is for collect"):
+        pose_noise(GRAPH, 10, replace(OPTIONS, distinct_frames=True), [PoseError(0.0)])
+    with pytest.raises(ValueError, match=r"need \(2, 4\) draws"):
+        perturbed(
+            [g.BlockPose("cube", np.zeros(3), np.eye(3))] * 2, PoseError(0.0), np.zeros((1, 4))
+        )
     with pytest.raises(ValueError, match="at least one pose error"):
         pose_noise(GRAPH, 10, OPTIONS, [])
 
@@ -74,4 +91,9 @@ def test_the_command_prints_one_summary_per_error_and_writes_the_reports(tmp_pat
     reports = json.loads((tmp_path / "r").read_text())
     assert [r["pairs"] for r in reports] == [60, 60] and "per_rule" in reports[1]
     bad = CliRunner().invoke(app, [*args, "--sigma-mm", "0,x"])
-    assert bad.exit_code == 2 and "--sigma-mm '0,x'" in bad.output
+    assert bad.exit_code == 2 and "comma-separated numbers, got '0,x'" in bad.output
+    for sigmas in ("-1", "inf", "nan"):
+        bad = CliRunner().invoke(app, [*args, "--sigma-mm", sigmas])
+        assert bad.exit_code == 2 and "finite and >= 0" in bad.output, sigmas
+    lost = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "no" / "r")])
+    assert lost.exit_code == 2 and "no folder" in lost.output

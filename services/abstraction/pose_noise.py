@@ -6,14 +6,17 @@ abstraction's rules (``read_structure``) to its estimate is wrong exactly where 
 moves a reading across a rule's boundary. ``pose_noise`` runs the scripted builds of
 ``collect`` (the same scenes and states as ``collect`` with the same options and all
 frames; no side view is rendered) and reads every recorded state again with each block's
-centre moved by N(0, sigma) on x, y and z and its yaw turned by N(0, yaw_sigma), one draw
-per state and sigma. The readings are scored against the privileged ones as a classifier
-is (``accuracy_report``), so the figures sit beside a classifier's: a classifier's
-accuracy reads as the pose error that would give it.
+centre moved by N(0, sigma) on x, y and z and its yaw turned by N(0, yaw_sigma). One
+seeded standard-normal draw per block and state is shared by every sigma, scaled by it, so
+a sigma reads the same wherever it sits in the list and a larger one moves every block
+further along the same direction. The readings are scored against the privileged ones as
+a classifier is (``accuracy_report``), so the figures sit beside a classifier's: a
+classifier's accuracy reads as the pose error that would give it.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -38,22 +41,30 @@ class PoseError:
     yaw_sigma_rad: float = 0.0
 
     def __post_init__(self) -> None:
-        if not (self.sigma_m >= 0 and self.yaw_sigma_rad >= 0):
+        sigmas = (self.sigma_m, self.yaw_sigma_rad)
+        if not all(math.isfinite(v) and v >= 0 for v in sigmas):
             raise ValueError(
-                f"pose error sigmas must be >= 0, got {self.sigma_m} m, {self.yaw_sigma_rad} rad"
+                f"pose error sigmas must be finite and >= 0, got {self.sigma_m} m,"
+                f" {self.yaw_sigma_rad} rad"
             )
 
 
+def unit_draws(blocks: int, rng: np.random.Generator) -> np.ndarray:
+    """(blocks, 4) standard normals: a centre shift (x, y, z) and a yaw turn per block."""
+    return rng.standard_normal((blocks, 4))
+
+
 def perturbed(
-    poses: Sequence[g.BlockPose], error: PoseError, rng: np.random.Generator
+    poses: Sequence[g.BlockPose], error: PoseError, draws: np.ndarray
 ) -> list[g.BlockPose]:
-    """``poses`` with ``error`` drawn for each block: centre moved, yaw turned about z."""
+    """``poses`` with ``error`` scaling each block's ``unit_draws`` row: centre moved, yaw
+    turned about z."""
+    if draws.shape != (len(poses), 4):
+        raise ValueError(f"need ({len(poses)}, 4) draws, got {draws.shape}")
     moved = []
-    for pose in poses:
-        shift = rng.normal(0.0, error.sigma_m, 3) if error.sigma_m else np.zeros(3)
-        turn = rng.normal(0.0, error.yaw_sigma_rad) if error.yaw_sigma_rad else 0.0
-        rotation = g.euler_matrix(yaw=turn) @ pose.rotation
-        moved.append(g.BlockPose(pose.kind, pose.position + shift, rotation))
+    for pose, draw in zip(poses, draws, strict=True):
+        rotation = g.euler_matrix(yaw=float(draw[3]) * error.yaw_sigma_rad) @ pose.rotation
+        moved.append(g.BlockPose(pose.kind, pose.position + draw[:3] * error.sigma_m, rotation))
     return moved
 
 
@@ -66,24 +77,31 @@ def pose_noise(
     on_state: Callable[[int], None] | None = None,
 ) -> list[dict[str, Any]]:
     """For each of ``errors``, ``accuracy_report`` of the rules on perturbed poses over the
-    first ``states`` states of ``options``' scripted collection, with the error's sigmas;
-    the draws are seeded by ``seed``. ``on_state`` gets the count of states read so far."""
+    first ``states`` states of ``options``' scripted collection (all frames), with the
+    error's sigmas; the draws are seeded by ``seed``. ``on_state`` gets the count of states
+    read so far."""
     if states < 1 or not errors:
         raise ValueError(f"need states >= 1 and at least one pose error, got {states}, {errors}")
-    rngs = [np.random.default_rng([seed, 7, i]) for i in range(len(errors))]
-    columns: dict[str, list[Any]] = {k: [] for k in ("structures", "flags", "margins", "rules")}
+    if options.distinct_frames:
+        raise ValueError("pose_noise walks all frames; distinct_frames is for collect")
+    rng = np.random.default_rng([seed, 7])  # 7: apart from collect's streams ([seed, 1])
+    structures: list[int] = []
+    flags: list[bool] = []
+    margins: list[float] = []
+    rules: list[int] = []
     scenes: list[int] = []
-    read: list[list[tuple[int, bool]]] = [[] for _ in errors]
+    readings: list[list[tuple[int, bool]]] = [[] for _ in errors]
     with BlockEnv(graph, seed=options.seed, reset_yaw_noise=options.yaw_noise_rad) as env:
         for scene in scripted_states(env, options):
             reading, poses = env.reading(), env.poses()
-            columns["structures"].append(reading.state.structure)
-            columns["flags"].append(reading.state.flag)
-            columns["margins"].append(reading.margin_m)
-            columns["rules"].append(RULES.index(reading.margin_rule) if reading.margin_rule else -1)
+            structures.append(reading.state.structure)
+            flags.append(reading.state.flag)
+            margins.append(reading.margin_m)
+            rules.append(RULES.index(reading.margin_rule) if reading.margin_rule else -1)
             scenes.append(scene)
-            for error, rng, out in zip(errors, rngs, read, strict=True):
-                state = read_structure(graph, perturbed(poses, error, rng)).state
+            draws = unit_draws(len(poses), rng)
+            for error, out in zip(errors, readings, strict=True):
+                state = read_structure(graph, perturbed(poses, error, draws)).state
                 out.append((state.structure, state.flag))
             if on_state is not None:
                 on_state(len(scenes))
@@ -92,14 +110,14 @@ def pose_noise(
     blank = np.zeros((1, IMAGE_SIZE, IMAGE_SIZE), np.uint8)  # no side view is rendered
     pairs = Pairs(
         np.broadcast_to(blank, (states, IMAGE_SIZE, IMAGE_SIZE)),
-        np.array(columns["structures"], np.int16),
-        np.array(columns["flags"], np.bool_),
+        np.array(structures, np.int16),
+        np.array(flags, np.bool_),
         np.array(scenes, np.int32),
-        np.array(columns["margins"], np.float32),
-        np.array(columns["rules"], np.int8),
+        np.array(margins, np.float32),
+        np.array(rules, np.int8),
     )
     reports = []
-    for error, out in zip(errors, read, strict=True):
+    for error, out in zip(errors, readings, strict=True):
         predicted = np.array(out, dtype=np.int64).reshape(-1, 2)
         report = accuracy_report(graph, pairs, predicted[:, 0], predicted[:, 1].astype(bool))
         reports.append(

@@ -485,19 +485,25 @@ def pose_noise(
         Path | None, typer.Option("--out", help="Write the full reports (JSON).")
     ] = None,
 ) -> None:
-    """The exact rules read on the true poses of `collect`'s scripted states (same
-    options, all frames) with a Gaussian error per block: the accuracy a pose-regressing
-    reader of that precision would have. Prints one JSON summary."""
+    """The exact rules read on the true poses of the scripted states `collect` records with
+    the same seed and height (default placement noise, all frames), with a Gaussian error
+    per block: the accuracy a pose-regressing reader of that precision would have. Prints
+    one JSON summary."""
     from services.abstraction.collect import CollectOptions
     from services.abstraction.pose_noise import PoseError
     from services.abstraction.pose_noise import pose_noise as run_pose_noise
 
     try:
         sigmas = [float(v) for v in sigma_mm.split(",")]
+    except ValueError:
+        raise _fail(f"--sigma-mm must be comma-separated numbers, got {sigma_mm!r}") from None
+    try:
         errors = [PoseError(s / 1000.0, yaw_sigma) for s in sigmas]
-        options = CollectOptions(max_height, seed)
     except ValueError as exc:
-        raise _fail(f"--sigma-mm {sigma_mm!r}: {exc}") from None
+        raise _fail(f"--sigma-mm / --yaw-sigma: {exc}") from None
+    if out is not None and not out.parent.is_dir():
+        raise _fail(f"--out {out}: no folder {out.parent}")
+    options = CollectOptions(max_height, seed)
     graph = graph_for(objects)
     start = time.perf_counter()
     with _bar("read") as bar:
