@@ -17,7 +17,13 @@ from common.batch import TensorBatch
 from common.episode import quantize
 from common.goal_graph import AbstractState, default_graph
 from services.abstraction.classifier import SideViewNet, load_classifier, save_classifier
-from services.abstraction.collect import CollectOptions, collect, scene_frames, shuffled_pairs
+from services.abstraction.collect import (
+    CollectOptions,
+    collect,
+    read_frame,
+    scene_steps,
+    shuffled_pairs,
+)
 from services.abstraction.dataset import (
     MANIFEST,
     DataError,
@@ -62,7 +68,8 @@ def test_frames_are_side_views_with_the_privileged_state_of_their_scene() -> Non
     states, xs = [], []
     with BlockEnv(GRAPH, seed=1, reset_yaw_noise=options.yaw_noise_rad) as env:
         for goal in GRAPH.goals(2)[::2]:
-            for frame in scene_frames(env, goal, rng, options):
+            for _ in scene_steps(env, goal, rng, options):
+                frame = read_frame(env, options.side_supersample)
                 assert frame.image.shape == (72, 72) and frame.image.dtype == np.float32
                 assert np.array_equal(frame.image, env.side_view())
                 assert frame.state == env.abstract_state()

@@ -13,7 +13,7 @@ import torch
 
 from common.goal_graph import GoalGraph, default_graph, novel_graph
 from services.abstraction.classifier import predict
-from services.abstraction.collect import CollectOptions, collect, scene_frames
+from services.abstraction.collect import CollectOptions, collect, read_frame, scene_steps
 from services.abstraction.dataset import load_pairs
 from services.abstraction.train import TrainOptions, mirror_some, train_classifier
 from services.actor import geometry as g
@@ -47,7 +47,8 @@ def test_a_mirrored_scene_shows_the_flipped_side_view_and_reads_the_mirrored_sta
     with BlockEnv(graph, seed=3, reset_yaw_noise=0.05) as env:
         for _ in range(10):
             goal = goals[int(rng.integers(len(goals)))]
-            for frame in scene_frames(env, goal, rng, options):
+            for _ in scene_steps(env, goal, rng, options):
+                frame = read_frame(env, options.side_supersample)
                 poses = [mirrored(p) for p in env.poses()]
                 image = view.render([solid(p.kind, p.position, p.rotation) for p in poses])
                 np.testing.assert_allclose(image, frame.image[:, ::-1], atol=1e-6)

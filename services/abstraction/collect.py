@@ -151,17 +151,16 @@ def scene_steps(
         done = path.index(state.structure) + 1 if state.structure in path else 0
 
 
-def scene_frames(
-    env: BlockEnv, goal: int, rng: np.random.Generator, options: CollectOptions
-) -> Iterator[Frame]:
-    """The frames of one scripted build of ``goal`` (``scene_steps``)."""
-    for _ in scene_steps(env, goal, rng, options):
-        yield read_frame(env, options.side_supersample)
+def scripted_env(graph: GoalGraph, options: CollectOptions) -> BlockEnv:
+    """The simulator the scripted builds of ``options`` run in (seeded by the collection,
+    yaw noise on reset), so every walk of ``scripted_states`` meets the same scenes."""
+    return BlockEnv(graph, seed=options.seed, reset_yaw_noise=options.yaw_noise_rad)
 
 
 def scripted_states(env: BlockEnv, options: CollectOptions) -> Iterator[int]:
-    """The scripted builds of random goals that ``collect`` records, without end: yields
-    the scene id at every state to record (all frames), when ``env`` holds it."""
+    """The scripted builds of random goals that ``collect`` records, without end, in
+    ``scripted_env``'s simulator: yields the scene id at every state to record (all
+    frames), when ``env`` holds it."""
     goals = env.graph.goals(options.max_height)
     rng = np.random.default_rng([options.seed, 1])
     for scene in itertools.count():
@@ -186,7 +185,7 @@ def collect(
     settings = {**asdict(options), "source": "scripted", "goals": len(goals)}
     writer = ChunkWriter(out, graph, chunk, settings)
     stored = 0
-    with BlockEnv(graph, seed=options.seed, reset_yaw_noise=options.yaw_noise_rad) as env:
+    with scripted_env(graph, options) as env:
         for scene in scripted_states(env, options):
             frame = read_frame(env, options.side_supersample)
             if not writer.add(frame.image, frame.state, scene, frame.margin_m, frame.margin_rule):

@@ -44,7 +44,7 @@ import numpy as np
 from common.atomic_file import atomic_write
 from common.episode import quantize
 from common.goal_graph import AbstractState, GoalGraph, novel_graph
-from services.actor.abstraction import RULES
+from services.actor.abstraction import RULES, rule_index
 from services.actor.heightmap import SIDE_FAR, SIDE_SIZE, checked_supersample
 
 FORMAT = 3
@@ -334,7 +334,7 @@ class ChunkWriter:
                 self.manifest["repeats_skipped"] += 1
                 return False
             self._last[scene] = seen
-        rule = RULES.index(margin_rule) if margin_rule else -1
+        rule = rule_index(margin_rule)
         self._rows.append((image, state, scene, margin_m, rule))
         self._scenes.add(scene)
         if len(self._rows) >= self.chunk:

@@ -24,12 +24,11 @@ from typing import Any
 import numpy as np
 
 from common.goal_graph import GoalGraph
-from services.abstraction.collect import CollectOptions, scripted_states
+from services.abstraction.collect import CollectOptions, scripted_env, scripted_states
 from services.abstraction.dataset import IMAGE_SIZE, Pairs
 from services.abstraction.evaluate import accuracy_report
 from services.actor import geometry as g
-from services.actor.abstraction import RULES, read_structure
-from services.actor.env import BlockEnv
+from services.actor.abstraction import read_structure, rule_index
 
 
 @dataclass(frozen=True)
@@ -91,13 +90,13 @@ def pose_noise(
     rules: list[int] = []
     scenes: list[int] = []
     readings: list[list[tuple[int, bool]]] = [[] for _ in errors]
-    with BlockEnv(graph, seed=options.seed, reset_yaw_noise=options.yaw_noise_rad) as env:
+    with scripted_env(graph, options) as env:
         for scene in scripted_states(env, options):
             reading, poses = env.reading(), env.poses()
             structures.append(reading.state.structure)
             flags.append(reading.state.flag)
             margins.append(reading.margin_m)
-            rules.append(RULES.index(reading.margin_rule) if reading.margin_rule else -1)
+            rules.append(rule_index(reading.margin_rule))
             scenes.append(scene)
             draws = unit_draws(len(poses), rng)
             for error, out in zip(errors, readings, strict=True):

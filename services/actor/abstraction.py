@@ -93,6 +93,11 @@ RULES = (
 into this tuple, so names are only ever appended."""
 
 
+def rule_index(rule: str) -> int:
+    """``rule``'s index in ``RULES`` as data sets store it; -1 for "" (no test ran)."""
+    return RULES.index(rule) if rule else -1
+
+
 @dataclass(frozen=True)
 class Reading:
     """The abstraction of a scene: its abstract state, the layers read and why it is flagged."""
