@@ -6,7 +6,10 @@ the rules test.
 
 A pair is right when the predicted structure and flag are both the privileged ones.
 On the data a classifier was trained on (same manifest fingerprint) only the held-out
-scenes are scored; on any other data folder every pair is. With ``noise`` the images get
+scenes are scored. On a longer run of its collection (the same graph, seed, height and
+source: the same sequence of scenes, when the other settings are the same too) only the
+scenes beyond the training data's are, which the classifier never saw (``unseen scenes``).
+On any other data folder every pair is. With ``noise`` the images get
 the training augmentation (Perlin noise, then blur), seeded, before prediction. Names of
 flagged states end in ``*``.
 """
@@ -27,7 +30,7 @@ from common.augment import augment
 from common.goal_graph import GoalGraph
 from services.abstraction.classifier import MARGIN_CLIP_M, SideViewNet, predict_all
 from services.abstraction.dataset import Pairs, depth_bits, side_supersample
-from services.abstraction.train import held_out_mask, trained_on
+from services.abstraction.train import held_out_mask, same_collection, trained_on
 from services.actor.abstraction import RULES
 
 TOP_CONFUSIONS = 10
@@ -40,13 +43,27 @@ NEAR_MM = 2.0
 def evaluation_pairs(
     pairs: Pairs, manifest: dict[str, Any], meta: dict[str, Any]
 ) -> tuple[Pairs, str]:
-    """The pairs to score and which they are: ``held-out`` scenes of the training data, or
-    ``all`` for another data set."""
-    if trained_on(meta.get("data"), manifest):
+    """The pairs to score and which they are: ``held-out`` scenes of the training data;
+    ``unseen scenes`` of a longer run of the same collection, those from the first scene
+    id the training data did not have; or ``all`` for another data set. ValueError for a
+    run of the training data's collection with no scene beyond it."""
+    recorded = meta.get("data")
+    if trained_on(recorded, manifest):
         options = meta["options"]
         return pairs.take(held_out_mask(pairs.scenes, options["held_out"], options["seed"])), (
             "held-out"
         )
+    if same_collection(recorded, manifest):
+        seen = recorded["scenes"]
+        unseen = pairs.scenes >= seen
+        if not unseen.any():
+            raise ValueError(
+                f"no scene of this data lies beyond the {seen} the classifier was trained on or"
+                f" held out from (the same collection, seed {recorded['seed']}, run for"
+                f" {manifest.get('scenes')} scenes): score it on its training data, or"
+                " collect more pairs or with another seed"
+            )
+        return pairs.take(unseen), "unseen scenes"
     return pairs, "all"
 
 

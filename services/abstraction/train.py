@@ -48,6 +48,8 @@ FINGERPRINT_KEYS = ("graph", "seed", "pairs", "scenes", "max_height")
 """Manifest fields that identify a data set (to find the held-out split again)."""
 SOURCE_KEYS = ("source", "checkpoint", "policy")
 """... and where its scenes came from, in manifests that record it (since agent collection)."""
+LENGTH_KEYS = ("pairs", "scenes")
+"""The fingerprint fields that say how long a collection ran; the others name it."""
 
 
 @dataclass(frozen=True)
@@ -131,6 +133,15 @@ def trained_on(recorded: Any, manifest: dict[str, Any]) -> bool:
         return False
     ours = fingerprint(manifest)
     return all(ours.get(k) == v for k, v in recorded.items())
+
+
+def same_collection(recorded: Any, manifest: dict[str, Any]) -> bool:
+    """Whether the manifest is a run of the collection a classifier ``recorded``, of any
+    length: the same fingerprint but for its pairs and scenes."""
+    if not isinstance(recorded, dict) or not set(FINGERPRINT_KEYS) <= recorded.keys():
+        return False
+    ours = fingerprint(manifest)
+    return all(ours.get(k) == v for k, v in recorded.items() if k not in LENGTH_KEYS)
 
 
 def held_out_mask(scenes: np.ndarray, fraction: float, seed: int) -> np.ndarray:

@@ -402,7 +402,11 @@ def train(
 def evaluate(
     data: Annotated[
         Path,
-        typer.Option("--data", help="Data folder: the held-out scenes if trained on, else all."),
+        typer.Option(
+            "--data",
+            help="Data folder: the held-out scenes if trained on, the scenes beyond the"
+            " training data's in a longer run of its collection, else all.",
+        ),
     ],
     ckpt: Annotated[Path, typer.Option("--ckpt", help="Classifier checkpoint from `train`.")],
     noise: Annotated[

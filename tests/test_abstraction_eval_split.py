@@ -1,0 +1,79 @@
+"""Which pairs `eval` scores: a longer run of a classifier's collection is scored on the
+scenes beyond its training data's only, since that run repeats the training scenes first."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from common.goal_graph import default_graph
+from services.abstraction.collect import CollectOptions, collect
+from services.abstraction.dataset import Pairs, load_pairs
+from services.abstraction.evaluate import evaluation_pairs
+from services.abstraction.train import TrainOptions, checkpoint_meta
+from services.cli.main import app
+
+GRAPH = default_graph()
+OPTIONS = CollectOptions(max_height=2, seed=4, side_supersample=1)
+
+
+def test_a_longer_run_of_a_collection_repeats_the_shorter_one_first(tmp_path: Path) -> None:
+    short = collect(tmp_path / "short", GRAPH, 60, OPTIONS, chunk=25)
+    collect(tmp_path / "long", GRAPH, 150, OPTIONS, chunk=40)
+    first, _, _ = load_pairs(tmp_path / "short")
+    longer, manifest, _ = load_pairs(tmp_path / "long")
+    head = longer.take(np.arange(60))
+    for field in (f.name for f in fields(Pairs)):
+        assert np.array_equal(getattr(head, field), getattr(first, field)), field
+    assert manifest["scenes"] > short["scenes"]
+
+
+def test_eval_scores_only_the_scenes_beyond_the_training_data(tmp_path: Path) -> None:
+    trained = collect(tmp_path / "short", GRAPH, 60, OPTIONS)
+    meta = checkpoint_meta(trained, TrainOptions(held_out=0.3), [])
+    pairs, manifest, _ = load_pairs(tmp_path / "short")
+    held, split = evaluation_pairs(pairs, manifest, meta)
+    assert split == "held-out" and 0 < len(held) < len(pairs)
+
+    collect(tmp_path / "long", GRAPH, 150, OPTIONS)
+    pairs, manifest, _ = load_pairs(tmp_path / "long")
+    unseen, split = evaluation_pairs(pairs, manifest, meta)
+    beyond = pairs.scenes >= trained["scenes"]
+    assert split == "unseen scenes" and len(unseen) == int(beyond.sum()) > 0
+    assert np.array_equal(unseen.scenes, pairs.scenes[beyond])
+
+    collect(tmp_path / "other", GRAPH, 40, CollectOptions(max_height=2, seed=5))
+    pairs, manifest, _ = load_pairs(tmp_path / "other")
+    assert evaluation_pairs(pairs, manifest, meta)[1] == "all"
+
+    collect(tmp_path / "shorter", GRAPH, 30, OPTIONS)
+    pairs, manifest, _ = load_pairs(tmp_path / "shorter")
+    with pytest.raises(ValueError, match="no scene of this data lies beyond the"):
+        evaluation_pairs(pairs, manifest, meta)
+
+
+def test_cli_eval_on_a_longer_run_reports_unseen_scenes(tmp_path: Path) -> None:
+    runner = CliRunner()
+    short, long, ckpt = tmp_path / "short", tmp_path / "long", tmp_path / "c.pt"
+    for folder, pairs in ((short, "60"), (long, "150")):
+        args = ["abstraction", "collect", "--out", str(folder), "--pairs", pairs]
+        result = runner.invoke(app, [*args, "--max-height", "2", "--seed", "4"])
+        assert result.exit_code == 0, result.output
+    args = ["abstraction", "train", "--data", str(short), "--out", str(ckpt), "--epochs", "1"]
+    result = runner.invoke(app, [*args, "--width", "4", "--held-out", "0.3", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    args = ["abstraction", "eval", "--data", str(long), "--ckpt", str(ckpt), "--device", "cpu"]
+    result = runner.invoke(app, [*args, "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output.strip().splitlines()[-1])
+    pairs, _, _ = load_pairs(long)
+    seen = json.loads((short / "manifest.json").read_text())["scenes"]
+    assert report["split"] == "unseen scenes"
+    assert report["pairs"] == int((pairs.scenes >= seen).sum())
+    args = ["abstraction", "eval", "--data", str(short), "--ckpt", str(ckpt), "--device", "cpu"]
+    assert runner.invoke(app, args).output.startswith("held-out pairs ")
