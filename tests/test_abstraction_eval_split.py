@@ -55,6 +55,9 @@ def test_eval_scores_only_the_scenes_beyond_the_training_data(tmp_path: Path) ->
     pairs, manifest, _ = load_pairs(tmp_path / "shorter")
     with pytest.raises(ValueError, match="no scene of this data lies beyond the"):
         evaluation_pairs(pairs, manifest, meta)
+    forged = {**meta, "data": {**meta["data"], "scenes": "many"}}
+    with pytest.raises(ValueError, match="data record has scenes 'many', not a count"):
+        evaluation_pairs(pairs, manifest, forged)
 
 
 def test_cli_eval_on_a_longer_run_reports_unseen_scenes(tmp_path: Path) -> None:

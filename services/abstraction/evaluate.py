@@ -55,6 +55,8 @@ def evaluation_pairs(
         )
     if same_collection(recorded, manifest):
         seen = recorded["scenes"]
+        if type(seen) is not int or seen < 0:
+            raise ValueError(f"the classifier's data record has scenes {seen!r}, not a count")
         unseen = pairs.scenes >= seen
         if not unseen.any():
             raise ValueError(
