@@ -129,19 +129,20 @@ def fingerprint(manifest: dict[str, Any]) -> dict[str, Any]:
 def trained_on(recorded: Any, manifest: dict[str, Any]) -> bool:
     """Whether the data fingerprint a classifier ``recorded`` is the manifest's; a record
     from before sources were fingerprinted matches on the fields it has."""
-    if not isinstance(recorded, dict) or not set(FINGERPRINT_KEYS) <= recorded.keys():
-        return False
-    ours = fingerprint(manifest)
-    return all(ours.get(k) == v for k, v in recorded.items())
+    return _matches(recorded, manifest, ())
 
 
 def same_collection(recorded: Any, manifest: dict[str, Any]) -> bool:
     """Whether the manifest is a run of the collection a classifier ``recorded``, of any
     length: the same fingerprint but for its pairs and scenes."""
+    return _matches(recorded, manifest, LENGTH_KEYS)
+
+
+def _matches(recorded: Any, manifest: dict[str, Any], ignored: tuple[str, ...]) -> bool:
     if not isinstance(recorded, dict) or not set(FINGERPRINT_KEYS) <= recorded.keys():
         return False
     ours = fingerprint(manifest)
-    return all(ours.get(k) == v for k, v in recorded.items() if k not in LENGTH_KEYS)
+    return all(ours.get(k) == v for k, v in recorded.items() if k not in ignored)
 
 
 def held_out_mask(scenes: np.ndarray, fraction: float, seed: int) -> np.ndarray:
