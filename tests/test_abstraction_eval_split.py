@@ -50,6 +50,9 @@ def test_eval_scores_only_the_scenes_beyond_the_training_data(tmp_path: Path) ->
     collect(tmp_path / "other", GRAPH, 40, CollectOptions(max_height=2, seed=5))
     pairs, manifest, _ = load_pairs(tmp_path / "other")
     assert evaluation_pairs(pairs, manifest, meta)[1] == "all"
+    collect(tmp_path / "lower", GRAPH, 40, CollectOptions(max_height=1, seed=4))
+    pairs, manifest, _ = load_pairs(tmp_path / "lower")
+    assert evaluation_pairs(pairs, manifest, meta)[1] == "all"
 
     collect(tmp_path / "shorter", GRAPH, 30, OPTIONS)
     pairs, manifest, _ = load_pairs(tmp_path / "shorter")
