@@ -35,6 +35,9 @@ threshold, teaches the trunk to measure the lengths the rules test. Like the lay
 is trained on; ``predict_all`` reports its margins, and the structure and flag are read as
 without it.
 
+The convolutions run channels-last (the layout oneDNN's CPU kernels are fastest in), as
+the Q-network's do; the layout changes no result beyond float rounding.
+
 Checkpoints are a plain dict of tensors and JSON values (``save_classifier``), loaded with
 ``torch.load(weights_only=True)``.
 """
@@ -138,6 +141,7 @@ class SideViewNet(nn.Module):
         self.margin_head = margin_head
         if margin_head:
             self.margins_head = nn.Linear(128, 1)
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """(structure logits, flag logits), then (B, H, K) layer logits with a layer head,
@@ -147,7 +151,7 @@ class SideViewNet(nn.Module):
             images = torch.cat((images, phases.sin(), phases.cos()), dim=1)
         if self.coordinates:
             images = torch.cat((images, self.grid.expand(images.shape[0], -1, -1, -1)), dim=1)
-        h = self.trunk(images)
+        h = self.trunk(images.contiguous(memory_format=torch.channels_last))
         outputs: tuple[torch.Tensor, ...] = (self.structure_head(h), self.flag_head(h))
         if self.layer_head is not None:
             outputs += (self.layers_head(h).view(-1, *self.layer_head),)

@@ -17,11 +17,16 @@ network also learns each layer's type (``SideViewNet``'s auxiliary head); with
 pixel's column and row; with ``margin_head`` it also regresses each reading's margin. Held-out
 accuracy is measured on clean images after every epoch. With the ``cosine`` schedule the
 learning rate falls from ``lr`` to 0 over the run's batches (half a cosine, stepped per
-batch); ``constant`` keeps it.
+batch); ``constant`` keeps it. With ``precision = "bf16"`` the training forward pass (and
+so the backward) runs under bfloat16 autocast, as the learner's does; the weights, Adam's
+state and the loss stay float32, and held-out accuracy (like every later use of the
+checkpoint) is measured in float32. An 8-bit input level survives the cast: bfloat16
+keeps 8 significant bits, so the 256 levels map to distinct values.
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -43,6 +48,8 @@ from services.abstraction.dataset import Pairs, depth_bits, side_supersample
 
 LrSchedule = Literal["cosine", "constant"]
 LR_SCHEDULES: tuple[LrSchedule, ...] = ("cosine", "constant")
+Precision = Literal["fp32", "bf16"]
+PRECISIONS: tuple[Precision, ...] = ("fp32", "bf16")
 
 FINGERPRINT_KEYS = ("graph", "seed", "pairs", "scenes", "max_height")
 """Manifest fields that identify a data set (to find the held-out split again)."""
@@ -72,6 +79,7 @@ class TrainOptions:
     depth_octaves: int = 0  # Fourier features of the depth (``SideViewNet``), 0 for none
     coordinates: bool = False  # each pixel's column and row as two more input channels
     margin_head: bool = False  # an auxiliary head regresses each reading's margin
+    precision: Precision = "fp32"  # of the training forward pass: fp32, or bf16 autocast
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.width < 1 or not self.lr > 0:
@@ -79,6 +87,10 @@ class TrainOptions:
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(
                 f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}"
+            )
+        if self.precision not in PRECISIONS:
+            raise ValueError(
+                f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"
             )
         if not 0.0 <= self.held_out < 1.0:
             raise ValueError(f"held_out must be in [0, 1), got {self.held_out}")
@@ -236,7 +248,8 @@ def train_classifier(
                 x, targets = mirror_some(x, targets, flip, mirror_table)
             if options.augment:
                 x = augment_some(x, noise, options.augment_prob)
-            logits = model(x)
+            with forward_precision(options.precision, device):
+                logits = tuple(output.float() for output in model(x))
             layers = None if layer_table is None else layer_table[targets]
             margin = None if margins is None else margins[rows]
             loss = loss_fn(logits, targets, flags[rows], layers, margin)
@@ -259,6 +272,15 @@ def train_classifier(
         if on_epoch is not None:
             on_epoch(record)
     return model, history
+
+
+def forward_precision(
+    precision: Precision, device: torch.device
+) -> contextlib.AbstractContextManager[None]:
+    """The autocast context of a training forward pass at ``precision``."""
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 def lr_schedule(

@@ -322,6 +322,13 @@ def train(
         ),
     ] = 1.0,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Split, init and noise seed.")] = 0,
+    precision: Annotated[
+        str,
+        typer.Option(
+            "--precision",
+            help="Training forward pass: fp32 | bf16 (autocast; weights, Adam, loss stay fp32).",
+        ),
+    ] = "fp32",
     device: DeviceOption = "auto",
     threads: ThreadsOption = 0,
 ) -> None:
@@ -332,6 +339,7 @@ def train(
     from services.abstraction.train import (
         EpochRecord,
         LrSchedule,
+        Precision,
         TrainOptions,
         checkpoint_meta,
         train_classifier,
@@ -357,6 +365,7 @@ def train(
             coordinates=coordinates,
             margin_head=margin_head,
             train_fraction=train_fraction,
+            precision=cast(Precision, precision),
         )
         pairs, manifest, graph = load_pairs(data)
     except (DataError, ValueError) as exc:
