@@ -4,7 +4,7 @@ scenes beyond its training data's only, since that run repeats the training scen
 from __future__ import annotations
 
 import json
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -12,10 +12,17 @@ import pytest
 from typer.testing import CliRunner
 
 from common.goal_graph import default_graph
+from services.abstraction.agent_collect import AgentCollectOptions
 from services.abstraction.collect import CollectOptions, collect
 from services.abstraction.dataset import Pairs, load_pairs
 from services.abstraction.evaluate import evaluation_pairs
-from services.abstraction.train import TrainOptions, checkpoint_meta
+from services.abstraction.train import (
+    FINGERPRINT_KEYS,
+    SETTING_KEYS,
+    SOURCE_KEYS,
+    TrainOptions,
+    checkpoint_meta,
+)
 from services.cli.main import app
 
 GRAPH = default_graph()
@@ -61,6 +68,49 @@ def test_eval_scores_only_the_scenes_beyond_the_training_data(tmp_path: Path) ->
     forged = {**meta, "data": {**meta["data"], "scenes": "many"}}
     with pytest.raises(ValueError, match="data record has scenes 'many', not a count"):
         evaluation_pairs(pairs, manifest, forged)
+
+
+def test_every_collection_setting_is_in_the_data_fingerprint() -> None:
+    named = {*FINGERPRINT_KEYS, *SOURCE_KEYS, *SETTING_KEYS}
+    for options in (CollectOptions, AgentCollectOptions):
+        assert {f.name for f in fields(options)} <= named, options.__name__
+
+
+def test_a_collection_with_other_settings_is_not_a_run_of_it(tmp_path: Path) -> None:
+    trained = collect(tmp_path / "short", GRAPH, 60, OPTIONS)
+    meta = checkpoint_meta(trained, TrainOptions(held_out=0.3), [])
+    assert meta["data"]["yaw_noise_rad"] == OPTIONS.yaw_noise_rad
+    before = {k: v for k, v in meta["data"].items() if k not in SETTING_KEYS}
+    old = {**meta, "data": before}  # a checkpoint from before settings were fingerprinted
+    changes = {"yaw": {"yaw_noise_rad": 0.1}, "wrong": {"wrong_place_prob": 0.5}}
+    for name, change in changes.items():
+        collect(tmp_path / name, GRAPH, 150, replace(OPTIONS, **change))
+        pairs, manifest, _ = load_pairs(tmp_path / name)
+        assert evaluation_pairs(pairs, manifest, meta)[1] == "all", name
+        assert evaluation_pairs(pairs, manifest, old)[1] == "unseen scenes", name
+    collect(tmp_path / "long", GRAPH, 150, OPTIONS)
+    pairs, manifest, _ = load_pairs(tmp_path / "long")
+    assert evaluation_pairs(pairs, manifest, meta)[1] == "unseen scenes"
+    pairs, manifest, _ = load_pairs(tmp_path / "short")
+    assert evaluation_pairs(pairs, manifest, old)[1] == "held-out"
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (None, "held_out None, not in"),
+        ({"seed": 0}, "held_out None, not in"),
+        ({"held_out": 1.5, "seed": 0}, "held_out 1.5, not in"),
+        ({"held_out": 0.1, "seed": "0"}, "seed '0', not an int"),
+        ({"held_out": 0.1, "seed": -1}, "seed -1, not an int"),
+    ],
+)
+def test_a_malformed_split_record_is_refused(tmp_path: Path, options: object, message: str):
+    trained = collect(tmp_path / "d", GRAPH, 20, OPTIONS)
+    meta = {**checkpoint_meta(trained, TrainOptions(), []), "options": options}
+    pairs, manifest, _ = load_pairs(tmp_path / "d")
+    with pytest.raises(ValueError, match=f"the classifier's options record {message}"):
+        evaluation_pairs(pairs, manifest, meta)
 
 
 def test_cli_eval_on_a_longer_run_reports_unseen_scenes(tmp_path: Path) -> None:

@@ -6,9 +6,9 @@ the rules test.
 
 A pair is right when the predicted structure and flag are both the privileged ones.
 On the data a classifier was trained on (same manifest fingerprint) only the held-out
-scenes are scored. On a longer run of its collection (the same graph, seed, height and
-source: the same sequence of scenes, when the other settings are the same too) only the
-scenes beyond the training data's are, which the classifier never saw (``unseen scenes``).
+scenes are scored. On a longer run of its collection (the same graph, seed, height, source
+and settings: the same sequence of scenes) only the scenes beyond the training data's
+are, which the classifier never saw (``unseen scenes``).
 On any other data folder every pair is. With ``noise`` the images get
 the training augmentation (Perlin noise, then blur), seeded, before prediction. Names of
 flagged states end in ``*``.
@@ -40,19 +40,31 @@ NEAR_MM = 2.0
 """``per_rule`` also scores the pairs within this distance of their rule's boundary."""
 
 
+def recorded_split(meta: dict[str, Any]) -> tuple[float, int]:
+    """The held-out fraction and seed a checkpoint's ``meta`` records its training split
+    with; ValueError naming the field when either is missing or out of range."""
+    options = meta.get("options")
+    held_out = options.get("held_out") if isinstance(options, dict) else None
+    seed = options.get("seed") if isinstance(options, dict) else None
+    if type(held_out) not in (int, float) or not 0 <= held_out < 1:
+        raise ValueError(f"the classifier's options record held_out {held_out!r}, not in [0, 1)")
+    if type(seed) is not int or seed < 0:
+        raise ValueError(f"the classifier's options record seed {seed!r}, not an int >= 0")
+    return float(held_out), seed
+
+
 def evaluation_pairs(
     pairs: Pairs, manifest: dict[str, Any], meta: dict[str, Any]
 ) -> tuple[Pairs, str]:
     """The pairs to score and which they are: ``held-out`` scenes of the training data;
     ``unseen scenes`` of a longer run of the same collection, those from the first scene
     id the training data did not have; or ``all`` for another data set. ValueError for a
-    run of the training data's collection with no scene beyond it."""
+    run of the training data's collection with no scene beyond it, or a checkpoint whose
+    record of its split is malformed."""
     recorded = meta.get("data")
     if trained_on(recorded, manifest):
-        options = meta["options"]
-        return pairs.take(held_out_mask(pairs.scenes, options["held_out"], options["seed"])), (
-            "held-out"
-        )
+        held_out, seed = recorded_split(meta)
+        return pairs.take(held_out_mask(pairs.scenes, held_out, seed)), "held-out"
     if same_collection(recorded, manifest):
         seen = recorded["scenes"]
         if type(seen) is not int or seen < 0:

@@ -55,6 +55,20 @@ FINGERPRINT_KEYS = ("graph", "seed", "pairs", "scenes", "max_height")
 """Manifest fields that identify a data set (to find the held-out split again)."""
 SOURCE_KEYS = ("source", "checkpoint", "policy")
 """... and where its scenes came from, in manifests that record it (since agent collection)."""
+SETTING_KEYS = (
+    "wrong_place_prob",
+    "wrong_place_px",
+    "place_jitter_px",
+    "footprint_shift_m",
+    "yaw_noise_rad",
+    "max_steps",
+    "num_envs",
+    "side_supersample",
+    "depth_bits",
+    "distinct_frames",
+)
+"""... and the settings its scenes and images were made with, those the manifest records
+(a checkpoint written before they were fingerprinted matches on the fields it has)."""
 LENGTH_KEYS = ("pairs", "scenes")
 """The fingerprint fields that say how long a collection ran; the others name it."""
 
@@ -134,13 +148,13 @@ def mirror_some(
 
 def fingerprint(manifest: dict[str, Any]) -> dict[str, Any]:
     """The fields of a manifest that identify its data set."""
-    source = {k: manifest[k] for k in SOURCE_KEYS if k in manifest}
-    return {**{k: manifest.get(k) for k in FINGERPRINT_KEYS}, **source}
+    recorded = {k: manifest[k] for k in (*SOURCE_KEYS, *SETTING_KEYS) if k in manifest}
+    return {**{k: manifest.get(k) for k in FINGERPRINT_KEYS}, **recorded}
 
 
 def trained_on(recorded: Any, manifest: dict[str, Any]) -> bool:
     """Whether the data fingerprint a classifier ``recorded`` is the manifest's; a record
-    from before sources were fingerprinted matches on the fields it has."""
+    from before sources or settings were fingerprinted matches on the fields it has."""
     return _matches(recorded, manifest, ())
 
 
