@@ -52,15 +52,17 @@ def perlin_noise(
     angles = (
         2 * math.pi * torch.rand((count, cells + 1, cells + 1), generator=generator, device=device)
     )
-    grads = torch.stack((angles.cos(), angles.sin()), dim=-1)
+    grads = torch.stack((angles.cos(), angles.sin()), dim=1)  # (count, 2, cells+1, cells+1)
     rows = torch.arange(size[0], device=device, dtype=torch.float32) * (cells / size[0])
     cols = torch.arange(size[1], device=device, dtype=torch.float32) * (cells / size[1])
     r0, c0 = rows.floor().long(), cols.floor().long()
     fr, fc = (rows - r0)[:, None], (cols - c0)[None, :]
 
     def corner(dr: int, dc: int) -> torch.Tensor:
-        g = grads[:, (r0 + dr)[:, None], (c0 + dc)[None, :]]  # (count, H, W, 2)
-        return g[..., 0] * (fr - dr) + g[..., 1] * (fc - dc)
+        # each pixel's lattice corner, by two gathers along an axis (far cheaper on CPU
+        # than one 2-D advanced index)
+        g = grads.index_select(2, r0 + dr).index_select(3, c0 + dc)  # (count, 2, H, W)
+        return g[:, 0] * (fr - dr) + g[:, 1] * (fc - dc)
 
     u, v = _fade(fr), _fade(fc)
     top = torch.lerp(corner(0, 0), corner(0, 1), v)

@@ -5,6 +5,7 @@ abstraction."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -263,6 +264,41 @@ def test_perlin_noise_has_peak_magnitude_and_is_smooth() -> None:
     assert noise.mean().abs() < 0.01
     assert (noise[:, 1:] - noise[:, :-1]).abs().max() < 0.02  # white noise would jump ~0.1
     assert perlin_noise(2, (90, 90), g, magnitude=0.002).abs().max() <= 0.002 + 1e-7
+
+
+def _gradient_noise_at(angles: torch.Tensor, y: float, x: float) -> float:
+    """Perlin noise at lattice coordinates (y, x), one pixel at a time: the faded blend of
+    the dot products of the four corners' unit gradients with the offsets from them."""
+    i, j = int(y), int(x)
+
+    def dot(di: int, dj: int) -> float:
+        a = float(angles[i + di, j + dj])
+        return math.cos(a) * (y - i - di) + math.sin(a) * (x - j - dj)
+
+    def fade(t: float) -> float:
+        return t * t * t * (t * (t * 6 - 15) + 10)
+
+    u, v = fade(y - i), fade(x - j)
+    top = dot(0, 0) + v * (dot(0, 1) - dot(0, 0))
+    bottom = dot(1, 0) + v * (dot(1, 1) - dot(1, 0))
+    return top + u * (bottom - top)
+
+
+def test_perlin_noise_is_the_gradient_noise_of_its_lattice_at_every_pixel() -> None:
+    count, (h, w), cells = 3, (10, 12), 2
+    noise = perlin_noise(
+        count, (h, w), torch.Generator().manual_seed(7), magnitude=1.0, cells=cells
+    )
+    g = torch.Generator().manual_seed(7)  # the same draw: one angle per lattice corner
+    angles = 2 * math.pi * torch.rand((count, cells + 1, cells + 1), generator=g)
+    for k in range(count):
+        raw = np.array(
+            [
+                [_gradient_noise_at(angles[k], r * cells / h, c * cells / w) for c in range(w)]
+                for r in range(h)
+            ]
+        )
+        np.testing.assert_allclose(noise[k].numpy(), raw / np.abs(raw).max(), atol=1e-5)
 
 
 def test_blur_sigma_is_drawn_from_half_to_one_pixel() -> None:
