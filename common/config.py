@@ -18,6 +18,7 @@ from typing import Any, get_type_hints
 from common.episode import check_heightmap_range, reference_heightmap_max_m
 from common.goal_graph import novel_graph, parse_objects
 from common.goal_sets import parse_goal_set
+from common.precision import PRECISIONS
 
 INITIALISATIONS = ("xavier", "torch")
 """``model.init`` choices, as ``common.model`` implements them."""
@@ -581,7 +582,7 @@ _RULES: dict[str, Rule] = {
     "learner.target_update_period": _positive,
     "learner.updates_per_env_step": _positive,
     "learner.grad_clamp": _positive,
-    "learner.precision": _one_of("fp32", "bf16"),
+    "learner.precision": _one_of(*PRECISIONS),
     "learner.learning_starts": _at_least(0),
     "learner.publish_every_updates": _positive,
     "learner.checkpoint_every_s": _positive,

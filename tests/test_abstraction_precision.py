@@ -13,10 +13,11 @@ import torch
 from typer.testing import CliRunner
 
 from common.goal_graph import default_graph
+from common.precision import forward_precision
 from services.abstraction.classifier import SideViewNet, load_classifier
 from services.abstraction.collect import CollectOptions, collect
 from services.abstraction.dataset import load_pairs
-from services.abstraction.train import TrainOptions, forward_precision, train_classifier
+from services.abstraction.train import TrainOptions, train_classifier
 from services.cli.main import app
 
 GRAPH = default_graph()

@@ -26,7 +26,6 @@ keeps 8 significant bits, so the 256 levels map to distinct values.
 
 from __future__ import annotations
 
-import contextlib
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -37,6 +36,7 @@ import torch
 
 from common.augment import augment as augment_images
 from common.goal_graph import GoalGraph
+from common.precision import PRECISIONS, Precision, forward_precision
 from services.abstraction.classifier import (
     SideViewNet,
     depth_periods,
@@ -48,8 +48,6 @@ from services.abstraction.dataset import Pairs, depth_bits, side_supersample
 
 LrSchedule = Literal["cosine", "constant"]
 LR_SCHEDULES: tuple[LrSchedule, ...] = ("cosine", "constant")
-Precision = Literal["fp32", "bf16"]
-PRECISIONS: tuple[Precision, ...] = ("fp32", "bf16")
 
 FINGERPRINT_KEYS = ("graph", "seed", "pairs", "scenes", "max_height")
 """Manifest fields that identify a data set (to find the held-out split again)."""
@@ -286,15 +284,6 @@ def train_classifier(
         if on_epoch is not None:
             on_epoch(record)
     return model, history
-
-
-def forward_precision(
-    precision: Precision, device: torch.device
-) -> contextlib.AbstractContextManager[None]:
-    """The autocast context of a training forward pass at ``precision``."""
-    if precision == "fp32":
-        return contextlib.nullcontext()
-    return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 def lr_schedule(

@@ -334,12 +334,12 @@ def train(
 ) -> None:
     """Train the side-view classifier (structure and flag heads, cross-entropy) on the
     pairs outside the held-out scenes (or a share of them); prints one JSON summary."""
+    from common.precision import Precision
     from services.abstraction.classifier import save_classifier
     from services.abstraction.dataset import DataError, load_pairs
     from services.abstraction.train import (
         EpochRecord,
         LrSchedule,
-        Precision,
         TrainOptions,
         checkpoint_meta,
         train_classifier,

@@ -30,7 +30,7 @@ import contextlib
 import copy
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -38,6 +38,7 @@ from torch import nn
 
 from common.batch import MetaTensors, TensorBatch
 from common.config import LearnerConfig
+from common.precision import PRECISIONS, Precision, forward_precision
 
 
 def td_target(
@@ -54,9 +55,6 @@ def td_target(
     best = next_q_online.reshape(b, -1).argmax(dim=1, keepdim=True)
     value = next_q_target.reshape(b, -1).gather(1, best).squeeze(1)
     return reward + gamma * value * (1.0 - done.float())
-
-
-PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -116,9 +114,7 @@ class DDQNLearner:
         self.last_td_errors = torch.zeros(0)
 
     def _autocast(self) -> contextlib.AbstractContextManager[None]:
-        if self.config.precision == "fp32":
-            return contextlib.nullcontext()
-        return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return forward_precision(cast(Precision, self.config.precision), self.device)
 
     def targets(self, batch: TensorBatch) -> torch.Tensor:
         """TD targets (B,) of a batch, without gradients (float32 at any precision)."""

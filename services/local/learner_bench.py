@@ -36,8 +36,9 @@ from common.config import LearnerConfig
 from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE, Observation, reference_heightmap_max_m
 from common.goal_graph import AbstractState, GoalGraph, default_graph
 from common.model import QNetwork, parameter_count
+from common.precision import PRECISIONS
 from services.actor.policy import Policy
-from services.learner.ddqn import PLAIN, PRECISIONS, DDQNLearner, UpdateOptions
+from services.learner.ddqn import PLAIN, DDQNLearner, UpdateOptions
 from services.local.update_profile import op_self_ms, update_profile
 from services.replay.store import ReplayStore
 from services.replay.synthetic import synthetic_episode
