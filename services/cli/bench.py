@@ -48,6 +48,44 @@ def learner(
     typer.echo(json.dumps(result))
 
 
+@bench_app.command("classifier")
+def classifier(
+    batches: int = typer.Option(40, "--batches", min=1, help="Training batches a round."),
+    repeats: int = typer.Option(3, "--repeats", min=1, help="Interleaved rounds (median)."),
+    threads: int = typer.Option(0, "--threads", help="Torch threads; 0 = torch default."),
+    device: str = typer.Option("cpu", "--device", help="auto | cpu | cuda | cuda:N."),
+    precision: str = typer.Option(
+        "fp32,bf16", "--precision", help="Comma-separated training precisions: fp32, bf16."
+    ),
+    width: int = typer.Option(16, "--width", min=1, help="The classifier's first-stage channels."),
+    batch_size: int = typer.Option(64, "--batch-size", min=1),
+) -> None:
+    """Side-view classifier: training examples/s per precision (the `abstraction train`
+    step, augmentation included) and float32 prediction examples/s."""
+    import torch
+
+    from common.goal_graph import default_graph
+    from common.model import torch_device
+    from services.abstraction.bench import run_classifier_bench
+    from services.abstraction.train import TrainOptions
+
+    if threads > 0:
+        torch.set_num_threads(threads)
+    try:
+        result = run_classifier_bench(
+            default_graph(),
+            TrainOptions(width=width, batch_size=batch_size),
+            batches,
+            repeats,
+            torch_device(device),
+            [p.strip() for p in precision.split(",") if p.strip()],
+        )
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(json.dumps(result))
+
+
 @bench_app.command("wire")
 def wire(
     episodes: int = typer.Option(500, "--episodes", min=1, help="Synthetic episodes to encode."),
