@@ -53,10 +53,10 @@ def recorded_split(meta: dict[str, Any]) -> tuple[float, int]:
     return float(held_out), seed
 
 
-def evaluation_pairs(
+def evaluation_mask(
     pairs: Pairs, manifest: dict[str, Any], meta: dict[str, Any]
-) -> tuple[Pairs, str]:
-    """The pairs to score and which they are: ``held-out`` scenes of the training data;
+) -> tuple[np.ndarray, str]:
+    """The rows to score and which they are: ``held-out`` scenes of the training data;
     ``unseen scenes`` of a longer run of the same collection, those from the first scene
     id the training data did not have; or ``all`` for another data set. ValueError for a
     run of the training data's collection with no scene beyond it, or a checkpoint whose
@@ -64,7 +64,7 @@ def evaluation_pairs(
     recorded = meta.get("data")
     if trained_on(recorded, manifest):
         held_out, seed = recorded_split(meta)
-        return pairs.take(held_out_mask(pairs.scenes, held_out, seed)), "held-out"
+        return held_out_mask(pairs.scenes, held_out, seed), "held-out"
     if same_collection(recorded, manifest):
         seen = recorded["scenes"]
         if type(seen) is not int or seen < 0:
@@ -77,8 +77,27 @@ def evaluation_pairs(
                 f" {manifest.get('scenes')} scenes): score it on its training data, or"
                 " collect more pairs or with another seed"
             )
-        return pairs.take(unseen), "unseen scenes"
-    return pairs, "all"
+        return unseen, "unseen scenes"
+    return np.ones(len(pairs), dtype=np.bool_), "all"
+
+
+def evaluation_pairs(
+    pairs: Pairs, manifest: dict[str, Any], meta: dict[str, Any]
+) -> tuple[Pairs, str]:
+    """The pairs of ``evaluation_mask`` and which they are."""
+    mask, split = evaluation_mask(pairs, manifest, meta)
+    return pairs.take(mask), split
+
+
+def check_rendering(meta: dict[str, Any], manifest: dict[str, Any]) -> None:
+    """ValueError when the data's side views were rendered with another number of rays or
+    stored with another number of depth bits than the classifier's (checkpoint ``meta``)."""
+    for setting, unit in ((side_supersample, "rays per pixel side"), (depth_bits, "depth bits")):
+        trained, data = setting(meta), setting(manifest)
+        if trained != data:
+            raise ValueError(
+                f"the classifier was trained on side views of {trained} {unit}, the data has {data}"
+            )
 
 
 def state_name(graph: GoalGraph, structure: int, flag: bool) -> str:
@@ -196,15 +215,9 @@ def evaluate_classifier(
     seed: int = 0,
 ) -> dict[str, Any]:
     """``accuracy_report`` of ``model`` (checkpoint ``meta``) on the pairs of a data set
-    (``evaluation_pairs``), clean or with the augmentation noise; ValueError when the data's
-    side views were rendered with another number of rays or stored with another number of
-    depth bits than the classifier's."""
-    for setting, unit in ((side_supersample, "rays per pixel side"), (depth_bits, "depth bits")):
-        trained, data = setting(meta), setting(manifest)
-        if trained != data:
-            raise ValueError(
-                f"the classifier was trained on side views of {trained} {unit}, the data has {data}"
-            )
+    (``evaluation_pairs``), clean or with the augmentation noise; ValueError from
+    ``check_rendering``."""
+    check_rendering(meta, manifest)
     scored, split = evaluation_pairs(pairs, manifest, meta)
     if not len(scored):
         raise ValueError(f"no {split} pairs to score")

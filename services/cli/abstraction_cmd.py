@@ -407,6 +407,63 @@ def train(
     )
 
 
+@abstraction_app.command("compare")
+def compare(
+    data: Annotated[Path, typer.Option("--data", help="Data folder to score them on.")],
+    ckpts: Annotated[
+        list[Path],
+        typer.Option(
+            "--ckpt", help="Classifier checkpoint; two or more, the first is the reference."
+        ),
+    ],
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Also write the whole report here (JSON).")
+    ] = None,
+    device: DeviceOption = "auto",
+    threads: ThreadsOption = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the whole report.")] = False,
+) -> None:
+    """Score classifiers on the pairs of DATA that none of them trained on (each one's
+    held-out or unseen scenes, or all), with standard errors, and set each against the
+    first pair by pair."""
+    from services.abstraction.classifier import load_classifier
+    from services.abstraction.compare import Entrant, compare_classifiers
+    from services.abstraction.dataset import DataError, load_pairs
+
+    dev = _torch(device, threads)
+    try:
+        pairs, manifest, graph = load_pairs(data)
+        entrants = [Entrant(str(c), *load_classifier(c, dev, len(graph))) for c in ckpts]
+        report = compare_classifiers(entrants, graph, pairs, manifest, dev)
+    except (DataError, ValueError, FileNotFoundError) as exc:
+        raise _fail(str(exc)) from None
+    report = {"data": str(data), **report}
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(report, indent=2) + "\n")
+    if as_json:
+        typer.echo(json.dumps(report))
+        return
+    typer.echo(f"{report['pairs']} common pairs ({report['flagged_pairs']} flagged) of {data}")
+    for name, r in report["classifiers"].items():
+        at = r["margin_at_least"]
+        beyond = "  ".join(
+            f"{label}+ {at[label]['accuracy']:.2%}" for label in ("2 mm", "5 mm") if label in at
+        )
+        versus = ""
+        if name in report["paired_with_reference"]:
+            d = report["paired_with_reference"][name]["all"]
+            diff, error = 100 * d["difference"], 100 * d["standard_error"]
+            versus = f"  vs reference {diff:+.2f} +- {error:.2f} points"
+        typer.echo(
+            f"  {name} ({report['splits'][name]}): {r['accuracy']:.2%}"
+            f" +- {100 * r['standard_error']:.2f}  {beyond}  flagged"
+            f" {r['flagged']['accuracy'] or 0:.1%}{versus}"
+        )
+    if out is not None:
+        typer.echo(f"wrote {out}")
+
+
 @abstraction_app.command("eval")
 def evaluate(
     data: Annotated[
