@@ -51,6 +51,14 @@ def test_the_paired_difference_counts_the_pairs_only_one_gets_right() -> None:
     assert paired_difference(reference, reference)["standard_error"] == 0.0
     assert standard_error(np.array([True, True, True, False])) == pytest.approx(0.21651, abs=1e-5)
     assert standard_error(np.array([], dtype=bool)) is None
+    none = np.array([], dtype=bool)
+    assert paired_difference(none, none) == {
+        "pairs": 0,
+        "difference": None,
+        "standard_error": None,
+        "only_reference_right": 0,
+        "only_this_right": 0,
+    }
 
 
 def test_the_common_pairs_are_those_no_classifier_trained_on(tmp_path: Path) -> None:
@@ -103,5 +111,8 @@ def test_cli_compare_scores_each_classifier_on_the_common_pairs(tmp_path: Path) 
         assert report["classifiers"][str(path)]["accuracy"] == round(float(rights[-1].mean()), 4)
     paired = report["paired_with_reference"][str(paths[1])]["all"]
     assert paired == paired_difference(*rights) and paired["only_reference_right"] > 0
-    one = CliRunner().invoke(app, [*args[:-2], "--device", "cpu", f"--ckpt={paths[0]}"])
+    one = CliRunner().invoke(app, [*args[:-2], f"--ckpt={paths[0]}"])
     assert one.exit_code != 0 and "two or more distinct classifiers" in one.output
+    same = [f"--ckpt={paths[0]}", f"--ckpt={tmp_path}/./{paths[0].name}"]
+    twice = CliRunner().invoke(app, [*args[:-2], *same])
+    assert twice.exit_code != 0 and "two or more distinct classifiers" in twice.output

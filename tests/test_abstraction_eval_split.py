@@ -70,10 +70,27 @@ def test_eval_scores_only_the_scenes_beyond_the_training_data(tmp_path: Path) ->
         evaluation_pairs(pairs, manifest, forged)
 
 
-def test_every_collection_setting_is_in_the_data_fingerprint() -> None:
+RECORDING_KEYS = {"side_supersample", "depth_bits", "distinct_frames"}
+"""Collection settings of how frames are recorded, which keep the scenes."""
+
+
+def test_every_collection_setting_is_in_the_data_fingerprint_or_keeps_the_scenes() -> None:
     named = {*FINGERPRINT_KEYS, *SOURCE_KEYS, *SETTING_KEYS}
+    assert not named & RECORDING_KEYS
     for options in (CollectOptions, AgentCollectOptions):
-        assert {f.name for f in fields(options)} <= named, options.__name__
+        assert {f.name for f in fields(options)} <= named | RECORDING_KEYS, options.__name__
+
+
+def test_a_run_that_records_frames_otherwise_is_a_run_of_the_collection(tmp_path: Path) -> None:
+    trained = collect(tmp_path / "short", GRAPH, 60, OPTIONS)
+    meta = checkpoint_meta(trained, TrainOptions(held_out=0.3), [])
+    collect(tmp_path / "distinct", GRAPH, 150, replace(OPTIONS, distinct_frames=True))
+    pairs, manifest, _ = load_pairs(tmp_path / "distinct")
+    unseen, split = evaluation_pairs(pairs, manifest, meta)
+    assert split == "unseen scenes" and (unseen.scenes >= trained["scenes"]).all()
+    assert len(unseen) < len(pairs)  # the training scenes, with their repeats skipped, left out
+    older = {k: v for k, v in manifest.items() if k != "yaw_noise_rad"}  # predates the setting
+    assert evaluation_pairs(pairs, older, meta)[1] == "unseen scenes"
 
 
 def test_a_collection_with_other_settings_is_not_a_run_of_it(tmp_path: Path) -> None:

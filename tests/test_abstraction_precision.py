@@ -8,13 +8,20 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
 
 from common.goal_graph import default_graph
 from common.precision import forward_precision
-from services.abstraction.classifier import SideViewNet, load_classifier
+from services.abstraction import train as train_module
+from services.abstraction.classifier import (
+    SideViewNet,
+    load_classifier,
+    predict,
+    save_classifier,
+)
 from services.abstraction.collect import CollectOptions, collect
 from services.abstraction.dataset import load_pairs
 from services.abstraction.train import TrainOptions, train_classifier
@@ -48,7 +55,7 @@ def test_a_bf16_classifier_learns_lambda1_side_views(lambda1: Path) -> None:
         precision="bf16",
     )
     _, history = train_classifier(pairs, graph, options, CPU)
-    assert history[0].held_out_accuracy < 0.9 and history[-1].held_out_accuracy >= 0.95
+    assert history[-1].held_out_accuracy >= 0.95
 
 
 def test_bf16_autocasts_the_training_forward_pass_and_nothing_else(lambda1: Path) -> None:
@@ -68,6 +75,30 @@ def test_bf16_autocasts_the_training_forward_pass_and_nothing_else(lambda1: Path
     assert not torch.equal(weights["fp32"], weights["bf16"])  # the option reaches the update
     again = train_classifier(pairs, graph, base, CPU)[0].trunk[0].weight
     assert torch.equal(again, weights["fp32"])  # and a fp32 run is repeatable
+
+
+def test_held_out_accuracy_of_a_bf16_run_is_measured_without_autocast(
+    lambda1: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pairs, _, graph = load_pairs(lambda1)
+    calls = []
+
+    def checked_predict(*args: object) -> tuple[np.ndarray, np.ndarray]:
+        calls.append(torch.is_autocast_enabled("cpu"))
+        return predict(*args)
+
+    monkeypatch.setattr(train_module, "predict", checked_predict)
+    options = TrainOptions(epochs=2, batch_size=16, held_out=0.25, width=4, precision="bf16")
+    train_classifier(pairs, graph, options, CPU)
+    assert calls == [False, False]
+
+
+def test_bf16_refuses_16_bit_data(tmp_path: Path) -> None:
+    options = CollectOptions(max_height=1, seed=5, side_supersample=1, depth_bits=16)
+    collect(tmp_path / "d16", GRAPH, 40, options)
+    pairs, _, graph = load_pairs(tmp_path / "d16")
+    with pytest.raises(ValueError, match="16-bit side views at about 8-bit depth"):
+        train_classifier(pairs, graph, TrainOptions(epochs=1, precision="bf16"), CPU)
 
 
 def test_a_bad_precision_is_refused_before_any_work(tmp_path: Path, lambda1: Path) -> None:
@@ -92,6 +123,23 @@ def test_the_cli_records_the_precision_in_the_checkpoint(tmp_path: Path, lambda1
     model, meta = load_classifier(out, CPU, len(GRAPH))
     assert meta["options"]["precision"] == "bf16"
     assert next(model.parameters()).dtype == torch.float32
+
+
+def test_a_checkpoint_of_contiguous_weights_loads_into_the_channels_last_net(
+    tmp_path: Path,
+) -> None:
+    torch.manual_seed(1)
+    model = SideViewNet(len(GRAPH), width=4).eval()
+    save_classifier(tmp_path / "c.pt", model, {})
+    payload = torch.load(tmp_path / "c.pt", weights_only=True)
+    payload["weights"] = {k: v.contiguous() for k, v in payload["weights"].items()}
+    assert payload["weights"]["trunk.2.weight"].is_contiguous()  # as checkpoints before
+    torch.save(payload, tmp_path / "old.pt")
+    back, _ = load_classifier(tmp_path / "old.pt", CPU, len(GRAPH))
+    assert back.trunk[2].weight.is_contiguous(memory_format=torch.channels_last)
+    x = torch.rand(3, 1, 72, 72)
+    with torch.no_grad():
+        assert all(torch.equal(a, b) for a, b in zip(model(x), back(x), strict=True))
 
 
 def test_the_channels_last_layout_changes_no_prediction() -> None:

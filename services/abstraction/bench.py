@@ -5,7 +5,8 @@ on synthetic pairs: random 8-bit side views with random labels, so the figure is
 of the training step a real run takes (batch assembly, augmentation, forward, backward,
 Adam), not of its data. Precisions are interleaved over ``repeats`` rounds so machine load
 hits them alike, and each figure is the median round. Prediction (``predict``, float32, as
-``eval`` and the acting abstraction run it) is timed on the same images.
+``eval`` and the acting abstraction run it) is timed on the same images, with the last
+network trained.
 """
 
 from __future__ import annotations
@@ -20,8 +21,8 @@ import numpy as np
 import torch
 
 from common.goal_graph import GoalGraph
-from common.precision import PRECISIONS
-from services.abstraction.classifier import SideViewNet, predict
+from common.precision import PRECISIONS, checked_precisions
+from services.abstraction.classifier import predict
 from services.abstraction.dataset import IMAGE_SIZE, Pairs
 from services.abstraction.train import TrainOptions, train_classifier
 
@@ -51,9 +52,7 @@ def run_classifier_bench(
     """Training examples/s per precision and prediction examples/s of a classifier with
     ``options``' architecture, over ``batches`` batches a round; ValueError for an unknown
     precision or a count below 1."""
-    unknown = [p for p in precisions if p not in PRECISIONS]
-    if unknown or not precisions:
-        raise ValueError(f"precisions must be among {PRECISIONS}, got {list(precisions)}")
+    precisions = checked_precisions(precisions)
     if batches < 1 or repeats < 1:
         raise ValueError(f"batches and repeats must be >= 1, got {batches}, {repeats}")
     pairs = synthetic_pairs(batches * options.batch_size, graph)
@@ -61,9 +60,8 @@ def run_classifier_bench(
     for _ in range(repeats):
         for precision in precisions:
             run = replace(options, epochs=1, held_out=0.0, precision=precision)
-            _, history = train_classifier(pairs, graph, run, device)
+            model, history = train_classifier(pairs, graph, run, device)
             rounds[precision].append(len(pairs) / history[0].seconds)
-    model = SideViewNet(len(graph), options.width, options.batch_norm).to(device)
     images = torch.from_numpy(pairs.images).to(device)
     predict(model, images[: options.batch_size])  # warm-up
     start = time.perf_counter()

@@ -4,7 +4,8 @@ Each classifier may be scored on the rows ``evaluation_mask`` gives it (held-out
 its own data, the scenes beyond it in a longer run of its collection, or all of another
 data set); the common pairs are the rows every one of them may be scored on. On them each
 gets ``accuracy_report``'s accuracy, with its binomial standard error, overall and by the
-reading's distance from a rule's boundary. Since the pairs are the same, each classifier
+reading's distance from a rule's boundary (keyed as ``margin_at_least`` is: "2 mm" holds
+the pairs 2 mm or more from one). Since the pairs are the same, each classifier
 after the first is also set against the first pair by pair: the pairs only one of the two
 gets right give the difference of their accuracies and its paired standard error
 (McNemar's counts), far smaller than the two binomial errors together when the two
@@ -79,14 +80,15 @@ def paired_difference(reference: np.ndarray, other: np.ndarray) -> dict[str, Any
     n = reference.size
     only_reference = int((reference & ~other).sum())
     only_other = int((other & ~reference).sum())
-    if not n:
-        return {"pairs": 0, "difference": None, "standard_error": None}
-    diff = (only_other - only_reference) / n
-    variance = max((only_other + only_reference) / n - diff * diff, 0.0) / n
+    diff = error = None
+    if n:
+        diff = (only_other - only_reference) / n
+        variance = max((only_other + only_reference) / n - diff * diff, 0.0) / n
+        diff, error = round(diff, 5), round(math.sqrt(variance), 5)
     return {
         "pairs": n,
-        "difference": round(diff, 5),
-        "standard_error": round(math.sqrt(variance), 5),
+        "difference": diff,
+        "standard_error": error,
         "only_reference_right": only_reference,
         "only_this_right": only_other,
     }

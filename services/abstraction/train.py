@@ -21,7 +21,8 @@ batch); ``constant`` keeps it. With ``precision = "bf16"`` the training forward 
 so the backward) runs under bfloat16 autocast, as the learner's does; the weights, Adam's
 state and the loss stay float32, and held-out accuracy (like every later use of the
 checkpoint) is measured in float32. An 8-bit input level survives the cast: bfloat16
-keeps 8 significant bits, so the 256 levels map to distinct values.
+keeps 8 significant bits, so the 256 levels map to distinct values. A 16-bit level would
+not (the 65,536 collapse to about 1,300), so 16-bit data train at fp32 only.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ import torch
 
 from common.augment import augment as augment_images
 from common.goal_graph import GoalGraph
-from common.precision import PRECISIONS, Precision, forward_precision
+from common.precision import Precision, checked_precision, forward_precision
 from services.abstraction.classifier import (
     SideViewNet,
     depth_periods,
@@ -61,12 +62,13 @@ SETTING_KEYS = (
     "yaw_noise_rad",
     "max_steps",
     "num_envs",
-    "side_supersample",
-    "depth_bits",
-    "distinct_frames",
 )
-"""... and the settings its scenes and images were made with, those the manifest records
-(a checkpoint written before they were fingerprinted matches on the fields it has)."""
+"""... and the settings that shape its scenes, those the manifest records. How a scene's
+frames are recorded (rays per pixel, depth bits, repeated frames skipped) is not among
+them: it keeps the scenes, and ``evaluate.check_rendering`` refuses a rendering mismatch.
+A checkpoint written before settings were fingerprinted matches on the fields it has, and
+a manifest that predates a setting is not told apart on it (both err towards "the same
+collection", whose split scores a subset of what another data set's would)."""
 LENGTH_KEYS = ("pairs", "scenes")
 """The fingerprint fields that say how long a collection ran; the others name it."""
 
@@ -100,10 +102,7 @@ class TrainOptions:
             raise ValueError(
                 f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}"
             )
-        if self.precision not in PRECISIONS:
-            raise ValueError(
-                f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"
-            )
+        checked_precision(self.precision)
         if not 0.0 <= self.held_out < 1.0:
             raise ValueError(f"held_out must be in [0, 1), got {self.held_out}")
         if not 0.0 < self.augment_prob <= 1.0:
@@ -166,7 +165,11 @@ def _matches(recorded: Any, manifest: dict[str, Any], ignored: tuple[str, ...]) 
     if not isinstance(recorded, dict) or not set(FINGERPRINT_KEYS) <= recorded.keys():
         return False
     ours = fingerprint(manifest)
-    return all(ours.get(k) == v for k, v in recorded.items() if k not in ignored)
+    return all(
+        ours.get(k) == v
+        for k, v in recorded.items()
+        if k not in ignored and (k in ours or k not in SETTING_KEYS)
+    )
 
 
 def held_out_mask(scenes: np.ndarray, fraction: float, seed: int) -> np.ndarray:
@@ -201,6 +204,11 @@ def trainable_split(pairs: Pairs, options: TrainOptions) -> tuple[np.ndarray, np
         raise ValueError("no training pairs outside the held-out scenes")
     if options.margin_head and np.isnan(pairs.margins).any():
         raise ValueError("a margin head needs data with margins (format 2 or later)")
+    if options.precision == "bf16" and pairs.images.dtype != np.uint8:
+        raise ValueError(
+            "bf16 keeps 8 significant bits of the input, so it would train on 16-bit side"
+            " views at about 8-bit depth: train them at precision fp32"
+        )
     return train_rows, test_rows
 
 

@@ -407,6 +407,11 @@ def train(
     )
 
 
+def _percent(rate: float | None) -> str:
+    """A rate as a percentage, or n/a for a rate over no pairs."""
+    return "n/a" if rate is None else f"{rate:.2%}"
+
+
 @abstraction_app.command("compare")
 def compare(
     data: Annotated[Path, typer.Option("--data", help="Data folder to score them on.")],
@@ -430,6 +435,8 @@ def compare(
     from services.abstraction.compare import Entrant, compare_classifiers
     from services.abstraction.dataset import DataError, load_pairs
 
+    if len({c.resolve() for c in ckpts}) != len(ckpts):
+        raise _fail(f"compare needs two or more distinct classifiers, got {list(map(str, ckpts))}")
     dev = _torch(device, threads)
     try:
         pairs, manifest, graph = load_pairs(data)
@@ -448,7 +455,9 @@ def compare(
     for name, r in report["classifiers"].items():
         at = r["margin_at_least"]
         beyond = "  ".join(
-            f"{label}+ {at[label]['accuracy']:.2%}" for label in ("2 mm", "5 mm") if label in at
+            f"{label}+ {_percent(at[label]['accuracy'])}"
+            for label in ("2 mm", "5 mm")
+            if label in at
         )
         versus = ""
         if name in report["paired_with_reference"]:
@@ -456,9 +465,9 @@ def compare(
             diff, error = 100 * d["difference"], 100 * d["standard_error"]
             versus = f"  vs reference {diff:+.2f} +- {error:.2f} points"
         typer.echo(
-            f"  {name} ({report['splits'][name]}): {r['accuracy']:.2%}"
+            f"  {name} ({report['splits'][name]}): {_percent(r['accuracy'])}"
             f" +- {100 * r['standard_error']:.2f}  {beyond}  flagged"
-            f" {r['flagged']['accuracy'] or 0:.1%}{versus}"
+            f" {_percent(r['flagged']['accuracy'])}{versus}"
         )
     if out is not None:
         typer.echo(f"wrote {out}")

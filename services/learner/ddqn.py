@@ -38,7 +38,7 @@ from torch import nn
 
 from common.batch import MetaTensors, TensorBatch
 from common.config import LearnerConfig
-from common.precision import PRECISIONS, Precision, forward_precision
+from common.precision import Precision, checked_precision, forward_precision
 
 
 def td_target(
@@ -94,8 +94,7 @@ class DDQNLearner:
             raise ValueError(f"meta_gamma must be in [0, 1], got {config.meta_gamma}")
         if config.grad_clamp <= 0:
             raise ValueError(f"grad_clamp must be > 0, got {config.grad_clamp}")
-        if config.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {config.precision!r}")
+        checked_precision(config.precision)
         self.config, self.options = config, options
         self.device = device or torch.device("cpu")
         online = model if isinstance(model, nn.Module) else model()

@@ -36,7 +36,7 @@ from common.config import LearnerConfig
 from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE, Observation, reference_heightmap_max_m
 from common.goal_graph import AbstractState, GoalGraph, default_graph
 from common.model import QNetwork, parameter_count
-from common.precision import PRECISIONS
+from common.precision import PRECISIONS, checked_precisions
 from services.actor.policy import Policy
 from services.learner.ddqn import PLAIN, DDQNLearner, UpdateOptions
 from services.local.update_profile import op_self_ms, update_profile
@@ -258,9 +258,7 @@ def run_learner_bench(
         raise ValueError(f"updates must be >= 1, got {updates}")
     if threads < 0:
         raise ValueError(f"threads must be >= 0, got {threads}")
-    unknown = [p for p in precisions if p not in PRECISIONS]
-    if unknown or not precisions:
-        raise ValueError(f"precisions must be among {PRECISIONS}, got {list(precisions)}")
+    precisions = checked_precisions(precisions)
     dev = device or torch.device("cpu")
     if profile and dev.type != "cpu":
         raise ValueError(f"--profile is CPU only, the device is {dev}")
