@@ -4,12 +4,29 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable
+from typing import Any
 
 import typer
 
 from services.cli.config_cmd import ConfigFileOption, OverridesOption, PresetOption
 
 bench_app = typer.Typer(help="Benchmarks; each prints one JSON object.", no_args_is_help=True)
+
+
+def _listed(text: str) -> list[str]:
+    """The items of a comma-separated option."""
+    return [item.strip() for item in text.split(",") if item.strip()]
+
+
+def _emit(run: Callable[[], dict[str, Any]]) -> None:
+    """Print ``run``'s result as one JSON object, or its ValueError as an error (exit 2)."""
+    try:
+        result = run()
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(json.dumps(result))
 
 
 @bench_app.command("learner")
@@ -33,19 +50,16 @@ def learner(
     from common.model import torch_device
     from services.local.learner_bench import run_learner_bench
 
-    try:
-        result = run_learner_bench(
+    _emit(
+        lambda: run_learner_bench(
             updates=updates,
             threads=threads,
             device=torch_device(device),
-            precisions=[p.strip() for p in precision.split(",") if p.strip()],
+            precisions=_listed(precision),
             compile_too=compile_too,
             profile=profile,
         )
-    except ValueError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
-    typer.echo(json.dumps(result))
+    )
 
 
 @bench_app.command("classifier")
@@ -71,19 +85,16 @@ def classifier(
 
     if threads > 0:
         torch.set_num_threads(threads)
-    try:
-        result = run_classifier_bench(
+    _emit(
+        lambda: run_classifier_bench(
             default_graph(),
             TrainOptions(width=width, batch_size=batch_size),
             batches,
             repeats,
             torch_device(device),
-            [p.strip() for p in precision.split(",") if p.strip()],
+            _listed(precision),
         )
-    except ValueError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
-    typer.echo(json.dumps(result))
+    )
 
 
 @bench_app.command("wire")
