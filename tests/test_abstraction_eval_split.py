@@ -56,7 +56,8 @@ def test_eval_scores_only_the_scenes_beyond_the_training_data(tmp_path: Path) ->
 
     collect(tmp_path / "other", GRAPH, 40, CollectOptions(max_height=2, seed=5))
     pairs, manifest, _ = load_pairs(tmp_path / "other")
-    assert evaluation_pairs(pairs, manifest, meta)[1] == "all"
+    scored, split = evaluation_pairs(pairs, manifest, meta)
+    assert split == "all" and scored is pairs  # no copy of the images
     collect(tmp_path / "lower", GRAPH, 40, CollectOptions(max_height=1, seed=4))
     pairs, manifest, _ = load_pairs(tmp_path / "lower")
     assert evaluation_pairs(pairs, manifest, meta)[1] == "all"

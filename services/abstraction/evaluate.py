@@ -84,9 +84,10 @@ def evaluation_mask(
 def evaluation_pairs(
     pairs: Pairs, manifest: dict[str, Any], meta: dict[str, Any]
 ) -> tuple[Pairs, str]:
-    """The pairs of ``evaluation_mask`` and which they are."""
+    """The pairs of ``evaluation_mask`` and which they are (``pairs`` itself, not a copy,
+    when that is all of them)."""
     mask, split = evaluation_mask(pairs, manifest, meta)
-    return pairs.take(mask), split
+    return (pairs if mask.all() else pairs.take(mask)), split
 
 
 def check_rendering(meta: dict[str, Any], manifest: dict[str, Any]) -> None:
