@@ -33,7 +33,7 @@ from services.abstraction.dataset import (
     read_chunk,
     write_chunk,
 )
-from services.abstraction.evaluate import margin_report, rule_report
+from services.abstraction.evaluate import accuracy_report, margin_report, rule_report
 from services.abstraction.train import (
     TrainOptions,
     held_out_mask,
@@ -252,6 +252,21 @@ def test_accuracy_is_reported_by_distance_from_a_rule_boundary() -> None:
     assert margin_report(right, pairs) == {"per_margin": {}, "margin_at_least": {}}
     pairs.rules[:] = -1  # format-1 or 2 data
     assert rule_report(right, pairs) == {}
+
+
+def test_accuracy_is_reported_for_unflagged_and_flagged_states_apart() -> None:
+    pairs = _pairs(6)
+    pairs.flags[:] = [False, False, False, False, True, True]
+    pairs.margins[:] = np.array([0.0003, 0.003, 0.004, 0.008, 0.009, 0.006], np.float32)
+    structures = pairs.structures.astype(np.int64)
+    structures[[0, 4, 5]] += 1  # wrong: one unflagged state within 2 mm, both flagged ones
+    report = accuracy_report(GRAPH, pairs, structures, pairs.flags.copy())
+    assert report["unflagged"] == {"pairs": 4, "accuracy": 0.75}
+    assert report["flagged"] == {"pairs": 2, "accuracy": 0.0}
+    assert report["unflagged_margin_at_least"]["2 mm"] == {"pairs": 3, "accuracy": 1.0}
+    assert report["margin_at_least"]["2 mm"] == {"pairs": 5, "accuracy": 0.6}
+    pairs.margins[:] = np.nan  # format-1 data
+    assert accuracy_report(GRAPH, pairs, structures, pairs.flags)["unflagged_margin_at_least"] == {}
 
 
 # --- augmentation ------------------------------------------------------------------------------

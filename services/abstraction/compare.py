@@ -31,7 +31,15 @@ from services.abstraction.evaluate import (
     evaluation_mask,
 )
 
-REPORTED = ("accuracy", "structure_accuracy", "flag_accuracy", "flagged", "per_height")
+REPORTED = (
+    "accuracy",
+    "structure_accuracy",
+    "flag_accuracy",
+    "flagged",
+    "unflagged",
+    "unflagged_margin_at_least",
+    "per_height",
+)
 """``accuracy_report`` fields each classifier's entry keeps (with the margin fields)."""
 
 

@@ -135,8 +135,16 @@ def margin_report(right: np.ndarray, pairs: Pairs) -> dict[str, Any]:
         label: {**_rate(right[rows]), "flagged": int(flagged[rows].sum())}
         for label, rows in margin_bins(mm, (0.0, *MARGIN_EDGES_MM, np.inf))
     }
-    at_least = {f"{e:g} mm": _rate(right[mm >= e]) for e in MARGIN_EDGES_MM}
-    return {"per_margin": bins, "margin_at_least": at_least}
+    return {"per_margin": bins, "margin_at_least": margin_at_least(right, pairs.margins[known])}
+
+
+def margin_at_least(right: np.ndarray, margins_m: np.ndarray) -> dict[str, Any]:
+    """Accuracy over the pairs at or beyond each ``MARGIN_EDGES_MM`` edge from a rule's
+    boundary (pairs of unknown margin in none); empty when no margin is known."""
+    mm = margins_m * 1000.0
+    if np.isnan(mm).all():
+        return {}
+    return {f"{e:g} mm": _rate(right[mm >= e]) for e in MARGIN_EDGES_MM}
 
 
 def rule_report(right: np.ndarray, pairs: Pairs) -> dict[str, Any]:
@@ -179,6 +187,7 @@ def accuracy_report(
 ) -> dict[str, Any]:
     """The figures of the module docstring for predictions ``structures``, ``flags``."""
     right = (structures == pairs.structures) & (flags == pairs.flags)
+    clear = ~pairs.flags
     heights = np.array([graph.height(int(s)) for s in pairs.structures], dtype=np.int64)
     confusions = Counter(
         (state_name(graph, ts, tf), state_name(graph, ps, pf))
@@ -191,6 +200,8 @@ def accuracy_report(
         "structure_accuracy": _rate(structures == pairs.structures)["accuracy"],
         "flag_accuracy": _rate(flags == pairs.flags)["accuracy"],
         "flagged": _rate(right[pairs.flags]),
+        "unflagged": _rate(right[clear]),
+        "unflagged_margin_at_least": margin_at_least(right[clear], pairs.margins[clear]),
         "per_height": {str(h): _rate(right[heights == h]) for h in np.unique(heights)},
         "per_structure": {
             graph.name(int(s)): _rate(right[pairs.structures == s])

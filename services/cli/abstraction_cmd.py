@@ -466,7 +466,8 @@ def compare(
             versus = f"  vs reference {diff:+.2f} +- {error:.2f} points"
         typer.echo(
             f"  {name} ({report['splits'][name]}): {_percent(r['accuracy'])}"
-            f" +- {100 * r['standard_error']:.2f}  {beyond}  flagged"
+            f" +- {100 * r['standard_error']:.2f}  {beyond}  unflagged"
+            f" {_percent(r['unflagged']['accuracy'])}  flagged"
             f" {_percent(r['flagged']['accuracy'])}{versus}"
         )
     if out is not None:
@@ -522,6 +523,9 @@ def evaluate(
         f" accuracy {report['accuracy']:.2%} (structure {report['structure_accuracy']:.2%},"
         f" flag {report['flag_accuracy']:.2%})"
     )
+    for state in ("unflagged", "flagged"):
+        r = report[state]
+        typer.echo(f"  {state} states: {_percent(r['accuracy'])} of {r['pairs']}")
     for h, r in report["per_height"].items():
         typer.echo(f"  height {h}: {r['accuracy']:.2%} of {r['pairs']}")
     for label, r in report["per_margin"].items():
