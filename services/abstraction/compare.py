@@ -25,8 +25,8 @@ from common.goal_graph import GoalGraph
 from services.abstraction.classifier import SideViewNet, predict
 from services.abstraction.dataset import Pairs
 from services.abstraction.evaluate import (
-    MARGIN_EDGES_MM,
     accuracy_report,
+    at_least_masks,
     check_rendering,
     evaluation_mask,
 )
@@ -113,9 +113,7 @@ def compare_classifiers(
     mask, splits = common_mask(pairs, manifest, entrants)
     scored = pairs.take(mask)
     images = torch.from_numpy(scored.images).to(device)
-    mm = scored.margins * 1000.0
-    subsets = {"all": np.ones(len(scored), dtype=np.bool_)}
-    subsets |= {f"{e:g} mm": mm >= e for e in MARGIN_EDGES_MM}  # NaN (unknown) is in none
+    subsets = {"all": np.ones(len(scored), dtype=np.bool_), **at_least_masks(scored.margins)}
     classifiers, rights = {}, {}
     for entrant in entrants:
         structures, flags = predict(entrant.model.to(device), images)

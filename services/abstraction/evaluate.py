@@ -138,13 +138,19 @@ def margin_report(right: np.ndarray, pairs: Pairs) -> dict[str, Any]:
     return {"per_margin": bins, "margin_at_least": margin_at_least(right, pairs.margins[known])}
 
 
-def margin_at_least(right: np.ndarray, margins_m: np.ndarray) -> dict[str, Any]:
-    """Accuracy over the pairs at or beyond each ``MARGIN_EDGES_MM`` edge from a rule's
-    boundary (pairs of unknown margin in none); empty when no margin is known."""
+def at_least_masks(margins_m: np.ndarray) -> dict[str, np.ndarray]:
+    """Row masks of the pairs at or beyond each ``MARGIN_EDGES_MM`` edge from a rule's
+    boundary, labelled "E mm" (pairs of unknown margin in none); empty when no margin is
+    known."""
     mm = margins_m * 1000.0
     if np.isnan(mm).all():
         return {}
-    return {f"{e:g} mm": _rate(right[mm >= e]) for e in MARGIN_EDGES_MM}
+    return {f"{e:g} mm": mm >= e for e in MARGIN_EDGES_MM}
+
+
+def margin_at_least(right: np.ndarray, margins_m: np.ndarray) -> dict[str, Any]:
+    """Accuracy over each of ``at_least_masks``."""
+    return {label: _rate(right[rows]) for label, rows in at_least_masks(margins_m).items()}
 
 
 def rule_report(right: np.ndarray, pairs: Pairs) -> dict[str, Any]:

@@ -30,7 +30,7 @@ import contextlib
 import copy
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -38,7 +38,7 @@ from torch import nn
 
 from common.batch import MetaTensors, TensorBatch
 from common.config import LearnerConfig
-from common.precision import Precision, checked_precision, forward_precision
+from common.precision import checked_precision, forward_precision
 
 
 def td_target(
@@ -94,7 +94,7 @@ class DDQNLearner:
             raise ValueError(f"meta_gamma must be in [0, 1], got {config.meta_gamma}")
         if config.grad_clamp <= 0:
             raise ValueError(f"grad_clamp must be > 0, got {config.grad_clamp}")
-        checked_precision(config.precision)
+        self.precision = checked_precision(config.precision, "learner.precision")
         self.config, self.options = config, options
         self.device = device or torch.device("cpu")
         online = model if isinstance(model, nn.Module) else model()
@@ -113,7 +113,7 @@ class DDQNLearner:
         self.last_td_errors = torch.zeros(0)
 
     def _autocast(self) -> contextlib.AbstractContextManager[None]:
-        return forward_precision(cast(Precision, self.config.precision), self.device)
+        return forward_precision(self.precision, self.device)
 
     def targets(self, batch: TensorBatch) -> torch.Tensor:
         """TD targets (B,) of a batch, without gradients (float32 at any precision)."""
