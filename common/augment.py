@@ -94,14 +94,17 @@ def augment(
     sigma_range: tuple[float, float] = BLUR_SIGMA,
 ) -> torch.Tensor:
     """Perlin noise of peak ``magnitude`` (in the images' units), then a Gaussian blur with
-    sigma uniform in ``sigma_range``, per image of (B, 1, H, W); a new tensor."""
-    if images.ndim != 4 or images.shape[1] != 1:
-        raise ValueError(f"images must be (B, 1, H, W), got {tuple(images.shape)}")
-    b, _, h, w = images.shape
-    noise = perlin_noise(b, (h, w), generator, magnitude).to(images.dtype)
+    sigma uniform in ``sigma_range``, per image of (B, C, H, W): each of the C channels is an
+    image of its own (a view from another camera), with its own noise and blur, drawn in
+    row-major order (so C = 1 draws as B images); a new tensor."""
+    if images.ndim != 4:
+        raise ValueError(f"images must be (B, C, H, W), got {tuple(images.shape)}")
+    b, c, h, w = images.shape
+    noise = perlin_noise(b * c, (h, w), generator, magnitude).to(images.dtype)
     lo, hi = sigma_range
-    sigmas = lo + (hi - lo) * torch.rand(b, generator=generator, device=generator.device)
-    return gaussian_blur(images + noise[:, None], sigmas.to(images.device), hi)
+    sigmas = lo + (hi - lo) * torch.rand(b * c, generator=generator, device=generator.device)
+    flat = images.reshape(b * c, 1, h, w) + noise[:, None]
+    return gaussian_blur(flat, sigmas.to(images.device), hi).reshape(images.shape)
 
 
 def update_generator(seed: int, step: int, device: torch.device) -> torch.Generator:

@@ -476,8 +476,8 @@ def test_cli_collect_train_eval(tmp_path: Path) -> None:
 class RightClassifier:
     """Reads the privileged abstraction of ``env``, keeping the images it was given."""
 
-    def __init__(self, env: BlockEnv, supersample: int = 1) -> None:
-        self.env, self.supersample = env, supersample
+    def __init__(self, env: BlockEnv, supersample: int = 1, cross_view: bool = False) -> None:
+        self.env, self.supersample, self.cross_view = env, supersample, cross_view
         self.images: list[np.ndarray] = []
 
     def predict(self, images: np.ndarray) -> list[AbstractState]:
@@ -488,7 +488,7 @@ class RightClassifier:
 class FixedClassifier:
     """Always reads ``state``."""
 
-    supersample = 1
+    supersample, cross_view = 1, False
 
     def __init__(self, state: AbstractState) -> None:
         self.state = state
@@ -500,7 +500,7 @@ class FixedClassifier:
 class ClaimingClassifier:
     """Always reads the episode's goal as built."""
 
-    supersample = 1
+    supersample, cross_view = 1, False
 
     def __init__(self, env: BlockEnv) -> None:
         self.env = env

@@ -44,6 +44,7 @@ class AgentCollectOptions:
     side_supersample: int = SIDE_SUPERSAMPLE
     depth_bits: int = 8  # of the stored side views: 8 or 16
     distinct_frames: bool = False  # skip a frame that repeats its scene's previous one
+    cross_view: bool = False  # also record the side view turned a right angle
 
     def __post_init__(self) -> None:
         checked_eval_policy(self.policy, "policy")
@@ -95,16 +96,19 @@ class PairSink:
 
 
 class RecordingEnv:
-    """A ``BlockEnv`` for the episode loop that sends a frame to ``sink`` at every reset
-    (a new scene) and after every step; it raises ``_Full`` out of the loop once the sink
-    holds every pair."""
+    """A ``BlockEnv`` for the episode loop that sends a frame (with ``cross_view``, of both
+    views) to ``sink`` at every reset (a new scene) and after every step; it raises ``_Full``
+    out of the loop once the sink holds every pair."""
 
-    def __init__(self, env: BlockEnv, sink: PairSink, supersample: int) -> None:
+    def __init__(
+        self, env: BlockEnv, sink: PairSink, supersample: int, cross_view: bool = False
+    ) -> None:
         self.env, self.sink, self.supersample = env, sink, checked_supersample(supersample)
+        self.cross_view = cross_view
         self.scene = -1
 
     def _record(self) -> None:
-        self.sink.add(read_frame(self.env, self.supersample), self.scene)
+        self.sink.add(read_frame(self.env, self.supersample, self.cross_view), self.scene)
         if self.sink.full:
             raise _Full
 
@@ -158,7 +162,7 @@ def collect_from_agent(
         settings = {**asdict(options), "source": "agent", "goals": len(goals)}
         sink = PairSink(ChunkWriter(out, graph, chunk, settings), pairs, on_pair)
         envs.extend(
-            RecordingEnv(make_env(i), sink, options.side_supersample)
+            RecordingEnv(make_env(i), sink, options.side_supersample, options.cross_view)
             for i in range(options.num_envs)
         )
         while True:

@@ -1,4 +1,4 @@
-"""The side-view classifier: a small CNN from a 72x72 depth image to (structure, flag).
+"""The side-view classifier: a small CNN from a 72x72 depth image (or two) to (structure, flag).
 
 Two heads over one trunk: a structure head over every structure of the graph (the index
 the privileged abstraction gives, flagged or not) and a two-way flag head. Two heads
@@ -15,7 +15,11 @@ before its ReLU. With a ``layer_head`` of (H, K) a third, auxiliary head gives K
 for each of the H layers (``GoalGraph.layer_table``: the layer's type, or none above the
 top); it is trained on and never predicts, so structures that share a layer also share
 what is learned about reading it. Input: the stored side view (uint8, or uint16 for
-16-bit data) over 0..``IMAGE_MAX_M`` scaled to 0..1, so one network reads either.
+16-bit data) over 0..``IMAGE_MAX_M`` scaled to 0..1, so one network reads either. With
+``views`` 2 the input is the side view and the cross view (``heightmap.cross_view``) as
+two channels: their rows are the same heights, and the cross view reads across what the
+side view reads as depth, so a block's place along the view's axis, which the side view
+sees only as a depth level, shows as an edge's position.
 
 With ``depth_octaves`` n > 0 the first conv also sees Fourier features of each pixel's
 depth d (metres): sin and cos of 2 pi d / P for the n periods P = 48 mm, 24 mm, ... halving
@@ -23,17 +27,17 @@ depth d (metres): sin and cos of 2 pi d / P for the n periods P = 48 mm, 24 mm, 
 a centimetres-deep step, so a millimetre across moves a pixel by about a tenth of the input
 range; a millimetre along the depth axis moves it by 1/120 of it. The features give a depth
 shift the gain of a shift across: at P = 6 mm a millimetre turns the phase by a sixth of a
-turn. They are computed in ``forward``, after any augmentation, so noise shifts their phase
-as it shifts the depth. With ``coordinates`` the first conv also sees each pixel's column
-and row scaled to 0..1 (CoordConv): a conv is blind to where it is, and a rule such as a
-block over the platform's left edge is a threshold on a position across the view. With
-``margin_head`` a last auxiliary output (after the layer head's) regresses how far the
-scene's reading sits from a rule's boundary (``Reading.margin_m``, in centimetres, clipped
-at ``MARGIN_CLIP_M``), with an L1 loss: a label says only which side of every threshold a
-scene is on, the margin says how far, so every pair, not only those that straddle a
-threshold, teaches the trunk to measure the lengths the rules test. Like the layer head it
-is trained on; ``predict_all`` reports its margins, and the structure and flag are read as
-without it.
+turn (with two views, for each view). They are computed in ``forward``, after any
+augmentation, so noise shifts their phase as it shifts the depth. With ``coordinates`` the
+first conv also sees each pixel's column and row scaled to 0..1 (CoordConv): a conv is
+blind to where it is, and a rule such as a block over the platform's left edge is a
+threshold on a position across the view. With ``margin_head`` a last auxiliary output
+(after the layer head's) regresses how far the scene's reading sits from a rule's boundary
+(``Reading.margin_m``, in centimetres, clipped at ``MARGIN_CLIP_M``), with an L1 loss: a
+label says only which side of every threshold a scene is on, the margin says how far, so
+every pair, not only those that straddle a threshold, teaches the trunk to measure the
+lengths the rules test. Like the layer head it is trained on; ``predict_all`` reports its
+margins, and the structure and flag are read as without it.
 
 The convolutions run channels-last (the layout oneDNN's CPU kernels are fastest in), as
 the Q-network's do; the layout changes no result beyond float rounding.
@@ -65,6 +69,8 @@ from services.abstraction.dataset import (
     IMAGE_SIZE,
     checked_depth_bits,
     depth_bits,
+    image_shape,
+    image_views,
     side_supersample,
 )
 from services.actor.heightmap import checked_supersample
@@ -96,8 +102,10 @@ class SideViewNet(nn.Module):
         depth_octaves: int = 0,
         coordinates: bool = False,
         margin_head: bool = False,
+        views: int = 1,
     ) -> None:
         super().__init__()
+        image_shape(views)  # ValueError naming the argument unless 1 or 2
         if num_structures < 1 or width < 1:
             raise ValueError(
                 f"num_structures and width must be >= 1, got {num_structures}, {width}"
@@ -110,13 +118,11 @@ class SideViewNet(nn.Module):
             raise ValueError(
                 f"coordinates and margin_head must be bools, got {coordinates!r}, {margin_head!r}"
             )
-        self.depth_octaves, self.coordinates = depth_octaves, coordinates
+        self.depth_octaves, self.coordinates, self.views = depth_octaves, coordinates, views
         periods = depth_periods(depth_octaves)
         if periods:  # radians per unit of the 0..1 input, moving with the model's device
             frequencies = [2 * math.pi * IMAGE_MAX_M / p for p in periods]
-            self.register_buffer(
-                "frequencies", torch.tensor(frequencies).view(1, -1, 1, 1), persistent=False
-            )
+            self.register_buffer("frequencies", torch.tensor(frequencies), persistent=False)
         if coordinates:
             ramp = torch.linspace(0.0, 1.0, IMAGE_SIZE)
             grid = torch.stack(
@@ -124,7 +130,7 @@ class SideViewNet(nn.Module):
             )
             self.register_buffer("grid", grid.unsqueeze(0), persistent=False)  # (1, 2, H, W)
         layers: list[nn.Module] = []
-        channels = 1 + 2 * depth_octaves + 2 * coordinates
+        channels = views * (1 + 2 * depth_octaves) + 2 * coordinates
         for out in (width, 2 * width, 4 * width):
             for source, stride in ((channels, 1), (out, 2)):
                 layers.append(nn.Conv2d(source, out, 3, stride, padding=1, bias=not batch_norm))
@@ -146,8 +152,10 @@ class SideViewNet(nn.Module):
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """(structure logits, flag logits), then (B, H, K) layer logits with a layer head,
         then (B,) margins in centimetres with a margin head."""
-        if self.depth_octaves:
-            phases = images * self.frequencies
+        if images.shape[1] != self.views:
+            raise ValueError(f"the net reads {self.views} view(s), got {images.shape[1]}")
+        if self.depth_octaves:  # per view: sin of every octave, then cos of every octave
+            phases = (images.unsqueeze(2) * self.frequencies.view(1, 1, -1, 1, 1)).flatten(1, 2)
             images = torch.cat((images, phases.sin(), phases.cos()), dim=1)
         if self.coordinates:
             images = torch.cat((images, self.grid.expand(images.shape[0], -1, -1, -1)), dim=1)
@@ -164,14 +172,16 @@ _LEVELS = {torch.uint8: 255.0, torch.uint16: 65535.0}
 
 
 def to_input(images: torch.Tensor) -> torch.Tensor:
-    """uint8 or uint16 (N, 72, 72) stored images -> float (N, 1, 72, 72) in 0..1 (same
-    device)."""
-    if images.dtype not in _LEVELS or tuple(images.shape[1:]) != (IMAGE_SIZE, IMAGE_SIZE):
+    """uint8 or uint16 stored images, (N, 72, 72) of one view or (N, 2, 72, 72) of two ->
+    float (N, views, 72, 72) in 0..1 (same device)."""
+    shapes = (image_shape(1), image_shape(2))
+    if images.dtype not in _LEVELS or tuple(images.shape[1:]) not in shapes:
         raise ValueError(
-            f"images must be uint8 or uint16 (N, {IMAGE_SIZE}, {IMAGE_SIZE}), got "
-            f"{images.dtype} {tuple(images.shape)}"
+            f"images must be uint8 or uint16 (N, {IMAGE_SIZE}, {IMAGE_SIZE}) or"
+            f" (N, 2, {IMAGE_SIZE}, {IMAGE_SIZE}), got {images.dtype} {tuple(images.shape)}"
         )
-    return images.unsqueeze(1).float().div_(_LEVELS[images.dtype])
+    stacked = images.unsqueeze(1) if images.dim() == 3 else images
+    return stacked.float().div_(_LEVELS[images.dtype])
 
 
 def margin_target(margins_m: torch.Tensor) -> torch.Tensor:
@@ -229,8 +239,8 @@ def predict_all(
     transform: Callable[[torch.Tensor], torch.Tensor] | None = None,
     batch: int = 512,
 ) -> Predictions:
-    """``Predictions`` for stored (N, 72, 72) images on the model's device, in one pass of
-    batches, each passed through ``transform`` first when given."""
+    """``Predictions`` for stored images (``to_input``'s) on the model's device, in one
+    pass of batches, each passed through ``transform`` first when given."""
     model.eval()
     structures, flags, margins = [], [], []
     for start in range(0, len(images), batch):
@@ -263,9 +273,9 @@ def predict(
 
 class LearnedAbstraction:
     """A trained classifier as the abstraction function (``StateClassifier`` of
-    ``services.actor.learned_abstraction``): side views in metres, rendered with
-    ``supersample`` rays per pixel side and stored with ``bits`` depth bits as its training
-    data were, -> abstract states."""
+    ``services.actor.learned_abstraction``): side views in metres (with the cross view when
+    the net reads two views), rendered with ``supersample`` rays per pixel side and stored
+    with ``bits`` depth bits as its training data were, -> abstract states."""
 
     def __init__(
         self, model: SideViewNet, device: torch.device, supersample: int, bits: int = 8
@@ -273,9 +283,11 @@ class LearnedAbstraction:
         checked_supersample(supersample)
         self.model, self.device = model.to(device).eval(), device
         self.supersample, self.dtype = supersample, DEPTH_BITS[checked_depth_bits(bits)].type
+        self.cross_view = model.views == 2
 
     def predict(self, images: np.ndarray) -> list[AbstractState]:
-        """States for (N, 72, 72) float depths in metres, quantised as the data were."""
+        """States for (N, 72, 72) float depths in metres, or (N, 2, 72, 72) with the cross
+        view, quantised as the data were."""
         stored = torch.from_numpy(quantize(images, IMAGE_MAX_M, self.dtype)).to(self.device)
         structures, flags = predict(self.model, stored)
         return [AbstractState(int(s), bool(f)) for s, f in zip(structures, flags, strict=True)]
@@ -294,6 +306,7 @@ def save_classifier(path: Path, model: SideViewNet, meta: dict[str, Any]) -> Non
         "depth_octaves": model.depth_octaves,
         "coordinates": model.coordinates,
         "margin_head": model.margin_head,
+        "views": model.views,
         "weights": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "meta": meta,
     }
@@ -328,6 +341,11 @@ def load_classifier(
         depth_periods(octaves)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
+    views = payload.get("views", 1)  # absent before the option existed
+    try:
+        image_shape(views)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
     flags = {}
     for name in ("coordinates", "margin_head"):
         flags[name] = payload.get(name, False)  # absent before the option existed
@@ -342,6 +360,7 @@ def load_classifier(
             octaves,
             flags["coordinates"],
             flags["margin_head"],
+            views,
         )
         model.load_state_dict(payload["weights"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
@@ -356,6 +375,9 @@ def load_classifier(
     try:
         side_supersample(meta)
         depth_bits(meta)
+        trained_views = image_views(meta)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
+    if trained_views != views:
+        raise ValueError(f"{path}: the net reads {views} view(s), its data had {trained_views}")
     return model.to(device).eval(), meta

@@ -15,7 +15,9 @@ repeats its scene's previous one (after a pick, the platform is as it was) is no
 so the pairs asked for are the all-frames sequence without those repeats. The build follows
 the oracle's rules: it carries on from a state it reads on its path and ends the scene at a
 flagged state, a structure off its path, a block out of the workspace, the goal or the step
-limit, so every scene ends in the state that stopped it.
+limit, so every scene ends in the state that stopped it. With ``cross_view`` every frame
+also holds the cross view (``heightmap.cross_view``), which sees across what the side view
+sees as depth; the scenes are those without it.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ class CollectOptions:
     side_supersample: int = SIDE_SUPERSAMPLE  # rays per side-view pixel side
     depth_bits: int = 8  # of the stored side views: 8 or 16
     distinct_frames: bool = False  # skip a frame that repeats its scene's previous one
+    cross_view: bool = False  # also record the side view turned a right angle
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.wrong_place_prob <= 1.0:
@@ -65,8 +68,9 @@ class CollectOptions:
 
 @dataclass(frozen=True)
 class Frame:
-    """One recorded pair: the side view in metres, the privileged state, how far (m) its
-    reading sits from a rule's boundary (``Reading.margin_m``) and which rule that is."""
+    """One recorded pair: the side view in metres (with the cross view, both stacked), the
+    privileged state, how far (m) its reading sits from a rule's boundary
+    (``Reading.margin_m``) and which rule that is."""
 
     image: np.ndarray
     state: AbstractState
@@ -74,10 +78,11 @@ class Frame:
     margin_rule: str = ""
 
 
-def read_frame(env: BlockEnv, supersample: int) -> Frame:
-    """The current scene's side view (``supersample`` rays per pixel side) and reading."""
+def read_frame(env: BlockEnv, supersample: int, cross_view: bool = False) -> Frame:
+    """The current scene's side view (``supersample`` rays per pixel side; with
+    ``cross_view`` and the cross view) and reading."""
     reading = env.reading()
-    image = env.side_view(supersample)
+    image = env.side_views(supersample, cross_view)
     return Frame(image, reading.state, reading.margin_m, reading.margin_rule)
 
 
@@ -187,7 +192,7 @@ def collect(
     stored = 0
     with scripted_env(graph, options) as env:
         for scene in scripted_states(env, options):
-            frame = read_frame(env, options.side_supersample)
+            frame = read_frame(env, options.side_supersample, options.cross_view)
             if not writer.add(frame.image, frame.state, scene, frame.margin_m, frame.margin_rule):
                 continue
             stored += 1

@@ -5,7 +5,9 @@ numpy archive (written with ``savez_compressed``, read with ``allow_pickle=False
 arrays with one row per pair:
 
 - ``images``: uint8 (n, 72, 72), the side view quantised over 0..``IMAGE_MAX_M`` metres
-  (uint16 when collected with ``depth_bits`` 16: 1.8 µm a level against 0.47 mm)
+  (uint16 when collected with ``depth_bits`` 16: 1.8 µm a level against 0.47 mm); with
+  ``cross_view`` (n, 2, 72, 72), the side view then the cross view (``heightmap.cross_view``,
+  the side view turned a right angle), both over the same range
 - ``structures``: int16 (n,), the structure index of the privileged abstraction
 - ``flags``: bool (n,), its clutter flag
 - ``scenes``: int32 (n,), the scene (one scripted build or agent episode) the pair comes from
@@ -19,7 +21,8 @@ with every margin NaN (unknown). Format 1 and 2 folders, written before rules we
 recorded, load with every rule -1.
 
 The manifest records the counts, the graph (novel objects and number of structures), the
-image size, dtype and range, and the collection's settings (``depth_bits`` absent: 8).
+image size, dtype, range and views, and the collection's settings (``depth_bits`` absent:
+8; ``cross_view`` absent: false).
 Collected with ``distinct_frames``, a frame whose stored image and state are those of its
 scene's previous stored frame is skipped (a pick off the platform leaves the side view as
 it was), and the manifest counts the skipped frames as ``repeats_skipped``.
@@ -86,15 +89,40 @@ def depth_bits(record: dict[str, Any]) -> int:
     return checked_depth_bits(record.get("depth_bits", 8))
 
 
-def image_record(bits: int) -> dict[str, Any]:
-    """The manifest's ``image`` entry for side views stored with ``bits`` depth bits."""
+def has_cross_view(record: dict[str, Any]) -> bool:
+    """Whether a manifest's pairs (or a classifier's training data, from its checkpoint meta)
+    hold the cross view beside the side view: false when the record predates the setting;
+    ValueError unless a bool."""
+    cross = record.get("cross_view", False)
+    if not isinstance(cross, bool):
+        raise ValueError(f"cross_view must be a bool, got {cross!r}")
+    return cross
+
+
+def image_views(record: dict[str, Any]) -> int:
+    """How many views each stored image of the record's data holds: 1, or 2 with the cross
+    view."""
+    return 1 + has_cross_view(record)
+
+
+def image_shape(views: int) -> tuple[int, ...]:
+    """One stored image's shape: (72, 72) for the side view alone, (views, 72, 72) else."""
+    if views not in (1, 2):
+        raise ValueError(f"views must be 1 or 2, got {views!r}")
+    return (IMAGE_SIZE, IMAGE_SIZE) if views == 1 else (views, IMAGE_SIZE, IMAGE_SIZE)
+
+
+def image_record(bits: int, views: int = 1) -> dict[str, Any]:
+    """The manifest's ``image`` entry for ``views`` views stored with ``bits`` depth bits."""
     dtype = DEPTH_BITS[checked_depth_bits(bits)].name
-    return {"size": IMAGE_SIZE, "dtype": dtype, "min_m": 0.0, "max_m": IMAGE_MAX_M}
+    record = {"size": IMAGE_SIZE, "dtype": dtype, "min_m": 0.0, "max_m": IMAGE_MAX_M}
+    return record if views == 1 else {**record, "views": views}
 
 
-def _fields(bits: int) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
-    """The chunk arrays' (dtype, trailing shape) for images of ``bits`` depth bits."""
-    return {**_FIELDS, "images": (DEPTH_BITS[bits], (IMAGE_SIZE, IMAGE_SIZE))}
+def _fields(bits: int, views: int) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
+    """The chunk arrays' (dtype, trailing shape) for images of ``views`` views and ``bits``
+    depth bits."""
+    return {**_FIELDS, "images": (DEPTH_BITS[bits], image_shape(views))}
 
 
 class DataError(ValueError):
@@ -133,10 +161,11 @@ def graph_name(graph: GoalGraph) -> str:
     return "paper" + (f"+{','.join(graph.objects)}" if graph.objects else "")
 
 
-def write_chunk(path: Path, pairs: Pairs, bits: int = 8) -> None:
-    """Write ``pairs`` (images of ``bits`` depth bits) as one chunk file (atomically)."""
+def write_chunk(path: Path, pairs: Pairs, bits: int = 8, views: int = 1) -> None:
+    """Write ``pairs`` (images of ``views`` views and ``bits`` depth bits) as one chunk file
+    (atomically)."""
     arrays = {}
-    for name, (dtype, shape) in _fields(bits).items():
+    for name, (dtype, shape) in _fields(bits, views).items():
         arr = np.ascontiguousarray(getattr(pairs, name))
         if arr.dtype != dtype or arr.shape != (len(pairs), *shape):
             raise ValueError(
@@ -146,11 +175,13 @@ def write_chunk(path: Path, pairs: Pairs, bits: int = 8) -> None:
     atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
 
-def _check_member(zf: zipfile.ZipFile, path: Path, name: str, rows: int, bits: int) -> None:
+def _check_member(
+    zf: zipfile.ZipFile, path: Path, name: str, rows: int, bits: int, views: int
+) -> None:
     """Refuse a member whose header is not (dtype, shape) of ``rows`` pairs (images of
-    ``bits`` depth bits), or whose size is not what that header implies, before its data is
-    read."""
-    dtype, trailing = _fields(bits)[name]
+    ``views`` views and ``bits`` depth bits), or whose size is not what that header implies,
+    before its data is read."""
+    dtype, trailing = _fields(bits, views)[name]
     want_shape = (rows, *trailing)
     info = zf.getinfo(f"{name}.npy")
     with zf.open(info) as f:
@@ -174,11 +205,16 @@ def _check_member(zf: zipfile.ZipFile, path: Path, name: str, rows: int, bits: i
 
 
 def read_chunk(
-    path: Path, rows: int, num_structures: int, data_format: int = FORMAT, bits: int = 8
+    path: Path,
+    rows: int,
+    num_structures: int,
+    data_format: int = FORMAT,
+    bits: int = 8,
+    views: int = 1,
 ) -> Pairs:
     """One chunk of ``rows`` pairs over a graph of ``num_structures`` structures, its images
-    of ``bits`` depth bits, checked (``data_format`` 1: no margins, read as NaN; 1 and 2:
-    no rules, read as -1)."""
+    of ``views`` views and ``bits`` depth bits, checked (``data_format`` 1: no margins, read
+    as NaN; 1 and 2: no rules, read as -1)."""
     fields = _FIELDS_OF_FORMAT[data_format]
     try:
         with zipfile.ZipFile(path) as zf:
@@ -187,7 +223,7 @@ def read_chunk(
             if members != want:
                 raise DataError(f"{path}: holds {members}, expected {want}")
             for name in fields:
-                _check_member(zf, path, name, rows, bits)
+                _check_member(zf, path, name, rows, bits, views)
     except (zipfile.BadZipFile, OSError) as exc:
         raise DataError(f"{path}: not a readable chunk ({exc})") from None
     with np.load(path, allow_pickle=False) as npz:
@@ -221,7 +257,7 @@ def new_manifest(graph: GoalGraph, settings: dict[str, Any]) -> dict[str, Any]:
         "graph": graph_name(graph),
         "objects": ",".join(graph.objects),
         "structures": len(graph),
-        "image": image_record(depth_bits(settings)),
+        "image": image_record(depth_bits(settings), image_views(settings)),
         **json.loads(json.dumps(settings)),
         "pairs": 0,
         "scenes": 0,
@@ -246,7 +282,7 @@ def read_manifest(folder: Path) -> tuple[dict[str, Any], GoalGraph]:
         formats = " or ".join(map(str, READABLE_FORMATS))
         raise DataError(f"{path}: not a {KIND} manifest of format {formats}")
     try:
-        want_image = image_record(depth_bits(m))
+        want_image = image_record(depth_bits(m), image_views(m))
     except ValueError as exc:
         raise DataError(f"{path}: {exc}") from None
     if m.get("image") != want_image:
@@ -286,7 +322,12 @@ def load_pairs(folder: Path) -> tuple[Pairs, dict[str, Any], GoalGraph]:
     manifest, graph = read_manifest(folder)
     parts = [
         read_chunk(
-            folder / c["file"], c["pairs"], len(graph), manifest["format"], depth_bits(manifest)
+            folder / c["file"],
+            c["pairs"],
+            len(graph),
+            manifest["format"],
+            depth_bits(manifest),
+            image_views(manifest),
         )
         for c in manifest["chunks"]
     ]
@@ -307,7 +348,7 @@ class ChunkWriter:
             raise FileExistsError(f"{self.folder} already holds a data set ({MANIFEST})")
         self.folder.mkdir(parents=True, exist_ok=True)
         self.manifest = new_manifest(graph, settings)
-        self.bits = depth_bits(settings)
+        self.bits, self.views = depth_bits(settings), image_views(settings)
         self.distinct = settings.get("distinct_frames", False) is True
         if self.distinct:
             self.manifest["repeats_skipped"] = 0
@@ -323,10 +364,16 @@ class ChunkWriter:
         margin_m: float,
         margin_rule: str = "",
     ) -> bool:
-        """One pair: a side view in metres (quantised here to the settings' depth bits), its
-        state, scene id, the reading's margin from a rule boundary in metres and that
-        rule (one of ``RULES``, "" when no test ran). False, storing nothing, for a repeat
-        of the scene's previous frame when collecting distinct frames."""
+        """One pair: a side view in metres (with the cross view, both stacked; quantised here
+        to the settings' depth bits), its state, scene id, the reading's margin from a rule
+        boundary in metres and that rule (one of ``RULES``, "" when no test ran). False,
+        storing nothing, for a repeat of the scene's previous frame when collecting distinct
+        frames."""
+        if np.shape(image_m) != image_shape(self.views):
+            raise ValueError(
+                f"image must be {image_shape(self.views)} for {self.views} view(s), got"
+                f" {np.shape(image_m)}"
+            )
         image = quantize(image_m, IMAGE_MAX_M, DEPTH_BITS[self.bits].type)
         if self.distinct:
             seen = (hashlib.blake2b(image.tobytes(), digest_size=16).digest(), state)
@@ -356,7 +403,7 @@ class ChunkWriter:
         )
         m = self.manifest
         name = f"pairs-{len(m['chunks']):05d}.npz"
-        write_chunk(self.folder / name, pairs, self.bits)
+        write_chunk(self.folder / name, pairs, self.bits, self.views)
         m["chunks"].append({"file": name, "pairs": n})
         m["pairs"] += n
         m["flagged"] += int(pairs.flags.sum())

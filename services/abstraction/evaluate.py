@@ -29,7 +29,7 @@ import torch
 from common.augment import augment
 from common.goal_graph import GoalGraph
 from services.abstraction.classifier import MARGIN_CLIP_M, SideViewNet, predict_all
-from services.abstraction.dataset import Pairs, depth_bits, side_supersample
+from services.abstraction.dataset import Pairs, depth_bits, image_views, side_supersample
 from services.abstraction.train import held_out_mask, same_collection, trained_on
 from services.actor.abstraction import RULES
 
@@ -91,9 +91,15 @@ def evaluation_pairs(
 
 
 def check_rendering(meta: dict[str, Any], manifest: dict[str, Any]) -> None:
-    """ValueError when the data's side views were rendered with another number of rays or
-    stored with another number of depth bits than the classifier's (checkpoint ``meta``)."""
-    for setting, unit in ((side_supersample, "rays per pixel side"), (depth_bits, "depth bits")):
+    """ValueError when the data's side views were rendered with another number of rays,
+    stored with another number of depth bits or with other views than the classifier's
+    (checkpoint ``meta``)."""
+    settings = (
+        (side_supersample, "rays per pixel side"),
+        (depth_bits, "depth bits"),
+        (image_views, "views per image"),
+    )
+    for setting, unit in settings:
         trained, data = setting(meta), setting(manifest)
         if trained != data:
             raise ValueError(

@@ -11,7 +11,9 @@ Gaussian blur with sigma uniform in 0.5..1); below 1 the network also sees clean
 as it does at test time. With ``mirror`` a random half of each training batch is flipped
 left to right, its structures mapped by ``GoalGraph.mirror_table``: the side view and the
 abstraction are exactly symmetric about the platform's centre (y), so a flipped pair is
-the pair of the mirrored scene and every pair also teaches its mirror image. With ``layer_head`` the
+the pair of the mirrored scene and every pair also teaches its mirror image (not with the
+cross view, which a mirrored scene shows from the platform's other end). Data with the
+cross view train a net that reads both views. With ``layer_head`` the
 network also learns each layer's type (``SideViewNet``'s auxiliary head); with
 ``depth_octaves`` it also reads Fourier features of the depth, with ``coordinates`` each
 pixel's column and row; with ``margin_head`` it also regresses each reading's margin. Held-out
@@ -45,7 +47,7 @@ from services.abstraction.classifier import (
     predict,
     to_input,
 )
-from services.abstraction.dataset import Pairs, depth_bits, side_supersample
+from services.abstraction.dataset import Pairs, depth_bits, has_cross_view, side_supersample
 
 LrSchedule = Literal["cosine", "constant"]
 LR_SCHEDULES: tuple[LrSchedule, ...] = ("cosine", "constant")
@@ -125,8 +127,9 @@ class EpochRecord:
 
 
 def augment_some(images: torch.Tensor, generator: torch.Generator, prob: float) -> torch.Tensor:
-    """``common.augment`` on a random ``prob`` fraction of the (B, 1, H, W) images, the
-    others unchanged; at ``prob`` 1 on all, drawing no selection (as before the option)."""
+    """``common.augment`` on a random ``prob`` fraction of the (B, views, H, W) images
+    (each view its own noise), the others unchanged; at ``prob`` 1 on all, drawing no
+    selection (as before the option)."""
     out = augment_images(images, generator)
     if prob >= 1.0:
         return out
@@ -204,6 +207,11 @@ def trainable_split(pairs: Pairs, options: TrainOptions) -> tuple[np.ndarray, np
         raise ValueError("no training pairs outside the held-out scenes")
     if options.margin_head and np.isnan(pairs.margins).any():
         raise ValueError("a margin head needs data with margins (format 2 or later)")
+    if options.mirror and pairs.images.ndim != 3:
+        raise ValueError(
+            "mirror flips the side view, and a mirrored scene's cross view is not a flip of"
+            " this one: train data with the cross view without mirror"
+        )
     if options.precision == "bf16" and pairs.images.dtype != np.uint8:
         raise ValueError(
             "bf16 keeps 8 significant bits of the input, so it would train on 16-bit side"
@@ -241,6 +249,7 @@ def train_classifier(
         options.depth_octaves,
         options.coordinates,
         options.margin_head,
+        1 if pairs.images.ndim == 3 else pairs.images.shape[1],
     ).to(device)
     layer_table = torch.from_numpy(graph.layer_table).to(device) if layer_head else None
     optimizer = torch.optim.Adam(model.parameters(), lr=options.lr)
@@ -312,6 +321,7 @@ def checkpoint_meta(
         "objects": manifest["objects"],
         "side_supersample": side_supersample(manifest),
         "depth_bits": depth_bits(manifest),
+        "cross_view": has_cross_view(manifest),
         "data": fingerprint(manifest),
         "options": asdict(options),
         "history": [asdict(r) for r in history],

@@ -51,6 +51,7 @@ from services.actor.heightmap import (
     SIDE_SUPERSAMPLE,
     AreaSampledView,
     Patch,
+    cross_view,
     heightmap_view,
     side_view,
     solid,
@@ -136,7 +137,7 @@ class BlockEnv:
         self._rng = np.random.default_rng(seed)
         self.scene = Scene(c.sim_hz)
         self._top = heightmap_view()
-        self._side: dict[int, AreaSampledView] = {}
+        self._upright: dict[tuple[str, int], AreaSampledView] = {}  # side/cross views
         self._bodies: list[int] = []
         self._kinds: list[str] = []
         self._held: _Held | None = None
@@ -244,10 +245,25 @@ class BlockEnv:
     def side_view(self, supersample: int = SIDE_SUPERSAMPLE) -> np.ndarray:
         """72x72 float32 depth of the platform from the side, each pixel the mean of
         ``supersample`` squared rays (see ``heightmap.side_view``)."""
-        if supersample not in self._side:
-            self._side[supersample] = side_view(supersample)
+        return self._render_upright("side", supersample)
+
+    def cross_view(self, supersample: int = SIDE_SUPERSAMPLE) -> np.ndarray:
+        """72x72 float32 depth of the platform from its near end, the side view turned a right
+        angle (see ``heightmap.cross_view``)."""
+        return self._render_upright("cross", supersample)
+
+    def side_views(self, supersample: int, cross: bool) -> np.ndarray:
+        """The side view (72, 72), or with ``cross`` the side and cross views stacked
+        (2, 72, 72): what a side-view classifier reads."""
+        side = self.side_view(supersample)
+        return np.stack((side, self.cross_view(supersample))) if cross else side
+
+    def _render_upright(self, name: str, supersample: int) -> np.ndarray:
+        key = (name, supersample)
+        if key not in self._upright:
+            self._upright[key] = (side_view if name == "side" else cross_view)(supersample)
         solids = [solid(p.kind, p.position, p.rotation) for p in self.poses()]
-        return self._side[supersample].render(solids).astype(np.float32)
+        return self._upright[key].render(solids).astype(np.float32)
 
     def render_rgb(self, width: int = 480, height: int = 360) -> np.ndarray:
         """An RGB picture (height, width, 3) uint8 of the scene, for people."""

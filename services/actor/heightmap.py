@@ -19,6 +19,12 @@ is the mean of ``SIDE_SUPERSAMPLE`` x ``SIDE_SUPERSAMPLE`` rays over its square
 (``AreaSampledView``), as a sensor integrates depth over a pixel's area, so a block's edge
 inside a pixel shows as a mixed value and the image places edges to better than a pixel;
 with one ray per pixel an edge moves the image only when it crosses a pixel centre.
+
+Cross view: the same camera turned a right angle, a plane at y = -0.145 m (1 cm before the
+platform's near end) looking along +y; ``cross[i, j]`` is the distance from that plane, row i
+as in the side view, column j along x from 0.505 to 0.685 m (the platform's centre +- 9 cm),
+reading ``SIDE_FAR`` beyond 12 cm (the platform's last centimetre, where no block can rest).
+What the side view sees as depth (x) it sees across, and the reverse.
 """
 
 from __future__ import annotations
@@ -37,6 +43,8 @@ SIDE_FAR = 0.12
 SIDE_Y0 = g.PLATFORM_Y[0] - 0.03
 SIDE_TOP = 0.18
 SIDE_RES = SIDE_TOP / SIDE_SIZE
+CROSS_PLANE_Y = g.PLATFORM_Y[0] - 0.01
+CROSS_X0 = g.PLATFORM_CENTER[0] - SIDE_SIZE * SIDE_RES / 2
 SIDE_SUPERSAMPLE = 4  # rays per pixel side; see ``side_view``
 SIDE_SUPERSAMPLE_MAX = 16
 _PARALLEL = 1e-9
@@ -184,16 +192,32 @@ def checked_supersample(rays: object) -> int:
 def side_view(supersample: int = SIDE_SUPERSAMPLE) -> AreaSampledView:
     """The 72x72 side view of the platform (see the module docstring), each pixel the mean of
     ``supersample`` x ``supersample`` rays over its square (1: one ray at its centre)."""
+    corner = np.array([SIDE_PLANE_X, SIDE_Y0, SIDE_TOP])
+    return _upright_view(corner, np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0]), supersample)
+
+
+def cross_view(supersample: int = SIDE_SUPERSAMPLE) -> AreaSampledView:
+    """The 72x72 cross view (the side view turned a right angle; see the module docstring)."""
+    corner = np.array([CROSS_X0, CROSS_PLANE_Y, SIDE_TOP])
+    return _upright_view(corner, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), supersample)
+
+
+def _upright_view(
+    corner: np.ndarray, across: np.ndarray, direction: np.ndarray, supersample: int
+) -> AreaSampledView:
+    """A 72x72 view of ``SIDE_RES`` pixels from the plane through ``corner`` (its top-left
+    corner) looking along ``direction``: rows down from ``SIDE_TOP``, columns along ``across``,
+    ``supersample`` x ``supersample`` rays a pixel."""
     checked_supersample(supersample)
     step = SIDE_RES / supersample
     fine = OrthoView(
-        origin0=np.array([SIDE_PLANE_X, SIDE_Y0 + step / 2, SIDE_TOP - step / 2]),
+        origin0=corner + across * (step / 2) - np.array([0.0, 0.0, step / 2]),
         axis_a=np.array([0.0, 0.0, -1.0]),
-        axis_b=np.array([0.0, 1.0, 0.0]),
+        axis_b=across,
         step_a=step,
         step_b=step,
         shape=(SIDE_SIZE * supersample, SIDE_SIZE * supersample),
-        direction=np.array([1.0, 0.0, 0.0]),
+        direction=direction,
         far=SIDE_FAR,
         static=[platform_solid()],
     )

@@ -2,7 +2,8 @@
 
 ``LearnedAbstractionEnv`` wraps a ``BlockEnv`` so that ``abstract_state()``, which the
 episode loop uses for planning and for its subgoal checks, is a classifier's prediction
-from the 72x72 side-view depth image (the paper's real-robot setup). The privileged
+from the 72x72 side-view depth image (the paper's real-robot setup), or from it and the
+cross view when the classifier reads both. The privileged
 abstraction stays available as ``privileged_state()``, and ``progress`` uses it.
 
 ``evaluate`` with the ``privileged_score`` hook runs Algorithm 1 on such environments and
@@ -28,9 +29,11 @@ from services.actor.evaluate import Score
 
 class StateClassifier(Protocol):
     """Abstract states from side views: (N, 72, 72) float32 depths in metres, rendered with
-    ``supersample`` rays per pixel side -> N states."""
+    ``supersample`` rays per pixel side, or with ``cross_view`` (N, 2, 72, 72) of the side
+    and cross views (``BlockEnv.side_views``) -> N states."""
 
     supersample: int
+    cross_view: bool
 
     def predict(self, images: np.ndarray) -> list[AbstractState]: ...
 
@@ -65,9 +68,10 @@ class LearnedAbstractionEnv:
         return self._obs
 
     def abstract_state(self) -> AbstractState:
-        """The classifier's reading of the current side view (once per scene)."""
+        """The classifier's reading of the current side view(s) (once per scene)."""
         if self._state is None:
-            view = self.env.side_view(self.classifier.supersample)
+            c = self.classifier
+            view = self.env.side_views(c.supersample, c.cross_view)
             self._state = self.classifier.predict(view[None])[0]
             self.stats.readings += 1
             self.stats.agreed += self._state == self.env.abstract_state()

@@ -119,6 +119,14 @@ def collect(
             help="Skip a frame that repeats its scene's previous one (after a pick).",
         ),
     ] = False,
+    cross_view: Annotated[
+        bool,
+        typer.Option(
+            "--cross-view/--no-cross-view",
+            help="Also record the side view turned a right angle (from the platform's near"
+            " end), which sees across what the side view sees as depth.",
+        ),
+    ] = False,
     objects: Annotated[str | None, typer.Option("--objects", help=OBJECTS_HELP)] = None,
     agent: Annotated[
         Path | None,
@@ -160,6 +168,7 @@ def collect(
                 side_supersample=side_supersample,
                 depth_bits=depth_bits,
                 distinct_frames=distinct_frames,
+                cross_view=cross_view,
             )
         except ValueError as exc:
             raise _fail(str(exc)) from None
@@ -183,6 +192,7 @@ def collect(
                 side_supersample=side_supersample,
                 depth_bits=depth_bits,
                 distinct_frames=distinct_frames,
+                cross_view=cross_view,
             )
         except ValueError as exc:
             raise _fail(str(exc)) from None
