@@ -22,6 +22,7 @@ from services.abstraction.classifier import (
     to_input,
 )
 from services.abstraction.collect import CollectOptions, Frame, collect
+from services.abstraction.compare import Entrant, compare_classifiers
 from services.abstraction.dataset import IMAGE_MAX_M, MANIFEST, DataError, image_views, load_pairs
 from services.abstraction.evaluate import evaluate_classifier
 from services.abstraction.train import TrainOptions, checkpoint_meta, train_classifier
@@ -148,7 +149,7 @@ def test_a_two_view_classifier_records_its_views_and_reads_both_when_acting(
     assert report["accuracy"] == pytest.approx(history[-1].held_out_accuracy)
     _collect(tmp_path / "one", False)
     one, one_manifest, _ = load_pairs(tmp_path / "one")
-    refused = "trained on side views of 2 views per image, the data has 1"
+    refused = "reads the side and cross views, the data has no cross view"
     with pytest.raises(ValueError, match=refused):
         evaluate_classifier(net, graph, one, one_manifest, meta, CPU)
     with pytest.raises(ValueError, match="the net reads 2 view"):
@@ -193,3 +194,26 @@ def test_collect_cross_view_from_the_command_line(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     pairs, manifest, _ = load_pairs(out)
     assert manifest["cross_view"] is True and pairs.images.shape == (12, 2, 72, 72)
+
+
+def test_a_one_view_classifier_reads_the_side_view_of_cross_view_data(tmp_path: Path) -> None:
+    _collect(tmp_path / "one", False, pairs=60)
+    _collect(tmp_path / "two", True, pairs=60)
+    one, one_manifest, graph = load_pairs(tmp_path / "one")
+    two, two_manifest, _ = load_pairs(tmp_path / "two")
+    options = TrainOptions(epochs=1, batch_size=16, width=4, held_out=0.2)
+    side, history = train_classifier(one, graph, options, CPU)
+    meta = checkpoint_meta(one_manifest, options, history)
+    both, both_history = train_classifier(two, graph, options, CPU)
+    both_meta = checkpoint_meta(two_manifest, options, both_history)
+    on_one = evaluate_classifier(side, graph, one, one_manifest, meta, CPU)
+    on_two = evaluate_classifier(side, graph, two, two_manifest, meta, CPU)
+    assert on_two["split"] == on_one["split"] == "held-out"  # the same collection, scenes
+    assert on_two == on_one
+    entrants = [Entrant("both", both, both_meta), Entrant("side", side, meta)]
+    report = compare_classifiers(entrants, graph, two, two_manifest, CPU)
+    assert report["pairs"] == on_one["pairs"]
+    assert report["classifiers"]["side"]["accuracy"] == on_one["accuracy"]
+    assert report["classifiers"]["both"]["accuracy"] == pytest.approx(
+        both_history[-1].held_out_accuracy, abs=5e-5
+    )

@@ -28,6 +28,7 @@ from services.abstraction.evaluate import (
     accuracy_report,
     at_least_masks,
     check_rendering,
+    classifier_views,
     evaluation_mask,
 )
 
@@ -116,7 +117,8 @@ def compare_classifiers(
     subsets = {"all": np.ones(len(scored), dtype=np.bool_), **at_least_masks(scored.margins)}
     classifiers, rights = {}, {}
     for entrant in entrants:
-        structures, flags = predict(entrant.model.to(device), images)
+        model = entrant.model.to(device)
+        structures, flags = predict(model, classifier_views(images, model.views))
         right = (structures == scored.structures) & (flags == scored.flags)
         report = accuracy_report(graph, scored, structures, flags)
         classifiers[entrant.name] = {

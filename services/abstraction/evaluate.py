@@ -10,8 +10,9 @@ scenes are scored. On a longer run of its collection (the same graph, seed, heig
 and settings: the same sequence of scenes) only the scenes beyond the training data's
 are, which the classifier never saw (``unseen scenes``).
 On any other data folder every pair is. With ``noise`` the images get
-the training augmentation (Perlin noise, then blur), seeded, before prediction. Names of
-flagged states end in ``*``.
+the training augmentation (Perlin noise, then blur), seeded, before prediction. A one-view
+classifier scored on data with the cross view reads their side views, which are the images
+of the same collection without it. Names of flagged states end in ``*``.
 """
 
 from __future__ import annotations
@@ -91,20 +92,28 @@ def evaluation_pairs(
 
 
 def check_rendering(meta: dict[str, Any], manifest: dict[str, Any]) -> None:
-    """ValueError when the data's side views were rendered with another number of rays,
-    stored with another number of depth bits or with other views than the classifier's
-    (checkpoint ``meta``)."""
-    settings = (
-        (side_supersample, "rays per pixel side"),
-        (depth_bits, "depth bits"),
-        (image_views, "views per image"),
-    )
-    for setting, unit in settings:
+    """ValueError when the data's side views were rendered with another number of rays or
+    stored with another number of depth bits than the classifier's (checkpoint ``meta``),
+    or lack the cross view it reads (a one-view classifier reads the side view of two-view
+    data: ``classifier_views``)."""
+    for setting, unit in ((side_supersample, "rays per pixel side"), (depth_bits, "depth bits")):
         trained, data = setting(meta), setting(manifest)
         if trained != data:
             raise ValueError(
                 f"the classifier was trained on side views of {trained} {unit}, the data has {data}"
             )
+    if image_views(meta) > image_views(manifest):
+        raise ValueError(
+            "the classifier reads the side and cross views, the data has no cross view"
+        )
+
+
+def classifier_views(images: torch.Tensor, views: int) -> torch.Tensor:
+    """The stored images a classifier of ``views`` views reads: all of them, or the side view
+    alone (a view, not a copy) of two-view images for a one-view classifier."""
+    if views == 1 and images.dim() == 4:
+        return images[:, 0]
+    return images
 
 
 def state_name(graph: GoalGraph, structure: int, flag: bool) -> str:
@@ -252,7 +261,7 @@ def evaluate_classifier(
         def transform(x: torch.Tensor) -> torch.Tensor:
             return augment(x, generator)
 
-    images = torch.from_numpy(scored.images).to(device)
+    images = classifier_views(torch.from_numpy(scored.images).to(device), model.views)
     read = predict_all(model.to(device), images, transform)
     report = accuracy_report(graph, scored, read.structures, read.flags)
     report = {"split": split, "noise": noise, **report}
