@@ -95,6 +95,7 @@ def test_cli_snapshot_writes_a_png(tmp_path) -> None:
 def test_sim_bench_reports_its_figures() -> None:
     figures = run_sim_bench(episodes=3, random_episodes=2, seed=0)
     assert figures["oracle_success"] == 1.0
-    for key in ("steps_per_s_oracle", "steps_per_s_random", "reset_ms", "render_ms", "peak_rss_mb"):
+    timed = ("steps_per_s_oracle", "steps_per_s_random", "reset_ms", "render_ms", "peak_rss_mb")
+    for key in (*timed, "side_view_ms", "cross_view_ms"):
         assert figures[key] > 0, key
     assert "rss_growth_mb" in figures

@@ -7,7 +7,8 @@ second count env steps over whole episodes, resets and the oracle's own work
 included, per wall-clock second and (``steps_per_cpu_s_oracle``) per second of this
 process's CPU time, which is the per-core rate when other work shares the cores.
 ``render_ms`` is a full (uncached) 90x90 heightmap render of the scene at the end of
-an oracle episode; the env itself re-renders only the blocks that moved. Memory: peak
+an oracle episode; the env itself re-renders only the blocks that moved; ``side_view_ms``
+and ``cross_view_ms`` are the classifier's two views of that scene. Memory: peak
 RSS of the process and the growth of resident memory from the end of the first pass
 over the goals to the end of the episodes.
 """
@@ -57,6 +58,7 @@ def run_sim_bench(
     view = heightmap_view()
     render_s: list[float] = []
     side_s: list[float] = []
+    cross_s: list[float] = []
     reset_s = oracle_s = random_s = oracle_cpu_s = 0.0
     successes = disagreements = oracle_steps = random_steps = 0
     random_every = max(1, episodes // random_episodes)
@@ -78,6 +80,9 @@ def run_sim_bench(
             t = time.perf_counter()
             env.side_view()
             side_s.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            env.cross_view()
+            cross_s.append(time.perf_counter() - t)
         if i % random_every == 0 and random_done < random_episodes:
             t = time.perf_counter()
             env.reset(goals[random_done % len(goals)])
@@ -108,6 +113,7 @@ def run_sim_bench(
         "reset_ms": round(reset_s / random_done * 1e3, 3),
         "render_ms": round(float(np.mean(render_s)) * 1e3, 3),
         "side_view_ms": round(float(np.mean(side_s)) * 1e3, 3),
+        "cross_view_ms": round(float(np.mean(cross_s)) * 1e3, 3),
         "side_view_rays_per_pixel": SIDE_SUPERSAMPLE**2,
         "render_rgb_ms": round(rgb_ms, 1),
         "physics_steps_per_env_step": round(
