@@ -214,6 +214,7 @@ def test_a_one_view_classifier_reads_the_side_view_of_cross_view_data(tmp_path: 
     report = compare_classifiers(entrants, graph, two, two_manifest, CPU)
     assert report["pairs"] == on_one["pairs"]
     assert report["classifiers"]["side"]["accuracy"] == on_one["accuracy"]
+    assert report["classifiers"]["side"]["per_rule"] == on_one["per_rule"]
     assert report["classifiers"]["both"]["accuracy"] == pytest.approx(
         both_history[-1].held_out_accuracy, abs=5e-5
     )

@@ -5,11 +5,11 @@ its own data, the scenes beyond it in a longer run of its collection, or all of 
 data set); the common pairs are the rows every one of them may be scored on. On them each
 gets ``accuracy_report``'s accuracy, with its binomial standard error, overall and by the
 reading's distance from a rule's boundary (keyed as ``margin_at_least`` is: "2 mm" holds
-the pairs 2 mm or more from one). Since the pairs are the same, each classifier
-after the first is also set against the first pair by pair: the pairs only one of the two
-gets right give the difference of their accuracies and its paired standard error
-(McNemar's counts), far smaller than the two binomial errors together when the two
-classifiers are right on mostly the same pairs.
+the pairs 2 mm or more from one), and by that boundary's rule (``per_rule``). Since the
+pairs are the same, each classifier after the first is also set against the first pair by
+pair: the pairs only one of the two gets right give the difference of their accuracies and
+its paired standard error (McNemar's counts), far smaller than the two binomial errors
+together when the two classifiers are right on mostly the same pairs.
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ REPORTED = (
     "unflagged",
     "unflagged_margin_at_least",
     "per_height",
+    "per_rule",
 )
 """``accuracy_report`` fields each classifier's entry keeps (with the margin fields)."""
 
