@@ -218,3 +218,30 @@ def test_a_one_view_classifier_reads_the_side_view_of_cross_view_data(tmp_path: 
     assert report["classifiers"]["both"]["accuracy"] == pytest.approx(
         both_history[-1].held_out_accuracy, abs=5e-5
     )
+
+
+def test_late_fusion_reads_each_view_through_the_same_convolutions(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    net = SideViewNet(len(GRAPH), width=4, views=2, late_fusion=True, depth_octaves=1).eval()
+    assert net.trunk[0].in_channels == 3  # a view's depth, sine and cosine
+    joined: list[torch.Tensor] = []  # the maps the hidden layer reads
+    net.trunk[net._convs].register_forward_pre_hook(lambda _, inputs: joined.append(inputs[0]))
+    images = torch.rand(3, 2, 72, 72)
+    with torch.no_grad():
+        net(images)
+        net(images.flip(1))  # the views swapped
+    first, second = (m.reshape(3, 2, -1, 9, 9) for m in joined)
+    # each view's maps are its own, made by the same convolutions in either place
+    assert torch.allclose(first[:, 0], second[:, 1]) and torch.allclose(first[:, 1], second[:, 0])
+    assert not torch.allclose(first[:, 0], first[:, 1])
+    save_classifier(tmp_path / "late.pt", net, {"cross_view": True})
+    loaded, _ = load_classifier(tmp_path / "late.pt", CPU)
+    assert loaded.late_fusion
+    with torch.no_grad():
+        assert torch.allclose(loaded(images)[0], net(images)[0])
+    with pytest.raises(ValueError, match="late_fusion needs two views"):
+        SideViewNet(len(GRAPH), width=4, late_fusion=True)
+    _collect(tmp_path / "one", False)
+    one, _, graph = load_pairs(tmp_path / "one")
+    with pytest.raises(ValueError, match="late fusion joins two views: it needs data with"):
+        train_classifier(one, graph, TrainOptions(epochs=1, late_fusion=True), CPU)

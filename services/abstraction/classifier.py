@@ -16,10 +16,12 @@ for each of the H layers (``GoalGraph.layer_table``: the layer's type, or none a
 top); it is trained on and never predicts, so structures that share a layer also share
 what is learned about reading it. Input: the stored side view (uint8, or uint16 for
 16-bit data) over 0..``IMAGE_MAX_M`` scaled to 0..1, so one network reads either. With
-``views`` 2 the input is the side view and the cross view (``heightmap.cross_view``) as
-two channels: their rows are the same heights, and the cross view reads across what the
-side view reads as depth, so a block's place along the view's axis, which the side view
-sees only as a depth level, shows as an edge's position.
+``views`` 2 the input is the side view and the cross view (``heightmap.cross_view``): the
+cross view reads across what the side view reads as depth, so a block's place along the
+side view's axis, which the side view sees only as a depth level, shows as an edge's
+position. By default (early fusion) the two are input channels of the first conv, which
+their rows, the same heights, align; with ``late_fusion`` each view goes through the
+convolutions alone (the same weights) and the hidden layer reads both views' 9x9 maps.
 
 With ``depth_octaves`` n > 0 the first conv also sees Fourier features of each pixel's
 depth d (metres): sin and cos of 2 pi d / P for the n periods P = 48 mm, 24 mm, ... halving
@@ -103,9 +105,12 @@ class SideViewNet(nn.Module):
         coordinates: bool = False,
         margin_head: bool = False,
         views: int = 1,
+        late_fusion: bool = False,
     ) -> None:
         super().__init__()
         image_shape(views)  # ValueError naming the argument unless 1 or 2
+        if not isinstance(late_fusion, bool) or (late_fusion and views == 1):
+            raise ValueError(f"late_fusion needs two views, got {late_fusion!r} for {views}")
         if num_structures < 1 or width < 1:
             raise ValueError(
                 f"num_structures and width must be >= 1, got {num_structures}, {width}"
@@ -119,6 +124,7 @@ class SideViewNet(nn.Module):
                 f"coordinates and margin_head must be bools, got {coordinates!r}, {margin_head!r}"
             )
         self.depth_octaves, self.coordinates, self.views = depth_octaves, coordinates, views
+        self.late_fusion = late_fusion
         periods = depth_periods(depth_octaves)
         if periods:  # radians per unit of the 0..1 input, moving with the model's device
             frequencies = [2 * math.pi * IMAGE_MAX_M / p for p in periods]
@@ -130,16 +136,18 @@ class SideViewNet(nn.Module):
             )
             self.register_buffer("grid", grid.unsqueeze(0), persistent=False)  # (1, 2, H, W)
         layers: list[nn.Module] = []
-        channels = views * (1 + 2 * depth_octaves) + 2 * coordinates
+        per_view = 1 + 2 * depth_octaves + 2 * coordinates
+        channels = per_view if late_fusion else views * per_view
         for out in (width, 2 * width, 4 * width):
             for source, stride in ((channels, 1), (out, 2)):
                 layers.append(nn.Conv2d(source, out, 3, stride, padding=1, bias=not batch_norm))
                 layers += [nn.BatchNorm2d(out), nn.ReLU()] if batch_norm else [nn.ReLU()]
             channels = out
-        side = IMAGE_SIZE // 8
+        side, maps = IMAGE_SIZE // 8, views if late_fusion else 1
         self.trunk = nn.Sequential(
-            *layers, nn.Flatten(), nn.Linear(channels * side * side, 128), nn.ReLU()
+            *layers, nn.Flatten(), nn.Linear(maps * channels * side * side, 128), nn.ReLU()
         )
+        self._convs = len(layers)
         self.structure_head = nn.Linear(128, num_structures)
         self.flag_head = nn.Linear(128, 2)
         if self.layer_head is not None:
@@ -152,14 +160,19 @@ class SideViewNet(nn.Module):
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """(structure logits, flag logits), then (B, H, K) layer logits with a layer head,
         then (B,) margins in centimetres with a margin head."""
-        if images.shape[1] != self.views:
-            raise ValueError(f"the net reads {self.views} view(s), got {images.shape[1]}")
-        if self.depth_octaves:  # per view: sin of every octave, then cos of every octave
-            phases = (images.unsqueeze(2) * self.frequencies.view(1, 1, -1, 1, 1)).flatten(1, 2)
-            images = torch.cat((images, phases.sin(), phases.cos()), dim=1)
+        n, views = images.shape[:2]
+        if views != self.views:
+            raise ValueError(f"the net reads {self.views} view(s), got {views}")
+        x = images.unsqueeze(2)  # (N, views, channels of a view, H, W)
+        if self.depth_octaves:  # the depth, the sine of every octave, then every cosine
+            phases = x * self.frequencies.view(1, 1, -1, 1, 1)
+            x = torch.cat((x, phases.sin(), phases.cos()), dim=2)
         if self.coordinates:
-            images = torch.cat((images, self.grid.expand(images.shape[0], -1, -1, -1)), dim=1)
-        h = self.trunk(images.contiguous(memory_format=torch.channels_last))
+            x = torch.cat((x, self.grid.unsqueeze(1).expand(n, views, -1, -1, -1)), dim=2)
+        # late: every view through the convolutions alone; early: the views' channels stacked
+        x = x.flatten(0, 1) if self.late_fusion else x.flatten(1, 2)
+        maps = self.trunk[: self._convs](x.contiguous(memory_format=torch.channels_last))
+        h = self.trunk[self._convs :](maps.reshape(n, -1, *maps.shape[2:]))
         outputs: tuple[torch.Tensor, ...] = (self.structure_head(h), self.flag_head(h))
         if self.layer_head is not None:
             outputs += (self.layers_head(h).view(-1, *self.layer_head),)
@@ -307,6 +320,7 @@ def save_classifier(path: Path, model: SideViewNet, meta: dict[str, Any]) -> Non
         "coordinates": model.coordinates,
         "margin_head": model.margin_head,
         "views": model.views,
+        "late_fusion": model.late_fusion,
         "weights": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "meta": meta,
     }
@@ -347,7 +361,7 @@ def load_classifier(
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
     flags = {}
-    for name in ("coordinates", "margin_head"):
+    for name in ("coordinates", "margin_head", "late_fusion"):
         flags[name] = payload.get(name, False)  # absent before the option existed
         if not isinstance(flags[name], bool):
             raise ValueError(f"{path}: {name} must be a bool, got {flags[name]!r}")
@@ -361,6 +375,7 @@ def load_classifier(
             flags["coordinates"],
             flags["margin_head"],
             views,
+            flags["late_fusion"],
         )
         model.load_state_dict(payload["weights"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:

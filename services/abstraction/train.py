@@ -13,7 +13,8 @@ left to right, its structures mapped by ``GoalGraph.mirror_table``: the side vie
 abstraction are exactly symmetric about the platform's centre (y), so a flipped pair is
 the pair of the mirrored scene and every pair also teaches its mirror image (not with the
 cross view, which a mirrored scene shows from the platform's other end). Data with the
-cross view train a net that reads both views. With ``layer_head`` the
+cross view train a net that reads both views, as input channels of its first conv or, with
+``late_fusion``, each through the convolutions alone. With ``layer_head`` the
 network also learns each layer's type (``SideViewNet``'s auxiliary head); with
 ``depth_octaves`` it also reads Fourier features of the depth, with ``coordinates`` each
 pixel's column and row; with ``margin_head`` it also regresses each reading's margin. Held-out
@@ -95,6 +96,7 @@ class TrainOptions:
     depth_octaves: int = 0  # Fourier features of the depth (``SideViewNet``), 0 for none
     coordinates: bool = False  # each pixel's column and row as two more input channels
     margin_head: bool = False  # an auxiliary head regresses each reading's margin
+    late_fusion: bool = False  # cross-view data: each view through the convolutions alone
     precision: Precision = "fp32"  # of the training forward pass: fp32, or bf16 autocast
 
     def __post_init__(self) -> None:
@@ -207,6 +209,8 @@ def trainable_split(pairs: Pairs, options: TrainOptions) -> tuple[np.ndarray, np
         raise ValueError("no training pairs outside the held-out scenes")
     if options.margin_head and np.isnan(pairs.margins).any():
         raise ValueError("a margin head needs data with margins (format 2 or later)")
+    if options.late_fusion and pairs.images.ndim == 3:
+        raise ValueError("late fusion joins two views: it needs data with the cross view")
     if options.mirror and pairs.images.ndim != 3:
         raise ValueError(
             "mirror flips the side view, and a mirrored scene's cross view is not a flip of"
@@ -250,6 +254,7 @@ def train_classifier(
         options.coordinates,
         options.margin_head,
         1 if pairs.images.ndim == 3 else pairs.images.shape[1],
+        options.late_fusion,
     ).to(device)
     layer_table = torch.from_numpy(graph.layer_table).to(device) if layer_head else None
     optimizer = torch.optim.Adam(model.parameters(), lr=options.lr)

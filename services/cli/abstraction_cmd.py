@@ -319,6 +319,14 @@ def train(
             help="Also regress each reading's distance from a rule's boundary (auxiliary).",
         ),
     ] = False,
+    late_fusion: Annotated[
+        bool,
+        typer.Option(
+            "--late-fusion/--early-fusion",
+            help="Cross-view data: each view through the convolutions alone, joined at the"
+            " hidden layer (early: the views are input channels of the first conv).",
+        ),
+    ] = False,
     held_out: Annotated[
         float, typer.Option("--held-out", min=0.0, max=0.9, help="Fraction of scenes held out.")
     ] = 0.1,
@@ -374,6 +382,7 @@ def train(
             depth_octaves=depth_octaves,
             coordinates=coordinates,
             margin_head=margin_head,
+            late_fusion=late_fusion,
             train_fraction=train_fraction,
             precision=cast(Precision, precision),
         )
