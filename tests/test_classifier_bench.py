@@ -40,3 +40,15 @@ def test_bench_classifier_prints_rates_per_precision() -> None:
 def test_bench_classifier_refuses_an_unknown_precision() -> None:
     result = CliRunner().invoke(app, ["bench", "classifier", "--precision", "fp16"])
     assert result.exit_code == 2 and "precisions must be among" in result.output
+
+
+def test_bench_classifier_times_a_late_fusion_net_on_two_views() -> None:
+    torch.set_num_threads(1)
+    args = ["bench", "classifier", "--batches", "1", "--repeats", "1", "--width", "4"]
+    extra = ["--batch-size", "8", "--precision", "fp32", "--views", "2", "--late-fusion"]
+    result = CliRunner().invoke(app, [*args, *extra])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert (report["views"], report["late_fusion"]) == (2, True)
+    assert report["train_examples_per_s"]["fp32"] > 0
+    assert synthetic_pairs(4, default_graph(), views=2).images.shape == (4, 2, 72, 72)

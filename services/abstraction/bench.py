@@ -23,16 +23,16 @@ import torch
 from common.goal_graph import GoalGraph
 from common.precision import PRECISIONS, checked_precisions
 from services.abstraction.classifier import predict
-from services.abstraction.dataset import IMAGE_SIZE, Pairs
+from services.abstraction.dataset import Pairs, image_shape
 from services.abstraction.train import TrainOptions, train_classifier
 
 
-def synthetic_pairs(count: int, graph: GoalGraph, seed: int = 0) -> Pairs:
-    """``count`` pairs of random uint8 side views and random (structure, flag) labels,
-    one scene each."""
+def synthetic_pairs(count: int, graph: GoalGraph, seed: int = 0, views: int = 1) -> Pairs:
+    """``count`` pairs of random uint8 images of ``views`` views and random (structure,
+    flag) labels, one scene each."""
     rng = np.random.default_rng(seed)
     return Pairs(
-        rng.integers(0, 256, (count, IMAGE_SIZE, IMAGE_SIZE), dtype=np.uint8),
+        rng.integers(0, 256, (count, *image_shape(views)), dtype=np.uint8),
         rng.integers(0, len(graph), count).astype(np.int16),
         rng.random(count) < 0.1,
         np.arange(count, dtype=np.int32),
@@ -48,14 +48,15 @@ def run_classifier_bench(
     repeats: int,
     device: torch.device,
     precisions: Sequence[str] = PRECISIONS,
+    views: int = 1,
 ) -> dict[str, Any]:
     """Training examples/s per precision and prediction examples/s of a classifier with
-    ``options``' architecture, over ``batches`` batches a round; ValueError for an unknown
-    precision or a count below 1."""
+    ``options``' architecture reading ``views`` views, over ``batches`` batches a round;
+    ValueError for an unknown precision or a count below 1."""
     precisions = checked_precisions(precisions)
     if batches < 1 or repeats < 1:
         raise ValueError(f"batches and repeats must be >= 1, got {batches}, {repeats}")
-    pairs = synthetic_pairs(batches * options.batch_size, graph)
+    pairs = synthetic_pairs(batches * options.batch_size, graph, views=views)
     rounds: dict[str, list[float]] = {p: [] for p in precisions}
     for _ in range(repeats):
         for precision in precisions:
@@ -74,6 +75,8 @@ def run_classifier_bench(
         "batch_size": options.batch_size,
         "width": options.width,
         "augment": options.augment,
+        "views": views,
+        "late_fusion": options.late_fusion,
         "examples_per_round": len(pairs),
         "repeats": repeats,
         "train_examples_per_s": train,

@@ -73,6 +73,10 @@ def classifier(
     ),
     width: int = typer.Option(16, "--width", min=1, help="The classifier's first-stage channels."),
     batch_size: int = typer.Option(64, "--batch-size", min=1),
+    views: int = typer.Option(1, "--views", min=1, max=2, help="2: side and cross views."),
+    late_fusion: bool = typer.Option(
+        False, "--late-fusion/--early-fusion", help="Two views: each through the convolutions."
+    ),
 ) -> None:
     """Side-view classifier: training examples/s per precision (the `abstraction train`
     step, augmentation included) and float32 prediction examples/s."""
@@ -88,11 +92,12 @@ def classifier(
     _emit(
         lambda: run_classifier_bench(
             default_graph(),
-            TrainOptions(width=width, batch_size=batch_size),
+            TrainOptions(width=width, batch_size=batch_size, late_fusion=late_fusion),
             batches,
             repeats,
             torch_device(device),
             _listed(precision),
+            views,
         )
     )
 
