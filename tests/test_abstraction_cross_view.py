@@ -5,6 +5,7 @@ when the agent acts."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -122,6 +123,20 @@ def test_cross_view_data_hold_the_same_pairs_with_the_cross_view_beside(tmp_path
         load_pairs(tmp_path / "two")
 
 
+def test_distinct_frames_with_the_cross_view_are_those_without_it(tmp_path: Path) -> None:
+    for cross in (True, False):
+        options = replace(OPTIONS, seed=4, distinct_frames=True, cross_view=cross)
+        collect(tmp_path / str(cross), GRAPH, 120, options)
+    one, m1, _ = load_pairs(tmp_path / "False")
+    two, m2, _ = load_pairs(tmp_path / "True")
+    # hashing both views kept frames whose cross view alone changed (a pick off the
+    # platform moves a supply block the cross view sees): 42 scenes against 40 here
+    assert m1["repeats_skipped"] == m2["repeats_skipped"] > 0
+    assert m1["scenes"] == m2["scenes"]
+    assert np.array_equal(two.images[:, 0], one.images)
+    assert np.array_equal(two.scenes, one.scenes)
+
+
 def test_augmentation_gives_each_view_its_own_noise_and_keeps_one_view_as_before() -> None:
     base = torch.rand(3, 1, 72, 72, generator=torch.Generator().manual_seed(0))
     two = torch.cat((base, base), dim=1)
@@ -152,7 +167,7 @@ def test_a_two_view_classifier_records_its_views_and_reads_both_when_acting(
     refused = "reads the side and cross views, the data has no cross view"
     with pytest.raises(ValueError, match=refused):
         evaluate_classifier(net, graph, one, one_manifest, meta, CPU)
-    with pytest.raises(ValueError, match="the net reads 2 view"):
+    with pytest.raises(ValueError, match="reads \\(N, 2, H, W\\) images, got \\(2, 1, 72, 72\\)"):
         net(to_input(torch.from_numpy(one.images[:2])))
     # acting renders both views, quantised as the data were
     seen: list[torch.Tensor] = []
@@ -180,8 +195,11 @@ def test_mirroring_and_mismatched_checkpoints_are_refused(tmp_path: Path) -> Non
     save_classifier(tmp_path / "c.pt", model, {"cross_view": False})
     with pytest.raises(ValueError, match="c.pt: the net reads 2 view\\(s\\), its data had 1"):
         load_classifier(tmp_path / "c.pt", CPU)
-    with pytest.raises(ValueError, match="views must be 1 or 2, got 3"):
-        SideViewNet(len(GRAPH), width=4, views=3)
+    for views in (3, True, 2.0):
+        with pytest.raises(ValueError, match=f"views must be 1 or 2, got {views!r}"):
+            SideViewNet(len(GRAPH), width=4, views=views)
+    with pytest.raises(ValueError, match="late_fusion must be a bool, got 1"):
+        SideViewNet(len(GRAPH), width=4, views=2, late_fusion=1)
     old = SideViewNet(len(GRAPH), width=4)
     save_classifier(tmp_path / "old.pt", old, {})
     assert load_classifier(tmp_path / "old.pt", CPU)[0].views == 1

@@ -19,9 +19,10 @@ what is learned about reading it. Input: the stored side view (uint8, or uint16 
 ``views`` 2 the input is the side view and the cross view (``heightmap.cross_view``): the
 cross view reads across what the side view reads as depth, so a block's place along the
 side view's axis, which the side view sees only as a depth level, shows as an edge's
-position. By default (early fusion) the two are input channels of the first conv, which
-their rows, the same heights, align; with ``late_fusion`` each view goes through the
-convolutions alone (the same weights) and the hidden layer reads both views' 9x9 maps.
+position. By default (early fusion) the two are input channels of the first conv: their
+rows, at the same heights, align. With ``late_fusion`` each view goes through the
+convolutions alone (the same weights; with ``batch_norm`` its statistics pool both views)
+and the hidden layer reads both views' 9x9 maps, so it has twice the inputs.
 
 With ``depth_octaves`` n > 0 the first conv also sees Fourier features of each pixel's
 depth d (metres): sin and cos of 2 pi d / P for the n periods P = 48 mm, 24 mm, ... halving
@@ -109,8 +110,10 @@ class SideViewNet(nn.Module):
     ) -> None:
         super().__init__()
         image_shape(views)  # ValueError naming the argument unless 1 or 2
-        if not isinstance(late_fusion, bool) or (late_fusion and views == 1):
-            raise ValueError(f"late_fusion needs two views, got {late_fusion!r} for {views}")
+        if not isinstance(late_fusion, bool):
+            raise ValueError(f"late_fusion must be a bool, got {late_fusion!r}")
+        if late_fusion and views == 1:
+            raise ValueError("late_fusion needs two views, the net reads one")
         if num_structures < 1 or width < 1:
             raise ValueError(
                 f"num_structures and width must be >= 1, got {num_structures}, {width}"
@@ -136,8 +139,8 @@ class SideViewNet(nn.Module):
             )
             self.register_buffer("grid", grid.unsqueeze(0), persistent=False)  # (1, 2, H, W)
         layers: list[nn.Module] = []
-        per_view = 1 + 2 * depth_octaves + 2 * coordinates
-        channels = per_view if late_fusion else views * per_view
+        per_view = 1 + 2 * depth_octaves  # a view's depth and its Fourier features
+        channels = (per_view if late_fusion else views * per_view) + 2 * coordinates
         for out in (width, 2 * width, 4 * width):
             for source, stride in ((channels, 1), (out, 2)):
                 layers.append(nn.Conv2d(source, out, 3, stride, padding=1, bias=not batch_norm))
@@ -160,17 +163,19 @@ class SideViewNet(nn.Module):
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """(structure logits, flag logits), then (B, H, K) layer logits with a layer head,
         then (B,) margins in centimetres with a margin head."""
-        n, views = images.shape[:2]
-        if views != self.views:
-            raise ValueError(f"the net reads {self.views} view(s), got {views}")
+        if images.dim() != 4 or images.shape[1] != self.views:
+            raise ValueError(
+                f"the net reads (N, {self.views}, H, W) images, got {tuple(images.shape)}"
+            )
+        n = images.shape[0]
         x = images.unsqueeze(2)  # (N, views, channels of a view, H, W)
         if self.depth_octaves:  # the depth, the sine of every octave, then every cosine
             phases = x * self.frequencies.view(1, 1, -1, 1, 1)
             x = torch.cat((x, phases.sin(), phases.cos()), dim=2)
-        if self.coordinates:
-            x = torch.cat((x, self.grid.unsqueeze(1).expand(n, views, -1, -1, -1)), dim=2)
         # late: every view through the convolutions alone; early: the views' channels stacked
         x = x.flatten(0, 1) if self.late_fusion else x.flatten(1, 2)
+        if self.coordinates:
+            x = torch.cat((x, self.grid.expand(x.shape[0], -1, -1, -1)), dim=1)
         maps = self.trunk[: self._convs](x.contiguous(memory_format=torch.channels_last))
         h = self.trunk[self._convs :](maps.reshape(n, -1, *maps.shape[2:]))
         outputs: tuple[torch.Tensor, ...] = (self.structure_head(h), self.flag_head(h))

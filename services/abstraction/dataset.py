@@ -23,9 +23,11 @@ recorded, load with every rule -1.
 The manifest records the counts, the graph (novel objects and number of structures), the
 image size, dtype, range and views, and the collection's settings (``depth_bits`` absent:
 8; ``cross_view`` absent: false).
-Collected with ``distinct_frames``, a frame whose stored image and state are those of its
-scene's previous stored frame is skipped (a pick off the platform leaves the side view as
-it was), and the manifest counts the skipped frames as ``repeats_skipped``.
+Collected with ``distinct_frames``, a frame whose stored side view and state are those of
+its scene's previous stored frame is skipped (a pick off the platform leaves the side view
+as it was; the cross view, which also sees the supply, is not compared, so the frames kept
+are those of the same collection without it), and the manifest counts the skipped frames as
+``repeats_skipped``.
 Reading checks the manifest, then every chunk's member names and array headers (dtype,
 shape, size) before any array data is read, then the value ranges; anything else is
 refused with a message naming the file.
@@ -107,7 +109,7 @@ def image_views(record: dict[str, Any]) -> int:
 
 def image_shape(views: int) -> tuple[int, ...]:
     """One stored image's shape: (72, 72) for the side view alone, (views, 72, 72) else."""
-    if views not in (1, 2):
+    if type(views) is not int or views not in (1, 2):
         raise ValueError(f"views must be 1 or 2, got {views!r}")
     return (IMAGE_SIZE, IMAGE_SIZE) if views == 1 else (views, IMAGE_SIZE, IMAGE_SIZE)
 
@@ -375,8 +377,9 @@ class ChunkWriter:
                 f" {np.shape(image_m)}"
             )
         image = quantize(image_m, IMAGE_MAX_M, DEPTH_BITS[self.bits].type)
-        if self.distinct:
-            seen = (hashlib.blake2b(image.tobytes(), digest_size=16).digest(), state)
+        if self.distinct:  # by the side view: the cross view also sees the supply
+            side = image if self.views == 1 else image[0]
+            seen = (hashlib.blake2b(side.tobytes(), digest_size=16).digest(), state)
             if self._last.get(scene) == seen:
                 self.manifest["repeats_skipped"] += 1
                 return False

@@ -1,4 +1,5 @@
-"""Exact orthographic depth images of convex blocks: the top-down heightmap and the side view.
+"""Exact orthographic depth images of convex blocks: the top-down heightmap, the side view
+and the cross view.
 
 Each block is a convex solid (``geometry.Shape``: faces as half-spaces), so a ray
 ``o + t d`` is inside it for t in [max lower bound, min upper bound] over the faces;
