@@ -102,6 +102,7 @@ def test_cross_view_data_hold_the_same_pairs_with_the_cross_view_beside(tmp_path
     assert (image_views(m1), image_views(m2)) == (1, 2)
     assert m2["image"]["views"] == 2 and "views" not in m1["image"]
     assert one.images.shape == (40, 72, 72) and two.images.shape == (40, 2, 72, 72)
+    assert (one.views, two.views) == (1, 2)
     assert np.array_equal(two.images[:, 0], one.images)
     for name in ("structures", "flags", "scenes", "margins", "rules"):
         assert np.array_equal(getattr(two, name), getattr(one, name))

@@ -145,6 +145,11 @@ class Pairs:
     def __len__(self) -> int:
         return len(self.structures)
 
+    @property
+    def views(self) -> int:
+        """Views each image holds: 1 for (n, 72, 72) images, 2 for (n, 2, 72, 72)."""
+        return 1 if self.images.ndim == 3 else self.images.shape[1]
+
     def take(self, rows: np.ndarray) -> Pairs:
         """The pairs at ``rows`` (indices or a boolean mask)."""
         return Pairs(*(getattr(self, f)[rows] for f in _FIELDS))

@@ -209,9 +209,9 @@ def trainable_split(pairs: Pairs, options: TrainOptions) -> tuple[np.ndarray, np
         raise ValueError("no training pairs outside the held-out scenes")
     if options.margin_head and np.isnan(pairs.margins).any():
         raise ValueError("a margin head needs data with margins (format 2 or later)")
-    if options.late_fusion and pairs.images.ndim == 3:
+    if options.late_fusion and pairs.views == 1:
         raise ValueError("late fusion joins two views: it needs data with the cross view")
-    if options.mirror and pairs.images.ndim != 3:
+    if options.mirror and pairs.views != 1:
         raise ValueError(
             "mirror flips the side view, and a mirrored scene's cross view is not a flip of"
             " this one: train data with the cross view without mirror"
@@ -253,7 +253,7 @@ def train_classifier(
         options.depth_octaves,
         options.coordinates,
         options.margin_head,
-        1 if pairs.images.ndim == 3 else pairs.images.shape[1],
+        pairs.views,
         options.late_fusion,
     ).to(device)
     layer_table = torch.from_numpy(graph.layer_table).to(device) if layer_head else None
