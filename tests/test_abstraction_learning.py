@@ -1,6 +1,5 @@
-"""The learned abstraction: pair collection, the chunk format, the augmentation, the
-classifier's learning signal, and acting with a classifier scored by the privileged
-abstraction."""
+"""The learned abstraction: pair collection, the chunk format, the augmentation and the
+classifier's learning signal (acting with it: tests/test_abstraction_acting.py)."""
 
 from __future__ import annotations
 
@@ -41,14 +40,9 @@ from services.abstraction.train import (
     scene_split,
     train_classifier,
 )
-from services.actor import geometry as g
 from services.actor.abstraction import RULES, touches_platform
 from services.actor.env import BlockEnv
-from services.actor.episode_loop import PolicyInput
-from services.actor.evaluate import evaluate
-from services.actor.learned_abstraction import LearnedAbstractionEnv, privileged_score
-from services.actor.oracle import Oracle, build_plan
-from services.methods import acting_rule
+from services.actor.oracle import build_plan
 from tests.classifier_files import round_trip
 
 GRAPH = default_graph()
@@ -468,124 +462,6 @@ def test_cli_collect_train_eval(tmp_path: Path) -> None:
     bad = runner.invoke(app, ["abstraction", "eval", "--data", str(one_ray), "--ckpt", str(ckpt)])
     assert bad.exit_code == 2
     assert "side views of 4 rays per pixel side, the data has 1" in bad.output
-
-
-# --- acting with a classifier ------------------------------------------------------------------
-
-
-class RightClassifier:
-    """Reads the privileged abstraction of ``env``, keeping the images it was given."""
-
-    def __init__(self, env: BlockEnv, supersample: int = 1, cross_view: bool = False) -> None:
-        self.env, self.supersample, self.cross_view = env, supersample, cross_view
-        self.images: list[np.ndarray] = []
-
-    def predict(self, images: np.ndarray) -> list[AbstractState]:
-        self.images.append(images)
-        return [self.env.abstract_state()] * len(images)
-
-
-class FixedClassifier:
-    """Always reads ``state``."""
-
-    supersample, cross_view = 1, False
-
-    def __init__(self, state: AbstractState) -> None:
-        self.state = state
-
-    def predict(self, images: np.ndarray) -> list[AbstractState]:
-        return [self.state] * len(images)
-
-
-class ClaimingClassifier:
-    """Always reads the episode's goal as built."""
-
-    supersample, cross_view = 1, False
-
-    def __init__(self, env: BlockEnv) -> None:
-        self.env = env
-
-    def predict(self, images: np.ndarray) -> list[AbstractState]:
-        return [AbstractState(self.env.goal, False)] * len(images)
-
-
-def _scripted(env: BlockEnv):
-    """A policy that builds the block its subgoal adds, with the oracle's pixels."""
-    bot = Oracle(env)
-
-    def choose(inputs: list[PolicyInput]) -> list[tuple[int, int]]:
-        (p,) = inputs
-        target = build_plan(GRAPH, p.goal)[-1]
-        if p.observation.holding:
-            return [bot.place_pixel(target)]
-        return [bot.pick_pixel(target.kind) or (0, 0)]
-
-    return choose
-
-
-GOALS = [GRAPH.index("c_c"), GRAPH.index("_b_")]
-
-
-def _run(classifier_for, trials: int = 2):
-    with BlockEnv(GRAPH, seed=7) as inner:
-        env = LearnedAbstractionEnv(inner, classifier_for(inner))
-        outcomes: list = []
-        results = evaluate(
-            [env],
-            GRAPH,
-            GOALS,
-            trials,
-            _scripted(inner),
-            acting_rule("ours"),
-            on_episode=outcomes.append,
-            heightmap_max_m=HM_MAX,
-            score=privileged_score([env]),
-        )
-        return results, env.stats, outcomes
-
-
-def test_an_always_right_classifier_scores_as_the_privileged_abstraction() -> None:
-    with BlockEnv(GRAPH, seed=7) as env:
-        privileged = evaluate(
-            [env], GRAPH, GOALS, 2, _scripted(env), acting_rule("ours"), heightmap_max_m=HM_MAX
-        )
-    learned, stats, outcomes = _run(RightClassifier)
-    assert [(r.successes, r.progress_sum) for r in learned] == [
-        (r.successes, r.progress_sum) for r in privileged
-    ]
-    assert sum(r.successes for r in learned) == 4  # the scripted policy builds both goals
-    assert stats.agreed == stats.readings > 0 and stats.claimed == stats.scored == 4
-    assert all(o.success for o in outcomes)
-
-
-def test_the_classifier_reads_side_views_rendered_as_its_data_were() -> None:
-    with BlockEnv(GRAPH, seed=7) as env:
-        env.reset(GOALS[0])
-        bot = Oracle(env)
-        env.step(*bot.pick_pixel("cube"))
-        env.step(*g.world_to_pixel(g.PLATFORM_CENTER[0], g.PLATFORM_CENTER[1] + 0.0011))
-        views = {k: env.side_view(k) for k in (1, 4)}
-        assert not np.allclose(views[1], views[4])  # the cube's faces fall inside pixels
-        for k, view in views.items():
-            classifier = RightClassifier(env, supersample=k)
-            LearnedAbstractionEnv(env, classifier).abstract_state()
-            assert np.array_equal(classifier.images[0][0], view)
-
-
-def test_a_wrong_classifier_fails_by_the_privileged_abstraction() -> None:
-    # It claims the goal at once, so each episode ends after its first place: that builds
-    # the brick but only one of the two cubes of c_c.
-    learned, stats, outcomes = _run(ClaimingClassifier, 1)
-    c_c, brick = learned
-    assert stats.claimed == 2 and stats.scored == 1 and stats.agreed < stats.readings
-    assert (c_c.successes, brick.successes) == (0, 1)
-    assert [o.steps for o in outcomes] == [2, 2]
-    assert [o.success for o in outcomes] == [False, True]
-    assert outcomes[0].progress == c_c.mean_progress < 1
-    # A flagged reading at reset has no plan: every trial fails before its first action.
-    learned, stats, outcomes = _run(lambda env: FixedClassifier(AbstractState(0, True)))
-    assert stats.refused_starts == 4 and outcomes == [None] * 4
-    assert all(r.successes == 0 and r.trials == 2 for r in learned)
 
 
 def test_augment_prob_leaves_the_rest_of_a_batch_clean() -> None:

@@ -14,6 +14,7 @@ reading at reset has no plan to its goal (a flagged or unrelated structure) fail
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -56,6 +57,8 @@ class LearnedAbstractionEnv:
     def __init__(self, env: BlockEnv, classifier: StateClassifier) -> None:
         self.env, self.classifier = env, classifier
         self.stats = ActingStats()
+        self.read_pairs: Counter[tuple[AbstractState, AbstractState]] = Counter()
+        """Every reading as (privileged state, classifier's state)."""
         self._obs: Observation | None = None
         self._state: AbstractState | None = None
 
@@ -73,8 +76,10 @@ class LearnedAbstractionEnv:
             c = self.classifier
             view = self.env.side_views(c.supersample, c.cross_view)
             self._state = self.classifier.predict(view[None])[0]
+            truth = self.env.abstract_state()
             self.stats.readings += 1
-            self.stats.agreed += self._state == self.env.abstract_state()
+            self.stats.agreed += self._state == truth
+            self.read_pairs[truth, self._state] += 1
         return self._state
 
     def privileged_state(self) -> AbstractState:

@@ -15,10 +15,16 @@ After every step it compares the abstraction with its intent (the structure it h
 built so far, unflagged) and counts disagreements. After a disagreement it carries
 on from the state it reads if that is an unflagged structure on its path, and gives
 up otherwise (it does not clear clutter).
+
+``subgoal_policy`` is the same motor skill as the subgoal policy of the episode loop
+(Algorithm 1): the planner picks each subgoal from the abstraction's reading, and the
+oracle adds the block that subgoal names. With a learned abstraction, its reading alone
+decides what is built next.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +33,8 @@ from common.goal_graph import AbstractState, GoalGraph
 from services.actor import geometry as g
 from services.actor.abstraction import touches_platform
 from services.actor.env import BlockEnv
+from services.actor.episode_loop import PolicyInput
+from services.actor.episode_pool import Choose
 
 
 @dataclass(frozen=True)
@@ -163,3 +171,26 @@ class Oracle:
         return OracleResult(
             goal, success, steps, disagreements, failed_picks, env.progress(goal), left
         )
+
+
+NO_BLOCK_PIXEL = (0, 0)
+"""Where ``subgoal_policy`` picks when no free block of the needed kind is left: the
+workspace's corner, an empty pick."""
+
+
+def subgoal_policy(env: BlockEnv) -> Choose:
+    """The oracle as the subgoal policy of the episode loop on ``env`` alone: pick a free
+    block of the kind the subgoal adds, or place the held block where the subgoal's last
+    block belongs (on the blocks actually below it). ``PolicyInput.goal`` is the subgoal."""
+    bot = Oracle(env)
+
+    def choose(inputs: Sequence[PolicyInput]) -> list[tuple[int, int]]:
+        if len(inputs) != 1:
+            raise ValueError(f"the oracle acts on one env, got {len(inputs)} inputs")
+        (p,) = inputs
+        target = build_plan(env.graph, p.goal)[-1]
+        if p.observation.holding:
+            return [bot.place_pixel(target)]
+        return [bot.pick_pixel(target.kind) or NO_BLOCK_PIXEL]
+
+    return choose

@@ -28,7 +28,12 @@ from services.cli.graph import OBJECTS_HELP, graph_for
 if TYPE_CHECKING:
     import torch
 
+    from common.goal_graph import GoalGraph
     from services.abstraction.agent_collect import AgentCollectOptions, RecordingEnv
+    from services.abstraction.classifier import LearnedAbstraction
+    from services.actor.env import BlockEnv
+    from services.actor.episode_loop import Env
+    from services.actor.evaluate import GoalResult, Score
     from services.cli.train_progress import EvalRequest
 
 abstraction_app = typer.Typer(
@@ -626,16 +631,119 @@ def pose_noise(
     typer.echo(json.dumps(summary))
 
 
+@abstraction_app.command("act")
+def act(
+    ckpt: Annotated[Path, typer.Option("--ckpt", help="Classifier checkpoint.")],
+    max_height: Annotated[
+        int | None, typer.Option("--max-height", min=1, max=5, help="End goals of Λ_h.")
+    ] = None,
+    goals: Annotated[
+        str | None, typer.Option("--goals", help="all | h<N> | end<N> | names split by ';'.")
+    ] = None,
+    trials: Annotated[int, typer.Option("--trials", min=1, help="Episodes per goal.")] = 5,
+    seed: Annotated[int, typer.Option("--seed", help="Simulator seed.")] = 1234,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Also write the whole report here (JSON).")
+    ] = None,
+    device: DeviceOption = "auto",
+    threads: ThreadsOption = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the whole report.")] = False,
+) -> None:
+    """The scripted oracle as the subgoal policy of the episode loop, over a goal set, with
+    the privileged abstraction and acting with the classifier (planning and subgoal checks
+    read it; success is scored by the privileged abstraction), on the same simulator seeds:
+    what the classifier's errors cost a policy that places blocks where it means to."""
+    from common.episode import reference_heightmap_max_m
+    from common.goal_sets import parse_goal_set
+    from services.actor.acting_comparison import (
+        compare_abstractions,
+        comparison_json,
+        comparison_markdown,
+    )
+    from services.actor.env import BlockEnv
+    from services.actor.evaluate import evaluate as run_trials
+    from services.actor.oracle import subgoal_policy
+    from services.methods import acting_rule
+
+    if (max_height is None) == (goals is None):
+        raise _fail("give exactly one of --max-height H or --goals SET")
+    dev = _torch(device, threads)
+    try:
+        classifier, graph = _learned_abstraction(ckpt, dev)
+        indices = graph.end_goals(max_height) if max_height else parse_goal_set(graph, goals or "")
+    except (ValueError, FileNotFoundError) as exc:
+        raise _fail(str(exc)) from None
+    heightmap_max_m = reference_heightmap_max_m(max(graph.height(g) for g in indices))
+    start = time.perf_counter()
+    with _bar("act", as_json) as bar:
+        task = bar.add_task("act", total=2 * len(indices) * trials, info="privileged")
+
+        def run(
+            envs: Sequence[Env], simulators: Sequence[BlockEnv], score: Score | None
+        ) -> list[GoalResult]:
+            bar.update(task, info="privileged" if score is None else "learned")
+            return run_trials(
+                envs,
+                graph,
+                indices,
+                trials,
+                subgoal_policy(*simulators),
+                acting_rule("ours"),
+                on_episode=lambda _: bar.advance(task),
+                heightmap_max_m=heightmap_max_m,
+                score=score,
+            )
+
+        comparison = compare_abstractions(
+            lambda i: BlockEnv(graph, seed=seed + i), 1, classifier, run
+        )
+    meta = {"classifier": str(ckpt), "policy": "oracle", "trials": trials, "seed": seed}
+    doc = comparison_json(comparison, graph, f"learned:{ckpt}", meta)
+    doc["seconds"] = round(time.perf_counter() - start, 1)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(doc, indent=2) + "\n")
+    if as_json:
+        typer.echo(json.dumps(doc))
+        return
+    typer.echo(comparison_markdown(doc))
+    if out is not None:
+        typer.echo(f"wrote {out}")
+
+
+def _learned_abstraction(
+    path: Path, device: torch.device, graph: GoalGraph | None = None
+) -> tuple[LearnedAbstraction, GoalGraph]:
+    """The classifier at ``path`` as an abstraction that renders as its training data were,
+    and its graph: ``graph``, which its structure head must fit, or else the graph of the
+    objects it was trained on."""
+    from common.goal_graph import novel_graph
+    from services.abstraction.classifier import LearnedAbstraction, load_classifier
+    from services.abstraction.dataset import depth_bits, side_supersample
+
+    net, meta = load_classifier(path, device, None if graph is None else len(graph))
+    if graph is None:
+        graph = novel_graph(meta.get("objects", ""))
+        if net.num_structures != len(graph):
+            raise ValueError(
+                f"{path}: {net.num_structures} structures, its objects' graph has {len(graph)}"
+            )
+    classifier = LearnedAbstraction(net, device, side_supersample(meta), depth_bits(meta))
+    return classifier, graph
+
+
 def learned_evaluation(abstraction: str, request: EvalRequest) -> tuple[dict[str, Any], str]:
     """`gspl eval --abstraction learned:CKPT`: the checkpoint's greedy policy over the goal
     set twice on the same simulator seeds, with the privileged abstraction and acting with
     the classifier (scored by the privileged one); writes privileged/ and learned/ reports
     and comparison.json, returns (comparison, markdown)."""
-    from services.abstraction.classifier import LearnedAbstraction, load_classifier
-    from services.abstraction.dataset import depth_bits, side_supersample
+    from services.actor.acting_comparison import (
+        compare_abstractions,
+        comparison_json,
+        comparison_markdown,
+    )
     from services.actor.env import BlockEnv
-    from services.actor.evaluate import markdown_table, results_json, summary, write_report
-    from services.actor.learned_abstraction import LearnedAbstractionEnv, privileged_score
+    from services.actor.evaluate import markdown_table, write_report
     from services.cli.train_progress import evaluation_setup
     from services.local.evaluation import greedy_evaluation
 
@@ -643,72 +751,42 @@ def learned_evaluation(abstraction: str, request: EvalRequest) -> tuple[dict[str
     if kind != "learned" or not classifier_path:
         raise ValueError(f"--abstraction must be privileged or learned:CKPT, got {abstraction!r}")
     model, cfg, graph, goals, device = evaluation_setup(request)
-    seed, trials, num_envs = request.seed, request.trials, request.num_envs
-    net, classifier_meta = load_classifier(Path(classifier_path), device, len(graph))
-    classifier = LearnedAbstraction(
-        net, device, side_supersample(classifier_meta), depth_bits(classifier_meta)
-    )
-    privileged_envs = [BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(num_envs)]
-    learned_envs = [
-        LearnedAbstractionEnv(BlockEnv(graph, seed=seed + i, config=cfg.env), classifier)
-        for i in range(num_envs)
-    ]
-    try:
-        with _bar("eval", request.quiet) as bar:
-            task = bar.add_task("eval", total=2 * len(goals) * trials, info="privileged")
-            privileged = greedy_evaluation(
+    classifier = _learned_abstraction(Path(classifier_path), device, graph)[0]
+    with _bar("eval", request.quiet) as bar:
+        task = bar.add_task("eval", total=2 * len(goals) * request.trials, info="privileged")
+
+        def run(
+            envs: Sequence[Env], _: Sequence[BlockEnv], score: Score | None
+        ) -> list[GoalResult]:
+            bar.update(task, info="privileged" if score is None else "learned")
+            return greedy_evaluation(
                 model,
                 graph,
                 cfg,
                 goals,
-                trials,
-                privileged_envs,
+                request.trials,
+                envs,
                 device,
                 lambda _: bar.advance(task),
+                score=score,
             )
-            bar.update(task, info="learned")
-            learned = greedy_evaluation(
-                model,
-                graph,
-                cfg,
-                goals,
-                trials,
-                learned_envs,
-                device,
-                lambda _: bar.advance(task),
-                score=privileged_score(learned_envs),
-            )
-    finally:
-        for env in [*privileged_envs, *learned_envs]:
-            env.close()
-    stats = {
-        field: sum(getattr(env.stats, field) for env in learned_envs)
-        for field in asdict(learned_envs[0].stats)
-    }
-    stats["agreement"] = round(stats["agreed"] / max(stats["readings"], 1), 4)
+
+        comparison = compare_abstractions(
+            lambda i: BlockEnv(graph, seed=request.seed + i, config=cfg.env),
+            request.num_envs,
+            classifier,
+            run,
+        )
     meta = request.meta(cfg)
     out_dir = request.out or request.checkpoint.parent.parent / "eval" / "abstraction"
-    write_report(privileged, {**meta, "abstraction": "privileged"}, out_dir / "privileged")
-    write_report(learned, {**meta, "abstraction": abstraction}, out_dir / "learned")
-    p, q = summary(privileged), summary(learned)
-    doc = {
-        **meta,
-        "classifier": classifier_path,
-        "privileged": results_json(privileged, {"abstraction": "privileged"}),
-        "learned": {**results_json(learned, {"abstraction": abstraction}), "acting": stats},
-        "drop": {
-            "success": round(p["success"] - q["success"], 4),
-            "progress": round(p["progress"] - q["progress"], 4),
-        },
-    }
+    write_report(
+        comparison.privileged, {**meta, "abstraction": "privileged"}, out_dir / "privileged"
+    )
+    write_report(comparison.learned, {**meta, "abstraction": abstraction}, out_dir / "learned")
+    doc = comparison_json(comparison, graph, abstraction, {**meta, "classifier": classifier_path})
     (out_dir / "comparison.json").write_text(json.dumps(doc, indent=2) + "\n")
     md = (
-        f"privileged abstraction: success {p['success']:.1%}, progress {p['progress']:.1%}\n"
-        f"learned abstraction:    success {q['success']:.1%}, progress {q['progress']:.1%}"
-        f" (drop {100 * doc['drop']['success']:.1f} points of success)\n"
-        f"classifier: {stats['agreement']:.1%} of {stats['readings']} readings agreed with the"
-        f" privileged abstraction; {stats['claimed']} episodes claimed, {stats['scored']}"
-        f" succeeded, {stats['refused_starts']} refused at reset\n\n"
-        f"## privileged\n\n{markdown_table(privileged)}\n## learned\n\n{markdown_table(learned)}"
+        f"{comparison_markdown(doc)}\n\n## privileged\n\n{markdown_table(comparison.privileged)}"
+        f"\n## learned\n\n{markdown_table(comparison.learned)}"
     )
     return doc, md

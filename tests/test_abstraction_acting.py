@@ -1,0 +1,229 @@
+"""Acting with a classifier as the abstraction: planning and subgoal checks read it, every
+trial is scored by the privileged abstraction; the scripted oracle as the subgoal policy;
+the comparison of both abstractions on the same seeds and `gspl abstraction act`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from common.goal_graph import AbstractState, default_graph
+from services.abstraction.classifier import SideViewNet, save_classifier
+from services.actor import geometry as g
+from services.actor.acting_comparison import compare_abstractions, comparison_json
+from services.actor.env import BlockEnv
+from services.actor.evaluate import evaluate
+from services.actor.learned_abstraction import LearnedAbstractionEnv, privileged_score
+from services.actor.oracle import Oracle, subgoal_policy
+from services.cli.main import app
+from services.methods import acting_rule
+
+GRAPH = default_graph()
+HM_MAX = 0.04  # heightmap range of Λ1
+GOALS = [GRAPH.index("c_c"), GRAPH.index("_b_")]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+class RightClassifier:
+    """Reads the privileged abstraction of ``env``, keeping the images it was given."""
+
+    def __init__(self, env: BlockEnv, supersample: int = 1, cross_view: bool = False) -> None:
+        self.env, self.supersample, self.cross_view = env, supersample, cross_view
+        self.images: list[np.ndarray] = []
+
+    def predict(self, images: np.ndarray) -> list[AbstractState]:
+        self.images.append(images)
+        return [self.env.abstract_state()] * len(images)
+
+
+class FixedClassifier:
+    """Always reads ``state``."""
+
+    supersample, cross_view = 1, False
+
+    def __init__(self, state: AbstractState) -> None:
+        self.state = state
+
+    def predict(self, images: np.ndarray) -> list[AbstractState]:
+        return [self.state] * len(images)
+
+
+class ClaimingClassifier:
+    """Always reads the episode's goal as built."""
+
+    supersample, cross_view = 1, False
+
+    def __init__(self, env: BlockEnv | None) -> None:
+        self.env = env
+
+    def predict(self, images: np.ndarray) -> list[AbstractState]:
+        assert self.env is not None
+        return [AbstractState(self.env.goal, False)] * len(images)
+
+
+def _run(classifier_for, trials: int = 2):
+    with BlockEnv(GRAPH, seed=7) as inner:
+        env = LearnedAbstractionEnv(inner, classifier_for(inner))
+        outcomes: list = []
+        results = evaluate(
+            [env],
+            GRAPH,
+            GOALS,
+            trials,
+            subgoal_policy(inner),
+            acting_rule("ours"),
+            on_episode=outcomes.append,
+            heightmap_max_m=HM_MAX,
+            score=privileged_score([env]),
+        )
+        return results, env, outcomes
+
+
+def test_the_oracle_as_subgoal_policy_builds_goals_through_the_episode_loop() -> None:
+    goals = [GRAPH.index(n) for n in ("c_c,_b_", "_b_,c_c", "c_c,c_c,_r_")]
+    outcomes: list = []
+    with BlockEnv(GRAPH, seed=3) as env:
+        results = evaluate(
+            [env],
+            GRAPH,
+            goals,
+            2,
+            subgoal_policy(env),
+            acting_rule("ours"),
+            on_episode=outcomes.append,
+            heightmap_max_m=0.1,
+        )
+    assert [r.successes for r in results] == [2, 2, 2]
+    # One pick and one place per block, each subgoal reached at its first try.
+    assert [o.steps for o in outcomes] == [6, 6, 6, 6, 10, 10]
+    assert all(ok for o in outcomes for _, ok in o.subgoal_results)
+    with pytest.raises(ValueError, match="acts on one env, got 2 inputs"):
+        subgoal_policy(env)([outcomes[0].episode] * 2)  # type: ignore[list-item]
+
+
+def test_an_always_right_classifier_scores_as_the_privileged_abstraction() -> None:
+    with BlockEnv(GRAPH, seed=7) as env:
+        privileged = evaluate(
+            [env], GRAPH, GOALS, 2, subgoal_policy(env), acting_rule("ours"), heightmap_max_m=HM_MAX
+        )
+    learned, env, outcomes = _run(RightClassifier)
+    assert [(r.successes, r.progress_sum) for r in learned] == [
+        (r.successes, r.progress_sum) for r in privileged
+    ]
+    assert sum(r.successes for r in learned) == 4  # the scripted policy builds both goals
+    stats = env.stats
+    assert stats.agreed == stats.readings > 0 and stats.claimed == stats.scored == 4
+    assert all(o.success for o in outcomes)
+    assert sum(env.read_pairs.values()) == stats.readings
+    assert all(truth == read for truth, read in env.read_pairs)
+
+
+def test_the_classifier_reads_side_views_rendered_as_its_data_were() -> None:
+    with BlockEnv(GRAPH, seed=7) as env:
+        env.reset(GOALS[0])
+        bot = Oracle(env)
+        env.step(*bot.pick_pixel("cube"))
+        env.step(*g.world_to_pixel(g.PLATFORM_CENTER[0], g.PLATFORM_CENTER[1] + 0.0011))
+        views = {k: env.side_view(k) for k in (1, 4)}
+        assert not np.allclose(views[1], views[4])  # the cube's faces fall inside pixels
+        for k, view in views.items():
+            classifier = RightClassifier(env, supersample=k)
+            LearnedAbstractionEnv(env, classifier).abstract_state()
+            assert np.array_equal(classifier.images[0][0], view)
+
+
+def test_a_wrong_classifier_fails_by_the_privileged_abstraction() -> None:
+    # It claims the goal at once, so each episode ends after its first place: that builds
+    # the brick but only one of the two cubes of c_c.
+    learned, env, outcomes = _run(ClaimingClassifier, 1)
+    stats = env.stats
+    c_c, brick = learned
+    assert stats.claimed == 2 and stats.scored == 1 and stats.agreed < stats.readings
+    assert (c_c.successes, brick.successes) == (0, 1)
+    assert [o.steps for o in outcomes] == [2, 2]
+    assert [o.success for o in outcomes] == [False, True]
+    assert outcomes[0].progress == c_c.mean_progress < 1
+    # A flagged reading at reset has no plan: every trial fails before its first action.
+    learned, env, outcomes = _run(lambda env: FixedClassifier(AbstractState(0, True)))
+    assert env.stats.refused_starts == 4 and outcomes == [None] * 4
+    assert all(r.successes == 0 and r.trials == 2 for r in learned)
+
+
+def test_the_comparison_reports_what_the_misreadings_cost() -> None:
+    classifier = ClaimingClassifier(None)
+
+    def make_env(i: int) -> BlockEnv:
+        classifier.env = BlockEnv(GRAPH, seed=7 + i)  # the learned run's env is made last
+        return classifier.env
+
+    def run(envs, simulators, score):
+        policy = subgoal_policy(*simulators)
+        return evaluate(
+            envs, GRAPH, GOALS, 1, policy, acting_rule("ours"), heightmap_max_m=HM_MAX, score=score
+        )
+
+    comparison = compare_abstractions(make_env, 1, classifier, run)
+    doc = comparison_json(comparison, GRAPH, "learned:claiming", {"trials": 1})
+    assert doc["privileged"]["summary"]["success"] == 1.0
+    assert doc["learned"]["summary"]["success"] == 0.5 and doc["drop"]["success"] == 0.5
+    assert doc["success_by_height"] == {"1": {"goals": 2, "privileged": 1.0, "learned": 0.5}}
+    acting = doc["learned"]["acting"]
+    assert (acting["readings"], acting["agreed"], acting["claimed"], acting["scored"]) == (
+        6,
+        1,
+        2,
+        1,
+    )
+    # Both resets and the steps before the first place read the empty platform as the goal;
+    # the right cube it then places (the last block of c_c) is read as c_c.
+    assert doc["agreement_by_height"] == {
+        "0": {"readings": 4, "agreement": 0.0},
+        "1": {"readings": 2, "agreement": 0.5},
+    }
+    assert doc["misread"] == [
+        {"count": 2, "true": "___", "read": "c_c"},
+        {"count": 2, "true": "___", "read": "_b_"},
+        {"count": 1, "true": "__c", "read": "c_c"},
+    ]
+    assert comparison.agreement == 1 / 6 and doc["trials"] == 1
+
+
+def test_cli_act_compares_both_abstractions_with_the_oracle(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    ckpt, out = tmp_path / "c.pt", tmp_path / "act.json"
+    save_classifier(ckpt, SideViewNet(len(GRAPH), width=4), {"side_supersample": 1})
+    runner = CliRunner()
+    args = ["abstraction", "act", "--ckpt", str(ckpt), "--goals", "c_c;_b_", "--trials", "2"]
+    result = runner.invoke(app, [*args, "--device", "cpu", "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.output.strip().splitlines()[-1])
+    assert doc == {**json.loads(out.read_text()), "seconds": doc["seconds"]}
+    assert doc["policy"] == "oracle" and doc["classifier"] == str(ckpt)
+    assert doc["privileged"]["summary"]["success"] == 1.0  # the oracle builds both
+    acting = doc["learned"]["acting"]
+    assert (
+        acting["episodes"] == 4
+        and acting["readings"] >= acting["episodes"] - acting["refused_starts"]
+    )
+    assert doc["drop"]["success"] == 1.0 - doc["learned"]["summary"]["success"]
+    assert sum(m["count"] for m in doc["misread"]) <= acting["readings"] - acting["agreed"]
+    text = runner.invoke(app, [*args, "--trials", "1", "--device", "cpu"])
+    assert text.exit_code == 0 and "privileged abstraction: success 100.0%" in text.output
+    both = runner.invoke(app, [*args, "--max-height", "1"])
+    assert both.exit_code == 2 and "exactly one of --max-height H or --goals SET" in both.output
+    missing = runner.invoke(
+        app, ["abstraction", "act", "--ckpt", str(tmp_path / "no.pt"), "--max-height", "1"]
+    )
+    assert missing.exit_code == 2 and "no.pt" in missing.output
+    save_classifier(ckpt, SideViewNet(len(GRAPH) + 1, width=4), {})
+    wrong = runner.invoke(app, ["abstraction", "act", "--ckpt", str(ckpt), "--max-height", "1"])
+    assert wrong.exit_code == 2 and f"{len(GRAPH) + 1} structures" in wrong.output
