@@ -35,6 +35,7 @@ from services.abstraction.dataset import (
 from services.abstraction.evaluate import accuracy_report, margin_report, rule_report
 from services.abstraction.train import (
     TrainOptions,
+    epoch_order,
     held_out_mask,
     lr_schedule,
     scene_split,
@@ -399,6 +400,22 @@ def test_a_train_fraction_trains_on_whole_scenes_of_the_rest_and_keeps_the_held_
         TrainOptions(train_fraction=0.0)
 
 
+def test_height_balance_draws_each_height_as_often_as_its_power_asks() -> None:
+    heights = np.array([1] * 900 + [5] * 100)
+
+    def rng() -> np.random.Generator:
+        return np.random.default_rng(3)
+
+    assert np.array_equal(epoch_order(heights, 0.0, rng()), rng().permutation(1000))
+    # Weights 900 ** -0.5 : 100 ** -0.5 give height 5 a quarter of the draws; power 1 half.
+    for power, share in ((0.5, 0.25), (1.0, 0.5)):
+        order = epoch_order(heights, power, rng())
+        assert len(order) == 1000 and order.min() >= 0 and order.max() < 1000
+        assert abs(float(np.mean(heights[order] == 5)) - share) < 0.04
+    with pytest.raises(ValueError, match="height_balance must be in"):
+        TrainOptions(height_balance=1.5)
+
+
 def test_the_cosine_schedule_falls_to_zero_over_the_run_and_constant_keeps_the_rate() -> None:
     def rates(kind: str) -> list[float]:
         optimizer = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=0.01)
@@ -428,11 +445,13 @@ def test_cli_collect_train_eval(tmp_path: Path) -> None:
     args = ["abstraction", "train", "--data", str(data), "--out", str(ckpt), "--epochs", "1"]
     result = runner.invoke(
         app,
-        [*args, "--width", "4", "--held-out", "0.3", "--device", "cpu", "--mirror", "--batch-norm"],
+        [*args, "--width", "4", "--held-out", "0.3", "--device", "cpu", "--mirror", "--batch-norm"]
+        + ["--height-balance", "0.5"],
     )
     assert result.exit_code == 0, result.output
     model, meta = load_classifier(ckpt, torch.device("cpu"))
     assert meta["options"]["mirror"] is True and meta["options"]["batch_norm"] is True
+    assert meta["options"]["height_balance"] == 0.5
     assert model.batch_norm
     result = runner.invoke(app, [*args, "--train-fraction", "0", "--device", "cpu"])
     assert result.exit_code == 2 and "train_fraction must be in (0, 1], got 0.0" in result.output

@@ -98,6 +98,7 @@ class TrainOptions:
     margin_head: bool = False  # an auxiliary head regresses each reading's margin
     late_fusion: bool = False  # cross-view data: each view through the convolutions alone
     precision: Precision = "fp32"  # of the training forward pass: fp32, or bf16 autocast
+    height_balance: float = 0.0  # ``epoch_order``'s power: 0 the data's mix of heights
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.width < 1 or not self.lr > 0:
@@ -113,6 +114,8 @@ class TrainOptions:
             raise ValueError(f"augment_prob must be in (0, 1], got {self.augment_prob}")
         if not 0.0 < self.train_fraction <= 1.0:
             raise ValueError(f"train_fraction must be in (0, 1], got {self.train_fraction}")
+        if not 0.0 <= self.height_balance <= 1.0:
+            raise ValueError(f"height_balance must be in [0, 1], got {self.height_balance}")
         depth_periods(self.depth_octaves)  # ValueError naming the option when out of range
 
 
@@ -224,6 +227,17 @@ def trainable_split(pairs: Pairs, options: TrainOptions) -> tuple[np.ndarray, np
     return train_rows, test_rows
 
 
+def epoch_order(heights: np.ndarray, power: float, rng: np.random.Generator) -> np.ndarray:
+    """One epoch's training rows, given each row's structure height: a permutation of all
+    of them, or with ``power`` > 0 as many rows drawn with replacement, each with weight
+    (its height's share of the rows) ** -``power`` (1: every height equally often)."""
+    if power == 0:
+        return rng.permutation(len(heights))
+    _, inverse, counts = np.unique(heights, return_inverse=True, return_counts=True)
+    weights = counts[inverse].astype(np.float64) ** -power
+    return rng.choice(len(heights), size=len(heights), p=weights / weights.sum())
+
+
 def state_accuracy(pairs: Pairs, structures: np.ndarray, flags: np.ndarray) -> float:
     """Fraction of pairs whose predicted structure and flag are both right."""
     if not len(pairs):
@@ -266,6 +280,7 @@ def train_classifier(
     margins = torch.from_numpy(train.margins).to(device) if options.margin_head else None
     test_images = torch.from_numpy(test.images).to(device)
     order_rng = np.random.default_rng([options.seed, 3])
+    heights = np.array([graph.height(s) for s in range(len(graph))])[train.structures]
     noise = torch.Generator(device=device).manual_seed(options.seed)
     mirror_rng = np.random.default_rng([options.seed, 4])
     mirror_table = torch.from_numpy(graph.mirror_table).to(device)
@@ -273,7 +288,8 @@ def train_classifier(
     for epoch in range(1, options.epochs + 1):
         start, total, batches, correct = time.perf_counter(), 0.0, 0, 0
         model.train()
-        order = torch.from_numpy(order_rng.permutation(len(train))).to(device)
+        order = torch.from_numpy(epoch_order(heights, options.height_balance, order_rng))
+        order = order.to(device)
         for first in range(0, len(train), options.batch_size):
             rows = order[first : first + options.batch_size]
             x, targets = to_input(images[rows]), structures[rows]

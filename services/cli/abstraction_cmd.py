@@ -344,6 +344,16 @@ def train(
             help="Seeded fraction of the other scenes to train on (same held-out scenes).",
         ),
     ] = 1.0,
+    height_balance: Annotated[
+        float,
+        typer.Option(
+            "--height-balance",
+            min=0.0,
+            max=1.0,
+            help="Draw each epoch's pairs with weight (their height's share) ** -P: 0 the"
+            " data's own mix, 1 every height equally often.",
+        ),
+    ] = 0.0,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Split, init and noise seed.")] = 0,
     precision: Annotated[
         str,
@@ -390,6 +400,7 @@ def train(
             late_fusion=late_fusion,
             train_fraction=train_fraction,
             precision=cast(Precision, precision),
+            height_balance=height_balance,
         )
         pairs, manifest, graph = load_pairs(data)
     except (DataError, ValueError) as exc:
