@@ -224,6 +224,9 @@ def test_cli_act_compares_both_abstractions_with_the_oracle(tmp_path: Path) -> N
         app, ["abstraction", "act", "--ckpt", str(tmp_path / "no.pt"), "--max-height", "1"]
     )
     assert missing.exit_code == 2 and "no.pt" in missing.output
+    save_classifier(ckpt, SideViewNet(len(GRAPH), width=4), {"objects": ["t"]})
+    bad = runner.invoke(app, ["abstraction", "act", "--ckpt", str(ckpt), "--max-height", "1"])
+    assert bad.exit_code == 2 and "objects must be a string of letters" in bad.output
     save_classifier(ckpt, SideViewNet(len(GRAPH) + 1, width=4), {})
     wrong = runner.invoke(app, ["abstraction", "act", "--ckpt", str(ckpt), "--max-height", "1"])
     assert wrong.exit_code == 2 and f"{len(GRAPH) + 1} structures" in wrong.output

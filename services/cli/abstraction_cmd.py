@@ -734,7 +734,10 @@ def _learned_abstraction(
 
     net, meta = load_classifier(path, device, None if graph is None else len(graph))
     if graph is None:
-        graph = novel_graph(meta.get("objects", ""))
+        objects = meta.get("objects", "")  # absent before checkpoints recorded it: none
+        if not isinstance(objects, str):
+            raise ValueError(f"{path}: objects must be a string of letters, got {objects!r}")
+        graph = novel_graph(objects)
         if net.num_structures != len(graph):
             raise ValueError(
                 f"{path}: {net.num_structures} structures, its objects' graph has {len(graph)}"
