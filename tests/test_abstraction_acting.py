@@ -19,7 +19,7 @@ from services.actor.acting_comparison import compare_abstractions, comparison_js
 from services.actor.env import BlockEnv
 from services.actor.evaluate import evaluate
 from services.actor.learned_abstraction import LearnedAbstractionEnv, privileged_score
-from services.actor.oracle import Oracle, subgoal_policy
+from services.actor.oracle import Oracle, Target, next_target, subgoal_policy
 from services.cli.main import app
 from services.methods import acting_rule
 
@@ -110,6 +110,25 @@ def test_the_oracle_as_subgoal_policy_builds_goals_through_the_episode_loop() ->
         subgoal_policy(env)([outcomes[0].episode] * 2)  # type: ignore[list-item]
 
 
+@pytest.mark.parametrize(
+    ("subgoal", "built", "target"),
+    [
+        ("c_c", "", ("cube", "left", 0)),  # a pair starts on the left
+        ("c_c", "c__", ("cube", "right", 0)),
+        ("c_c", "__c", ("cube", "left", 0)),  # a lone right cube lacks its left one
+        ("_b_,c_c", "_b_,__c", ("cube", "left", 1)),
+        ("c_c,_b_", "c_c", ("brick", "centre", 1)),
+        ("c_c,_r_", "", ("cube", "left", 0)),  # the first layer that differs decides
+        ("c_c,_b_", "_b_", ("brick", "centre", 1)),  # not on the way: the last block
+    ],
+)
+def test_the_next_block_is_what_the_built_structure_lacks(
+    subgoal: str, built: str, target: tuple[str, str, int]
+) -> None:
+    chosen = next_target(GRAPH, GRAPH.index(subgoal), GRAPH.index(built) if built else GRAPH.root)
+    assert isinstance(chosen, Target) and (chosen.kind, chosen.side, chosen.layer) == target
+
+
 def test_an_always_right_classifier_scores_as_the_privileged_abstraction() -> None:
     with BlockEnv(GRAPH, seed=7) as env:
         privileged = evaluate(
@@ -184,15 +203,16 @@ def test_the_comparison_reports_what_the_misreadings_cost() -> None:
         1,
     )
     # Both resets and the steps before the first place read the empty platform as the goal;
-    # the right cube it then places (the last block of c_c) is read as c_c.
+    # the left cube it then places (what the empty platform lacks of c_c) is read as c_c.
     assert doc["agreement_by_height"] == {
         "0": {"readings": 4, "agreement": 0.0},
         "1": {"readings": 2, "agreement": 0.5},
     }
+    assert doc["misread_total"] == 5
     assert doc["misread"] == [
         {"count": 2, "true": "___", "read": "c_c"},
         {"count": 2, "true": "___", "read": "_b_"},
-        {"count": 1, "true": "__c", "read": "c_c"},
+        {"count": 1, "true": "c__", "read": "c_c"},
     ]
     assert comparison.agreement == 1 / 6 and doc["trials"] == 1
 
@@ -215,11 +235,17 @@ def test_cli_act_compares_both_abstractions_with_the_oracle(tmp_path: Path) -> N
         and acting["readings"] >= acting["episodes"] - acting["refused_starts"]
     )
     assert doc["drop"]["success"] == 1.0 - doc["learned"]["summary"]["success"]
-    assert sum(m["count"] for m in doc["misread"]) <= acting["readings"] - acting["agreed"]
+    assert doc["misread_total"] == acting["readings"] - acting["agreed"]
+    assert sum(m["count"] for m in doc["misread"]) <= doc["misread_total"]
+    assert (doc["goal_set"], doc["max_height"], doc["objects"]) == ("c_c;_b_", None, "")
+    assert doc["success_by_height"]["1"]["goals"] == 2
+    assert sum(r["readings"] for r in doc["agreement_by_height"].values()) == acting["readings"]
     text = runner.invoke(app, [*args, "--trials", "1", "--device", "cpu"])
     assert text.exit_code == 0 and "privileged abstraction: success 100.0%" in text.output
     both = runner.invoke(app, [*args, "--max-height", "1"])
     assert both.exit_code == 2 and "exactly one of --max-height H or --goals SET" in both.output
+    none = runner.invoke(app, ["abstraction", "act", "--ckpt", str(ckpt), "--goals", "novel2"])
+    assert none.exit_code == 2 and "the goal set 'novel2' has no goals" in none.output
     missing = runner.invoke(
         app, ["abstraction", "act", "--ckpt", str(tmp_path / "no.pt"), "--max-height", "1"]
     )

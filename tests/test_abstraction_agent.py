@@ -217,6 +217,9 @@ def test_the_agent_acts_with_a_classifier_of_its_own_episodes(agent: Path, tmp_p
     assert acting["episodes"] == doc["learned"]["summary"]["goals"] == 3  # Λ1's end goals
     assert acting["readings"] >= 3 and 0 <= acting["agreed"] <= acting["readings"]
     assert json.loads((out / "comparison.json").read_text())["drop"] == doc["drop"]
+    assert doc["success_by_height"]["1"]["goals"] == 3
+    assert sum(r["readings"] for r in doc["agreement_by_height"].values()) == acting["readings"]
+    assert doc["misread_total"] == acting["readings"] - acting["agreed"]
     result = runner.invoke(app, [*args, *more, "--abstraction", f"learnt:{classifier}"])
     assert result.exit_code == 2 and "must be privileged or learned:CKPT" in result.output
 

@@ -53,9 +53,11 @@ def compare_abstractions(
 ) -> AbstractionComparison:
     """``run`` on envs ``make_env(0..num_envs-1)`` with the privileged abstraction, then on
     fresh envs of the same seeds acting with ``classifier``; closes every env."""
-    privileged_envs = [make_env(i) for i in range(num_envs)]
-    learned_envs = [LearnedAbstractionEnv(make_env(i), classifier) for i in range(num_envs)]
+    privileged_envs: list[BlockEnv] = []
+    learned_envs: list[LearnedAbstractionEnv] = []
     try:
+        privileged_envs.extend(make_env(i) for i in range(num_envs))
+        learned_envs.extend(LearnedAbstractionEnv(make_env(i), classifier) for i in range(num_envs))
         privileged = run(privileged_envs, privileged_envs, None)
         learned = run(learned_envs, [e.env for e in learned_envs], privileged_score(learned_envs))
     finally:
@@ -82,7 +84,7 @@ def comparison_json(
 ) -> dict[str, Any]:
     """The JSON report: both runs, the drop in success and progress, success by the goal's
     height, the readings' agreement by the height of the privileged state they read, and
-    the ``top`` most frequent misreadings."""
+    the ``top`` most frequent misreadings (of ``misread_total``)."""
     p, q = summary(comparison.privileged), summary(comparison.learned)
     success_by_height: dict[str, dict[str, Any]] = {}
     for h in sorted({graph.height(r.goal) for r in comparison.privileged}):
@@ -123,6 +125,7 @@ def comparison_json(
         },
         "success_by_height": success_by_height,
         "agreement_by_height": agreement_by_height,
+        "misread_total": sum(n for n, _, _ in misread),
         "misread": [
             {"count": n, "true": _state_name(graph, truth), "read": _state_name(graph, got)}
             for n, truth, got in misread[:top]
@@ -151,5 +154,6 @@ def comparison_markdown(doc: dict[str, Any]) -> str:
         lines.append(
             f"  states of height {h}: {row['agreement']:.1%} of {row['readings']} readings agree"
         )
-    lines += [f"  misread {m['count']}x: {m['true']} as {m['read']}" for m in doc["misread"]]
+    lines.append(f"  {doc['misread_total']} misreadings, the most frequent:")
+    lines += [f"    {m['count']}x {m['true']} read as {m['read']}" for m in doc["misread"]]
     return "\n".join(lines)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -33,8 +34,10 @@ from common.goal_graph import AbstractState, GoalGraph
 from services.actor import geometry as g
 from services.actor.abstraction import touches_platform
 from services.actor.env import BlockEnv
-from services.actor.episode_loop import PolicyInput
-from services.actor.episode_pool import Choose
+
+if TYPE_CHECKING:
+    from services.actor.episode_loop import PolicyInput
+    from services.actor.episode_pool import Choose
 
 
 @dataclass(frozen=True)
@@ -175,20 +178,45 @@ class Oracle:
 
 NO_BLOCK_PIXEL = (0, 0)
 """Where ``subgoal_policy`` picks when no free block of the needed kind is left: the
-workspace's corner, an empty pick."""
+workspace's corner, where no block spawns (an empty pick unless one was knocked there)."""
+
+
+def next_target(graph: GoalGraph, subgoal: int, built: int) -> Target:
+    """The block to add towards ``subgoal`` when the platform holds ``built`` (structure
+    indices). The first layer where they differ decides: the missing side of a pair that
+    holds one of its blocks, else that layer's first block in the build plan. When
+    ``built`` is not on the way to ``subgoal`` (another layer in the way, or nothing to
+    add), the subgoal's last block."""
+    want, have = graph.structures[subgoal], graph.structures[built]
+    plan = build_plan(graph, subgoal)
+    for index, name in enumerate(want):
+        got = have[index] if index < len(have) else None
+        if got == name:
+            continue
+        layer = graph.layers[name]
+        if got is None:
+            return next(t for t in plan if t.layer == index)
+        if layer.blocks == 2 and got in layer.completes:
+            side = "right" if got[0] != "_" else "left"
+            return Target(layer.block, side, index, subgoal)
+        break
+    return plan[-1]
 
 
 def subgoal_policy(env: BlockEnv) -> Choose:
     """The oracle as the subgoal policy of the episode loop on ``env`` alone: pick a free
-    block of the kind the subgoal adds, or place the held block where the subgoal's last
-    block belongs (on the blocks actually below it). ``PolicyInput.goal`` is the subgoal."""
+    block of the kind ``next_target`` names, or place the held block where it belongs (on
+    the blocks actually below it). ``PolicyInput.goal`` is the subgoal, which the planner
+    chose from the abstraction's reading; which block it still lacks is read from the true
+    poses, as the oracle reads every pixel from them (and a learned policy from its
+    heightmap)."""
     bot = Oracle(env)
 
     def choose(inputs: Sequence[PolicyInput]) -> list[tuple[int, int]]:
         if len(inputs) != 1:
             raise ValueError(f"the oracle acts on one env, got {len(inputs)} inputs")
         (p,) = inputs
-        target = build_plan(env.graph, p.goal)[-1]
+        target = next_target(env.graph, p.goal, env.abstract_state().structure)
         if p.observation.holding:
             return [bot.place_pixel(target)]
         return [bot.pick_pixel(target.kind) or NO_BLOCK_PIXEL]

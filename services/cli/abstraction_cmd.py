@@ -684,6 +684,8 @@ def act(
         indices = graph.end_goals(max_height) if max_height else parse_goal_set(graph, goals or "")
     except (ValueError, FileNotFoundError) as exc:
         raise _fail(str(exc)) from None
+    if not indices:
+        raise _fail(f"the goal set {goals!r} has no goals in {ckpt}'s graph")
     heightmap_max_m = reference_heightmap_max_m(max(graph.height(g) for g in indices))
     start = time.perf_counter()
     with _bar("act", as_json) as bar:
@@ -708,7 +710,15 @@ def act(
         comparison = compare_abstractions(
             lambda i: BlockEnv(graph, seed=seed + i), 1, classifier, run
         )
-    meta = {"classifier": str(ckpt), "policy": "oracle", "trials": trials, "seed": seed}
+    meta = {
+        "classifier": str(ckpt),
+        "objects": ",".join(graph.objects),
+        "max_height": max_height,
+        "goal_set": goals,
+        "policy": "oracle",
+        "trials": trials,
+        "seed": seed,
+    }
     doc = comparison_json(comparison, graph, f"learned:{ckpt}", meta)
     doc["seconds"] = round(time.perf_counter() - start, 1)
     if out is not None:
