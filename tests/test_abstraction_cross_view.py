@@ -206,13 +206,26 @@ def test_mirroring_and_mismatched_checkpoints_are_refused(tmp_path: Path) -> Non
     assert load_classifier(tmp_path / "old.pt", CPU)[0].views == 1
 
 
-def test_collect_cross_view_from_the_command_line(tmp_path: Path) -> None:
+def test_collect_and_train_cross_view_from_the_command_line(tmp_path: Path) -> None:
     out = tmp_path / "d"
     args = ["abstraction", "collect", "--out", str(out), "--pairs", "12", "--seed", "2"]
     result = CliRunner().invoke(app, [*args, "--max-height", "2", "--cross-view"])
     assert result.exit_code == 0, result.output
     pairs, manifest, _ = load_pairs(out)
     assert manifest["cross_view"] is True and pairs.images.shape == (12, 2, 72, 72)
+    # Cross-view data train with late fusion unless told otherwise; one view cannot.
+    _collect(tmp_path / "one", False, pairs=12)
+    for data, flag, late in [
+        (out, [], True),
+        (out, ["--early-fusion"], False),
+        (tmp_path / "one", [], False),
+    ]:
+        ckpt = tmp_path / f"c-{data.name}-{len(flag)}.pt"
+        args = ["abstraction", "train", "--data", str(data), "--out", str(ckpt), "--epochs", "1"]
+        result = CliRunner().invoke(app, [*args, "--width", "4", "--device", "cpu", *flag])
+        assert result.exit_code == 0, result.output
+        net, meta = load_classifier(ckpt, CPU)
+        assert net.late_fusion is late and meta["options"]["late_fusion"] is late
 
 
 def test_a_one_view_classifier_reads_the_side_view_of_cross_view_data(tmp_path: Path) -> None:

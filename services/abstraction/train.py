@@ -14,7 +14,8 @@ abstraction are exactly symmetric about the platform's centre (y), so a flipped 
 the pair of the mirrored scene and every pair also teaches its mirror image (not with the
 cross view, which a mirrored scene shows from the platform's other end). Data with the
 cross view train a net that reads both views, as input channels of its first conv or, with
-``late_fusion``, each through the convolutions alone. With ``layer_head`` the
+``late_fusion`` (what `gspl abstraction train` picks for them unless told
+``--early-fusion``), each through the convolutions alone. With ``layer_head`` the
 network also learns each layer's type (``SideViewNet``'s auxiliary head); with
 ``depth_octaves`` it also reads Fourier features of the depth, with ``coordinates`` each
 pixel's column and row; with ``margin_head`` it also regresses each reading's margin. Held-out

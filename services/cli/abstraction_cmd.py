@@ -325,13 +325,15 @@ def train(
         ),
     ] = False,
     late_fusion: Annotated[
-        bool,
+        bool | None,
         typer.Option(
             "--late-fusion/--early-fusion",
             help="Cross-view data: each view through the convolutions alone, joined at the"
-            " hidden layer (early: the views are input channels of the first conv).",
+            " hidden layer (early: the views are input channels of the first conv)."
+            "  [default: late for cross-view data]",
+            show_default=False,
         ),
-    ] = False,
+    ] = None,
     held_out: Annotated[
         float, typer.Option("--held-out", min=0.0, max=0.9, help="Fraction of scenes held out.")
     ] = 0.1,
@@ -397,7 +399,7 @@ def train(
             depth_octaves=depth_octaves,
             coordinates=coordinates,
             margin_head=margin_head,
-            late_fusion=late_fusion,
+            late_fusion=bool(late_fusion),
             train_fraction=train_fraction,
             precision=cast(Precision, precision),
             height_balance=height_balance,
@@ -405,6 +407,8 @@ def train(
         pairs, manifest, graph = load_pairs(data)
     except (DataError, ValueError) as exc:
         raise _fail(str(exc)) from None
+    if late_fusion is None:  # late fusion is what was shown to use the cross view
+        options = replace(options, late_fusion=pairs.views == 2)
     try:
         train_pairs = int(trainable_split(pairs, options)[0].sum())
     except ValueError as exc:
