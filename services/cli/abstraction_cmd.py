@@ -31,6 +31,7 @@ if TYPE_CHECKING:
     from common.goal_graph import GoalGraph
     from services.abstraction.agent_collect import AgentCollectOptions, RecordingEnv
     from services.abstraction.classifier import LearnedAbstraction
+    from services.actor.acting_comparison import AbstractionComparison
     from services.actor.env import BlockEnv
     from services.actor.episode_loop import Env
     from services.actor.evaluate import GoalResult, Score
@@ -78,6 +79,10 @@ def _torch(device_name: str, threads: int) -> Any:
 
 DeviceOption = Annotated[str, typer.Option("--device", help="auto | cpu | cuda.")]
 ThreadsOption = Annotated[int, typer.Option("--threads", min=0, help="Torch threads (0: default).")]
+ReportOption = Annotated[
+    Path | None, typer.Option("--out", help="Also write the whole report here (JSON).")
+]
+JsonOption = Annotated[bool, typer.Option("--json", help="Print the whole report.")]
 
 
 @abstraction_app.command("collect")
@@ -460,12 +465,10 @@ def compare(
             "--ckpt", help="Classifier checkpoint; two or more, the first is the reference."
         ),
     ],
-    out: Annotated[
-        Path | None, typer.Option("--out", help="Also write the whole report here (JSON).")
-    ] = None,
+    out: ReportOption = None,
     device: DeviceOption = "auto",
     threads: ThreadsOption = 0,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the whole report.")] = False,
+    as_json: JsonOption = False,
 ) -> None:
     """Score classifiers on the pairs of DATA that none of them trained on (each one's
     held-out or unseen scenes, or all), with standard errors, and set each against the
@@ -533,7 +536,7 @@ def evaluate(
     seed: Annotated[int, typer.Option("--seed", min=0, help="Noise seed.")] = 0,
     device: DeviceOption = "auto",
     threads: ThreadsOption = 0,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the whole report.")] = False,
+    as_json: JsonOption = False,
 ) -> None:
     """Accuracy overall, per height and per structure, and the most-confused pairs;
     writes STEM.json and STEM.png."""
@@ -657,12 +660,10 @@ def act(
     ] = None,
     trials: Annotated[int, typer.Option("--trials", min=1, help="Episodes per goal.")] = 5,
     seed: Annotated[int, typer.Option("--seed", help="Simulator seed.")] = 1234,
-    out: Annotated[
-        Path | None, typer.Option("--out", help="Also write the whole report here (JSON).")
-    ] = None,
+    out: ReportOption = None,
     device: DeviceOption = "auto",
     threads: ThreadsOption = 0,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the whole report.")] = False,
+    as_json: JsonOption = False,
 ) -> None:
     """The scripted oracle as the subgoal policy of the episode loop, over a goal set, with
     the privileged abstraction and acting with the classifier (planning and subgoal checks
@@ -670,11 +671,7 @@ def act(
     what the classifier's errors cost a policy that places blocks where it means to."""
     from common.episode import reference_heightmap_max_m
     from common.goal_sets import parse_goal_set
-    from services.actor.acting_comparison import (
-        compare_abstractions,
-        comparison_json,
-        comparison_markdown,
-    )
+    from services.actor.acting_comparison import comparison_json, comparison_markdown
     from services.actor.env import BlockEnv
     from services.actor.evaluate import evaluate as run_trials
     from services.actor.oracle import subgoal_policy
@@ -692,28 +689,34 @@ def act(
         raise _fail(f"the goal set {goals!r} has no goals in {ckpt}'s graph")
     heightmap_max_m = reference_heightmap_max_m(max(graph.height(g) for g in indices))
     start = time.perf_counter()
-    with _bar("act", as_json) as bar:
-        task = bar.add_task("act", total=2 * len(indices) * trials, info="privileged")
 
-        def run(
-            envs: Sequence[Env], simulators: Sequence[BlockEnv], score: Score | None
-        ) -> list[GoalResult]:
-            bar.update(task, info="privileged" if score is None else "learned")
-            return run_trials(
-                envs,
-                graph,
-                indices,
-                trials,
-                subgoal_policy(*simulators),
-                acting_rule("ours"),
-                on_episode=lambda _: bar.advance(task),
-                heightmap_max_m=heightmap_max_m,
-                score=score,
-            )
-
-        comparison = compare_abstractions(
-            lambda i: BlockEnv(graph, seed=seed + i), 1, classifier, run
+    def run(
+        envs: Sequence[Env],
+        simulators: Sequence[BlockEnv],
+        score: Score | None,
+        on_episode: Callable[[Any], None],
+    ) -> list[GoalResult]:
+        return run_trials(
+            envs,
+            graph,
+            indices,
+            trials,
+            subgoal_policy(*simulators),
+            acting_rule("ours"),
+            on_episode=on_episode,
+            heightmap_max_m=heightmap_max_m,
+            score=score,
         )
+
+    comparison = _compare_with_bar(
+        "act",
+        len(indices) * trials,
+        as_json,
+        lambda i: BlockEnv(graph, seed=seed + i),
+        1,
+        classifier,
+        run,
+    )
     meta = {
         "classifier": str(ckpt),
         "objects": ",".join(graph.objects),
@@ -734,6 +737,34 @@ def act(
     typer.echo(comparison_markdown(doc))
     if out is not None:
         typer.echo(f"wrote {out}")
+
+
+def _compare_with_bar(
+    name: str,
+    episodes: int,
+    quiet: bool,
+    make_env: Callable[[int], BlockEnv],
+    num_envs: int,
+    classifier: LearnedAbstraction,
+    run_episodes: Callable[
+        [Sequence[Env], Sequence[BlockEnv], Score | None, Callable[[Any], None]],
+        list[GoalResult],
+    ],
+) -> AbstractionComparison:
+    """``compare_abstractions`` of ``run_episodes`` (envs, simulators, score, a callback per
+    episode), ``episodes`` a run, under one progress bar over both runs."""
+    from services.actor.acting_comparison import compare_abstractions
+
+    with _bar(name, quiet) as bar:
+        task = bar.add_task(name, total=2 * episodes, info="privileged")
+
+        def run(
+            envs: Sequence[Env], simulators: Sequence[BlockEnv], score: Score | None
+        ) -> list[GoalResult]:
+            bar.update(task, info="privileged" if score is None else "learned")
+            return run_episodes(envs, simulators, score, lambda _: bar.advance(task))
+
+        return compare_abstractions(make_env, num_envs, classifier, run)
 
 
 def _learned_abstraction(
@@ -765,11 +796,7 @@ def learned_evaluation(abstraction: str, request: EvalRequest) -> tuple[dict[str
     set twice on the same simulator seeds, with the privileged abstraction and acting with
     the classifier (scored by the privileged one); writes privileged/ and learned/ reports
     and comparison.json, returns (comparison, markdown)."""
-    from services.actor.acting_comparison import (
-        compare_abstractions,
-        comparison_json,
-        comparison_markdown,
-    )
+    from services.actor.acting_comparison import comparison_json, comparison_markdown
     from services.actor.env import BlockEnv
     from services.actor.evaluate import markdown_table, write_report
     from services.cli.train_progress import evaluation_setup
@@ -780,31 +807,26 @@ def learned_evaluation(abstraction: str, request: EvalRequest) -> tuple[dict[str
         raise ValueError(f"--abstraction must be privileged or learned:CKPT, got {abstraction!r}")
     model, cfg, graph, goals, device = evaluation_setup(request)
     classifier = _learned_abstraction(Path(classifier_path), device, graph)[0]
-    with _bar("eval", request.quiet) as bar:
-        task = bar.add_task("eval", total=2 * len(goals) * request.trials, info="privileged")
 
-        def run(
-            envs: Sequence[Env], _: Sequence[BlockEnv], score: Score | None
-        ) -> list[GoalResult]:
-            bar.update(task, info="privileged" if score is None else "learned")
-            return greedy_evaluation(
-                model,
-                graph,
-                cfg,
-                goals,
-                request.trials,
-                envs,
-                device,
-                lambda _: bar.advance(task),
-                score=score,
-            )
-
-        comparison = compare_abstractions(
-            lambda i: BlockEnv(graph, seed=request.seed + i, config=cfg.env),
-            request.num_envs,
-            classifier,
-            run,
+    def run(
+        envs: Sequence[Env],
+        _: Sequence[BlockEnv],
+        score: Score | None,
+        on_episode: Callable[[Any], None],
+    ) -> list[GoalResult]:
+        return greedy_evaluation(
+            model, graph, cfg, goals, request.trials, envs, device, on_episode, score=score
         )
+
+    comparison = _compare_with_bar(
+        "eval",
+        len(goals) * request.trials,
+        request.quiet,
+        lambda i: BlockEnv(graph, seed=request.seed + i, config=cfg.env),
+        request.num_envs,
+        classifier,
+        run,
+    )
     meta = request.meta(cfg)
     out_dir = request.out or request.checkpoint.parent.parent / "eval" / "abstraction"
     write_report(
