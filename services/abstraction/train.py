@@ -18,7 +18,8 @@ cross view train a net that reads both views, as input channels of its first con
 ``--early-fusion``), each through the convolutions alone. With ``layer_head`` the
 network also learns each layer's type (``SideViewNet``'s auxiliary head); with
 ``depth_octaves`` it also reads Fourier features of the depth, with ``coordinates`` each
-pixel's column and row; with ``margin_head`` it also regresses each reading's margin. Held-out
+pixel's column and row; with ``margin_head`` it also regresses each reading's margin. With
+``height_balance`` an epoch draws the rare tall states more often (``epoch_order``). Held-out
 accuracy is measured on clean images after every epoch. With the ``cosine`` schedule the
 learning rate falls from ``lr`` to 0 over the run's batches (half a cosine, stepped per
 batch); ``constant`` keeps it. With ``precision = "bf16"`` the training forward pass (and
