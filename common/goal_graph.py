@@ -277,6 +277,15 @@ class GoalGraph:
         return out
 
     @cached_property
+    def height_table(self) -> np.ndarray:
+        """int64 (N,): each structure's number of layers (``height``)."""
+        return np.array([len(s) for s in self.structures], dtype=np.int64)
+
+    def state_label(self, state: AbstractState) -> str:
+        """A state's structure name, with ``(flagged)`` when its flag is set."""
+        return self.name(state.structure) + (" (flagged)" if state.flag else "")
+
+    @cached_property
     def mirror_table(self) -> np.ndarray:
         """int64 (N,): the index of each structure's mirror image left to right (y reflected
         about the platform's centre), every layer read backwards (``c_c,c__`` <->

@@ -158,3 +158,15 @@ def test_novel_extension_keeps_every_index():
     # an extension of the extension keeps both generations of indices
     assert ext.extended(()).structures == ext.structures
     assert only_t.extended("y").structures == ext.structures
+
+
+def test_the_height_table_counts_layers_and_a_state_label_names_the_flag() -> None:
+    graph = default_graph()
+    heights = graph.height_table
+    assert heights.dtype == np.int64 and heights.shape == (len(graph),)
+    # The root, 5 one-layer structures (partial layers included), then twice as many a layer.
+    assert [int((heights == h).sum()) for h in range(6)] == [1, 5, 10, 20, 40, 80]
+    assert all(heights[i] == graph.height(i) for i in range(len(graph)))
+    brick = graph.index("c_c,_b_")
+    assert graph.state_label(AbstractState(brick)) == "c_c,_b_"
+    assert graph.state_label(AbstractState(brick, True)) == "c_c,_b_ (flagged)"

@@ -209,7 +209,7 @@ def accuracy_report(
     """The figures of the module docstring for predictions ``structures``, ``flags``."""
     right = (structures == pairs.structures) & (flags == pairs.flags)
     clear = ~pairs.flags
-    heights = np.array([graph.height(int(s)) for s in pairs.structures], dtype=np.int64)
+    heights = graph.height_table[pairs.structures]
     confusions = Counter(
         (state_name(graph, ts, tf), state_name(graph, ps, pf))
         for ts, tf, ps, pf in zip(pairs.structures, pairs.flags, structures, flags, strict=True)

@@ -282,7 +282,7 @@ def train_classifier(
     margins = torch.from_numpy(train.margins).to(device) if options.margin_head else None
     test_images = torch.from_numpy(test.images).to(device)
     order_rng = np.random.default_rng([options.seed, 3])
-    heights = np.array([graph.height(s) for s in range(len(graph))])[train.structures]
+    heights = graph.height_table[train.structures]
     noise = torch.Generator(device=device).manual_seed(options.seed)
     mirror_rng = np.random.default_rng([options.seed, 4])
     mirror_table = torch.from_numpy(graph.mirror_table).to(device)

@@ -71,10 +71,6 @@ def compare_abstractions(
     return AbstractionComparison(privileged, learned, dict(acting), read_pairs)
 
 
-def _state_name(graph: GoalGraph, state: AbstractState) -> str:
-    return graph.name(state.structure) + (" (flagged)" if state.flag else "")
-
-
 def comparison_json(
     comparison: AbstractionComparison,
     graph: GoalGraph,
@@ -127,7 +123,7 @@ def comparison_json(
         "agreement_by_height": agreement_by_height,
         "misread_total": sum(n for n, _, _ in misread),
         "misread": [
-            {"count": n, "true": _state_name(graph, truth), "read": _state_name(graph, got)}
+            {"count": n, "true": graph.state_label(truth), "read": graph.state_label(got)}
             for n, truth, got in misread[:top]
         ],
     }

@@ -123,8 +123,7 @@ def snapshot(
         result = Oracle(env).run(index)
         reading = env.reading()
         Image.fromarray(env.render_rgb(width, height)).save(out)
-    built = graph.name(reading.state.structure) + (" (flagged)" if reading.state.flag else "")
-    typer.echo(f"wrote {out}: platform reads {built}")
+    typer.echo(f"wrote {out}: platform reads {graph.state_label(reading.state)}")
     if not result.success:
         typer.echo(f"error: the oracle did not build {goal}: {reading.reason}", err=True)
         raise typer.Exit(1)
