@@ -66,9 +66,12 @@ def test_eval_scores_only_the_scenes_beyond_the_training_data(tmp_path: Path) ->
     pairs, manifest, _ = load_pairs(tmp_path / "shorter")
     with pytest.raises(ValueError, match="no scene of this data lies beyond the"):
         evaluation_pairs(pairs, manifest, meta)
-    forged = {**meta, "data": {**meta["data"], "scenes": "many"}}
-    with pytest.raises(ValueError, match="data record has scenes 'many', not a count"):
-        evaluation_pairs(pairs, manifest, forged)
+    assert meta["data"]["scene_end"] == trained["scenes"]  # no id skipped
+    for key in ("scene_end", "scenes"):
+        data = {k: v for k, v in meta["data"].items() if k != "scene_end" or key == k}
+        forged = {**meta, "data": {**data, key: "many"}}
+        with pytest.raises(ValueError, match=f"data record has {key} 'many', not a count"):
+            evaluation_pairs(pairs, manifest, forged)
 
 
 RECORDING_KEYS = {"side_supersample", "depth_bits", "distinct_frames", "cross_view"}

@@ -18,6 +18,14 @@ flagged state, a structure off its path, a block out of the workspace, the goal 
 limit, so every scene ends in the state that stopped it. With ``cross_view`` every frame
 also holds the cross view (``heightmap.cross_view``), which sees across what the side view
 sees as depth; the scenes are those without it.
+
+A build passes through its low layers on the way up and a scene ends at its first flagged
+state, so tall states are rare (1% of the pairs at height 5 of Λ5). With ``tall_share`` that
+share of the scenes are tall scenes: the goal is drawn from the goals taller than
+``tall_from_height`` (K), the first K layers are built with place jitter and no wrong
+places, and nothing is recorded until the scene first reaches a state of height K; from
+there on it runs and records like any other scene. With ``tall_share`` 0 the scenes are
+those of a collection without the option, pair for pair.
 """
 
 from __future__ import annotations
@@ -53,10 +61,19 @@ class CollectOptions:
     depth_bits: int = 8  # of the stored side views: 8 or 16
     distinct_frames: bool = False  # skip a frame that repeats its scene's previous one
     cross_view: bool = False  # also record the side view turned a right angle
+    tall_share: float = 0.0  # of the scenes, recorded only from height tall_from_height
+    tall_from_height: int = 3
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.wrong_place_prob <= 1.0:
             raise ValueError(f"wrong_place_prob must be in 0..1, got {self.wrong_place_prob}")
+        if not 0.0 <= self.tall_share <= 1.0:
+            raise ValueError(f"tall_share must be in 0..1, got {self.tall_share}")
+        if self.tall_share > 0 and not 1 <= self.tall_from_height < self.max_height:
+            raise ValueError(
+                f"tall_from_height must be in 1..max_height - 1 = {self.max_height - 1},"
+                f" got {self.tall_from_height}"
+            )
         lengths = (self.wrong_place_px, self.place_jitter_px, self.yaw_noise_rad)
         if min(*lengths, *self.footprint_shift_m) < 0:
             raise ValueError("placement noise, shifts and yaw noise must be >= 0")
@@ -116,10 +133,15 @@ def shuffled_pairs(graph: GoalGraph, plan: list[Target], rng: np.random.Generato
 
 
 def scene_steps(
-    env: BlockEnv, goal: int, rng: np.random.Generator, options: CollectOptions
+    env: BlockEnv,
+    goal: int,
+    rng: np.random.Generator,
+    options: CollectOptions,
+    exact_layers: int = 0,
 ) -> Iterator[None]:
     """One scripted build of ``goal`` (see the module docstring), yielding at reset and
-    after every action, when ``env`` holds the state to record."""
+    after every action, when ``env`` holds the state to record. The places of the first
+    ``exact_layers`` layers are never wrong ones (a tall scene's)."""
     graph = env.graph
     bot = Oracle(env)
     env.reset(goal)
@@ -134,7 +156,7 @@ def scene_steps(
         target = plan[done]
         placing = env.holding
         if placing:
-            wrong = rng.random() < options.wrong_place_prob
+            wrong = target.layer >= exact_layers and rng.random() < options.wrong_place_prob
             reach = options.wrong_place_px if wrong else options.place_jitter_px
             pixel = _moved(_place_pixel(env, target, shift), rng, reach)
         else:
@@ -165,13 +187,22 @@ def scripted_env(graph: GoalGraph, options: CollectOptions) -> BlockEnv:
 def scripted_states(env: BlockEnv, options: CollectOptions) -> Iterator[int]:
     """The scripted builds of random goals that ``collect`` records, without end, in
     ``scripted_env``'s simulator: yields the scene id at every state to record (all
-    frames), when ``env`` holds it."""
-    goals = env.graph.goals(options.max_height)
+    frames), when ``env`` holds it. A tall scene yields from its first state of height
+    ``tall_from_height`` on."""
+    graph = env.graph
+    goals = graph.goals(options.max_height)
+    low = options.tall_from_height
+    tall_goals = [i for i in goals if graph.height(i) > low]
     rng = np.random.default_rng([options.seed, 1])
     for scene in itertools.count():
-        goal = goals[int(rng.integers(len(goals)))]
-        for _ in scene_steps(env, goal, rng, options):
-            yield scene
+        tall = options.tall_share > 0 and rng.random() < options.tall_share
+        pool = tall_goals if tall else goals
+        goal = pool[int(rng.integers(len(pool)))]
+        recording = not tall
+        for _ in scene_steps(env, goal, rng, options, low if tall else 0):
+            recording = recording or graph.height(env.abstract_state().structure) >= low
+            if recording:
+                yield scene
 
 
 def collect(

@@ -22,7 +22,9 @@ recorded, load with every rule -1.
 
 The manifest records the counts, the graph (novel objects and number of structures), the
 image size, dtype, range and views, and the collection's settings (``depth_bits`` absent:
-8; ``cross_view`` absent: false).
+8; ``cross_view`` absent: false). ``scene_end`` is one past the largest scene id, which
+is ``scenes`` unless ids were skipped (a tall scene that recorded nothing; absent in
+folders from before it: ``scenes``).
 Collected with ``distinct_frames``, a frame whose stored side view and state are those of
 its scene's previous stored frame is skipped (a pick off the platform leaves the side view
 as it was; the cross view, which also sees the supply, is not compared, so the frames kept
@@ -338,7 +340,14 @@ def load_pairs(folder: Path) -> tuple[Pairs, dict[str, Any], GoalGraph]:
         )
         for c in manifest["chunks"]
     ]
-    return Pairs.concat(parts), manifest, graph
+    pairs = Pairs.concat(parts)
+    end = manifest.get("scene_end")
+    if "scene_end" in manifest and (type(end) is not int or not pairs.scenes.max(initial=-1) < end):
+        raise DataError(
+            f"{folder}: scene ids reach {pairs.scenes.max()}, beyond the manifest's scene end"
+            f" {end!r}"
+        )
+    return pairs, manifest, graph
 
 
 class ChunkWriter:
@@ -416,5 +425,6 @@ class ChunkWriter:
         m["pairs"] += n
         m["flagged"] += int(pairs.flags.sum())
         m["scenes"] = len(self._scenes)
+        m["scene_end"] = max(self._scenes) + 1
         write_manifest(self.folder, m)
         self._rows.clear()

@@ -31,7 +31,12 @@ from common.augment import augment
 from common.goal_graph import GoalGraph
 from services.abstraction.classifier import MARGIN_CLIP_M, SideViewNet, predict_all
 from services.abstraction.dataset import Pairs, depth_bits, image_views, side_supersample
-from services.abstraction.train import held_out_mask, same_collection, trained_on
+from services.abstraction.train import (
+    SCENE_END_KEY,
+    held_out_mask,
+    same_collection,
+    trained_on,
+)
 from services.actor.abstraction import RULES
 
 TOP_CONFUSIONS = 10
@@ -67,9 +72,10 @@ def evaluation_mask(
         held_out, seed = recorded_split(meta)
         return held_out_mask(pairs.scenes, held_out, seed), "held-out"
     if same_collection(recorded, manifest):
-        seen = recorded["scenes"]
+        key = SCENE_END_KEY if SCENE_END_KEY in recorded else "scenes"  # its first id beyond
+        seen = recorded[key]
         if type(seen) is not int or seen < 0:
-            raise ValueError(f"the classifier's data record has scenes {seen!r}, not a count")
+            raise ValueError(f"the classifier's data record has {key} {seen!r}, not a count")
         unseen = pairs.scenes >= seen
         if not unseen.any():
             raise ValueError(

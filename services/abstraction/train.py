@@ -58,6 +58,8 @@ LR_SCHEDULES: tuple[LrSchedule, ...] = ("cosine", "constant")
 FINGERPRINT_KEYS = ("graph", "seed", "pairs", "scenes", "max_height")
 """Manifest fields that identify a data set (to find the held-out split again)."""
 SOURCE_KEYS = ("source", "checkpoint", "policy")
+SCENE_END_KEY = "scene_end"
+"""... and one past its largest scene id, in manifests that record it (since tall scenes)."""
 """... and where its scenes came from, in manifests that record it (since agent collection)."""
 SETTING_KEYS = (
     "wrong_place_prob",
@@ -67,6 +69,8 @@ SETTING_KEYS = (
     "yaw_noise_rad",
     "max_steps",
     "num_envs",
+    "tall_share",
+    "tall_from_height",
 )
 """... and the settings that shape its scenes, those the manifest records. How a scene's
 frames are recorded (rays per pixel, depth bits, repeated frames skipped, the cross view) is
@@ -74,7 +78,10 @@ not among them: it keeps the scenes, and ``evaluate.check_rendering`` refuses a 
 A checkpoint written before settings were fingerprinted matches on the fields it has, and
 a manifest that predates a setting is not told apart on it (both err towards "the same
 collection", whose split scores a subset of what another data set's would)."""
-LENGTH_KEYS = ("pairs", "scenes")
+SETTING_BEFORE = {"tall_share": 0.0}
+"""Settings whose value in a record that predates them is known: no collection had tall
+scenes before ``tall_share``, so such a record is told apart from a tall collection."""
+LENGTH_KEYS = ("pairs", "scenes", SCENE_END_KEY)
 """The fingerprint fields that say how long a collection ran; the others name it."""
 
 
@@ -155,7 +162,8 @@ def mirror_some(
 
 def fingerprint(manifest: dict[str, Any]) -> dict[str, Any]:
     """The fields of a manifest that identify its data set."""
-    recorded = {k: manifest[k] for k in (*SOURCE_KEYS, *SETTING_KEYS) if k in manifest}
+    named = (*SOURCE_KEYS, *SETTING_KEYS, SCENE_END_KEY)
+    recorded = {k: manifest[k] for k in named if k in manifest}
     return {**{k: manifest.get(k) for k in FINGERPRINT_KEYS}, **recorded}
 
 
@@ -174,10 +182,10 @@ def same_collection(recorded: Any, manifest: dict[str, Any]) -> bool:
 def _matches(recorded: Any, manifest: dict[str, Any], ignored: tuple[str, ...]) -> bool:
     if not isinstance(recorded, dict) or not set(FINGERPRINT_KEYS) <= recorded.keys():
         return False
-    ours = fingerprint(manifest)
+    ours = {**SETTING_BEFORE, **fingerprint(manifest)}
     return all(
         ours.get(k) == v
-        for k, v in recorded.items()
+        for k, v in {**SETTING_BEFORE, **recorded}.items()
         if k not in ignored and (k in ours or k not in SETTING_KEYS)
     )
 

@@ -137,6 +137,24 @@ def collect(
             " end), which sees across what the side view sees as depth.",
         ),
     ] = False,
+    tall_share: Annotated[
+        float,
+        typer.Option(
+            "--tall-share",
+            min=0.0,
+            max=1.0,
+            help="Share of tall scenes: a goal taller than --tall-from-height, its layers up"
+            " to there built without wrong places and not recorded.",
+        ),
+    ] = 0.0,
+    tall_from_height: Annotated[
+        int | None,
+        typer.Option(
+            "--tall-from-height",
+            min=1,
+            help="Height from which a tall scene is recorded [default: 3].",
+        ),
+    ] = None,
     objects: Annotated[str | None, typer.Option("--objects", help=OBJECTS_HELP)] = None,
     agent: Annotated[
         Path | None,
@@ -168,6 +186,8 @@ def collect(
     if agent is None:
         if agent_policy is not None or envs is not None:
             raise _fail("--agent-policy and --envs are for collecting from an --agent")
+        if tall_from_height is not None and tall_share == 0:
+            raise _fail("--tall-from-height needs a --tall-share above 0")
         graph = graph_for(objects)
         try:
             options = CollectOptions(
@@ -179,6 +199,8 @@ def collect(
                 depth_bits=depth_bits,
                 distinct_frames=distinct_frames,
                 cross_view=cross_view,
+                tall_share=tall_share,
+                tall_from_height=tall_from_height or CollectOptions.tall_from_height,
             )
         except ValueError as exc:
             raise _fail(str(exc)) from None
@@ -187,8 +209,11 @@ def collect(
             return run_collect(out, graph, pairs, options, chunk, on_pair)
 
     else:
-        if wrong_place_prob is not None or objects is not None:
-            raise _fail("--wrong-place-prob and --objects are for scripted builds, not --agent")
+        if wrong_place_prob is not None or objects is not None or tall_share or tall_from_height:
+            raise _fail(
+                "--wrong-place-prob, --tall-share, --tall-from-height and --objects are for"
+                " scripted builds, not --agent"
+            )
         from services.abstraction.agent_collect import AgentCollectOptions
 
         try:
