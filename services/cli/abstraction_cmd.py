@@ -232,18 +232,18 @@ def collect(
         except ValueError as exc:
             raise _fail(str(exc)) from None
         run = _agent_collection(out, pairs, chunk, agent_options, _torch(device, threads))
-    counts = {"scenes": 0, "flagged": 0}
+    flagged, scenes = [0], set[int]()
     start = time.perf_counter()
     with _bar("collect") as bar:
         task = bar.add_task("collect", total=pairs, info="")
 
         def on_pair(frame: Any, scene: int) -> None:
-            counts["scenes"] = max(counts["scenes"], scene + 1)  # ids go in start order
-            counts["flagged"] += frame.state.flag
+            scenes.add(scene)  # ids skip the tall scenes that recorded nothing
+            flagged[0] += frame.state.flag
             done = bar.tasks[0].completed + 1
             rate = done / max(time.perf_counter() - start, 1e-9)
             info = (
-                f"scenes {counts['scenes']}  flagged {counts['flagged'] / done:.1%}"
+                f"scenes {len(scenes)}  flagged {flagged[0] / done:.1%}"
                 f"  {rate:.0f} pairs/s"
             )
             bar.update(task, advance=1, info=info)
