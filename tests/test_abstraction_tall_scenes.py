@@ -93,7 +93,7 @@ def test_a_longer_run_of_a_tall_collection_is_scored_beyond_the_last_scene_id(tm
     assert unseen.scenes.min() == short["scene_end"] and not trained_ids & set(unseen.scenes)
     path = tmp_path / "short" / "manifest.json"
     path.write_text(json.dumps({**short, "scene_end": short["scenes"]}))
-    with pytest.raises(DataError, match="beyond the manifest's scene end"):
+    with pytest.raises(DataError, match="past the manifest's scene end"):
         load_pairs(tmp_path / "short")
 
 

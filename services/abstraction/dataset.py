@@ -341,12 +341,9 @@ def load_pairs(folder: Path) -> tuple[Pairs, dict[str, Any], GoalGraph]:
         for c in manifest["chunks"]
     ]
     pairs = Pairs.concat(parts)
-    end = manifest.get("scene_end")
-    if "scene_end" in manifest and (type(end) is not int or not pairs.scenes.max(initial=-1) < end):
-        raise DataError(
-            f"{folder}: scene ids reach {pairs.scenes.max()}, beyond the manifest's scene end"
-            f" {end!r}"
-        )
+    end, last = manifest.get("scene_end"), int(pairs.scenes.max(initial=-1))
+    if "scene_end" in manifest and (type(end) is not int or not last < end):
+        raise DataError(f"{folder}: scene ids reach {last}, past the manifest's scene end {end!r}")
     return pairs, manifest, graph
 
 

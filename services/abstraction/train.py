@@ -58,9 +58,9 @@ LR_SCHEDULES: tuple[LrSchedule, ...] = ("cosine", "constant")
 FINGERPRINT_KEYS = ("graph", "seed", "pairs", "scenes", "max_height")
 """Manifest fields that identify a data set (to find the held-out split again)."""
 SOURCE_KEYS = ("source", "checkpoint", "policy")
+"""... and where its scenes came from, in manifests that record it (since agent collection)."""
 SCENE_END_KEY = "scene_end"
 """... and one past its largest scene id, in manifests that record it (since tall scenes)."""
-"""... and where its scenes came from, in manifests that record it (since agent collection)."""
 SETTING_KEYS = (
     "wrong_place_prob",
     "wrong_place_px",
