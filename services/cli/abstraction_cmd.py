@@ -242,10 +242,7 @@ def collect(
             flagged[0] += frame.state.flag
             done = bar.tasks[0].completed + 1
             rate = done / max(time.perf_counter() - start, 1e-9)
-            info = (
-                f"scenes {len(scenes)}  flagged {flagged[0] / done:.1%}"
-                f"  {rate:.0f} pairs/s"
-            )
+            info = f"scenes {len(scenes)}  flagged {flagged[0] / done:.1%}  {rate:.0f} pairs/s"
             bar.update(task, advance=1, info=info)
 
         try:
