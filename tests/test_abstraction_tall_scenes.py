@@ -59,13 +59,24 @@ def test_a_share_of_tall_scenes_raises_the_tall_states_share(tmp_path: Path) -> 
     assert set(np.unique(firsts)) == {0, 2}  # a reset, or a tall scene's second layer
 
 
-def test_no_tall_share_is_the_collection_without_the_option(tmp_path: Path) -> None:
-    collect(tmp_path / "a", GRAPH, 80, BASE)
-    collect(tmp_path / "b", GRAPH, 80, replace(BASE, tall_from_height=1))
-    a, _, _ = load_pairs(tmp_path / "a")
-    b, _, _ = load_pairs(tmp_path / "b")
-    for name in ("images", "structures", "flags", "scenes", "margins"):
-        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+GOLDEN_STRUCTURES = (
+    "0 0 4 4 14 14 35 0 0 4 4 11 11 13 13 12 0 0 5 0 0 2 2 3 3 6 6 8 0 0 2 2 0 0 0 2 2 2 2 3"
+    " 0 0 2 2 3 3 3 0 0 2 2 3 3 7 7 8 8 20 0 0 0 0 0 4 4 11 11 13 13 30 0 0 5 0 0 4 4 0 0 0"
+)
+GOLDEN_SCENE_LENGTHS = "7 9 3 9 5 7 7 11 3 9 3 5 2"
+GOLDEN_FLAGGED = "15 32 60 77"
+
+
+def test_no_tall_share_is_the_collection_from_before_the_option(tmp_path: Path) -> None:
+    # BASE's first 80 pairs as collected at 773e673, before tall scenes.
+    collect(tmp_path / "d", GRAPH, 80, BASE)
+    pairs, manifest, _ = load_pairs(tmp_path / "d")
+    assert " ".join(map(str, pairs.structures)) == GOLDEN_STRUCTURES
+    assert " ".join(map(str, np.bincount(pairs.scenes))) == GOLDEN_SCENE_LENGTHS
+    assert " ".join(map(str, np.flatnonzero(pairs.flags))) == GOLDEN_FLAGGED
+    assert manifest["scene_end"] == manifest["scenes"] == 13
+    with pytest.raises(ValueError, match="a tall-from height is for a tall share above 0"):
+        replace(BASE, tall_from_height=2)
 
 
 def test_a_tall_collection_is_told_apart_from_one_without_tall_scenes() -> None:
@@ -77,6 +88,9 @@ def test_a_tall_collection_is_told_apart_from_one_without_tall_scenes() -> None:
     assert not same_collection(fingerprint(base), tall)  # a checkpoint from before it
     assert not same_collection(fingerprint(tall), {**tall, "tall_from_height": 3})
     assert trained_on(fingerprint(base), new_base) and trained_on(fingerprint(new_base), base)
+    # A record with ids that did not skip matches the same data from before scene_end.
+    assert trained_on(fingerprint({**new_base, "scene_end": 3}), base)
+    assert not trained_on(fingerprint({**new_base, "scene_end": 4}), base)
     assert same_collection(fingerprint(tall), {**tall, "pairs": 99, "scenes": 30})
 
 
@@ -92,16 +106,27 @@ def test_a_longer_run_of_a_tall_collection_is_scored_beyond_the_last_scene_id(tm
     trained_ids = set(load_pairs(tmp_path / "short")[0].scenes.tolist())
     assert unseen.scenes.min() == short["scene_end"] and not trained_ids & set(unseen.scenes)
     path = tmp_path / "short" / "manifest.json"
-    path.write_text(json.dumps({**short, "scene_end": short["scenes"]}))
-    with pytest.raises(DataError, match="past the manifest's scene end"):
+    path.write_text(json.dumps({**short, "scene_end": short["scene_end"] + 1}))
+    with pytest.raises(DataError, match="is not one past the last scene id"):
         load_pairs(tmp_path / "short")
+    older = {k: v for k, v in short.items() if k != "scene_end"}  # as if from before it
+    path.write_text(json.dumps(older))
+    with pytest.raises(DataError, match=f"scene id {short['scene_end'] - 1} with"):
+        load_pairs(tmp_path / "short")
+
+
+def test_a_tall_share_with_no_goal_that_tall_is_refused_before_any_work(tmp_path) -> None:
+    options = CollectOptions(max_height=6, tall_share=0.5, tall_from_height=5)
+    with pytest.raises(ValueError, match="no goal of Λ6 is taller than 5"):
+        collect(tmp_path / "d", GRAPH, 10, options)
+    assert not (tmp_path / "d").exists()
 
 
 @pytest.mark.parametrize(
     ("more", "message"),
     [
         (["--tall-from-height", "2"], "--tall-from-height needs a --tall-share above 0"),
-        (["--tall-share", "0.5", "--tall-from-height", "2"], "1..max_height - 1 = 1, got 2"),
+        (["--tall-share", "0.5", "--tall-from-height", "2"], "below the max height 2, got 2"),
         (["--tall-share", "0.5", "--agent", "c.pt"], "--tall-share, --tall-from-height"),
     ],
 )

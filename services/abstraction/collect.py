@@ -44,6 +44,9 @@ from services.actor.env import BlockEnv
 from services.actor.heightmap import SIDE_SUPERSAMPLE, checked_supersample
 from services.actor.oracle import Oracle, Target, build_plan, target_xy
 
+TALL_FROM_HEIGHT = 3
+"""The height a tall scene records from unless told; the only value without a tall share."""
+
 
 @dataclass(frozen=True)
 class CollectOptions:
@@ -62,17 +65,19 @@ class CollectOptions:
     distinct_frames: bool = False  # skip a frame that repeats its scene's previous one
     cross_view: bool = False  # also record the side view turned a right angle
     tall_share: float = 0.0  # of the scenes, recorded only from height tall_from_height
-    tall_from_height: int = 3
+    tall_from_height: int = TALL_FROM_HEIGHT  # fingerprinted: one value without a share
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.wrong_place_prob <= 1.0:
             raise ValueError(f"wrong_place_prob must be in 0..1, got {self.wrong_place_prob}")
         if not 0.0 <= self.tall_share <= 1.0:
             raise ValueError(f"tall_share must be in 0..1, got {self.tall_share}")
+        if self.tall_share == 0 and self.tall_from_height != TALL_FROM_HEIGHT:
+            raise ValueError("a tall-from height is for a tall share above 0")
         if self.tall_share > 0 and not 1 <= self.tall_from_height < self.max_height:
             raise ValueError(
-                f"tall_from_height must be in 1..max_height - 1 = {self.max_height - 1},"
-                f" got {self.tall_from_height}"
+                f"the tall-from height (default {TALL_FROM_HEIGHT}) must be at least 1 and below"
+                f" the max height {self.max_height}, got {self.tall_from_height}"
             )
         lengths = (self.wrong_place_px, self.place_jitter_px, self.yaw_noise_rad)
         if min(*lengths, *self.footprint_shift_m) < 0:
@@ -184,6 +189,16 @@ def scripted_env(graph: GoalGraph, options: CollectOptions) -> BlockEnv:
     return BlockEnv(graph, seed=options.seed, reset_yaw_noise=options.yaw_noise_rad)
 
 
+def tall_goals(graph: GoalGraph, options: CollectOptions) -> list[int]:
+    """The goals a tall scene draws from (those taller than ``tall_from_height``);
+    ValueError when a tall share asks for them and there are none."""
+    low = options.tall_from_height
+    goals = [i for i in graph.goals(options.max_height) if graph.height(i) > low]
+    if options.tall_share > 0 and not goals:
+        raise ValueError(f"no goal of Λ{options.max_height} is taller than {low}")
+    return goals
+
+
 def scripted_states(env: BlockEnv, options: CollectOptions) -> Iterator[int]:
     """The scripted builds of random goals that ``collect`` records, without end, in
     ``scripted_env``'s simulator: yields the scene id at every state to record (all
@@ -192,14 +207,14 @@ def scripted_states(env: BlockEnv, options: CollectOptions) -> Iterator[int]:
     graph = env.graph
     goals = graph.goals(options.max_height)
     low = options.tall_from_height
-    tall_goals = [i for i in goals if graph.height(i) > low]
+    tall = tall_goals(graph, options)
     rng = np.random.default_rng([options.seed, 1])
     for scene in itertools.count():
-        tall = options.tall_share > 0 and rng.random() < options.tall_share
-        pool = tall_goals if tall else goals
+        is_tall = options.tall_share > 0 and rng.random() < options.tall_share
+        pool = tall if is_tall else goals
         goal = pool[int(rng.integers(len(pool)))]
-        recording = not tall
-        for _ in scene_steps(env, goal, rng, options, low if tall else 0):
+        recording = not is_tall
+        for _ in scene_steps(env, goal, rng, options, low if is_tall else 0):
             recording = recording or graph.height(env.abstract_state().structure) >= low
             if recording:
                 yield scene
@@ -218,6 +233,7 @@ def collect(
     if pairs < 1:
         raise ValueError(f"pairs must be >= 1, got {pairs}")
     goals = graph.goals(options.max_height)
+    tall_goals(graph, options)  # refused before the folder is made
     settings = {**asdict(options), "source": "scripted", "goals": len(goals)}
     writer = ChunkWriter(out, graph, chunk, settings)
     stored = 0

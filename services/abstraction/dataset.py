@@ -341,10 +341,23 @@ def load_pairs(folder: Path) -> tuple[Pairs, dict[str, Any], GoalGraph]:
         for c in manifest["chunks"]
     ]
     pairs = Pairs.concat(parts)
-    end, last = manifest.get("scene_end"), int(pairs.scenes.max(initial=-1))
-    if "scene_end" in manifest and (type(end) is not int or not last < end):
-        raise DataError(f"{folder}: scene ids reach {last}, past the manifest's scene end {end!r}")
+    _check_scene_end(folder, manifest, int(pairs.scenes.max(initial=-1)))
     return pairs, manifest, graph
+
+
+def _check_scene_end(folder: Path, manifest: dict[str, Any], last: int) -> None:
+    """DataError unless the manifest's ``scene_end`` is one past the last scene id, or,
+    in a folder from before it, every id is below the scene count."""
+    if "scene_end" not in manifest:
+        scenes = manifest.get("scenes")
+        if type(scenes) is not int or last >= scenes:
+            raise DataError(f"{folder}: scene id {last} with {scenes!r} scenes")
+        return
+    end = manifest["scene_end"]
+    if type(end) is not int:
+        raise DataError(f"{folder}: scene_end {end!r} is not an integer")
+    if last >= 0 and end != last + 1:
+        raise DataError(f"{folder}: scene_end {end} is not one past the last scene id {last}")
 
 
 class ChunkWriter:

@@ -79,10 +79,11 @@ def evaluation_mask(
         unseen = pairs.scenes >= seen
         if not unseen.any():
             raise ValueError(
-                f"no scene of this data lies beyond the {seen} the classifier was trained on or"
-                f" held out from (the same collection, seed {recorded['seed']}, run for"
-                f" {manifest.get('scenes')} scenes): score it on its training data, or"
-                " collect more pairs or with another seed"
+                f"no scene of this data lies beyond the classifier's training data, whose"
+                f" scene ids end below {seen} (the same collection, seed {recorded['seed']},"
+                f" run for {manifest.get('scenes')} scenes, ids below"
+                f" {manifest.get(SCENE_END_KEY, manifest.get('scenes'))}): score it on its"
+                " training data, or collect more pairs or with another seed"
             )
         return unseen, "unseen scenes"
     return np.ones(len(pairs), dtype=np.bool_), "all"

@@ -182,10 +182,12 @@ def same_collection(recorded: Any, manifest: dict[str, Any]) -> bool:
 def _matches(recorded: Any, manifest: dict[str, Any], ignored: tuple[str, ...]) -> bool:
     if not isinstance(recorded, dict) or not set(FINGERPRINT_KEYS) <= recorded.keys():
         return False
-    ours = {**SETTING_BEFORE, **fingerprint(manifest)}
+    ours, theirs = ({**SETTING_BEFORE, **d} for d in (fingerprint(manifest), recorded))
+    for d in (ours, theirs):  # from before ids could skip: the scene count
+        d.setdefault(SCENE_END_KEY, d.get("scenes"))
     return all(
         ours.get(k) == v
-        for k, v in {**SETTING_BEFORE, **recorded}.items()
+        for k, v in theirs.items()
         if k not in ignored and (k in ours or k not in SETTING_KEYS)
     )
 

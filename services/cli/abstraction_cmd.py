@@ -138,15 +138,15 @@ def collect(
         ),
     ] = False,
     tall_share: Annotated[
-        float,
+        float | None,
         typer.Option(
             "--tall-share",
             min=0.0,
             max=1.0,
             help="Share of tall scenes: a goal taller than --tall-from-height, its layers up"
-            " to there built without wrong places and not recorded.",
+            " to there built without wrong places and not recorded [default: 0].",
         ),
-    ] = 0.0,
+    ] = None,
     tall_from_height: Annotated[
         int | None,
         typer.Option(
@@ -186,7 +186,7 @@ def collect(
     if agent is None:
         if agent_policy is not None or envs is not None:
             raise _fail("--agent-policy and --envs are for collecting from an --agent")
-        if tall_from_height is not None and tall_share == 0:
+        if tall_from_height is not None and not tall_share:
             raise _fail("--tall-from-height needs a --tall-share above 0")
         graph = graph_for(objects)
         try:
@@ -199,7 +199,7 @@ def collect(
                 depth_bits=depth_bits,
                 distinct_frames=distinct_frames,
                 cross_view=cross_view,
-                tall_share=tall_share,
+                tall_share=tall_share or 0.0,
                 tall_from_height=tall_from_height or CollectOptions.tall_from_height,
             )
         except ValueError as exc:
@@ -209,7 +209,8 @@ def collect(
             return run_collect(out, graph, pairs, options, chunk, on_pair)
 
     else:
-        if wrong_place_prob is not None or objects is not None or tall_share or tall_from_height:
+        scripted_only = (wrong_place_prob, objects, tall_share, tall_from_height)
+        if any(option is not None for option in scripted_only):
             raise _fail(
                 "--wrong-place-prob, --tall-share, --tall-from-height and --objects are for"
                 " scripted builds, not --agent"
