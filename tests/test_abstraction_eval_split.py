@@ -70,7 +70,7 @@ def test_eval_scores_only_the_scenes_beyond_the_training_data(tmp_path: Path) ->
     for key in ("scene_end", "scenes"):
         data = {k: v for k, v in meta["data"].items() if k != "scene_end" or key == k}
         forged = {**meta, "data": {**data, key: "many"}}
-        with pytest.raises(ValueError, match=f"data record has {key} 'many', not a count"):
+        with pytest.raises(ValueError, match="data record has scene end 'many', not a count"):
             evaluation_pairs(pairs, manifest, forged)
 
 

@@ -345,15 +345,25 @@ def load_pairs(folder: Path) -> tuple[Pairs, dict[str, Any], GoalGraph]:
     return pairs, manifest, graph
 
 
+SCENE_END_KEY = "scene_end"
+"""Manifest field: one past the largest scene id (absent in folders from before it)."""
+
+
+def scene_end(record: dict[str, Any]) -> Any:
+    """A manifest's or data record's first scene id beyond its scenes: ``scene_end``, or
+    the scene count in one from before ids could skip."""
+    return record.get(SCENE_END_KEY, record.get("scenes"))
+
+
 def _check_scene_end(folder: Path, manifest: dict[str, Any], last: int) -> None:
     """DataError unless the manifest's ``scene_end`` is one past the last scene id, or,
     in a folder from before it, every id is below the scene count."""
-    if "scene_end" not in manifest:
+    if SCENE_END_KEY not in manifest:
         scenes = manifest.get("scenes")
         if type(scenes) is not int or last >= scenes:
             raise DataError(f"{folder}: scene id {last} with {scenes!r} scenes")
         return
-    end = manifest["scene_end"]
+    end = manifest[SCENE_END_KEY]
     if type(end) is not int:
         raise DataError(f"{folder}: scene_end {end!r} is not an integer")
     if last >= 0 and end != last + 1:
@@ -435,6 +445,6 @@ class ChunkWriter:
         m["pairs"] += n
         m["flagged"] += int(pairs.flags.sum())
         m["scenes"] = len(self._scenes)
-        m["scene_end"] = max(self._scenes) + 1
+        m[SCENE_END_KEY] = max(self._scenes) + 1
         write_manifest(self.folder, m)
         self._rows.clear()

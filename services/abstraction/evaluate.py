@@ -30,13 +30,14 @@ import torch
 from common.augment import augment
 from common.goal_graph import GoalGraph
 from services.abstraction.classifier import MARGIN_CLIP_M, SideViewNet, predict_all
-from services.abstraction.dataset import Pairs, depth_bits, image_views, side_supersample
-from services.abstraction.train import (
-    SCENE_END_KEY,
-    held_out_mask,
-    same_collection,
-    trained_on,
+from services.abstraction.dataset import (
+    Pairs,
+    depth_bits,
+    image_views,
+    scene_end,
+    side_supersample,
 )
+from services.abstraction.train import held_out_mask, same_collection, trained_on
 from services.actor.abstraction import RULES
 
 TOP_CONFUSIONS = 10
@@ -72,17 +73,16 @@ def evaluation_mask(
         held_out, seed = recorded_split(meta)
         return held_out_mask(pairs.scenes, held_out, seed), "held-out"
     if same_collection(recorded, manifest):
-        key = SCENE_END_KEY if SCENE_END_KEY in recorded else "scenes"  # its first id beyond
-        seen = recorded[key]
+        seen = scene_end(recorded)
         if type(seen) is not int or seen < 0:
-            raise ValueError(f"the classifier's data record has {key} {seen!r}, not a count")
+            raise ValueError(f"the classifier's data record has scene end {seen!r}, not a count")
         unseen = pairs.scenes >= seen
         if not unseen.any():
             raise ValueError(
                 f"no scene of this data lies beyond the classifier's training data, whose"
                 f" scene ids end below {seen} (the same collection, seed {recorded['seed']},"
                 f" run for {manifest.get('scenes')} scenes, ids below"
-                f" {manifest.get(SCENE_END_KEY, manifest.get('scenes'))}): score it on its"
+                f" {scene_end(manifest)}): score it on its"
                 " training data, or collect more pairs or with another seed"
             )
         return unseen, "unseen scenes"

@@ -50,7 +50,14 @@ from services.abstraction.classifier import (
     predict,
     to_input,
 )
-from services.abstraction.dataset import Pairs, depth_bits, has_cross_view, side_supersample
+from services.abstraction.dataset import (
+    SCENE_END_KEY,
+    Pairs,
+    depth_bits,
+    has_cross_view,
+    scene_end,
+    side_supersample,
+)
 
 LrSchedule = Literal["cosine", "constant"]
 LR_SCHEDULES: tuple[LrSchedule, ...] = ("cosine", "constant")
@@ -59,8 +66,6 @@ FINGERPRINT_KEYS = ("graph", "seed", "pairs", "scenes", "max_height")
 """Manifest fields that identify a data set (to find the held-out split again)."""
 SOURCE_KEYS = ("source", "checkpoint", "policy")
 """... and where its scenes came from, in manifests that record it (since agent collection)."""
-SCENE_END_KEY = "scene_end"
-"""... and one past its largest scene id, in manifests that record it (since tall scenes)."""
 SETTING_KEYS = (
     "wrong_place_prob",
     "wrong_place_px",
@@ -182,9 +187,8 @@ def same_collection(recorded: Any, manifest: dict[str, Any]) -> bool:
 def _matches(recorded: Any, manifest: dict[str, Any], ignored: tuple[str, ...]) -> bool:
     if not isinstance(recorded, dict) or not set(FINGERPRINT_KEYS) <= recorded.keys():
         return False
-    ours, theirs = ({**SETTING_BEFORE, **d} for d in (fingerprint(manifest), recorded))
-    for d in (ours, theirs):  # from before ids could skip: the scene count
-        d.setdefault(SCENE_END_KEY, d.get("scenes"))
+    both = (fingerprint(manifest), recorded)
+    ours, theirs = ({**SETTING_BEFORE, **d, SCENE_END_KEY: scene_end(d)} for d in both)
     return all(
         ours.get(k) == v
         for k, v in theirs.items()

@@ -233,17 +233,18 @@ def collect(
         except ValueError as exc:
             raise _fail(str(exc)) from None
         run = _agent_collection(out, pairs, chunk, agent_options, _torch(device, threads))
-    flagged, scenes = [0], set[int]()
+    counts, scenes = {"flagged": 0}, set[int]()
     start = time.perf_counter()
     with _bar("collect") as bar:
         task = bar.add_task("collect", total=pairs, info="")
 
         def on_pair(frame: Any, scene: int) -> None:
             scenes.add(scene)  # ids skip the tall scenes that recorded nothing
-            flagged[0] += frame.state.flag
+            counts["flagged"] += frame.state.flag
             done = bar.tasks[0].completed + 1
             rate = done / max(time.perf_counter() - start, 1e-9)
-            info = f"scenes {len(scenes)}  flagged {flagged[0] / done:.1%}  {rate:.0f} pairs/s"
+            share = counts["flagged"] / done
+            info = f"scenes {len(scenes)}  flagged {share:.1%}  {rate:.0f} pairs/s"
             bar.update(task, advance=1, info=info)
 
         try:
