@@ -17,6 +17,7 @@ from services.abstraction.classifier import SideViewNet, save_classifier
 from services.actor import geometry as g
 from services.actor.acting_comparison import compare_abstractions, comparison_json
 from services.actor.env import BlockEnv
+from services.actor.episode_loop import PolicyInput
 from services.actor.evaluate import evaluate
 from services.actor.learned_abstraction import LearnedAbstractionEnv, privileged_score
 from services.actor.oracle import Oracle, Target, next_target, subgoal_policy
@@ -108,6 +109,32 @@ def test_the_oracle_as_subgoal_policy_builds_goals_through_the_episode_loop() ->
     assert all(ok for o in outcomes for _, ok in o.subgoal_results)
     with pytest.raises(ValueError, match="acts on one env, got 2 inputs"):
         subgoal_policy(env)([outcomes[0].episode] * 2)  # type: ignore[list-item]
+
+
+def test_place_jitter_is_bounded_and_drawn_per_episode() -> None:
+    goal = GRAPH.index("c_c")
+    with BlockEnv(GRAPH, seed=3) as env:
+
+        def holding() -> PolicyInput:
+            """A new episode, its first block picked."""
+            obs = env.reset(goal)
+            pick = subgoal_policy(env)([PolicyInput(obs, env.abstract_state(), goal)])
+            return PolicyInput(env.step(*pick[0]), env.abstract_state(), goal)
+
+        first = holding()
+        x0, y0 = subgoal_policy(env)([first])[0]
+        jittered = subgoal_policy(env, 2, jitter_seed=5)
+        offsets = {(x - x0, y - y0) for x, y in (jittered([first])[0] for _ in range(60))}
+        assert offsets <= {(dx, dy) for dx in range(-2, 3) for dy in range(-2, 3)}
+        assert len(offsets) >= 15
+        # The next episode's draws are those of a policy that has drawn nothing before.
+        second = holding()
+        fresh, other = subgoal_policy(env, 2, jitter_seed=5), subgoal_policy(env, 2, jitter_seed=6)
+        again = [jittered([second])[0] for _ in range(6)]
+        assert again == [fresh([second])[0] for _ in range(6)]
+        assert again != [other([second])[0] for _ in range(6)]
+    with pytest.raises(ValueError, match="place_jitter_px must be >= 0, got -1"):
+        subgoal_policy(env, -1)
 
 
 @pytest.mark.parametrize(
@@ -240,6 +267,14 @@ def test_cli_act_compares_both_abstractions_with_the_oracle(tmp_path: Path) -> N
     assert (doc["goal_set"], doc["max_height"], doc["objects"]) == ("c_c;_b_", None, "")
     assert doc["success_by_height"]["1"]["goals"] == 2
     assert sum(r["readings"] for r in doc["agreement_by_height"].values()) == acting["readings"]
+    noisy = [*args, "--trials", "1", "--device", "cpu", "--json"]
+    jittered = runner.invoke(app, [*noisy, "--place-jitter-px", "1", "--yaw-noise", "0.05"])
+    assert jittered.exit_code == 0, jittered.output
+    doc = json.loads(jittered.output.strip().splitlines()[-1])
+    assert (doc["place_jitter_px"], doc["yaw_noise_rad"]) == (1, 0.05)
+    assert doc["learned"]["acting"]["episodes"] == 2
+    negative = runner.invoke(app, [*noisy, "--place-jitter-px", "-1"])
+    assert negative.exit_code == 2 and "--place-jitter-px" in negative.output
     text = runner.invoke(app, [*args, "--trials", "1", "--device", "cpu"])
     assert text.exit_code == 0 and "privileged abstraction: success 100.0%" in text.output
     both = runner.invoke(app, [*args, "--max-height", "1"])

@@ -42,7 +42,7 @@ from services.abstraction.dataset import ChunkWriter, checked_depth_bits
 from services.actor import geometry as g
 from services.actor.env import BlockEnv
 from services.actor.heightmap import SIDE_SUPERSAMPLE, checked_supersample
-from services.actor.oracle import Oracle, Target, build_plan, target_xy
+from services.actor.oracle import Oracle, Target, build_plan, moved_pixel, target_xy
 
 TALL_FROM_HEIGHT = 3
 """The height a tall scene records from unless told; the only value without a tall share."""
@@ -108,12 +108,6 @@ def read_frame(env: BlockEnv, supersample: int, cross_view: bool = False) -> Fra
     return Frame(image, reading.state, reading.margin_m, reading.margin_rule)
 
 
-def _moved(pixel: tuple[int, int], rng: np.random.Generator, reach: int) -> tuple[int, int]:
-    dx, dy = rng.integers(-reach, reach + 1, size=2)
-    top = g.IMAGE_SIZE - 1
-    return int(np.clip(pixel[0] + dx, 0, top)), int(np.clip(pixel[1] + dy, 0, top))
-
-
 def _place_pixel(env: BlockEnv, target: Target, shift: np.ndarray) -> tuple[int, int]:
     """The oracle's place pixel, the bottom layer's target moved by ``shift`` metres."""
     held = env.held
@@ -163,7 +157,7 @@ def scene_steps(
         if placing:
             wrong = target.layer >= exact_layers and rng.random() < options.wrong_place_prob
             reach = options.wrong_place_px if wrong else options.place_jitter_px
-            pixel = _moved(_place_pixel(env, target, shift), rng, reach)
+            pixel = moved_pixel(_place_pixel(env, target, shift), rng, reach)
         else:
             found = bot.pick_pixel(target.kind)
             if found is None:

@@ -109,7 +109,8 @@ def _pixel_span(lo: float, hi: float, origin: float) -> tuple[int, int]:
 class BlockEnv:
     """The block domain for one goal at a time (see the module docstring).
 
-    ``scene`` is the PyBullet scene; ``physics_steps`` counts simulation steps so far.
+    ``scene`` is the PyBullet scene; ``physics_steps`` counts simulation steps so far and
+    ``resets`` the episodes begun.
     ``reset_yaw_noise`` > 0 turns each spawned block by a yaw drawn uniformly from
     +-``reset_yaw_noise`` rad (the paper's orientation noise on resets; off by default).
     """
@@ -148,6 +149,7 @@ class BlockEnv:
         self._heightmap: np.ndarray | None = None
         self._reading: Reading | None = None
         self.physics_steps = 0
+        self.resets = 0
 
     # -- episode --------------------------------------------------------------------------------
     def reset(self, goal: int) -> Observation:
@@ -157,6 +159,7 @@ class BlockEnv:
                 f"goal must be a structure index in 0..{len(self.graph) - 1}, got {goal!r}"
             )
         self._goal = int(goal)
+        self.resets += 1
         self._kinds = self.graph.block_kinds(self._goal)
         centres = spawn_layout(self._kinds, self._rng, self.config.spawn_min_gap_m)
         self._bodies = self.scene.acquire(self._kinds)

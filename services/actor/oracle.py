@@ -203,22 +203,42 @@ def next_target(graph: GoalGraph, subgoal: int, built: int) -> Target:
     return plan[-1]
 
 
-def subgoal_policy(env: BlockEnv) -> Choose:
+def moved_pixel(pixel: tuple[int, int], rng: np.random.Generator, reach: int) -> tuple[int, int]:
+    """``pixel`` moved by a uniform integer draw from -reach..reach in x and y, kept on
+    the image."""
+    dx, dy = rng.integers(-reach, reach + 1, size=2)
+    top = g.IMAGE_SIZE - 1
+    return int(np.clip(pixel[0] + dx, 0, top)), int(np.clip(pixel[1] + dy, 0, top))
+
+
+def subgoal_policy(env: BlockEnv, place_jitter_px: int = 0, jitter_seed: int = 0) -> Choose:
     """The oracle as the subgoal policy of the episode loop on ``env`` alone: pick a free
     block of the kind ``next_target`` names, or place the held block where it belongs (on
     the blocks actually below it). ``PolicyInput.goal`` is the subgoal, which the planner
     chose from the abstraction's reading; which block it still lacks is read from the true
     poses, as the oracle reads every pixel from them (and a learned policy from its
-    heightmap)."""
+    heightmap). With ``place_jitter_px`` > 0 every place pixel is moved by up to that many
+    pixels in x and y (``moved_pixel``), a policy that places about where it means to. The
+    draws are seeded by ``jitter_seed`` and the episode's number (``env.resets``), so an
+    episode's jitter does not depend on what earlier episodes did."""
+    if place_jitter_px < 0:
+        raise ValueError(f"place_jitter_px must be >= 0, got {place_jitter_px}")
     bot = Oracle(env)
+    drawn_for, rng = 0, np.random.default_rng([jitter_seed, 0])  # reset number, its draws
 
     def choose(inputs: Sequence[PolicyInput]) -> list[tuple[int, int]]:
+        nonlocal drawn_for, rng
         if len(inputs) != 1:
             raise ValueError(f"the oracle acts on one env, got {len(inputs)} inputs")
         (p,) = inputs
         target = next_target(env.graph, p.goal, env.abstract_state().structure)
         if p.observation.holding:
-            return [bot.place_pixel(target)]
+            pixel = bot.place_pixel(target)
+            if not place_jitter_px:
+                return [pixel]
+            if drawn_for != env.resets:
+                drawn_for, rng = env.resets, np.random.default_rng([jitter_seed, env.resets])
+            return [moved_pixel(pixel, rng, place_jitter_px)]
         return [bot.pick_pixel(target.kind) or NO_BLOCK_PIXEL]
 
     return choose

@@ -684,6 +684,16 @@ def act(
     ] = None,
     trials: Annotated[int, typer.Option("--trials", min=1, help="Episodes per goal.")] = 5,
     seed: Annotated[int, typer.Option("--seed", help="Simulator seed.")] = 1234,
+    place_jitter_px: Annotated[
+        int,
+        typer.Option(
+            "--place-jitter-px", min=0, help="Move every place by up to N pixels in x and y."
+        ),
+    ] = 0,
+    yaw_noise: Annotated[
+        float,
+        typer.Option("--yaw-noise", min=0.0, help="Turn spawned blocks by up to this (rad)."),
+    ] = 0.0,
     out: ReportOption = None,
     device: DeviceOption = "auto",
     threads: ThreadsOption = 0,
@@ -691,8 +701,9 @@ def act(
 ) -> None:
     """The scripted oracle as the subgoal policy of the episode loop, over a goal set, with
     the privileged abstraction and acting with the classifier (planning and subgoal checks
-    read it; success is scored by the privileged abstraction), on the same simulator seeds:
-    what the classifier's errors cost a policy that places blocks where it means to."""
+    read it; success is scored by the privileged abstraction), on the same simulator seeds
+    and place jitter: what the classifier's errors cost a policy that places blocks where
+    it means to (or, with ``--place-jitter-px``, about where)."""
     from common.episode import reference_heightmap_max_m
     from common.goal_sets import parse_goal_set
     from services.actor.acting_comparison import comparison_json, comparison_markdown
@@ -725,7 +736,7 @@ def act(
             graph,
             indices,
             trials,
-            subgoal_policy(*simulators),
+            subgoal_policy(*simulators, place_jitter_px, jitter_seed=seed),
             acting_rule("ours"),
             on_episode=on_episode,
             heightmap_max_m=heightmap_max_m,
@@ -736,7 +747,7 @@ def act(
         "act",
         len(indices) * trials,
         as_json,
-        lambda i: BlockEnv(graph, seed=seed + i),
+        lambda i: BlockEnv(graph, seed=seed + i, reset_yaw_noise=yaw_noise),
         1,
         classifier,
         run,
@@ -749,6 +760,8 @@ def act(
         "policy": "oracle",
         "trials": trials,
         "seed": seed,
+        "place_jitter_px": place_jitter_px,
+        "yaw_noise_rad": yaw_noise,
     }
     doc = comparison_json(comparison, graph, f"learned:{ckpt}", meta)
     doc["seconds"] = round(time.perf_counter() - start, 1)
