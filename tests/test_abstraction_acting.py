@@ -15,7 +15,12 @@ from typer.testing import CliRunner
 from common.goal_graph import AbstractState, default_graph
 from services.abstraction.classifier import SideViewNet, save_classifier
 from services.actor import geometry as g
-from services.actor.acting_comparison import compare_abstractions, comparison_json
+from services.actor.acting_comparison import (
+    compare_abstractions,
+    comparison_json,
+    comparison_markdown,
+    paired_standard_error,
+)
 from services.actor.env import BlockEnv
 from services.actor.episode_loop import PolicyInput
 from services.actor.evaluate import evaluate
@@ -221,6 +226,9 @@ def test_the_comparison_reports_what_the_misreadings_cost() -> None:
     doc = comparison_json(comparison, GRAPH, "learned:claiming", {"trials": 1})
     assert doc["privileged"]["summary"]["success"] == 1.0
     assert doc["learned"]["summary"]["success"] == 0.5 and doc["drop"]["success"] == 0.5
+    # Per goal the drops are 0 (the brick) and 1 (c_c): a standard error of 0.5 over goals.
+    assert doc["drop"]["success_se"] == 0.5 and paired_standard_error([0.25]) is None
+    assert "(drop 50.0 ± 50.0 points of success)" in comparison_markdown(doc)
     assert doc["success_by_height"] == {"1": {"goals": 2, "privileged": 1.0, "learned": 0.5}}
     acting = doc["learned"]["acting"]
     assert (acting["readings"], acting["agreed"], acting["claimed"], acting["scored"]) == (

@@ -9,6 +9,7 @@ between the two runs is what the classifier's errors cost.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -78,10 +79,15 @@ def comparison_json(
     meta: dict[str, Any],
     top: int = 10,
 ) -> dict[str, Any]:
-    """The JSON report: both runs, the drop in success and progress, success by the goal's
-    height, the readings' agreement by the height of the privileged state they read, and
-    the ``top`` most frequent misreadings (of ``misread_total``)."""
+    """The JSON report: both runs, the drop in success and progress (with the standard
+    error of the success drop over goals, each goal's two runs paired), success by the
+    goal's height, the readings' agreement by the height of the privileged state they read,
+    and the ``top`` most frequent misreadings (of ``misread_total``)."""
     p, q = summary(comparison.privileged), summary(comparison.learned)
+    drops = [
+        a.success_rate - b.success_rate
+        for a, b in zip(comparison.privileged, comparison.learned, strict=True)
+    ]
     success_by_height: dict[str, dict[str, Any]] = {}
     for h in sorted({graph.height(r.goal) for r in comparison.privileged}):
         rows = [
@@ -118,6 +124,7 @@ def comparison_json(
         "drop": {
             "success": round(p["success"] - q["success"], 4),
             "progress": round(p["progress"] - q["progress"], 4),
+            "success_se": paired_standard_error(drops),
         },
         "success_by_height": success_by_height,
         "agreement_by_height": agreement_by_height,
@@ -129,6 +136,16 @@ def comparison_json(
     }
 
 
+def paired_standard_error(differences: Sequence[float]) -> float | None:
+    """The standard error of the mean of paired ``differences`` (None for fewer than two)."""
+    n = len(differences)
+    if n < 2:
+        return None
+    mean = sum(differences) / n
+    variance = sum((d - mean) ** 2 for d in differences) / (n - 1)
+    return round(math.sqrt(variance / n), 4)
+
+
 def comparison_markdown(doc: dict[str, Any]) -> str:
     """The summary lines of ``comparison_json``'s report."""
     p, q = doc["privileged"]["summary"], doc["learned"]["summary"]
@@ -136,7 +153,8 @@ def comparison_markdown(doc: dict[str, Any]) -> str:
     lines = [
         f"privileged abstraction: success {p['success']:.1%}, progress {p['progress']:.1%}",
         f"learned abstraction:    success {q['success']:.1%}, progress {q['progress']:.1%}"
-        f" (drop {100 * doc['drop']['success']:.1f} points of success)",
+        f" (drop {100 * doc['drop']['success']:.1f}{_plus_minus(doc['drop']['success_se'])}"
+        " points of success)",
         f"classifier: {acting['agreement']:.1%} of {acting['readings']} readings agreed with"
         f" the privileged abstraction; {acting['claimed']} episodes claimed,"
         f" {acting['scored']} succeeded, {acting['refused_starts']} refused at reset",
@@ -153,3 +171,7 @@ def comparison_markdown(doc: dict[str, Any]) -> str:
     lines.append(f"  {doc['misread_total']} misreadings, the most frequent:")
     lines += [f"    {m['count']}x {m['true']} read as {m['read']}" for m in doc["misread"]]
     return "\n".join(lines)
+
+
+def _plus_minus(se: float | None) -> str:
+    return "" if se is None else f" ± {100 * se:.1f}"
