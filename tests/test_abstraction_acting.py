@@ -126,20 +126,60 @@ def test_place_jitter_is_bounded_and_drawn_per_episode() -> None:
             pick = subgoal_policy(env)([PolicyInput(obs, env.abstract_state(), goal)])
             return PolicyInput(env.step(*pick[0]), env.abstract_state(), goal)
 
-        first = holding()
-        x0, y0 = subgoal_policy(env)([first])[0]
+        def offsets(policy, state: PolicyInput, n: int) -> list[tuple[int, int]]:
+            """The first ``n`` place pixels drawn for ``state``, less the exact one."""
+            x0, y0 = subgoal_policy(env)([state])[0]
+            return [(x - x0, y - y0) for x, y in (policy([state])[0] for _ in range(n))]
+
         jittered = subgoal_policy(env, 2, jitter_seed=5)
-        offsets = {(x - x0, y - y0) for x, y in (jittered([first])[0] for _ in range(60))}
-        assert offsets <= {(dx, dy) for dx in range(-2, 3) for dy in range(-2, 3)}
-        assert len(offsets) >= 15
-        # The next episode's draws are those of a policy that has drawn nothing before.
+        first = offsets(jittered, holding(), 60)
+        assert set(first) <= {(dx, dy) for dx in range(-2, 3) for dy in range(-2, 3)}
+        assert len(set(first)) >= 15
+        # The next episode's draws are those of a policy that has drawn nothing before,
+        # and not the first episode's again.
         second = holding()
-        fresh, other = subgoal_policy(env, 2, jitter_seed=5), subgoal_policy(env, 2, jitter_seed=6)
-        again = [jittered([second])[0] for _ in range(6)]
-        assert again == [fresh([second])[0] for _ in range(6)]
-        assert again != [other([second])[0] for _ in range(6)]
+        again = offsets(jittered, second, 6)
+        assert again == offsets(subgoal_policy(env, 2, jitter_seed=5), second, 6)
+        assert again != offsets(subgoal_policy(env, 2, jitter_seed=6), second, 6)
+        assert again != first[:6]
     with pytest.raises(ValueError, match="place_jitter_px must be >= 0, got -1"):
         subgoal_policy(env, -1)
+
+
+def test_both_runs_of_an_episode_place_alike_with_jitter_and_yaw_noise() -> None:
+    # A classifier that reads every state right repeats the privileged run action for
+    # action; without jitter the same episodes act otherwise.
+    goals = [GRAPH.index(n) for n in ("c_c,_b_", "_b_,c_c")]
+    classifier = RightClassifier(None)  # type: ignore[arg-type]
+    runs: list[list] = []
+
+    def make_env(i: int) -> BlockEnv:
+        classifier.env = BlockEnv(GRAPH, seed=11 + i, reset_yaw_noise=0.05)
+        return classifier.env  # the learned run's env is made last
+
+    def run(envs, simulators, score, jitter: int = 2):
+        runs.append([])
+        return evaluate(
+            envs,
+            GRAPH,
+            goals,
+            3,
+            subgoal_policy(*simulators, place_jitter_px=jitter, jitter_seed=4),
+            acting_rule("ours"),
+            on_episode=lambda o: runs[-1].append(o.episode.actions.tolist()),
+            heightmap_max_m=0.1,
+            score=score,
+        )
+
+    comparison = compare_abstractions(make_env, 1, classifier, run)
+    privileged, learned = runs
+    assert len(privileged) == 6 and privileged == learned
+    assert [r.successes for r in comparison.learned] == [r.successes for r in comparison.privileged]
+    doc = comparison_json(comparison, GRAPH, "learned:right", {})
+    assert doc["drop"] == {"success": 0.0, "progress": 0.0, "success_se": 0.0}
+    with BlockEnv(GRAPH, seed=11, reset_yaw_noise=0.05) as env:
+        run([env], [env], None, jitter=0)
+    assert runs[-1] != privileged
 
 
 @pytest.mark.parametrize(

@@ -56,7 +56,7 @@ class CollectOptions:
     seed: int = 0
     wrong_place_prob: float = 0.2
     wrong_place_px: int = 12  # 12 px = 4 cm
-    place_jitter_px: int = 2  # every place; a cube stays within 2.25 px of the one below
+    place_jitter_px: int = 2  # every place, in x and y; a stacked cube may stray 2.25 px
     footprint_shift_m: tuple[float, float] = (0.02, 0.01)  # bottom layer, per scene
     yaw_noise_rad: float = 0.05
     max_steps: int = 25  # per scene: the episode limit (m + 1) * H of PAPER.md

@@ -205,7 +205,8 @@ def next_target(graph: GoalGraph, subgoal: int, built: int) -> Target:
 
 def moved_pixel(pixel: tuple[int, int], rng: np.random.Generator, reach: int) -> tuple[int, int]:
     """``pixel`` moved by a uniform integer draw from -reach..reach in x and y, kept on
-    the image."""
+    the image. It draws even for reach 0, so a collection's sequence of draws does not
+    depend on which places are jittered."""
     dx, dy = rng.integers(-reach, reach + 1, size=2)
     top = g.IMAGE_SIZE - 1
     return int(np.clip(pixel[0] + dx, 0, top)), int(np.clip(pixel[1] + dy, 0, top))
@@ -224,7 +225,7 @@ def subgoal_policy(env: BlockEnv, place_jitter_px: int = 0, jitter_seed: int = 0
     if place_jitter_px < 0:
         raise ValueError(f"place_jitter_px must be >= 0, got {place_jitter_px}")
     bot = Oracle(env)
-    drawn_for, rng = 0, np.random.default_rng([jitter_seed, 0])  # reset number, its draws
+    drawn_for, rng = 0, None  # the reset the draws are for, and their generator
 
     def choose(inputs: Sequence[PolicyInput]) -> list[tuple[int, int]]:
         nonlocal drawn_for, rng
@@ -236,7 +237,7 @@ def subgoal_policy(env: BlockEnv, place_jitter_px: int = 0, jitter_seed: int = 0
             pixel = bot.place_pixel(target)
             if not place_jitter_px:
                 return [pixel]
-            if drawn_for != env.resets:
+            if rng is None or drawn_for != env.resets:
                 drawn_for, rng = env.resets, np.random.default_rng([jitter_seed, env.resets])
             return [moved_pixel(pixel, rng, place_jitter_px)]
         return [bot.pick_pixel(target.kind) or NO_BLOCK_PIXEL]

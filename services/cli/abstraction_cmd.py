@@ -731,12 +731,13 @@ def act(
         score: Score | None,
         on_episode: Callable[[Any], None],
     ) -> list[GoalResult]:
+        (simulator,) = simulators  # the oracle acts on one env
         return run_trials(
             envs,
             graph,
             indices,
             trials,
-            subgoal_policy(*simulators, place_jitter_px, jitter_seed=seed),
+            subgoal_policy(simulator, place_jitter_px=place_jitter_px, jitter_seed=seed),
             acting_rule("ours"),
             on_episode=on_episode,
             heightmap_max_m=heightmap_max_m,
