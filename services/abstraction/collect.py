@@ -39,10 +39,9 @@ import numpy as np
 
 from common.goal_graph import AbstractState, GoalGraph
 from services.abstraction.dataset import ChunkWriter, checked_depth_bits
-from services.actor import geometry as g
 from services.actor.env import BlockEnv
 from services.actor.heightmap import SIDE_SUPERSAMPLE, checked_supersample
-from services.actor.oracle import Oracle, Target, build_plan, moved_pixel, target_xy
+from services.actor.oracle import Oracle, Target, build_plan, moved_pixel
 
 TALL_FROM_HEIGHT = 3
 """The height a tall scene records from unless told; the only value without a tall share."""
@@ -108,17 +107,6 @@ def read_frame(env: BlockEnv, supersample: int, cross_view: bool = False) -> Fra
     return Frame(image, reading.state, reading.margin_m, reading.margin_rule)
 
 
-def _place_pixel(env: BlockEnv, target: Target, shift: np.ndarray) -> tuple[int, int]:
-    """The oracle's place pixel, the bottom layer's target moved by ``shift`` metres."""
-    held = env.held
-    if held is None:
-        raise RuntimeError("_place_pixel needs a held block")
-    tx, ty = target_xy(target, env.poses())
-    if target.layer == 0:
-        tx, ty = tx + shift[0], ty + shift[1]
-    return g.world_to_pixel(tx - held.offset[0], ty - held.offset[1])
-
-
 def shuffled_pairs(graph: GoalGraph, plan: list[Target], rng: np.random.Generator) -> list[Target]:
     """``plan`` with each pair layer built right block first with probability 1/2."""
     out = list(plan)
@@ -157,7 +145,7 @@ def scene_steps(
         if placing:
             wrong = target.layer >= exact_layers and rng.random() < options.wrong_place_prob
             reach = options.wrong_place_px if wrong else options.place_jitter_px
-            pixel = moved_pixel(_place_pixel(env, target, shift), rng, reach)
+            pixel = moved_pixel(bot.place_pixel(target, shift), rng, reach)
         else:
             found = bot.pick_pixel(target.kind)
             if found is None:

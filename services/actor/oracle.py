@@ -128,12 +128,17 @@ class Oracle:
         best = min(free, key=lambda p: float(np.linalg.norm(p.position[:2] - centre)))
         return g.world_to_pixel(*best.position[:2])
 
-    def place_pixel(self, target: Target) -> tuple[int, int]:
-        """The pixel that lands the held block's centre nearest to the target."""
+    def place_pixel(
+        self, target: Target, bottom_shift: Sequence[float] = (0.0, 0.0)
+    ) -> tuple[int, int]:
+        """The pixel that lands the held block's centre nearest to the target; a bottom
+        layer's target is first moved by ``bottom_shift`` (x, y) metres."""
         held = self.env.held
         if held is None:
             raise RuntimeError("place_pixel needs a held block")
         tx, ty = target_xy(target, self.env.poses())
+        if target.layer == 0:
+            tx, ty = tx + bottom_shift[0], ty + bottom_shift[1]
         return g.world_to_pixel(tx - held.offset[0], ty - held.offset[1])
 
     def run(self, goal: int, max_steps: int = 25) -> OracleResult:
