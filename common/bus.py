@@ -85,11 +85,6 @@ class Keys:
         """Liveliness token of one process."""
         return f"{self.root}/alive/{role}/{ident}"
 
-    @property
-    def all_alive(self) -> str:
-        """Every liveliness token of the run."""
-        return f"{self.root}/alive/**"
-
 
 CREDENTIALS_ENV = "GSPL_ZENOH_CREDENTIALS_FILE"
 """Environment variable naming the ``user:password`` file a router client logs in with."""

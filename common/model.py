@@ -261,11 +261,6 @@ def parameter_count(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
 
 
-def weights_to_numpy(model: nn.Module) -> dict[str, np.ndarray]:
-    """The model's tensors by name as numpy arrays (for publishing weights; no pickling)."""
-    return {name: t.detach().cpu().numpy().copy() for name, t in model.state_dict().items()}
-
-
 def load_weights(model: nn.Module, weights: dict[str, np.ndarray]) -> None:
     """Load tensors by name into ``model``; raises ValueError naming a missing, unexpected
     or mis-shaped tensor before anything is changed."""

@@ -18,12 +18,16 @@ from common.model import (
     load_weights,
     parameter_count,
     torch_device,
-    weights_to_numpy,
 )
 
 STATE_SIZE = default_graph().state_size
 REFERENCE_PARAMETERS = 10_293_218  # the reference network at width 1, 157-entry state
 HEIGHTMAP_MAX_M = 0.04  # the reference range at max height 1
+
+
+def weights_to_numpy(model: nn.Module) -> dict[str, np.ndarray]:
+    """The model's tensors by name as numpy arrays, as a weights message carries them."""
+    return {name: t.detach().numpy().copy() for name, t in model.state_dict().items()}
 
 
 def inputs(batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
