@@ -12,6 +12,7 @@ UVFA), see ``reached``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -45,6 +46,10 @@ def check_heightmap_range(heightmap_max_m: float, max_height: int) -> None:
 def max_episode_steps(subgoal_max_steps: int, max_height: int) -> int:
     """The episode limit of PAPER.md: (m + 1) * H actions."""
     return (subgoal_max_steps + 1) * max_height
+
+
+MAX_META_ENTRIES = 8
+MAX_META_KEY_LEN = 32
 
 
 def quantize(depth_m: np.ndarray, max_m: float, dtype: type = np.uint8) -> np.ndarray:
@@ -88,6 +93,7 @@ class Episode:
     actions: np.ndarray
     subgoals: np.ndarray
     meta: dict[str, int] = field(default_factory=dict)
+    """Free-form counters (at most ``MAX_META_ENTRIES``, names of ``MAX_META_KEY_LEN``)."""
 
     FIELDS = {
         "heightmaps": (np.uint8, (HEIGHTMAP_SIZE, HEIGHTMAP_SIZE), 1),
@@ -107,7 +113,17 @@ class Episode:
         return int(self.actions.shape[0])
 
     def validate(self) -> None:
-        """Raise ValueError naming the first field whose dtype or shape is wrong."""
+        """Raise ValueError naming the first field whose dtype or shape is wrong, or a
+        ``meta`` beyond its bounds."""
+        if len(self.meta) > MAX_META_ENTRIES:
+            raise ValueError(
+                f"episode meta holds {len(self.meta)} entries, at most {MAX_META_ENTRIES}"
+            )
+        for key in self.meta:
+            if len(key) > MAX_META_KEY_LEN:
+                raise ValueError(
+                    f"episode meta key of {len(key)} characters, at most {MAX_META_KEY_LEN}"
+                )
         steps = self.num_steps
         for name, (dtype, trailing, per_obs) in self.FIELDS.items():
             arr = getattr(self, name)
@@ -138,3 +154,11 @@ class Episode:
             and not self.holding[-1]
             and not self.left_workspace[-1]
         )
+
+
+def episode_array_bytes(steps: int) -> int:
+    """Bytes the arrays of an episode of ``steps`` actions hold, decompressed."""
+    return sum(
+        np.dtype(dtype).itemsize * math.prod(trailing) * (steps + per_obs)
+        for dtype, trailing, per_obs in Episode.FIELDS.values()
+    )

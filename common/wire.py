@@ -2,11 +2,11 @@
 
 Every message is one msgpack map ``{"v": WIRE_VERSION, "kind": <str>, <field>: <value>, ...}``
 holding exactly the fields of its dataclass. Values are msgpack ints (signed 64-bit), floats,
-bools, strs of at most ``MAX_STR_LEN`` characters, maps with str keys, nested maps for
-nested records (the ``episode`` of an EpisodeMessage), and arrays as
-``{"dtype": <name>, "shape": [<int>, ...], "data": <bin>}`` where ``data`` is
-the C-order little-endian raw bytes compressed as one lz4 block without a stored size.
-The decoder derives the uncompressed size from dtype and shape and refuses it before
+bools, strs of at most ``MAX_STR_LEN`` characters, maps of at most ``MAX_MAP_ENTRIES``
+entries with such strs as keys, nested maps for nested records (the ``episode`` of an
+EpisodeMessage), and arrays as ``{"dtype": <name>, "shape": [<int>, ...], "data": <bin>}``
+where ``data`` is the C-order little-endian raw bytes compressed as one lz4 block without a
+stored size. The decoder derives the uncompressed size from dtype and shape and refuses it before
 decompressing when the message's arrays together would exceed ``max_bytes``, so a forged
 shape cannot make it allocate more than the bound. Only the dtypes in ``DTYPES`` travel;
 nothing is ever pickled.
@@ -38,7 +38,7 @@ import lz4.block
 import msgpack
 import numpy as np
 
-from common.episode import Episode
+from common.episode import Episode, episode_array_bytes
 
 if TYPE_CHECKING:
     import torch
@@ -47,7 +47,11 @@ WIRE_VERSION = 2
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 MAX_NDIM = 8
 MAX_STR_LEN = 256
-"""Longest str field a message may carry (reasons, names)."""
+"""Longest str field or map key a message may carry (reasons, names)."""
+MAX_MAP_ENTRIES = 4096
+"""Most entries a map field may hold (tensors by name, counts by goal, batch arrays)."""
+_MESSAGE_SLACK = 4096
+"""Bytes an episode message may take beyond its arrays: field names, counters, headers."""
 _INT_MIN = -(2**63)
 _INT_MAX = 2**63 - 1
 
@@ -350,6 +354,25 @@ def _join(path: str, name: str) -> str:
 # ---------------------------------------------------------------- encoding
 
 
+def _check_map_size(entries: int, path: str) -> None:
+    if entries > MAX_MAP_ENTRIES:
+        raise WireError(f"{path}: map of {entries} entries, at most {MAX_MAP_ENTRIES}")
+
+
+def _check_map_key(key: Any, path: str) -> None:
+    if not isinstance(key, str):
+        raise WireError(f"{path}: key {_short(key)} is not a str")
+    if len(key) > MAX_STR_LEN:
+        raise WireError(f"{path}: key of {len(key)} characters, at most {MAX_STR_LEN}")
+
+
+def episode_message_bytes(steps: int) -> int:
+    """The most bytes an encoded EpisodeMessage of at most ``steps`` actions takes: its
+    arrays in lz4's worst case (incompressible data) and the rest of the message."""
+    raw = episode_array_bytes(steps)
+    return raw + raw // 255 + 16 * len(Episode.FIELDS) + _MESSAGE_SLACK
+
+
 def _encode_array(value: Any, path: str) -> dict[str, Any]:
     if not isinstance(value, np.ndarray):
         raise WireError(f"{path}: expected a numpy array, got {type(value).__name__}")
@@ -400,10 +423,10 @@ def _encode_value(tp: Any, value: Any, path: str) -> Any:
     value_tp = get_args(tp)[1]
     if not isinstance(value, Mapping):
         raise WireError(f"{path}: expected a dict, got {type(value).__name__}")
+    _check_map_size(len(value), path)
     out = {}
     for key, item in value.items():
-        if not isinstance(key, str):
-            raise WireError(f"{path}: key {_short(key)} is not a str")
+        _check_map_key(key, path)
         out[key] = _encode_value(value_tp, item, f"{path}[{key!r}]")
     return out
 
@@ -517,10 +540,10 @@ def _decode_value(tp: Any, raw: Any, path: str, budget: _Budget) -> Any:
     value_tp = get_args(tp)[1]
     if not isinstance(raw, dict):
         raise WireError(f"{path}: expected a map, got {type(raw).__name__}")
+    _check_map_size(len(raw), path)
     out = {}
     for key, item in raw.items():
-        if not isinstance(key, str):
-            raise WireError(f"{path}: key {_short(key)} is not a str")
+        _check_map_key(key, path)
         out[key] = _decode_value(value_tp, item, f"{path}[{_short(key)}]", budget)
     return out
 
@@ -537,10 +560,11 @@ def _unpack(data: bytes, max_bytes: int) -> Any:
             data,
             raw=False,
             strict_map_key=True,
-            max_str_len=max_bytes,
+            # Coarse bounds, above the schema's so that the decoder names the field past them.
+            max_str_len=4 * MAX_STR_LEN,  # UTF-8 bytes of MAX_STR_LEN characters
             max_bin_len=max_bytes,
-            max_array_len=max_bytes,
-            max_map_len=max_bytes // 2,
+            max_array_len=8 * MAX_NDIM,  # arrays travel only as shapes
+            max_map_len=2 * MAX_MAP_ENTRIES,
             max_ext_len=0,
         )
     except Exception as exc:  # msgpack raises several types for hostile input

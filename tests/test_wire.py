@@ -15,11 +15,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from common.episode import Episode
+from common.episode import MAX_META_ENTRIES, Episode, max_episode_steps
 from common.wire import (
     DEFAULT_MAX_BYTES,
     DTYPES,
+    MAX_MAP_ENTRIES,
     MAX_NDIM,
+    MAX_STR_LEN,
     MESSAGE_TYPES,
     WIRE_VERSION,
     EpisodeMessage,
@@ -33,6 +35,7 @@ from common.wire import (
     WireError,
     decode,
     encode,
+    episode_message_bytes,
 )
 
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -621,3 +624,35 @@ def test_bools_and_strs_are_typed_and_bounded() -> None:
     raises(repack(body), "finished", "bool")
     with pytest.raises(WireError, match="status must be one of"):
         decode(encode(InsertReply("lost", 0, 0, 0.0)))
+
+
+def test_maps_are_bounded_in_entries_and_key_length() -> None:
+    body = unpacked(samples()[2])
+    body["goal_attempts"] = {f"g{i}": 1 for i in range(MAX_MAP_ENTRIES + 1)}
+    raises(repack(body), "goal_attempts", f"at most {MAX_MAP_ENTRIES}")
+    body["goal_attempts"] = {"k" * (MAX_STR_LEN + 1): 1}
+    raises(repack(body), "goal_attempts", f"at most {MAX_STR_LEN}")
+    too_many = dataclasses.replace(samples()[2], goal_successes={f"g{i}": 0 for i in range(5000)})
+    with pytest.raises(WireError, match="goal_successes"):
+        encode(too_many)
+
+
+def test_episode_meta_is_bounded() -> None:
+    many = {f"m{i}": i for i in range(MAX_META_ENTRIES + 1)}
+    with pytest.raises(WireError, match="meta holds 9 entries"):
+        encode(dataclasses.replace(episode_message(), episode=make_episode(2, meta=many)))
+    body = unpacked(episode_message())
+    body["episode"]["meta"] = many
+    raises(repack(body), "meta holds 9 entries")
+    body["episode"]["meta"] = {"k" * 40: 1}
+    raises(repack(body), "meta key of 40 characters")
+
+
+def test_episode_message_bytes_bounds_the_longest_episode_and_no_longer() -> None:
+    longest = max_episode_steps(4, 5)
+    limit = episode_message_bytes(longest)
+    data = encode(dataclasses.replace(episode_message(), episode=make_episode(longest)))
+    assert len(data) <= limit  # random images: lz4's worst case
+    assert decode(data, max_bytes=limit, expect=EpisodeMessage).episode.num_steps == longest
+    longer = encode(dataclasses.replace(episode_message(), episode=make_episode(longest + 1)))
+    raises(longer, "exceeds max_bytes", max_bytes=limit)
