@@ -342,6 +342,7 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
         not_a_message,
         encode(SampleRequest(1, 2)),
         bad_episode_message(rng),
+        rng.bytes(200_000),  # beyond the longest episode's bound, within max_message_bytes
         rng.bytes(1_500_000),
     ]
     for payload in episodes:
@@ -349,6 +350,8 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
         assert not ok, body
         refusal = decode(body, expect=Refusal)
         assert refusal.reason == "malformed" and refusal.detail.startswith("malformed episode")
+        if len(payload) == 200_000:  # refused by its size alone, before it queues
+            assert refusal.detail.startswith("malformed episode: 200000 bytes exceed"), refusal
     samples = [*noise, encode(episode_message(rng, 0)), encode(SampleRequest(3, 5000))]
     for payload in samples:
         ok, body = cluster.query_one(keys.sample, payload)
@@ -364,7 +367,14 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
     assert status(cluster, keys).stored_episodes == 0
     assert insert(cluster, keys, episode_message(rng, 0)).status == "stored"
 
-    plans = [*noise, b"[1]", b'{"start": ""}', b'{"start": "", "goal": 3}', b" " * 5000]
+    plans = [
+        *noise,
+        b"[1]",
+        b'{"start": ""}',
+        b'{"start": "", "goal": 3}',
+        b" " * 5000,
+        b"[" * 3000,
+    ]
     for payload in plans:
         ok, body = cluster.query_one(keys.plan, payload)
         assert ok and json.loads(body)["error"].startswith("malformed plan request")

@@ -30,6 +30,8 @@ def parse_request(payload: bytes) -> tuple[str, str]:
         request = json.loads(payload.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise MalformedQuery(f"request is not UTF-8 JSON: {e}") from None
+    except RecursionError:
+        raise MalformedQuery("request nests too deeply") from None
     if not isinstance(request, dict):
         raise MalformedQuery(f"request must be a JSON object, got {type(request).__name__}")
     missing = sorted(REQUEST_KEYS - set(request))

@@ -45,6 +45,7 @@ from common.wire import (
     WireError,
     decode,
     encode,
+    episode_message_bytes,
 )
 from services.replay.core import Refused, ReplayCore
 
@@ -52,6 +53,8 @@ MAX_SAMPLE_BATCH = 1024
 """Largest batch a SampleRequest may ask for."""
 QUEUE_SIZE = 256
 """Queries waiting per queue before new ones are answered "busy"."""
+SAMPLE_REQUEST_BYTES = 4096
+"""Largest sample request accepted (an encoded SampleRequest takes under 100 bytes)."""
 RESTORE_CHUNK = 32
 """Episodes restored per hold of the store lock."""
 MAINTAIN_EVERY_S = 2.0
@@ -65,8 +68,14 @@ class ReplayService:
     def __init__(self, cfg: Config, run: RunDir, graph: GoalGraph, metrics: ReplayMetrics) -> None:
         self.cfg, self.run_dir, self.metrics = cfg, run, metrics
         self.keys = Keys(run.name)
-        self.max_bytes = cfg.cluster.max_message_bytes
         self.core = ReplayCore(cfg, graph, run.replay)
+        self.payload_bytes = {
+            "episodes": min(
+                cfg.cluster.max_message_bytes, episode_message_bytes(self.core.longest)
+            ),
+            "sample": SAMPLE_REQUEST_BYTES,
+        }
+        """Largest payload each queue takes: larger ones are refused before they queue."""
         if self.core.totals_note:
             print(f"gspl replay: {self.core.totals_note}", file=sys.stderr, flush=True)
         self._stop = threading.Event()
@@ -156,14 +165,15 @@ class ReplayService:
         """Declare the queryables and the liveliness token; start the worker threads."""
         self._spawn(self._restore, "replay-restore")
         self._spawn(self._maintain, "replay-maintain")
-        for name, key, handler in (
-            ("episodes", self.keys.episodes, self._handle_insert),
-            ("sample", self.keys.sample, self._handle_sample),
+        for name, what, key, handler in (
+            ("episodes", "episode", self.keys.episodes, self._handle_insert),
+            ("sample", "sample request", self.keys.sample, self._handle_sample),
         ):
             q: queue.Queue[zenoh.Query | None] = queue.Queue(QUEUE_SIZE)
             self._queues[name] = q
             self._spawn(lambda q=q, h=handler: self._work(q, h), f"replay-{name}")
-            self._declared.append(session.declare_queryable(key, self._enqueuer(q, key)))
+            enqueue = self._enqueuer(q, key, what, self.payload_bytes[name])
+            self._declared.append(session.declare_queryable(key, enqueue))
         self._declared.append(session.declare_queryable(self.keys.replay_status, self._on_status))
         self._declared.append(session.liveliness().declare_token(self.keys.alive("replay", 0)))
 
@@ -172,8 +182,17 @@ class ReplayService:
         thread.start()
         self._threads.append(thread)
 
-    def _enqueuer(self, q: queue.Queue[zenoh.Query | None], key: str) -> Callable:
+    def _enqueuer(
+        self, q: queue.Queue[zenoh.Query | None], key: str, what: str, max_bytes: int
+    ) -> Callable:
         def on_query(query: zenoh.Query) -> None:
+            size = 0 if query.payload is None else len(query.payload)
+            if size > max_bytes:  # refused before it queues: the queue holds no large payload
+                self.metrics.malformed.inc()
+                with query:
+                    detail = f"malformed {what}: {size} bytes exceed {max_bytes}"
+                    query.reply_err(encode(Refusal.of("malformed", detail)))
+                return
             try:
                 q.put_nowait(query)
             except queue.Full:
@@ -204,7 +223,8 @@ class ReplayService:
 
     def _handle_insert(self, query: zenoh.Query) -> None:
         try:
-            message = decode(self._payload(query), self.max_bytes, expect=EpisodeMessage)
+            limit = self.payload_bytes["episodes"]
+            message = decode(self._payload(query), limit, expect=EpisodeMessage)
             reply = self.insert(message)
         except (WireError, ValueError) as e:
             self.metrics.malformed.inc()
@@ -214,7 +234,8 @@ class ReplayService:
 
     def _handle_sample(self, query: zenoh.Query) -> None:
         try:
-            request = decode(self._payload(query), self.max_bytes, expect=SampleRequest)
+            limit = self.payload_bytes["sample"]
+            request = decode(self._payload(query), limit, expect=SampleRequest)
             batch = self.sample(request)
         except WireError as e:
             self.metrics.malformed.inc()
