@@ -126,6 +126,21 @@ def credentials_from_env(environ: Mapping[str, str] | None = None) -> Credential
     return read_credentials(path) if path else None
 
 
+RX_SLACK_BYTES = 64 * 1024
+"""Room a Zenoh message needs beyond its payload (key expression, headers)."""
+
+
+def bound_messages(conf: zenoh.Config, max_message_bytes: int) -> None:
+    """Make Zenoh drop any message larger than ``max_message_bytes`` (plus its headers) as
+    it arrives, before it is reassembled in memory. Shared memory is turned off for that:
+    a local peer's shared-memory buffer would bypass the bound, and every gspl message is
+    small enough for loopback TCP."""
+    conf.insert_json5(
+        "transport/link/rx/max_message_size", json.dumps(max_message_bytes + RX_SLACK_BYTES)
+    )
+    conf.insert_json5("transport/shared_memory/enabled", "false")
+
+
 def zenoh_config(
     cluster: ClusterConfig,
     roles: set[str] | frozenset[str],
@@ -135,6 +150,7 @@ def zenoh_config(
     router (they need ``cluster.zenoh_router``: peers on loopback do not authenticate)."""
     conf = zenoh.Config()
     conf.insert_json5("scouting/multicast/enabled", "false")
+    bound_messages(conf, cluster.max_message_bytes)
     if credentials is not None and not cluster.zenoh_router:
         raise CredentialsError(
             f"{CREDENTIALS_ENV} is set but cluster.zenoh_router is not: credentials log in "

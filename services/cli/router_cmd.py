@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 
+from common.config import ClusterConfig
 from services.cli.services_cmd import RunOption
 from services.cli.signals import stop_on_signals
 
@@ -29,6 +30,14 @@ def router(
     insecure: Annotated[
         bool, typer.Option("--insecure", help="Serve without --users: anyone may join.")
     ] = False,
+    max_message_bytes: Annotated[
+        int,
+        typer.Option(
+            "--max-message-bytes",
+            min=1,
+            help="Largest message let in: the run's cluster.max_message_bytes.",
+        ),
+    ] = ClusterConfig.max_message_bytes,
 ) -> None:
     """Serve as the run's Zenoh router until SIGINT/SIGTERM.
 
@@ -47,7 +56,8 @@ def router(
             flush=True,
         )
         raise typer.Exit(2)
-    settings = RouterSettings(run, tuple(listen or ["tcp/0.0.0.0:7447"]), users, tls_cert, tls_key)
+    endpoints = tuple(listen or ["tcp/0.0.0.0:7447"])
+    settings = RouterSettings(run, endpoints, users, tls_cert, tls_key, max_message_bytes)
     if users is not None and tls_cert is None:
         print(
             "gspl router: warning: no TLS, passwords and data cross the network in clear",

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import zenoh
 
+from common.bus import bound_messages
+from common.config import ClusterConfig
 from services.router.acl import ROLE_USERS, access_control
 
 
@@ -27,6 +29,8 @@ class RouterSettings:
     users_file: Path | None = None
     tls_certificate: Path | None = None
     tls_private_key: Path | None = None
+    max_message_bytes: int = ClusterConfig.max_message_bytes
+    """Largest message the router takes in (the run's ``cluster.max_message_bytes``)."""
 
 
 def check_users_file(path: Path) -> list[str]:
@@ -67,6 +71,7 @@ def router_config(settings: RouterSettings) -> zenoh.Config:
     conf.insert_json5("mode", json.dumps("router"))
     conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    bound_messages(conf, settings.max_message_bytes)
     if tls_given:
         for path in (settings.tls_certificate, settings.tls_private_key):
             if not Path(path).is_file():  # type: ignore[arg-type]
