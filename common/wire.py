@@ -373,6 +373,16 @@ def episode_message_bytes(steps: int) -> int:
     return raw + raw // 255 + 16 * len(Episode.FIELDS) + _MESSAGE_SLACK
 
 
+def weights_message_bytes(shapes: Mapping[str, tuple[int, ...]]) -> int:
+    """The most bytes an encoded WeightsMessage of tensors of these names and shapes takes:
+    float32 arrays in lz4's worst case, their names and headers, and the counters."""
+    total = _MESSAGE_SLACK
+    for shape in shapes.values():
+        raw = 4 * math.prod(shape)
+        total += raw + raw // 255 + 16 + 4 * MAX_STR_LEN
+    return total
+
+
 def _encode_array(value: Any, path: str) -> dict[str, Any]:
     if not isinstance(value, np.ndarray):
         raise WireError(f"{path}: expected a numpy array, got {type(value).__name__}")

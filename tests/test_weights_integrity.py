@@ -30,7 +30,7 @@ from common.run_secret import (
     load_secret,
     secret_path,
 )
-from common.wire import WeightsMessage, decode, encode
+from common.wire import WeightsMessage, decode, encode, weights_message_bytes
 from services.actor.service import ActorService
 from services.actor.weights_inbox import WeightsInbox
 from services.cli.main import app
@@ -190,6 +190,30 @@ def test_forged_unsigned_nan_stale_and_misshaped_weights_are_rejected_by_reason(
     assert inbox.take() is None and inbox.newest_version == 3
     assert not actor._apply(inbox, loop) and [m.version for m in loop.loaded] == [3]
     assert all(np.isfinite(arr).all() for arr in loop.loaded[0].tensors.values())
+
+
+def _random_weights(net: QNetwork, version: int) -> WeightsMessage:
+    """The network's tensors with random float32 values: what lz4 cannot compress."""
+    rng = np.random.default_rng(version)
+    tensors = {
+        name: rng.standard_normal(tuple(t.shape)).astype(np.float32)
+        for name, t in net.state_dict().items()
+    }
+    return WeightsMessage(version=version, updates=0, tensors=tensors)
+
+
+def test_the_weights_bound_takes_the_network_and_refuses_a_wider_one_unread() -> None:
+    limit = weights_message_bytes(SHAPES)
+    assert len(encode(_random_weights(NET, 1))) <= limit
+    other = QNetwork(GRAPH.state_size, CFG.model.width * 2, CFG.model.heightmap_max_m)
+    wide = KEY.sign(encode(_random_weights(other, 2)))
+    assert len(wide) > limit
+    reasons: list[str] = []
+    inbox = WeightsInbox(SHAPES, limit, KEY, lambda reason, detail: reasons.append(detail))
+    assert not inbox.offer(wide) and reasons == [
+        f"weights payload of {len(wide)} bytes exceeds {limit}"
+    ]
+    assert inbox.offer(KEY.sign(encode(_random_weights(NET, 3))))
 
 
 def test_a_genuine_message_is_applied_and_lag_counts_only_accepted_versions() -> None:

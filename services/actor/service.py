@@ -33,7 +33,14 @@ from common.bus import Keys, open_session
 from common.config import Config
 from common.metrics import ActorMetrics, start_metrics_server
 from common.run_secret import RunKey
-from common.wire import RunStatus, StatsMessage, WireError, decode, encode
+from common.wire import (
+    RunStatus,
+    StatsMessage,
+    WireError,
+    decode,
+    encode,
+    weights_message_bytes,
+)
 from services.actor.actor_loop import ActorLoop, Finished
 from services.actor.outbox import (
     InsertResult,
@@ -99,7 +106,8 @@ class ActorService:
         keys, cluster = self.keys, self.cfg.cluster
         token = session.liveliness().declare_token(keys.alive("actor", self.actor_id))
         shapes = {name: tuple(t.shape) for name, t in loop.model.state_dict().items()}
-        inbox = WeightsInbox(shapes, cluster.max_message_bytes, self.key, self._rejected)
+        max_bytes = min(cluster.max_message_bytes, weights_message_bytes(shapes))
+        inbox = WeightsInbox(shapes, max_bytes, self.key, self._rejected)
         subscriber = session.declare_subscriber(
             keys.weights, lambda sample: inbox.offer(sample.payload.to_bytes())
         )
