@@ -22,6 +22,7 @@ from common.run_dir import RunDir
 from common.run_secret import (
     SECRET_BYTES,
     SECRET_ENV,
+    SIGNATURE_OVERHEAD,
     RunKey,
     SecretError,
     Unauthenticated,
@@ -274,6 +275,29 @@ def test_the_learner_signs_its_weights_and_resumes_its_version_sequence(tmp_path
     assert not inbox.offer(impostor._latest) and loop.version == 3
     with pytest.raises(ValueError, match="not 'integrity'"):
         _learner(tmp_path, RunKey("elsewhere", KEY.secret))
+
+
+def test_a_learner_whose_weights_may_not_fit_a_message_stops_before_any_work(
+    tmp_path: Path,
+) -> None:
+    need = weights_message_bytes(SHAPES) + SIGNATURE_OVERHEAD
+    metrics = LearnerMetrics(CollectorRegistry())
+    tight = load_config(
+        "smoke", overrides=[f"run.name={RUN}", f"cluster.max_message_bytes={need - 1}"]
+    )
+    with pytest.raises(ValueError, match=f"up to {need} bytes.*max_message_bytes={need - 1}"):
+        LearnerService(tight, RunDir(RUN, tmp_path), GRAPH, metrics, torch.device("cpu"), key=KEY)
+    exact = load_config("smoke", overrides=[f"run.name={RUN}", f"cluster.max_message_bytes={need}"])
+    learner = LearnerService(
+        exact,
+        RunDir(RUN, tmp_path),
+        GRAPH,
+        LearnerMetrics(CollectorRegistry()),
+        torch.device("cpu"),
+        key=KEY,
+    )
+    learner.publish()
+    assert len(learner._latest) <= need
 
 
 # -- the commands -------------------------------------------------------------------------------

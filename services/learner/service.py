@@ -50,7 +50,7 @@ from common.goal_graph import GoalGraph
 from common.metrics import LearnerMetrics
 from common.network import build_network
 from common.run_dir import RunDir
-from common.run_secret import RunKey
+from common.run_secret import SIGNATURE_OVERHEAD, RunKey
 from common.wire import (
     Refusal,
     RunStatus,
@@ -60,6 +60,7 @@ from common.wire import (
     WireError,
     decode,
     encode,
+    weights_message_bytes,
 )
 from services.learner.checkpoint import check_same_model, load_checkpoint, save_checkpoint
 from services.learner.ddqn import DDQNLearner
@@ -81,6 +82,19 @@ RATE_WINDOW_S = 2.0
 REFUSALS = frozenset({"not_ready", "rate_limited", "busy", "finished"})
 """Refusals after which a fetcher asks again later (any other counts as an error)."""
 MAX_REFUSAL_BYTES = 4096
+
+
+def check_weights_fit(network: torch.nn.Module, max_message_bytes: int) -> None:
+    """Raise ValueError if the network's signed weights may not fit in one message: Zenoh
+    would drop every broadcast, and actors would never act with a learned policy."""
+    shapes = {name: tuple(t.shape) for name, t in network.state_dict().items()}
+    needed = weights_message_bytes(shapes) + SIGNATURE_OVERHEAD
+    if needed > max_message_bytes:
+        raise ValueError(
+            f"the network's signed weights take up to {needed} bytes, above "
+            f"cluster.max_message_bytes={max_message_bytes}: raise it (and give a router "
+            "the same --max-message-bytes)"
+        )
 
 
 class LearnerService:
@@ -105,6 +119,7 @@ class LearnerService:
         self.state_size = graph.state_size
         torch.manual_seed(cfg.run.seed)
         network = build_network(graph, cfg)
+        check_weights_fit(network, cfg.cluster.max_message_bytes)
         self.meta_actions = network.meta_actions
         resuming = run.latest_checkpoint.exists()
         init = None
