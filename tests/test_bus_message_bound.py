@@ -9,9 +9,9 @@ from collections.abc import Callable
 
 import zenoh
 
-from common.bus import zenoh_config
+from common.bus import RX_SLACK_BYTES, zenoh_config
 from common.config import ClusterConfig
-from services.router.service import RouterSettings, open_router
+from services.router.service import RouterSettings, open_router, router_config
 from tests.cluster_testing import free_port
 
 LIMIT = 200_000
@@ -48,14 +48,31 @@ def sizes_received(receiver: zenoh.Session, sender: zenoh.Session) -> tuple[list
     sub = receiver.declare_subscriber("bound/put", lambda s: puts.append(len(s.payload)))
     queryable = receiver.declare_queryable("bound/ask", on_query)
     publisher = sender.declare_publisher("bound/put")
-    assert wait_for(lambda: (publisher.put(b"p"), bool(puts))[1]), "the peers never met"
+    assert wait_for(lambda: (publisher.put(b"p"), bool(puts))[1]), "the subscriber never met"
+
+    def answered() -> bool:
+        return any(r.ok is not None for r in sender.get("bound/ask", payload=b"q", timeout=1.0))
+
+    assert wait_for(answered), "the queryable never met"
     for size in (SMALL, LARGE, LAST):
         publisher.put(b"x" * size)
         list(sender.get("bound/ask", payload=b"y" * size, timeout=3.0))
     assert wait_for(lambda: LAST in puts and LAST in queries), (puts, queries)
     sub.undeclare()
     queryable.undeclare()
-    return [n for n in puts if n > 1], queries  # less the one-byte probes
+    return [n for n in puts if n > 1], [n for n in queries if n > 1]  # less the probes
+
+
+def test_every_gspl_session_and_the_router_bound_messages_without_shared_memory() -> None:
+    router = router_config(RouterSettings("bound", ("tcp/127.0.0.1:0",), max_message_bytes=LIMIT))
+    peer = zenoh_config(ClusterConfig(max_message_bytes=LIMIT), {"actor"})
+    client = zenoh_config(ClusterConfig(zenoh_router="tcp/127.0.0.1:1"), {"learner"})
+    for conf, bound in ((router, LIMIT), (peer, LIMIT), (client, ClusterConfig.max_message_bytes)):
+        assert conf.get_json("transport/shared_memory/enabled") == "false"
+        assert (
+            json.loads(conf.get_json("transport/link/rx/max_message_size"))
+            == bound + RX_SLACK_BYTES
+        )
 
 
 def test_a_peer_drops_what_exceeds_its_bound() -> None:

@@ -35,6 +35,7 @@ from common.wire import (
     SampleBatch,
     SampleRequest,
     WeightsMessage,
+    WireError,
     decode,
     encode,
 )
@@ -343,7 +344,6 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
         encode(SampleRequest(1, 2)),
         bad_episode_message(rng),
         rng.bytes(200_000),  # beyond the longest episode's bound, within max_message_bytes
-        rng.bytes(1_500_000),
     ]
     for payload in episodes:
         ok, body = cluster.query_one(keys.episodes, payload)
@@ -352,6 +352,12 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
         assert refusal.reason == "malformed" and refusal.detail.startswith("malformed episode")
         if len(payload) == 200_000:  # refused by its size alone, before it queues
             assert refusal.detail.startswith("malformed episode: 200000 bytes exceed"), refusal
+    # Beyond max_message_bytes Zenoh drops a query as it arrives: replay never sees it.
+    dropped = cluster.query(keys.episodes, rng.bytes(1_500_000), timeout=2.0)
+    assert all(not ok for ok, _ in dropped), dropped
+    for _, body in dropped:
+        with pytest.raises(WireError):
+            decode(body, expect=Refusal)
     samples = [*noise, encode(episode_message(rng, 0)), encode(SampleRequest(3, 5000))]
     for payload in samples:
         ok, body = cluster.query_one(keys.sample, payload)
