@@ -49,7 +49,9 @@ def max_episode_steps(subgoal_max_steps: int, max_height: int) -> int:
 
 
 MAX_META_ENTRIES = 8
+"""Most counters an episode's ``meta`` may hold (replay keeps every stored episode's)."""
 MAX_META_KEY_LEN = 32
+"""Longest name of a ``meta`` counter."""
 
 
 def quantize(depth_m: np.ndarray, max_m: float, dtype: type = np.uint8) -> np.ndarray:

@@ -51,7 +51,7 @@ MAX_STR_LEN = 256
 MAX_MAP_ENTRIES = 4096
 """Most entries a map field may hold (tensors by name, counts by goal, batch arrays)."""
 _MESSAGE_SLACK = 4096
-"""Bytes an episode message may take beyond its arrays: field names, counters, headers."""
+"""Bytes a message may take beyond its arrays and their names: field names, counters."""
 _INT_MIN = -(2**63)
 _INT_MAX = 2**63 - 1
 
