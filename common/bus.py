@@ -16,6 +16,7 @@ All keys live under ``gspl/<run>/``. Sessions must be opened after any fork.
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import os
 from collections.abc import Mapping
@@ -124,6 +125,26 @@ def credentials_from_env(environ: Mapping[str, str] | None = None) -> Credential
     """The credentials of the file ``GSPL_ZENOH_CREDENTIALS_FILE`` names, or None if unset."""
     path = (os.environ if environ is None else environ).get(CREDENTIALS_ENV, "")
     return read_credentials(path) if path else None
+
+
+def network_exposure(cluster: ClusterConfig, roles: set[str] | frozenset[str]) -> str:
+    """A warning when these roles listen in peer mode beyond loopback, where nothing but
+    the weights is authenticated; empty otherwise."""
+    if cluster.zenoh_router or not roles & SEED_ROLES:
+        return ""
+    address = cluster.zenoh_listen.partition("/")[2]
+    host = address.rpartition(":")[0].strip("[]") if ":" in address else address
+    try:
+        loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it may resolve to any interface
+        loopback = False
+    if loopback:
+        return ""
+    return (
+        f"peer mode listens on {cluster.zenoh_listen}: any host that reaches it can insert "
+        "episodes, answer queries and read the weights; use a router with --users "
+        "(README, Threat model)"
+    )
 
 
 RX_SLACK_BYTES = 64 * 1024

@@ -11,7 +11,14 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common.bus import Credentials, CredentialsError, Keys, read_credentials, zenoh_config
+from common.bus import (
+    Credentials,
+    CredentialsError,
+    Keys,
+    network_exposure,
+    read_credentials,
+    zenoh_config,
+)
 from common.config import ClusterConfig
 from services.router.acl import ROLE_USERS, access_control
 from services.router.service import RouterSettings, check_users_file, open_router
@@ -194,3 +201,25 @@ def test_tls_router_is_checked_against_the_run_ca(tmp_path):
             client(endpoint, "actor", password, ca=str(secrets / "router.pem"))
     finally:
         session.close()
+
+
+@pytest.mark.parametrize(
+    ("listen", "exposed"),
+    [
+        ("tcp/127.0.0.1:7447", False),
+        ("tcp/127.5.0.1:7447", False),
+        ("tcp/[::1]:7447", False),
+        ("tcp/localhost:7447", False),
+        ("tcp/0.0.0.0:7447", True),
+        ("tcp/[::]:7447", True),
+        ("tcp/10.0.0.2:7447", True),
+        ("tcp/trainhost:7447", True),
+    ],
+)
+def test_peer_mode_beyond_loopback_is_warned_of(listen: str, exposed: bool) -> None:
+    peer = ClusterConfig(zenoh_listen=listen)
+    warning = network_exposure(peer, {"replay", "learner"})
+    assert bool(warning) is exposed and (not exposed or listen in warning)
+    assert network_exposure(peer, {"actor"}) == ""  # actors listen on loopback only
+    routed = ClusterConfig(zenoh_listen=listen, zenoh_router="tcp/10.0.0.1:7447")
+    assert network_exposure(routed, {"replay"}) == ""

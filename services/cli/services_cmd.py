@@ -83,7 +83,7 @@ def serve_roles(
     import zenoh
     from prometheus_client import CollectorRegistry
 
-    from common.bus import open_session
+    from common.bus import network_exposure, open_session
     from common.config import dump_toml
     from common.metrics import LearnerMetrics, PlannerMetrics, ReplayMetrics, start_metrics_server
     from common.model import torch_device
@@ -143,6 +143,8 @@ def serve_roles(
             f"gspl {command} ready: role={','.join(roles)} pid={os.getpid()} "
             f"metrics={url} zenoh={endpoint}"
         )
+        if warning := network_exposure(cfg.cluster, set(roles)):
+            _log(f"gspl {command}: warning: {warning}")
         if learner is not None and learner.run(stop):
             _log(f"gspl {command} finished: the run's summary is in {run_dir.finished}")
         elif learner is None:
