@@ -80,3 +80,13 @@ def test_a_refused_command_leaves_nothing_on_disk(flags, tmp_path):
         assert result.exit_code == 2, result.output
         assert "config error" in result.stderr
         assert not root.exists()
+
+
+def test_up_refuses_a_run_whose_weights_may_not_fit_a_message_before_any_work(tmp_path):
+    root = tmp_path / "runs"
+    argv = ["up", "--run", "n", "--root", str(root), "--preset", "smoke", "--no-tui"]
+    result = RUNNER.invoke(app, [*argv, "--set", "cluster.max_message_bytes=100000"])
+    assert result.exit_code == 2, result.output
+    assert "signed weights take up to" in result.stderr
+    assert "cluster.max_message_bytes=100000" in result.stderr
+    assert not root.exists()  # no run folder, no secret, no process

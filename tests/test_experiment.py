@@ -450,3 +450,22 @@ def test_a_cluster_cell_runs_through_gspl_up_and_is_then_skipped(tmp_path):
     assert again.returncode == 0, again.stderr[-3000:]
     assert "ours-h1-s0: finished earlier, skipped" in again.stderr
     assert "started" not in again.stderr
+
+
+def test_a_cluster_cell_whose_weights_may_not_fit_a_message_is_refused_before_it_starts(
+    tmp_path,
+):
+    text = (EXPERIMENTS / "smoke.toml").read_text()
+    text = text.replace('runner = "local"', 'runner = "cluster"\nactors = 1')
+    text = text.replace('["ours", "uvfa"]', '["ours"]').replace(
+        "overrides = [", 'overrides = [\n  "cluster.max_message_bytes=100000",'
+    )
+    path = _write(tmp_path, text)
+    rates = tmp_path / "rates.json"
+    _rates(load_experiment(path), ups=5.0, eps=50.0).save(rates)
+    root = tmp_path / "runs"
+    args = ["experiment", str(path), "--root", str(root), "--rates", str(rates), "--no-tui"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert "cell 'ours-h1-s0'" in result.stderr and "signed weights take up to" in result.stderr
+    assert not (root / "smoke" / "ours-h1-s0" / "logs").exists()  # no process was started

@@ -123,6 +123,7 @@ def up(
     if init_from is not None:
         sets.append(f"run.init_from={init_from.resolve()}")
     cfg = resolve_config(preset, config_file, sets, distributed=True)
+    _check_weights_fit(cfg)
     count = cfg.cluster.actors if actors is None else actors
     sets.append(f"cluster.actors={max(count, 1)}")
     try:
@@ -175,6 +176,17 @@ def up(
         summary = json.loads(run_dir.finished.read_text(encoding="utf-8"))
         _say(json.dumps(summary), sys.stdout)
     log("stopped")
+
+
+def _check_weights_fit(cfg: Config) -> None:
+    """Refuse (exit 2), before any process is started, a run whose learner would refuse to
+    start because its weights might not fit ``cluster.max_message_bytes``."""
+    from services.learner.service import check_run_weights_fit
+
+    try:
+        check_run_weights_fit(cfg)
+    except ValueError as exc:
+        raise _fail(str(exc)) from None
 
 
 def _check_init_from(cfg: Config) -> None:

@@ -29,6 +29,7 @@ from services.cluster.supervisor import Supervisor
 from services.cluster.up import run_cluster
 from services.experiment.grid import Cell, Experiment, ExperimentError
 from services.experiment.progress import GridProgress, MetricsTail
+from services.learner.service import check_run_weights_fit
 from services.local.trainer import LocalTrainer
 
 RESUMABLE_CHANGES = frozenset(
@@ -201,6 +202,10 @@ def _run_cluster(
 ) -> dict[str, Any]:
     """The cell as ``gspl up --run <cell> --root <folder>`` would run it, until finished."""
     cfg = cell.cfg
+    try:
+        check_run_weights_fit(cfg)
+    except ValueError as exc:
+        raise ExperimentError(f"cell {cell.name!r}: {exc}") from None
     run_dir = RunDir(cell.name, folder)
     spec = LaunchSpec(run=cell.name, preset=preset, overrides=cell.overrides, root=folder.resolve())
     sup = Supervisor(

@@ -50,6 +50,7 @@ from common.goal_graph import GoalGraph
 from common.metrics import LearnerMetrics
 from common.network import build_network
 from common.run_dir import RunDir
+from common.run_graph import run_graph
 from common.run_secret import SIGNATURE_OVERHEAD, RunKey
 from common.wire import (
     Refusal,
@@ -95,6 +96,13 @@ def check_weights_fit(network: torch.nn.Module, max_message_bytes: int) -> None:
             f"cluster.max_message_bytes={max_message_bytes}: raise it (and give a router "
             "the same --max-message-bytes)"
         )
+
+
+def check_run_weights_fit(cfg: Config) -> None:
+    """``check_weights_fit`` for the network a run's learner builds, before anything starts
+    (``gspl up``, an experiment's cluster cell): a learner that refuses to start would only be
+    restarted."""
+    check_weights_fit(build_network(run_graph(cfg), cfg), cfg.cluster.max_message_bytes)
 
 
 class LearnerService:
