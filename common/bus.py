@@ -25,7 +25,7 @@ from pathlib import Path
 
 import zenoh
 
-from common.config import ClusterConfig
+from common.config import ClusterConfig, endpoint_host
 
 SEED_ROLES = frozenset({"replay"})
 """Roles that listen on the seed endpoint in peer mode."""
@@ -132,13 +132,12 @@ def network_exposure(cluster: ClusterConfig, roles: set[str] | frozenset[str]) -
     the weights is authenticated; empty otherwise."""
     if cluster.zenoh_router or not roles & SEED_ROLES:
         return ""
-    address = cluster.zenoh_listen.partition("/")[2]
-    host = address.rpartition(":")[0].strip("[]") if ":" in address else address
+    host = endpoint_host(cluster.zenoh_listen)
     try:
         loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
     except ValueError:  # a host name: it may resolve to any interface
         loopback = False
-    if loopback:
+    if loopback or not host:  # no host: a local socket, not a network address
         return ""
     return (
         f"peer mode listens on {cluster.zenoh_listen}: any host that reaches it can insert "

@@ -518,7 +518,7 @@ def checked_eval_policy(policy: str, what: str = "eval.policy") -> str:
 _PROBABILITY = _between(0, 1)
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 _ENDPOINT = re.compile(r"(?P<proto>[a-z][a-z0-9-]*)/(?P<address>[^#?]+)(?:[#?].*)?")
-_HOST_PORT = re.compile(r"(?:\[[0-9A-Fa-f:.]+\]|[^:/\[\]]+):(?P<port>[0-9]+)")
+_HOST_PORT = re.compile(r"(?:\[(?P<ipv6>[0-9A-Fa-f:.]+)\]|(?P<host>[^:/\[\]]+)):(?P<port>[0-9]+)")
 _PORTED_PROTOCOLS = {"tcp", "udp", "tls", "quic", "ws"}
 
 
@@ -534,6 +534,14 @@ def _objects(v: str) -> str | None:
     except ValueError as exc:
         return str(exc)
     return None
+
+
+def endpoint_host(endpoint: str) -> str:
+    """The host of a ``proto/<host>:<port>`` Zenoh endpoint (an IPv6 one without its
+    brackets), or "" for an endpoint without one (``unixsock-stream/...``)."""
+    m = _ENDPOINT.fullmatch(endpoint)
+    hp = _HOST_PORT.fullmatch(m["address"]) if m is not None else None
+    return "" if hp is None else hp["ipv6"] or hp["host"]
 
 
 def _endpoint(v: str) -> str | None:

@@ -214,6 +214,8 @@ def test_tls_router_is_checked_against_the_run_ca(tmp_path):
         ("tcp/[::]:7447", True),
         ("tcp/10.0.0.2:7447", True),
         ("tcp/trainhost:7447", True),
+        ("tcp/0.0.0.0:7447#iface=eth0", True),
+        ("unixsock-stream/tmp/gspl.sock", False),
     ],
 )
 def test_peer_mode_beyond_loopback_is_warned_of(listen: str, exposed: bool) -> None:
