@@ -4,15 +4,13 @@ and at the router, even from a peer whose own configuration would use shared mem
 from __future__ import annotations
 
 import json
-import time
-from collections.abc import Callable
 
 import zenoh
 
 from common.bus import RX_SLACK_BYTES, zenoh_config
 from common.config import ClusterConfig
 from services.router.service import RouterSettings, open_router, router_config
-from tests.cluster_testing import free_port
+from tests.cluster_testing import free_port, wait_for
 
 LIMIT = 200_000
 SMALL, LARGE, LAST = 100_000, 1_000_000, 150_000
@@ -25,13 +23,6 @@ def hostile_peer(connect: str) -> zenoh.Session:
     conf.insert_json5("mode", json.dumps("peer"))
     conf.insert_json5("connect/endpoints", json.dumps([connect]))
     return zenoh.open(conf)
-
-
-def wait_for(predicate: Callable[[], bool], timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and not predicate():
-        time.sleep(0.05)
-    return predicate()
 
 
 def sizes_received(receiver: zenoh.Session, sender: zenoh.Session) -> tuple[list, list]:
@@ -48,16 +39,20 @@ def sizes_received(receiver: zenoh.Session, sender: zenoh.Session) -> tuple[list
     sub = receiver.declare_subscriber("bound/put", lambda s: puts.append(len(s.payload)))
     queryable = receiver.declare_queryable("bound/ask", on_query)
     publisher = sender.declare_publisher("bound/put")
-    assert wait_for(lambda: (publisher.put(b"p"), bool(puts))[1]), "the subscriber never met"
+    wait_for("the subscriber", lambda: (publisher.put(b"p"), bool(puts))[1], 10.0)
 
     def answered() -> bool:
         return any(r.ok is not None for r in sender.get("bound/ask", payload=b"q", timeout=1.0))
 
-    assert wait_for(answered), "the queryable never met"
+    wait_for("the queryable", answered, 10.0)
     for size in (SMALL, LARGE, LAST):
         publisher.put(b"x" * size)
         list(sender.get("bound/ask", payload=b"y" * size, timeout=3.0))
-    assert wait_for(lambda: LAST in puts and LAST in queries), (puts, queries)
+    wait_for(
+        "the last payload",
+        lambda: LAST in puts and LAST in queries,
+        10.0,
+    )
     sub.undeclare()
     queryable.undeclare()
     return [n for n in puts if n > 1], [n for n in queries if n > 1]  # less the probes
