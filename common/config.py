@@ -18,7 +18,7 @@ from typing import Any, get_type_hints
 from common.episode import check_heightmap_range, reference_heightmap_max_m
 from common.goal_graph import novel_graph, parse_objects
 from common.goal_sets import parse_goal_set
-from common.precision import PRECISIONS
+from common.precision import PRECISION_CHOICES
 
 INITIALISATIONS = ("xavier", "torch")
 """``model.init`` choices, as ``common.model`` implements them."""
@@ -54,10 +54,11 @@ class RunConfig:
     max_height: int = 5  # Λ_h: end goals of max height h, 1..5
     env_steps: int = 250_000  # total environment steps; 0 = derived: 50_000 * max_height
     device: str = "auto"  # auto | cpu | cuda
-    torch_threads: int = 0  # 0 = torch default
+    torch_threads: int = 0  # 0 = auto: divided among a cluster's processes (common.thread_plan)
     objects: str = ""  # novel objects of the goal graph: "" = the paper's | t | y | t,y
     goal_set: str = ""  # training and evaluation end goals: "" = Λ_h | a goal set (transfer)
     init_from: str = ""  # a checkpoint whose online weights a fresh run starts from
+    stop_at_success: float = 0.0  # end at the first greedy evaluation at or above it; 0 = off
 
 
 @dataclass
@@ -105,7 +106,7 @@ class LearnerConfig:
     target_update_period: int = 1000  # optimizer steps between hard target copies
     updates_per_env_step: float = 0.4
     grad_clamp: float = 1.0  # element-wise gradient clamp
-    precision: str = "fp32"  # fp32 | bf16 (autocast forward passes; weights and Adam stay fp32)
+    precision: str = "auto"  # auto (the faster, measured) | fp32 | bf16 (autocast forward passes)
     learning_starts: int = 320  # env steps before the first update
     publish_every_updates: int = 50  # updates between the weights actors act with
     checkpoint_every_s: float = 300.0
@@ -567,6 +568,7 @@ _RULES: dict[str, Rule] = {
     "run.objects": _objects,
     "run.goal_set": lambda v: None,  # checked against the graph in `validate`
     "run.init_from": lambda v: None,  # read when a fresh run starts
+    "run.stop_at_success": _PROBABILITY,
     "env.sim_hz": _positive,
     "env.settle_steps": _positive,
     "env.max_settle_steps": _positive,
@@ -590,7 +592,7 @@ _RULES: dict[str, Rule] = {
     "learner.target_update_period": _positive,
     "learner.updates_per_env_step": _positive,
     "learner.grad_clamp": _positive,
-    "learner.precision": _one_of(*PRECISIONS),
+    "learner.precision": _one_of(*PRECISION_CHOICES),
     "learner.learning_starts": _at_least(0),
     "learner.publish_every_updates": _positive,
     "learner.checkpoint_every_s": _positive,

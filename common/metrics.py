@@ -156,6 +156,19 @@ class LearnerMetrics:
         self.epsilon = Gauge(
             "gspl_learner_epsilon", "Exploration rate at the run's env steps", registry=r
         )
+        self.precision = Gauge(
+            "gspl_learner_precision",
+            "1 for the precision the learner runs at, and how it was chosen",
+            ["precision", "source"],
+            registry=r,
+        )
+        self.precision_rate = Gauge(
+            "gspl_learner_precision_updates_per_s",
+            "Updates/s of each precision as measured when the precision was chosen",
+            ["precision"],
+            registry=r,
+        )
+        self.threads = Gauge("gspl_learner_threads", "Torch threads of the learner", registry=r)
 
 
 class ActorMetrics:

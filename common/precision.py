@@ -14,6 +14,9 @@ if TYPE_CHECKING:
 
 Precision = Literal["fp32", "bf16"]
 PRECISIONS: tuple[Precision, ...] = ("fp32", "bf16")
+PRECISION_CHOICES = ("auto", *PRECISIONS)
+"""``learner.precision``: ``auto`` is resolved to one of ``PRECISIONS`` when a learner starts
+(``services.learner.precision_choice``)."""
 
 
 def checked_precision(value: object, what: str = "precision") -> Precision:

@@ -20,7 +20,7 @@ from services.replay.synthetic import synthetic_episode
 
 GRAPH = default_graph()
 CPU = torch.device("cpu")
-CONFIG = LearnerConfig(gamma=1.0, lr=1e-3, target_update_period=2)
+CONFIG = LearnerConfig(gamma=1.0, lr=1e-3, target_update_period=2, precision="fp32")
 
 
 def store_of(seed: int) -> ReplayStore:

@@ -95,11 +95,12 @@ def test_paper_preset_lists_the_paper_knobs_explicitly() -> None:
 def test_cpu_preset_values() -> None:
     cfg = load_config("cpu")
     assert (cfg.model.width, cfg.env.num_envs, cfg.replay.capacity_episodes) == (0.25, 2, 5000)
-    assert (cfg.run.env_steps, cfg.run.max_height, cfg.run.torch_threads) == (20_000, 1, 2)
+    assert (cfg.run.env_steps, cfg.run.max_height, cfg.run.torch_threads) == (20_000, 1, 0)
+    assert cfg.run.stop_at_success == 0.95
     assert (cfg.eval.trials, cfg.eval.every_env_steps, cfg.env.settle_steps) == (20, 2500, 40)
     paper = load_config("paper")
     assert cfg.learner == replace(
-        paper.learner, precision="bf16", target_update_period=500, publish_every_updates=10
+        paper.learner, precision="auto", target_update_period=500, publish_every_updates=10
     )
     assert cfg.replay.samples_per_insert == 32 * 0.4
     assert cfg.policy == replace(paper.policy, eps_anneal_steps=20_000)

@@ -63,7 +63,7 @@ def test_not_reached_bootstraps_from_target_at_online_argmax() -> None:
 
 def test_learner_targets_use_the_next_holding_head_and_both_networks() -> None:
     torch.manual_seed(0)
-    learner = DDQNLearner(small_model, LearnerConfig(gamma=1.0), CPU)
+    learner = DDQNLearner(small_model, LearnerConfig(gamma=1.0, precision="fp32"), CPU)
     with torch.no_grad():
         for p in learner.target.parameters():
             p.add_(0.05 * torch.randn_like(p))
@@ -85,7 +85,9 @@ def test_learner_targets_use_the_next_holding_head_and_both_networks() -> None:
 def test_target_syncs_exactly_every_period() -> None:
     torch.manual_seed(0)
     learner = DDQNLearner(
-        small_model(), LearnerConfig(gamma=1.0, target_update_period=3, lr=1e-3), CPU
+        small_model(),
+        LearnerConfig(gamma=1.0, target_update_period=3, lr=1e-3, precision="fp32"),
+        CPU,
     )
     store = filled_store()
 
@@ -104,7 +106,9 @@ def test_target_syncs_exactly_every_period() -> None:
 def test_gradients_are_clamped_element_wise() -> None:
     torch.manual_seed(0)
     clamp = 1e-5
-    learner = DDQNLearner(small_model(), LearnerConfig(gamma=1.0, grad_clamp=clamp), CPU)
+    learner = DDQNLearner(
+        small_model(), LearnerConfig(gamma=1.0, grad_clamp=clamp, precision="fp32"), CPU
+    )
     before = [p.detach().clone() for p in learner.online.parameters()]
     learner.update(batch(filled_store()))
     grads = torch.cat([p.grad.flatten() for p in learner.online.parameters()])
@@ -116,7 +120,7 @@ def test_gradients_are_clamped_element_wise() -> None:
 
 def test_update_reports_loss_and_mean_q() -> None:
     torch.manual_seed(0)
-    learner = DDQNLearner(small_model(), LearnerConfig(gamma=1.0), CPU)
+    learner = DDQNLearner(small_model(), LearnerConfig(gamma=1.0, precision="fp32"), CPU)
     b = batch(filled_store())
     with torch.no_grad():
         q = learner.online(b.heightmap, b.in_hand, b.state_goal, b.holding)
@@ -130,12 +134,14 @@ def test_update_reports_loss_and_mean_q() -> None:
 
 def test_bad_config_and_state_are_named() -> None:
     with pytest.raises(ValueError, match="target_update_period"):
-        DDQNLearner(small_model(), LearnerConfig(gamma=1.0, target_update_period=0), CPU)
+        DDQNLearner(
+            small_model(), LearnerConfig(gamma=1.0, target_update_period=0, precision="fp32"), CPU
+        )
     with pytest.raises(ValueError, match="grad_clamp"):
-        DDQNLearner(small_model(), LearnerConfig(gamma=1.0, grad_clamp=0.0), CPU)
+        DDQNLearner(small_model(), LearnerConfig(gamma=1.0, grad_clamp=0.0, precision="fp32"), CPU)
     with pytest.raises(ValueError, match="precision.*'fp16'"):
         DDQNLearner(small_model(), LearnerConfig(gamma=1.0, precision="fp16"), CPU)
-    learner = DDQNLearner(small_model(), LearnerConfig(gamma=1.0), CPU)
+    learner = DDQNLearner(small_model(), LearnerConfig(gamma=1.0, precision="fp32"), CPU)
     state = learner.state_dict()
     del state["optimizer"]
     with pytest.raises(ValueError, match="optimizer"):
@@ -146,7 +152,7 @@ def test_bad_config_and_state_are_named() -> None:
 # this noise-image problem takes hundreds of updates to leave its plateau (docs/results.md).
 def test_loss_falls_on_a_tiny_synthetic_problem() -> None:
     torch.manual_seed(0)
-    config = LearnerConfig(gamma=1.0, lr=1e-3, target_update_period=1000)
+    config = LearnerConfig(gamma=1.0, lr=1e-3, target_update_period=1000, precision="fp32")
     learner = DDQNLearner(small_model("torch"), config, CPU)
     store = filled_store(seed=1, episodes=20)
     losses = [learner.update(batch(store, 16))["loss"] for _ in range(60)]
@@ -156,7 +162,7 @@ def test_loss_falls_on_a_tiny_synthetic_problem() -> None:
 
 def test_bf16_targets_stay_float32_and_track_the_fp32_ones() -> None:
     torch.manual_seed(0)
-    fp32 = DDQNLearner(small_model(), LearnerConfig(gamma=1.0), CPU)
+    fp32 = DDQNLearner(small_model(), LearnerConfig(gamma=1.0, precision="fp32"), CPU)
     bf16 = DDQNLearner(small_model(), LearnerConfig(gamma=1.0, precision="bf16"), CPU)
     bf16.online.load_state_dict(fp32.online.state_dict())
     bf16.sync_target()

@@ -183,7 +183,9 @@ def test_meta_dqn_learns_the_outcome_of_a_choice_and_discounts_it_back() -> None
     learned values: 1, 0 and gamma * 1."""
     torch.manual_seed(0)
     model = QNetwork(GRAPH.state_size, 0.125, 0.07, meta_actions=len(SUBGOALS))
-    cfg = LearnerConfig(lr=3e-3, gamma=1.0, target_update_period=20, meta_gamma=0.9)
+    cfg = LearnerConfig(
+        lr=3e-3, gamma=1.0, target_update_period=20, meta_gamma=0.9, precision="fp32"
+    )
     learner = DDQNLearner(model, cfg, CPU)
     store = ReplayStore(4, GRAPH, HDQN)
     store.add(BUILD)

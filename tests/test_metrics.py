@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+from dataclasses import replace
 
 import pytest
 from prometheus_client import CollectorRegistry
@@ -87,7 +88,7 @@ def test_every_jsonl_name_maps_to_a_defined_prometheus_series(tmp_path):
         },
     )
     status = RunStatus(300, 75, 75, 300, 100, False, 0.5, 0.5, {}, {}, {}, {})
-    learner = DDQNLearner(QNetwork(10, 0.03, 0.04), cfg.learner)
+    learner = DDQNLearner(QNetwork(10, 0.03, 0.04), replace(cfg.learner, precision="fp32"))
     record = recorder.log(status, learner)
     recorder.start_eval(learner.online, 300)
     evals = [r for r in run.read_metrics() if r.get("event") == "eval"]

@@ -87,8 +87,12 @@ def test_weighted_loss_and_td_errors_of_the_learner():
     for _ in range(10):
         store.add(synthetic_episode(rng, GRAPH, 5))
     batch = batch_to_tensors(store.sample(8), CPU, 0.16)
-    plain = DDQNLearner(QNetwork(GRAPH.state_size, 0.125, 0.16), LearnerConfig(gamma=1.0), CPU)
-    weighted = DDQNLearner(QNetwork(GRAPH.state_size, 0.125, 0.16), LearnerConfig(gamma=1.0), CPU)
+    plain = DDQNLearner(
+        QNetwork(GRAPH.state_size, 0.125, 0.16), LearnerConfig(gamma=1.0, precision="fp32"), CPU
+    )
+    weighted = DDQNLearner(
+        QNetwork(GRAPH.state_size, 0.125, 0.16), LearnerConfig(gamma=1.0, precision="fp32"), CPU
+    )
     weighted.online.load_state_dict(plain.online.state_dict())
     weighted.sync_target()
     with torch.no_grad():

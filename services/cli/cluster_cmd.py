@@ -108,8 +108,10 @@ def up(
     learner starts from that checkpoint's network, widened to the run's goal graph."""
     from rich.console import Console
 
+    from common.hardware import competing_load, usable_cores
     from common.run_dir import RunDir
     from common.run_secret import SecretError, ensure_secret
+    from common.thread_plan import cluster_plan
     from services.cluster.cluster_file import read_cluster
     from services.cluster.processes import LaunchSpec
     from services.cluster.supervisor import Supervisor
@@ -148,6 +150,7 @@ def up(
         config_file=config_file.resolve() if config_file is not None else None,
         overrides=tuple(sets[1:]),
         root=root.resolve(),
+        threads=cluster_plan(usable_cores(), count, cfg.run.torch_threads),
     )
     console = Console(stderr=True)
 
@@ -171,6 +174,10 @@ def up(
     )
     stop = _supervisor_stop_event()
     log(f"run {run!r}: {count} actors, preset {preset}, cluster file {run_dir.path}/cluster.json")
+    assert spec.threads is not None
+    log(f"threads: {spec.threads.describe()}")
+    if warning := competing_load(spec.threads.cores):
+        log(f"warning: {warning}")
     run_cluster(sup, cfg.replay.capacity_episodes, stop, tui=not no_tui, console=console, echo=echo)
     if sup.finished:
         summary = json.loads(run_dir.finished.read_text(encoding="utf-8"))

@@ -85,18 +85,21 @@ def serve_roles(
 
     from common.bus import network_exposure, open_session
     from common.config import dump_toml
+    from common.hardware import usable_cores
     from common.metrics import LearnerMetrics, PlannerMetrics, ReplayMetrics, start_metrics_server
     from common.model import torch_device
     from common.run_dir import RunDir
     from common.run_graph import run_graph
+    from common.thread_plan import cluster_plan
     from services.learner.service import LearnerService
     from services.local.evaluation import RunEvaluator
     from services.planner.search import Planner
     from services.planner.service import PlannerService
     from services.replay.service import ReplayService
 
-    if cfg.run.torch_threads > 0:
-        torch.set_num_threads(cfg.run.torch_threads)
+    # gspl up passes each role its planned threads; a process started alone plans for itself
+    plan = cluster_plan(usable_cores(), 0, cfg.run.torch_threads)
+    torch.set_num_threads(plan.learner if "learner" in roles else plan.replay)
     registry = CollectorRegistry()
     graph = run_graph(cfg)
     run_dir = RunDir(cfg.run.name, root)

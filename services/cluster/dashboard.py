@@ -4,8 +4,10 @@
 grouped by role) into the figures the dashboard shows: the run's env steps, episodes and
 per-goal success rates (end goals and subgoals) as replay counts them over the whole run
 (so they never fall when actors leave), env steps/s (the actors' own gauges, summed),
-replay fill, loss, updates/s, weights version and policy lag, the latest greedy
-evaluation per goal, actors alive and restarts.
+replay fill, loss, updates/s, the learner's precision (with the rates it was chosen by)
+and threads, weights version and policy lag, the latest greedy evaluation per goal,
+actors alive and restarts. ``gspl up`` adds the machine's load (``with_load``), and the
+view warns when it shows work beyond the cluster's own.
 """
 
 from __future__ import annotations
@@ -73,6 +75,18 @@ class Snapshot:
     goals: list[GoalRate] = field(default_factory=list)
     eval_env_steps: float | None = None
     eval_success: dict[str, float] = field(default_factory=dict)
+    precision: str | None = None
+    precision_rates: dict[str, float] = field(default_factory=dict)
+    learner_threads: float | None = None
+    load_warning: str | None = None
+
+    @property
+    def precision_text(self) -> str:
+        """``bf16 (fp32 5.3/s, bf16 9.3/s)``, or ``-`` before the learner answers."""
+        if self.precision is None:
+            return "-"
+        rates = ", ".join(f"{p} {r:.2f}/s" for p, r in sorted(self.precision_rates.items()))
+        return f"{self.precision} ({rates})" if rates else self.precision
 
     @property
     def replay_fill(self) -> float | None:
@@ -116,6 +130,17 @@ def build_snapshot(
         for labels, value in labelled(page, "gspl_eval_success")
     }
     eval_steps = _first(learner, "gspl_eval_env_steps")
+    chosen = [
+        labels.get("precision", "?")
+        for page in learner[:1]
+        for labels, value in labelled(page, "gspl_learner_precision")
+        if value == 1
+    ]
+    rates = {
+        labels.get("precision", "?"): value
+        for page in learner[:1]
+        for labels, value in labelled(page, "gspl_learner_precision_updates_per_s")
+    }
     return Snapshot(
         actors_alive=len(actors),
         actors_target=actors_target,
@@ -138,6 +163,9 @@ def build_snapshot(
         ),
         eval_env_steps=eval_steps if evals else None,
         eval_success=evals,
+        precision=chosen[0] if chosen else None,
+        precision_rates=rates,
+        learner_threads=_first(learner, "gspl_learner_threads"),
     )
 
 
@@ -170,9 +198,11 @@ def summary_line(s: Snapshot, elapsed_s: float) -> str:
         f"eps {_num(s.episodes, 0)} | replay {_num(s.replay_episodes, 0)} ep "
         f"{_num(s.replay_steps, 0)} st ({_pct(s.replay_fill)}) spi {_num(s.samples_per_insert)} "
         f"| learner {_num(s.updates, 0)} upd {_num(s.updates_per_s)}/s "
+        f"{s.precision or '-'} x{_num(s.learner_threads, 0)} "
         f"loss {_num(s.loss, 4)} v{_num(s.weights_version, 0)} lag {_num(s.policy_lag, 0)} "
         f"| success end {_pct(s.success_rate('end_goal'))} sub {_pct(s.success_rate('subgoal'))}"
         f" | eval {_pct(s.eval_success.get('all'))} at {_num(s.eval_env_steps, 0)}"
+        + (f" | warning: {s.load_warning}" if s.load_warning else "")
     )
 
 
@@ -191,6 +221,8 @@ def render(s: Snapshot, run: str, elapsed_s: float) -> RenderableType:
         ("replay steps", _num(s.replay_steps, 0)),
         ("samples/insert", _num(s.samples_per_insert, 2)),
         ("updates/s", _num(s.updates_per_s, 2)),
+        ("precision", s.precision_text),
+        ("learner threads", _num(s.learner_threads, 0)),
         ("updates", _num(s.updates, 0)),
         ("loss", _num(s.loss, 5)),
         ("weights version", _num(s.weights_version, 0)),
@@ -199,6 +231,8 @@ def render(s: Snapshot, run: str, elapsed_s: float) -> RenderableType:
     for name, value in rows:
         figures.add_row(name, value)
     parts: list[RenderableType] = [figures]
+    if s.load_warning:
+        parts.append(f"[bold yellow]warning:[/] {s.load_warning}")
     if s.eval_success:
         table = Table(title=f"greedy evaluation at {_num(s.eval_env_steps, 0)} env steps")
         table.add_column("goal")

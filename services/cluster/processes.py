@@ -8,7 +8,9 @@ stops the children in order, and started through ``guard`` so that they get SIGT
 the supervisor die without stopping them. Its stdout and stderr are appended to
 ``runs/<name>/logs/<role>-<id>.log``; the metrics URL is read from the ready line every
 service prints (``... metrics=<url> ...``), since a service takes the next free port
-when its first one is busy.
+when its first one is busy. A spec with a ``ThreadPlan`` gives the learner and replay
+their torch threads (actors always take 1); every child starts with the OpenMP defaults
+of ``common.thread_plan`` where the environment does not set them.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from common.thread_plan import ThreadPlan, apply_openmp_defaults
 from services.cluster.cluster_file import ProcessRecord
 
 ROLES = ("replay", "learner", "actor")
@@ -38,6 +41,7 @@ class LaunchSpec:
     overrides: tuple[str, ...] = ()
     root: Path | None = None  # runs folder (runs/<name>/: the run's files and its secret)
     python: str = sys.executable
+    threads: ThreadPlan | None = None  # torch threads by role (run.torch_threads of each)
 
     def argv(self, role: str, ident: int, metrics_port: int) -> list[str]:
         """The command line of ``role`` number ``ident``."""
@@ -52,6 +56,8 @@ class LaunchSpec:
             args += ["--config", str(self.config_file)]
         for override in self.overrides:
             args += ["--set", override]
+        if self.threads is not None and role in ("replay", "learner"):
+            args += ["--set", f"run.torch_threads={getattr(self.threads, role)}"]
         if self.root is not None:
             args += ["--root", str(self.root)]
         return [*args, "--metrics-port", str(metrics_port)]
@@ -109,6 +115,7 @@ class Child:
         with self.log_path.open("ab") as log:
             self._log_offset = log.tell()
             env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+            apply_openmp_defaults(env)
             guard = [sys.executable, "-m", "services.cluster.guard", str(os.getpid())]
             self.proc = subprocess.Popen(
                 [*guard, *self.spec.argv(self.role, self.ident, self.port)],

@@ -5,10 +5,12 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 from rich.console import Console
 from rich.live import Live
 
+from common.hardware import competing_load
 from services.cluster.dashboard import Snapshot, build_snapshot, render, scrape_pages, summary_line
 from services.cluster.supervisor import Supervisor
 
@@ -27,7 +29,12 @@ def snapshot(sup: Supervisor, replay_capacity: int) -> Snapshot:
         if child.metrics_url and child.pid:
             urls[child.role].append(child.metrics_url)
     pages = scrape_pages(urls)
-    return build_snapshot(pages, sup.actors_target, sup.restarts, replay_capacity)
+    snap = build_snapshot(pages, sup.actors_target, sup.restarts, replay_capacity)
+    plan = sup.spec.threads
+    if plan is None:
+        return snap
+    own = len(urls["actor"]) * plan.actor + plan.learner + plan.replay
+    return replace(snap, load_warning=competing_load(plan.cores, own_busy=own))
 
 
 def run_cluster(

@@ -18,6 +18,7 @@ import torch
 
 from common.config import Config
 from common.model import torch_device
+from common.precision import PRECISIONS
 from services.actor.actor_loop import ActorLoop
 from services.experiment.cost import Rates, acting_threads
 from services.experiment.grid import Experiment
@@ -37,16 +38,22 @@ def torch_threads(threads: int) -> Iterator[None]:
 
 
 def learner_rate(cfg: Config, updates: int) -> float:
-    """Updates/s of ``cfg``'s learner, timed over ``updates`` full updates."""
+    """Updates/s of ``cfg``'s learner, timed over ``updates`` full updates (for ``auto``,
+    the faster precision's, which is what ``auto`` resolves to)."""
+    asked = cfg.learner.precision
+    precisions = PRECISIONS if asked == "auto" else (asked,)
     with torch_threads(cfg.run.torch_threads):
-        row = bench_width(
-            cfg.model.width,
-            updates,
-            torch_device(cfg.run.device),
-            cfg.learner.batch_size,
-            precision=cfg.learner.precision,
-        )
-    return float(row["updates_per_s"])
+        rates = [
+            bench_width(
+                cfg.model.width,
+                updates,
+                torch_device(cfg.run.device),
+                cfg.learner.batch_size,
+                precision=p,
+            )["updates_per_s"]
+            for p in precisions
+        ]
+    return float(max(rates))
 
 
 def acting_rate(cfg: Config, threads: int, steps: int) -> float:

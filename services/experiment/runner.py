@@ -22,7 +22,9 @@ from typing import Any
 from rich.console import Console
 
 from common.config import ConfigError, config_to_dict, load_config
+from common.hardware import usable_cores
 from common.run_dir import RunDir
+from common.thread_plan import cluster_plan
 from services.cluster.cluster_file import read_cluster
 from services.cluster.processes import LaunchSpec
 from services.cluster.supervisor import Supervisor
@@ -207,7 +209,14 @@ def _run_cluster(
     except ValueError as exc:
         raise ExperimentError(f"cell {cell.name!r}: {exc}") from None
     run_dir = RunDir(cell.name, folder)
-    spec = LaunchSpec(run=cell.name, preset=preset, overrides=cell.overrides, root=folder.resolve())
+    threads = cluster_plan(usable_cores(), cfg.cluster.actors, cfg.run.torch_threads)
+    spec = LaunchSpec(
+        run=cell.name,
+        preset=preset,
+        overrides=cell.overrides,
+        root=folder.resolve(),
+        threads=threads,
+    )
     sup = Supervisor(
         spec,
         run_dir.path,

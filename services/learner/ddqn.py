@@ -94,6 +94,11 @@ class DDQNLearner:
             raise ValueError(f"meta_gamma must be in [0, 1], got {config.meta_gamma}")
         if config.grad_clamp <= 0:
             raise ValueError(f"grad_clamp must be > 0, got {config.grad_clamp}")
+        if config.precision == "auto":
+            raise ValueError(
+                "learner.precision 'auto' must be resolved before the learner is built "
+                "(services.learner.precision_choice.resolve_precision)"
+            )
         self.precision = checked_precision(config.precision, "learner.precision")
         self.config, self.options = config, options
         self.device = device or torch.device("cpu")

@@ -11,6 +11,10 @@ trainer, which steps everything in turn). An evaluation due while the previous o
 runs is skipped and logged as an ``eval_skipped`` event. The evaluation
 itself is injected (``Evaluate``) by the runner, since it needs the simulator, a layer
 above the learner.
+
+With ``run.stop_at_success`` > 0, the first evaluation whose success rate is at or above
+it sets ``target_reached`` (its env steps); the runner then ends the run as at the budget,
+and ``finish`` records why the run stopped: ``stop_reason`` ``target`` or ``budget``.
 """
 
 from __future__ import annotations
@@ -50,8 +54,10 @@ class RunRecorder:
         evaluate: Evaluate | None,
         metrics: LearnerMetrics | None = None,
         background: bool = False,
+        setup: Mapping[str, Any] | None = None,
     ) -> None:
         self.cfg, self.run, self.evaluate = cfg, run, evaluate
+        self.setup = dict(setup or {})  # what the learner resolved: precision, threads
         self.epsilon = epsilon_schedule(cfg)
         self.metrics, self.background = metrics, background
         self.started = time.monotonic()
@@ -63,6 +69,7 @@ class RunRecorder:
         self.losses: list[float] = []
         self.meta_losses: list[float] = []
         self._eval_thread: threading.Thread | None = None
+        self.target_reached: int | None = None
 
     def add_update(self, info: Mapping[str, float | int]) -> None:
         """Remember one update's TD losses (``DDQNLearner.update``'s figures) for the next
@@ -87,9 +94,11 @@ class RunRecorder:
         record = None
         if steps - self.last_log_steps >= LOG_EVERY_STEPS:
             record = self.log(status, learner)
-        if self.next_eval is not None and steps >= self.next_eval and not status.finished:
-            while self.next_eval <= steps:
-                self.next_eval += self.eval_every
+        due = self.next_eval
+        if due is not None and steps >= due and not status.finished and self.target_reached is None:
+            while due <= steps:
+                due += self.eval_every
+            self.next_eval = due
             self.start_eval(learner.online, steps)
         return record
 
@@ -159,6 +168,12 @@ class RunRecorder:
         assert self.evaluate is not None
         figures = self.evaluate(model, env_steps)
         self.run.log({"event": "eval", "env_steps": env_steps, **figures})
+        target = self.cfg.run.stop_at_success
+        if target > 0 and self.target_reached is None and figures["eval/success"] >= target:
+            self.target_reached = env_steps
+            self.run.log(
+                {"event": "target_reached", "env_steps": env_steps, "stop_at_success": target}
+            )
         if self.metrics is not None:
             self.metrics.eval_env_steps.set(env_steps)
             self.metrics.eval_success.labels(goal="all").set(figures["eval/success"])
@@ -169,7 +184,9 @@ class RunRecorder:
 
     # -- the end ------------------------------------------------------------------------------
     def finish(self, status: RunStatus, learner: DDQNLearner) -> dict[str, Any]:
-        """The last record, a final evaluation and ``finished.json``; returns the summary."""
+        """The last record, a final evaluation and ``finished.json``; returns the summary,
+        which says why the run stopped: ``target`` (``run.stop_at_success`` reached at
+        ``target_env_steps``) or ``budget`` (``run.env_steps`` spent)."""
         self.log(status, learner)
         self.wait_eval()
         final = (
@@ -185,6 +202,9 @@ class RunRecorder:
             "updates": learner.updates,
             "updates_per_env_step": round(self._ratio(learner, status.env_steps), 4),
             "wall_s": round(time.monotonic() - self.started, 1),
+            **self.setup,
+            "stop_reason": "budget" if self.target_reached is None else "target",
+            **({} if self.target_reached is None else {"target_env_steps": self.target_reached}),
             **final,
         }
         self.run.log({"event": "finished", **summary})

@@ -22,9 +22,13 @@
 - The run record (``run_record``): a poller thread asks replay for its RunStatus every
   ``STATUS_EVERY_S``; the loop appends metrics lines to ``runs/<run>/metrics.jsonl`` and
   starts a greedy evaluation in a thread at every ``eval.every_env_steps``. Once replay
-  answers ``finished`` (the env-step budget is spent and its updates are drawn) the loop
-  publishes the final weights, checkpoints, writes the last metrics record, evaluates
-  the final weights, writes ``finished.json`` and returns True; the process exits 0.
+  answers ``finished`` (the env-step budget is spent and its updates are drawn), or an
+  evaluation reaches ``run.stop_at_success``, the loop publishes the final weights,
+  checkpoints, writes the last metrics record, evaluates the final weights, writes
+  ``finished.json`` and returns True; the process exits 0 (and ``gspl up`` stops the rest).
+- ``learner.precision = "auto"`` is resolved before the learner is built
+  (``precision_choice``); the choice, its measured rates and the torch threads go into the
+  run log, the metrics and ``finished.json``.
 - The network is built after ``torch.manual_seed(run.seed)``, as in ``gspl train``; a
   fresh run with ``run.init_from`` then takes that checkpoint's online weights, widened
   to the run's graph (``transfer``), and publishes them as version 0.
@@ -65,6 +69,7 @@ from common.wire import (
 )
 from services.learner.checkpoint import check_same_model, load_checkpoint, save_checkpoint
 from services.learner.ddqn import DDQNLearner
+from services.learner.precision_choice import run_learner_config
 from services.learner.run_record import Evaluate, RunRecorder
 from services.learner.transfer import init_from_checkpoint
 
@@ -121,23 +126,32 @@ class LearnerService:
     ) -> None:
         if key.run != run.name:
             raise ValueError(f"the key is run {key.run!r}'s, not {run.name!r}'s")
-        self.cfg, self.run_dir, self.metrics, self.device = cfg, run, metrics, device
         self.key = key
         self.keys = Keys(run.name)
         self.state_size = graph.state_size
         torch.manual_seed(cfg.run.seed)
         network = build_network(graph, cfg)
         check_weights_fit(network, cfg.cluster.max_message_bytes)
+        learner_config, self.precision = run_learner_config(cfg, network, device)
+        self.cfg, self.run_dir, self.metrics, self.device = cfg, run, metrics, device
+        self._record_precision()
         self.meta_actions = network.meta_actions
         resuming = run.latest_checkpoint.exists()
         init = None
         if cfg.run.init_from and not resuming:
             init = init_from_checkpoint(network, cfg.run.init_from, cfg, graph)
-        self.learner = DDQNLearner(network, cfg.learner, device)
+        self.learner = DDQNLearner(network, learner_config, device)
         self.augment = batch_augmenter(
             cfg.learner.heightmap_augment, cfg.model.heightmap_max_m, cfg.run.seed
         )
-        self.recorder = RunRecorder(cfg, run, evaluate, metrics, background=True)
+        self.recorder = RunRecorder(
+            cfg,
+            run,
+            evaluate,
+            metrics,
+            background=True,
+            setup={**self.precision.setup(), "torch_threads": torch.get_num_threads()},
+        )
         self.status: RunStatus | None = None
         self._finished = threading.Event()
         self.version = -1  # version of the last published weights
@@ -158,6 +172,15 @@ class LearnerService:
         self._latest_lock = threading.Lock()
         self._publisher: zenoh.Publisher | None = None
         self._declared: list[Any] = []
+
+    def _record_precision(self) -> None:
+        """The resolved precision, its rates and the threads in the run log and metrics."""
+        choice = self.precision
+        self.run_dir.log({**choice.record(), "threads": torch.get_num_threads()})
+        self.metrics.precision.labels(precision=choice.precision, source=choice.source).set(1)
+        for precision, rate in choice.updates_per_s.items():
+            self.metrics.precision_rate.labels(precision=precision).set(rate)
+        self.metrics.threads.set(torch.get_num_threads())
 
     # -- checkpoints ---------------------------------------------------------------------------
     def _resume(self) -> None:
@@ -339,6 +362,9 @@ class LearnerService:
             status = self.status
             if status is not None:
                 self.recorder.tick(status, self.learner)
+            if self.recorder.target_reached is not None:
+                finished = True
+                break
             now = time.monotonic()
             if now - window_start >= RATE_WINDOW_S:
                 rate = (self.learner.updates - window_updates) / (now - window_start)
@@ -350,7 +376,9 @@ class LearnerService:
         if finished:
             self.publish()
             self.checkpoint()
-            self.recorder.finish(self._final_status(), self.learner)
+            status = self._final_status() if self.recorder.target_reached is None else self.status
+            assert status is not None  # an evaluation ran, so a status had come
+            self.recorder.finish(status, self.learner)
         else:
             self.checkpoint()
         return finished

@@ -31,15 +31,18 @@ from common.augment import batch_augmenter
 from common.batch import Batch, TensorBatch, batch_to_tensors
 from common.config import Config, config_to_dict, dump_toml
 from common.goal_graph import GoalGraph
+from common.hardware import usable_cores
 from common.model import torch_device
 from common.network import build_network
 from common.run_dir import RunDir
 from common.run_graph import run_graph
 from common.schedule import LinearSchedule
+from common.thread_plan import single_process_threads
 from common.wire import EpisodeMessage, RunStatus, WeightsMessage
 from services.actor.actor_loop import ActorLoop
 from services.learner.checkpoint import check_same_model, load_checkpoint, save_checkpoint
 from services.learner.ddqn import DDQNLearner
+from services.learner.precision_choice import run_learner_config
 from services.learner.run_record import RunRecorder
 from services.learner.transfer import init_from_checkpoint
 from services.local.evaluation import RunEvaluator
@@ -52,25 +55,32 @@ class LocalTrainer:
     """Actor 0, the replay core and the learner of one run, in one process."""
 
     def __init__(self, cfg: Config, run: RunDir, resume: bool = False) -> None:
-        self.cfg, self.run = cfg, run
-        if cfg.run.torch_threads > 0:
-            torch.set_num_threads(cfg.run.torch_threads)
+        self.threads = single_process_threads(usable_cores(), cfg.run.torch_threads)
+        torch.set_num_threads(self.threads)
         np.random.seed(cfg.run.seed % 2**32)
         self.device = torch_device(cfg.run.device)
         self.graph: GoalGraph = run_graph(cfg)
         torch.manual_seed(cfg.run.seed)  # the learner service seeds its network the same way
         network = build_network(self.graph, cfg)
+        learner_config, self.precision = run_learner_config(cfg, network, self.device)
+        self.cfg, self.run = cfg, run
         init = None
         if cfg.run.init_from and not resume:
             init = init_from_checkpoint(network, cfg.run.init_from, cfg, self.graph)
-        self.learner = DDQNLearner(network, cfg.learner, self.device)
+        self.learner = DDQNLearner(network, learner_config, self.device)
         self.augment = batch_augmenter(
             cfg.learner.heightmap_augment, cfg.model.heightmap_max_m, cfg.run.seed
         )
         self.replay = ReplayCore(cfg, self.graph, run.replay)
         self.actor = ActorLoop(cfg, 0, self.graph)
         self.evaluator = RunEvaluator(cfg, self.graph, run, self.device)
-        self.recorder = RunRecorder(cfg, run, self.evaluator, background=False)
+        self.recorder = RunRecorder(
+            cfg,
+            run,
+            self.evaluator,
+            background=False,
+            setup={**self.precision.setup(), "torch_threads": self.threads},
+        )
         self.beta = LinearSchedule(cfg.replay.importance_exponent, 1.0, cfg.run.env_steps)
         self.rngs = {
             "goals": self.actor.goal_rng,
@@ -79,6 +89,7 @@ class LocalTrainer:
         }
         self.version = -1
         self._pending: deque[EpisodeMessage] = deque()
+        run.log({**self.precision.record(), "threads": self.threads})
         if resume:
             self._resume()
         elif init is not None:
@@ -159,14 +170,15 @@ class LocalTrainer:
 
     # -- the loop -----------------------------------------------------------------------------
     def train(self, on_log: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
-        """Run until replay has ``run.env_steps`` and their updates are made; then evaluate,
-        checkpoint and write ``finished.json``. Returns the run's summary."""
+        """Run until replay has ``run.env_steps`` and their updates are made, or until an
+        evaluation reaches ``run.stop_at_success``; then evaluate, checkpoint and write
+        ``finished.json``. Returns the run's summary."""
         last_ckpt = time.monotonic()
         while True:
             done, record = self.round()
             if record is not None and on_log is not None:
                 on_log(record)
-            if done:
+            if done or self.recorder.target_reached is not None:
                 break
             if time.monotonic() - last_ckpt >= self.cfg.learner.checkpoint_every_s:
                 self.checkpoint()

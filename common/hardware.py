@@ -1,0 +1,78 @@
+"""What this machine is, for choices that depend on it: the CPU's identity, the cores this
+process may use, and whether other work competes for them. No torch here."""
+
+from __future__ import annotations
+
+import os
+import platform
+from dataclasses import dataclass
+from pathlib import Path
+
+CPUINFO = Path("/proc/cpuinfo")
+SPEED_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+"""CPU flags that change which precision is fastest; part of a CPU's identity, since one
+model name ("AMD EPYC") covers generations with and without native bf16."""
+BUSY_LOAD_MARGIN = 0.5
+"""A 1-minute load average above the cores' count by more than this is other work."""
+
+
+@dataclass(frozen=True)
+class CpuIdentity:
+    """A CPU as a cache key: its model name, family and model numbers, and speed flags."""
+
+    model_name: str
+    family: str
+    model: str
+    flags: tuple[str, ...]
+
+    def describe(self) -> str:
+        """One line: the model name and which bf16 paths it has."""
+        native = [f for f in ("avx512_bf16", "amx_bf16") if f in self.flags]
+        return f"{self.model_name} ({', '.join(native) if native else 'no native bf16'})"
+
+
+def cpu_identity(cpuinfo: str | None = None) -> CpuIdentity:
+    """This machine's CPU from ``/proc/cpuinfo`` (or the given text); the platform's
+    processor name where there is no such file."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = CPUINFO.read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            cpuinfo = ""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            break  # the first processor describes them all
+        name, _, value = line.partition(":")
+        fields.setdefault(name.strip(), value.strip())
+    flags = set(fields.get("flags", "").split())
+    return CpuIdentity(
+        model_name=fields.get("model name") or platform.processor() or platform.machine(),
+        family=fields.get("cpu family", ""),
+        model=fields.get("model", ""),
+        flags=tuple(f for f in SPEED_FLAGS if f in flags),
+    )
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def competing_load(cores: int, own_busy: float = 0.0) -> str | None:
+    """A warning when the 1-minute load average, less ``own_busy`` (the caller's own busy
+    processes already running), shows other work on ``cores``; None when it does not."""
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        return None
+    others = load - own_busy
+    if others <= BUSY_LOAD_MARGIN:
+        return None
+    return (
+        f"the 1-minute load average is {load:.1f} on {cores} cores: other work competes with "
+        "this run for them, so it will run slower than its measured rates"
+    )

@@ -1,0 +1,68 @@
+"""How a run divides the machine's cores, and the OpenMP settings every process starts with.
+
+``run.torch_threads = 0`` (auto) means: in ``gspl up`` each actor gets 1 torch thread, the
+replay service 1, and the learner what remains after the actors and its own evaluation
+thread, at least 1; in ``gspl train``, where actor, learner and evaluation take turns in
+one process, the learner gets every core. A value above 0 is used as it is.
+
+OpenMP (libgomp, which torch's CPU build ships) spins a waiting thread for about 300,000
+iterations before it sleeps; with other processes on the same cores that spinning takes
+the time they need. ``OPENMP_DEFAULTS`` make waiting threads sleep at once: they are set
+in the environment before torch loads, unless the user has set them
+(``apply_openmp_defaults``); docs/results.md has the measurements behind them.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import MutableMapping
+from dataclasses import dataclass
+
+OPENMP_DEFAULTS: dict[str, str] = {"OMP_WAIT_POLICY": "PASSIVE"}
+"""Environment defaults for every process the project starts (libgomp reads
+``OMP_WAIT_POLICY`` at load: PASSIVE sets its spin count to 0)."""
+EVALUATION_THREADS = 1
+"""The learner's periodic greedy evaluation: one thread beside the updates."""
+
+
+def apply_openmp_defaults(env: MutableMapping[str, str] | None = None) -> dict[str, str]:
+    """Set ``OPENMP_DEFAULTS`` in ``env`` (default ``os.environ``) where not set; returns
+    the ones it set. Effective only before torch (and so libgomp) is loaded."""
+    target = os.environ if env is None else env
+    applied = {}
+    for name, value in OPENMP_DEFAULTS.items():
+        if name not in target and not (name == "OMP_WAIT_POLICY" and "GOMP_SPINCOUNT" in target):
+            target[name] = value
+            applied[name] = value
+    return applied
+
+
+@dataclass(frozen=True)
+class ThreadPlan:
+    """Torch threads per process of one cluster."""
+
+    cores: int
+    actor: int
+    replay: int
+    learner: int
+
+    def describe(self) -> str:
+        """One line for the start of ``gspl up``."""
+        return (
+            f"{self.cores} cores: learner {self.learner} thread(s), "
+            f"{self.actor} per actor, replay {self.replay}"
+        )
+
+
+def cluster_plan(cores: int, actors: int, torch_threads: int) -> ThreadPlan:
+    """The threads of a cluster of ``actors`` on ``cores``: ``torch_threads`` for the
+    learner when above 0, else what the actors and the evaluation thread leave, at least 1."""
+    if cores < 1 or actors < 0 or torch_threads < 0:
+        raise ValueError(f"need cores >= 1, actors >= 0, threads >= 0: {cores}, {actors}")
+    learner = torch_threads or max(1, cores - actors - EVALUATION_THREADS)
+    return ThreadPlan(cores=cores, actor=1, replay=1, learner=learner)
+
+
+def single_process_threads(cores: int, torch_threads: int) -> int:
+    """Torch threads of ``gspl train``: ``torch_threads`` when above 0, else every core."""
+    return torch_threads or max(1, cores)
