@@ -1,5 +1,6 @@
 """What this machine is, for choices that depend on it: the CPU's identity, the cores this
-process may use, and whether other work competes for them. No torch here."""
+process may use, whether other work competes for them, and the kind of device a run's
+``run.device`` names. Torch is loaded only to ask about a GPU that is there."""
 
 from __future__ import annotations
 
@@ -12,7 +13,9 @@ CPUINFO = Path("/proc/cpuinfo")
 SPEED_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
 """CPU flags that change which precision is fastest; part of a CPU's identity, since one
 model name ("AMD EPYC") covers generations with and without native bf16."""
-BUSY_LOAD_MARGIN = 0.5
+NVIDIA_CONTROL = Path("/dev/nvidiactl")
+"""Present wherever an NVIDIA driver runs: without it torch cannot see a CUDA device."""
+BUSY_LOAD_MARGIN = 0.75
 """A 1-minute load average above the cores' count by more than this is other work."""
 
 
@@ -76,3 +79,15 @@ def competing_load(cores: int, own_busy: float = 0.0) -> str | None:
         f"the 1-minute load average is {load:.1f} on {cores} cores: other work competes with "
         "this run for them, so it will run slower than its measured rates"
     )
+
+
+def device_type(name: str) -> str:
+    """``cpu`` or ``cuda``: the kind of device ``run.device`` ``name`` is (auto, cpu, cuda or
+    cuda:N); for ``auto`` torch is asked only where an NVIDIA driver runs."""
+    if name != "auto":
+        return "cuda" if name.startswith("cuda") else "cpu"
+    if not NVIDIA_CONTROL.exists():
+        return "cpu"
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"

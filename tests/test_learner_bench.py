@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from services.local.learner_bench import fastest_over_plain, run_learner_bench
+from services.local.learner_bench import fastest_over_plain, flops_of_update, run_learner_bench
 from services.local.update_profile import (
     CONVOLUTION_BACKWARD,
     CONVOLUTION_FORWARD,
@@ -40,6 +40,29 @@ def test_bench_reports_every_width_at_every_precision() -> None:
     assert summary["width"] == 0.125
     assert summary["plain_fp32_updates_per_s"] == options[(0.125, "fp32")]["updates_per_s"]["plain"]
     assert "profiles" not in result
+    # FLOPs, their rate against the machine's matrix products, and auto's choice
+    assert set(result["gemm_gflops"]) == {"fp32", "bf16"}
+    for (_, precision), row in rows.items():
+        assert row["gflop_per_update"] == rows[(0.125, "fp32")]["gflop_per_update"] > 0
+        assert row["gflops"] == pytest.approx(
+            row["updates_per_s"] * row["gflop_per_update"], rel=1e-3
+        )
+        assert row["fraction_of_gemm"] == pytest.approx(
+            row["gflops"] / result["gemm_gflops"][precision], rel=1e-2
+        )
+    (auto,) = result["auto"]
+    fastest = max(("fp32", "bf16"), key=lambda p: rows[(0.125, p)]["updates_per_s"])
+    assert auto == {
+        "width": 0.125,
+        "updates_per_s": {p: rows[(0.125, p)]["updates_per_s"] for p in ("fp32", "bf16")},
+        "precision": fastest,
+    }
+
+
+def test_an_update_s_flops_are_counted_and_grow_with_the_batch_exactly() -> None:
+    four = flops_of_update(0.125, torch.device("cpu"), 4)
+    assert four > 1e8
+    assert flops_of_update(0.125, torch.device("cpu"), 8) == 2 * four
 
 
 def test_the_summary_finds_the_fastest_variant_at_any_precision_and_at_fp32() -> None:

@@ -214,3 +214,20 @@ def test_resume_refuses_another_heightmap_range(trained, tmp_path):
     other = replace(cfg, model=replace(cfg.model, heightmap_max_m=0.05))
     with pytest.raises(ValueError, match="heightmap_max_m 0.04 does not match"):
         LocalTrainer(other, RunDir("t", tmp_path), resume=True)
+
+
+def test_train_prints_a_plain_progress_line_when_stderr_is_not_a_terminal(tmp_path, monkeypatch):
+    from services.cli import train_progress
+
+    monkeypatch.setattr(train_progress, "PLAIN_EVERY_S", 0.0)  # a line every round
+    sets = [arg for override in TINY for arg in ("--set", override)]
+    result = CliRunner().invoke(
+        app, ["train", "--preset", "smoke", "--run", "p", "--root", str(tmp_path), *sets]
+    )
+    assert result.exit_code == 0, result.stderr
+    lines = result.stderr.splitlines()
+    assert any(line.startswith("gspl train p: precision ") for line in lines)
+    steps = [
+        int(line.split(" env ")[1].split("/")[0]) for line in lines if "/48 steps," in line
+    ]
+    assert len(steps) >= 10 and steps == sorted(steps) and steps[-1] >= 40

@@ -43,9 +43,15 @@ def learner(
     profile: bool = typer.Option(
         False, "--profile", help="Also profile the plain update: the convolutions' share (CPU)."
     ),
+    peak_gflops: str = typer.Option(
+        "",
+        "--peak-gflops",
+        help="Nominal peaks to compare with, e.g. fp32=157,bf16=314 (cores x GHz x FLOP/cycle).",
+    ),
 ) -> None:
-    """DDQN update rate (batch 32) and action latency at the paper and CPU widths, and the
-    speed-up of each update option over the plain update."""
+    """DDQN update rate (batch 32) and action latency at the paper and CPU widths, the
+    update's FLOPs and their fraction of this machine's matrix-product rate, the precision
+    `auto` chooses, and the speed-up of each update option over the plain update."""
     # Imported here so other `gspl` commands do not pay torch's import time.
     from common.model import torch_device
     from services.local.learner_bench import run_learner_bench
@@ -58,8 +64,24 @@ def learner(
             precisions=_listed(precision),
             compile_too=compile_too,
             profile=profile,
+            nominal_peak_gflops=_peaks(peak_gflops),
         )
     )
+
+
+def _peaks(text: str) -> dict[str, float]:
+    """``fp32=157,bf16=314`` as {precision: GFLOP/s}; ValueError naming a bad item."""
+    peaks = {}
+    for item in _listed(text):
+        name, _, value = (part.strip() for part in item.partition("="))
+        try:
+            rate = float(value)
+        except ValueError:
+            rate = 0.0
+        if name not in ("fp32", "bf16") or not rate > 0:
+            raise ValueError(f"--peak-gflops: want fp32= or bf16= a positive rate, got {item!r}")
+        peaks[name] = rate
+    return peaks
 
 
 @bench_app.command("classifier")

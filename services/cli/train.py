@@ -65,9 +65,12 @@ def train(
     else:
         cfg = resolve_config(preset, config_file, sets)
     run_dir = RunDir(run, root)  # only once the config is known to be good
+    from common.hardware import competing_load, usable_cores
     from services.cli.train_progress import run_training
     from services.local.trainer import LocalTrainer
 
+    if warning := competing_load(usable_cores()):
+        typer.echo(f"gspl train: warning: {warning}", err=True)
     try:
         trainer = LocalTrainer(cfg, run_dir, resume)
     except (ValueError, FileNotFoundError) as exc:  # a bad checkpoint, config or replay

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -15,6 +16,7 @@ from common.goal_graph import GoalGraph
 from common.goal_sets import parse_goal_set
 from common.model import QNetwork, torch_device
 from common.run_graph import run_graph
+from common.wire import RunStatus
 from services.actor.env import BlockEnv
 from services.actor.evaluate import markdown_table, results_json, write_report
 from services.local.evaluation import greedy_evaluation, policy_from_checkpoint
@@ -39,35 +41,68 @@ def _fmt(value: Any, pattern: str) -> str:
     return "-" if value is None else pattern.format(value)
 
 
+PLAIN_EVERY_S = 30.0
+"""Period of the plain progress line when stderr is not a terminal."""
+
+
 def run_training(trainer: LocalTrainer) -> dict:
-    """Train with a live progress bar (the run ends with its greedy evaluation); returns the
-    run's summary (also in ``finished.json``). Closes the trainer."""
-    cfg, run_dir = trainer.cfg, trainer.run
+    """Train with a live progress bar, or a plain line every ``PLAIN_EVERY_S`` when stderr
+    is not a terminal (the run ends with its greedy evaluation); returns the run's summary
+    (also in ``finished.json``). Closes the trainer."""
+    STDERR.print(
+        f"gspl train {trainer.cfg.run.name}: precision {trainer.precision.describe()}, "
+        f"{trainer.threads} torch thread(s)",
+        highlight=False,
+    )
     try:
-        with _bar(f"train {cfg.run.name}") as bar:
-            task = bar.add_task(
-                "train", total=cfg.run.env_steps, completed=trainer.status().env_steps, info=""
-            )
-
-            def on_log(r: dict[str, Any]) -> None:
-                if r.get("final"):
-                    bar.update(task, completed=r["env_steps"], info="evaluated")
-                    return
-                info = (
-                    f"success {_fmt(r['charts/success_rate'], '{:.0%}')}"
-                    f"  loss {_fmt(r['losses/td_loss'], '{:.4f}')}"
-                    f"  eps {r['charts/epsilon']:.2f}  {r['charts/SPS']:.1f} steps/s"
-                    f"  updates {r['updates']}"
-                )
-                bar.update(task, completed=r["env_steps"], info=info)
-
-            summary = trainer.train(on_log)
-        report = run_dir.path / "eval" / "eval.md"
+        summary = _train_with_bar(trainer) if STDERR.is_terminal else _train_plain(trainer)
+        report = trainer.run.path / "eval" / "eval.md"
         if report.exists():
             print(report.read_text())
         return summary
     finally:
         trainer.close()
+
+
+def _train_with_bar(trainer: LocalTrainer) -> dict:
+    cfg = trainer.cfg
+    with _bar(f"train {cfg.run.name}") as bar:
+        task = bar.add_task(
+            "train", total=cfg.run.env_steps, completed=trainer.status().env_steps, info=""
+        )
+
+        def on_log(r: dict[str, Any]) -> None:
+            if r.get("final"):
+                bar.update(task, completed=r["env_steps"], info="evaluated")
+                return
+            info = (
+                f"success {_fmt(r['charts/success_rate'], '{:.0%}')}"
+                f"  loss {_fmt(r['losses/td_loss'], '{:.4f}')}"
+                f"  eps {r['charts/epsilon']:.2f}  {r['charts/SPS']:.1f} steps/s"
+                f"  updates {r['updates']}"
+            )
+            bar.update(task, completed=r["env_steps"], info=info)
+
+        return trainer.train(on_log)
+
+
+def _train_plain(trainer: LocalTrainer) -> dict:
+    """Training for a log file: one plain line every ``PLAIN_EVERY_S``."""
+    cfg, started = trainer.cfg, time.monotonic()
+
+    def on_beat(status: RunStatus, updates: int) -> None:
+        STDERR.print(
+            f"gspl train {cfg.run.name}: [{time.monotonic() - started:6.0f}s] env "
+            f"{status.env_steps}/{cfg.run.env_steps} steps, {status.episodes} episodes, "
+            f"{updates} updates, recent success {_fmt(_rate(status.recent_success), '{:.0%}')}",
+            highlight=False,
+        )
+
+    return trainer.train(on_beat=on_beat, beat_every_s=PLAIN_EVERY_S)
+
+
+def _rate(value: float) -> float | None:
+    return None if value < 0 else value
 
 
 @dataclass(frozen=True, kw_only=True)

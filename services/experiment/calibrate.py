@@ -4,7 +4,9 @@ Learner updates/s come from the learner benchmark (``services.local.learner_benc
 update, replay sampling and tensor conversion included) for each distinct (width,
 precision, batch size, device) of the grid. Acting env steps/s come from the training's
 own acting code, ``ActorLoop.step`` (simulators, planner, batched policy forward pass),
-for each distinct acting key, run with the torch threads the runner gives it.
+for each distinct acting key, run with the torch threads the runner gives it. Torch, the
+simulator and the benchmark are loaded only when a rate is missing, so a grid priced from
+a rates file starts at once.
 """
 
 from __future__ import annotations
@@ -14,20 +16,17 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
-import torch
-
 from common.config import Config
-from common.model import torch_device
 from common.precision import PRECISIONS
-from services.actor.actor_loop import ActorLoop
 from services.experiment.cost import Rates, acting_threads
 from services.experiment.grid import Experiment
-from services.local.learner_bench import bench_width
 
 
 @contextmanager
 def torch_threads(threads: int) -> Iterator[None]:
     """Run with ``threads`` torch threads (0 = leave as is), then restore the count."""
+    import torch
+
     before = torch.get_num_threads()
     if threads > 0:
         torch.set_num_threads(threads)
@@ -40,6 +39,9 @@ def torch_threads(threads: int) -> Iterator[None]:
 def learner_rate(cfg: Config, updates: int) -> float:
     """Updates/s of ``cfg``'s learner, timed over ``updates`` full updates (for ``auto``,
     the faster precision's, which is what ``auto`` resolves to)."""
+    from common.model import torch_device
+    from services.local.learner_bench import bench_width
+
     asked = cfg.learner.precision
     precisions = PRECISIONS if asked == "auto" else (asked,)
     with torch_threads(cfg.run.torch_threads):
@@ -59,6 +61,8 @@ def learner_rate(cfg: Config, updates: int) -> float:
 def acting_rate(cfg: Config, threads: int, steps: int) -> float:
     """Env steps/s of actor 0 of ``cfg`` over at least ``steps`` env steps, after one
     warm-up round (resets and the first forward pass)."""
+    from services.actor.actor_loop import ActorLoop
+
     with torch_threads(threads):
         loop = ActorLoop(cfg, 0)
         try:

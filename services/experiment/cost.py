@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from common.config import Config
-from common.model import torch_device
+from common.hardware import device_type
 from common.run_graph import evaluation_goals, run_graph
 from services.experiment.grid import Cell, Experiment
 
@@ -39,7 +39,7 @@ class RatesError(ValueError):
 
 def learner_key(cfg: Config) -> str:
     """What sets the learner's update rate."""
-    device = torch_device(cfg.run.device).type
+    device = device_type(cfg.run.device)
     return (
         f"width={cfg.model.width:g} precision={cfg.learner.precision} "
         f"batch={cfg.learner.batch_size} device={device}"

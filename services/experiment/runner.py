@@ -19,20 +19,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rich.console import Console
-
 from common.config import ConfigError, config_to_dict, load_config
-from common.hardware import usable_cores
 from common.run_dir import RunDir
-from common.thread_plan import cluster_plan
 from services.cluster.cluster_file import read_cluster
-from services.cluster.processes import LaunchSpec
-from services.cluster.supervisor import Supervisor
-from services.cluster.up import run_cluster
 from services.experiment.grid import Cell, Experiment, ExperimentError
 from services.experiment.progress import GridProgress, MetricsTail
-from services.learner.service import check_run_weights_fit
-from services.local.trainer import LocalTrainer
 
 RESUMABLE_CHANGES = frozenset(
     {
@@ -186,6 +177,8 @@ def run_grid(
 
 def _run_local(cell: Cell, folder: Path, progress: GridProgress) -> dict[str, Any]:
     """The cell in this process, as ``gspl train`` (``--resume`` when it has a checkpoint)."""
+    from services.local.trainer import LocalTrainer  # torch: loaded only to run a cell
+
     run_dir = RunDir(cell.name, folder)
     try:
         trainer = LocalTrainer(cell.cfg, run_dir, resume=run_dir.latest_checkpoint.exists())
@@ -203,6 +196,15 @@ def _run_cluster(
     cell: Cell, preset: str, folder: Path, progress: GridProgress, stop: threading.Event
 ) -> dict[str, Any]:
     """The cell as ``gspl up --run <cell> --root <folder>`` would run it, until finished."""
+    from rich.console import Console  # these, and torch, are loaded only to run a cell
+
+    from common.hardware import usable_cores
+    from common.thread_plan import cluster_plan
+    from services.cluster.processes import LaunchSpec
+    from services.cluster.supervisor import Supervisor
+    from services.cluster.up import run_cluster
+    from services.learner.service import check_run_weights_fit
+
     cfg = cell.cfg
     try:
         check_run_weights_fit(cfg)

@@ -13,6 +13,10 @@ option alone on top of it, all default options together and, with ``compile``, t
 plus ``torch.compile``. With ``profile`` (CPU only) the plain update of each width and
 precision is also profiled (``update_profile``): the convolutions' share of its time and
 the bound that share puts on any change that leaves them as they are.
+Each row also has the update's FLOPs (``update_flops``), the GFLOP/s the full update
+reaches and its fraction of this machine's matrix-product rate at that precision (and of
+a nominal peak, when one is given); ``auto`` is the precision ``learner.precision = auto``
+takes at each width: the faster of the two full-update rates.
 
 It sits in the runner layer, not in services/learner, because it wires the replay store,
 the actor's policy and the learner together (tests/test_layers.py).
@@ -39,6 +43,8 @@ from common.model import QNetwork, parameter_count
 from common.precision import PRECISIONS, checked_precisions
 from services.actor.policy import Policy
 from services.learner.ddqn import PLAIN, DDQNLearner, UpdateOptions
+from services.learner.precision_choice import faster
+from services.local.update_flops import gemm_gflops, update_flops
 from services.local.update_profile import op_self_ms, update_profile
 from services.replay.store import ReplayStore
 from services.replay.synthetic import synthetic_episode
@@ -47,6 +53,7 @@ PAPER_WIDTH = 1.0
 CPU_WIDTH = 0.25
 STORE_EPISODES = 200
 BENCH_HEIGHTMAP_MAX_M = reference_heightmap_max_m(5)  # the paper's full task; speed ignores it
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 
 def _timed(fn: Callable[[], object], device: torch.device) -> float:
@@ -243,6 +250,37 @@ def fastest_over_plain(options: Sequence[dict[str, Any]]) -> list[dict[str, Any]
     return summary
 
 
+def flops_of_update(width: float, device: torch.device, batch_size: int, seed: int = 0) -> int:
+    """The FLOPs of one update at ``width`` (the same at either precision)."""
+    _, premade, network, config = _setup(width, device, "fp32", batch_size, seed)
+    return update_flops(DDQNLearner(network, config, device), premade)
+
+
+def efficiency(
+    updates_per_s: float, flops: int, gemm: float, nominal: float | None
+) -> dict[str, Any]:
+    """A row's FLOPs, its GFLOP/s and their fractions of the GEMM rate and nominal peak."""
+    achieved = updates_per_s * flops / 1e9
+    figures: dict[str, Any] = {
+        "gflop_per_update": round(flops / 1e9, 3),
+        "gflops": round(achieved, 2),
+        "fraction_of_gemm": round(achieved / gemm, 4),
+    }
+    if nominal:
+        figures["fraction_of_nominal_peak"] = round(achieved / nominal, 4)
+    return figures
+
+
+def auto_choices(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per width measured at both precisions: the full-update rates and auto's choice."""
+    choices = []
+    for width in dict.fromkeys(r["width"] for r in rows):
+        rates = {r["precision"]: r["updates_per_s"] for r in rows if r["width"] == width}
+        if set(rates) == set(PRECISIONS):
+            choices.append({"width": width, "updates_per_s": rates, "precision": faster(rates)})
+    return choices
+
+
 def run_learner_bench(
     updates: int = 5,
     threads: int = 0,
@@ -252,6 +290,7 @@ def run_learner_bench(
     precisions: Sequence[str] = PRECISIONS,
     compile_too: bool = False,
     profile: bool = False,
+    nominal_peak_gflops: dict[str, float] | None = None,
 ) -> dict[str, Any]:
     """The whole benchmark as one JSON-ready dict."""
     if updates < 1:
@@ -265,15 +304,20 @@ def run_learner_bench(
     if threads:
         torch.set_num_threads(threads)
     graph = default_graph()
+    gemm = {p: gemm_gflops(DTYPES[p], dev) for p in precisions}
+    nominal = nominal_peak_gflops or {}
     rows, options, profiles = [], [], []
     for w in widths:
         latency = _action_latency_ms(
             QNetwork(graph.state_size, w, BENCH_HEIGHTMAP_MAX_M), dev, max(5, 2 * updates)
         )
+        flops = flops_of_update(w, dev, batch_size)
         for p in precisions:
+            row = bench_width(w, updates, dev, batch_size, precision=p)
             rows.append(
                 {
-                    **bench_width(w, updates, dev, batch_size, precision=p),
+                    **row,
+                    **efficiency(row["updates_per_s"], flops, gemm[p], nominal.get(p)),
                     "action_latency_ms": latency,
                 }
             )
@@ -286,7 +330,10 @@ def run_learner_bench(
         "threads": torch.get_num_threads(),
         "batch_size": batch_size,
         "updates": updates,
+        "gemm_gflops": {p: round(r, 1) for p, r in gemm.items()},
+        **({"nominal_peak_gflops": nominal} if nominal else {}),
         "widths": rows,
+        "auto": auto_choices(rows),
         "options": options,
         "summary": fastest_over_plain(options),
         **({"profiles": profiles} if profile else {}),

@@ -169,17 +169,26 @@ class LocalTrainer:
         return info
 
     # -- the loop -----------------------------------------------------------------------------
-    def train(self, on_log: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    def train(
+        self,
+        on_log: Callable[[dict[str, Any]], None] | None = None,
+        on_beat: Callable[[RunStatus, int], None] | None = None,
+        beat_every_s: float = 30.0,
+    ) -> dict[str, Any]:
         """Run until replay has ``run.env_steps`` and their updates are made, or until an
         evaluation reaches ``run.stop_at_success``; then evaluate, checkpoint and write
-        ``finished.json``. Returns the run's summary."""
-        last_ckpt = time.monotonic()
+        ``finished.json``. Returns the run's summary. ``on_log`` gets every metrics record;
+        ``on_beat`` gets replay's status and the update count every ``beat_every_s``."""
+        last_ckpt = last_beat = time.monotonic()
         while True:
             done, record = self.round()
             if record is not None and on_log is not None:
                 on_log(record)
             if done or self.recorder.target_reached is not None:
                 break
+            if on_beat is not None and time.monotonic() - last_beat >= beat_every_s:
+                on_beat(self.status(), self.learner.updates)
+                last_beat = time.monotonic()
             if time.monotonic() - last_ckpt >= self.cfg.learner.checkpoint_every_s:
                 self.checkpoint()
                 last_ckpt = time.monotonic()
