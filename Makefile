@@ -8,6 +8,7 @@ ACTORS  ?= 2
 PRESET  ?= cpu
 SEED    ?= 0
 UP_FLAGS ?=
+TEST_WORKERS ?= 2
 
 .PHONY: install test lint smoke up down bench clean
 
@@ -18,8 +19,10 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# Two workers: the tests that start real processes run one at a time on one of them
+# (tests/conftest.py), the rest on the other.
 test: install
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadgroup
 
 lint: install
 	$(VENV)/bin/ruff check common services tests

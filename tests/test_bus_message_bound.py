@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import zenoh
 
 from common.bus import RX_SLACK_BYTES, zenoh_config
@@ -12,6 +13,7 @@ from common.config import ClusterConfig
 from services.router.service import RouterSettings, open_router, router_config
 from tests.cluster_testing import free_port, wait_for
 
+pytestmark = pytest.mark.slow
 LIMIT = 200_000
 SMALL, LARGE, LAST = 100_000, 1_000_000, 150_000
 

@@ -23,7 +23,7 @@ from common.run_secret import RunKey
 from common.wire import StatsMessage, WeightsMessage, decode, encode
 from services.cluster.cluster_file import ClusterState, ProcessRecord, read_cluster
 
-pytestmark = pytest.mark.timeout(170)
+pytestmark = [pytest.mark.timeout(170), pytest.mark.slow]
 RUN = "faults"
 T = TypeVar("T")
 STARTUP_S = 60.0

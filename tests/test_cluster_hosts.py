@@ -33,14 +33,15 @@ from common.metrics import scrape
 from common.run_secret import create_secret
 
 pytestmark = [
+    pytest.mark.slow,
     pytest.mark.timeout(420),
     pytest.mark.skipif(bool(ht.available()), reason=ht.available() or "namespaces available"),
 ]
 RUN = "hosts"
 STARTUP_S = 90.0
 PROGRESS_S = 90.0
-WINDOW_S = 12.0
-PARTITION_S = 8.0
+WINDOW_INSERTS = 8  # inserts a rate is measured over
+STALL_READS = 4  # equal env-step readings (ct.wait_for polls) that show the actor stopped
 PASSWORDS = {"replay": "rp-1", "learner": "lp-2", "actor": "ap-3", "planner": "pp-4"}
 
 
@@ -100,8 +101,14 @@ def test_training_survives_latency_a_partition_and_a_router_restart(tmp_path: Pa
             return value(replay_url, "gspl_replay_inserts_total")
 
         def rate() -> float:
+            """Inserts/s over the time the next ``WINDOW_INSERTS`` inserts take."""
             before, t0 = inserts(), time.monotonic()
-            time.sleep(WINDOW_S)
+            ct.wait_for(
+                f"{WINDOW_INSERTS} inserts",
+                lambda: inserts() >= before + WINDOW_INSERTS,
+                PROGRESS_S,
+                logs,
+            )
             return (inserts() - before) / (time.monotonic() - t0)
 
         # 1. Training through the router.
@@ -158,7 +165,15 @@ def test_training_survives_latency_a_partition_and_a_router_restart(tmp_path: Pa
             PROGRESS_S,
             logs,
         )
-        time.sleep(PARTITION_S)
+        # The actor fills its bound and stops acting: its env steps stand still.
+        last_steps: list[float] = []
+
+        def stalled() -> bool:
+            steps = ht.in_host(worker, local, "gspl_actor_env_steps_total")
+            last_steps.append(steps)
+            return len(last_steps) >= STALL_READS and len(set(last_steps[-STALL_READS:])) == 1
+
+        ct.wait_for("the partitioned actor stops acting", stalled, PROGRESS_S, logs)
         assert ht.in_host(worker, local, "gspl_actor_buffered_episodes") <= 1  # one per simulator
         worker.heal()
         cut_at = inserts()
@@ -197,8 +212,15 @@ def test_training_survives_latency_a_partition_and_a_router_restart(tmp_path: Pa
             keys = Keys(RUN)
             for _ in range(5):
                 intruder.put(keys.weights, b"\x00" * 64)
-                time.sleep(0.2)
-            time.sleep(2.0)
+            # weights the learner publishes after the intruder's reach the actor: by then
+            # the intruder's would have too, had the router let them through
+            published = value(learner_url, "gspl_learner_weights_version")
+            ct.wait_for(
+                "the actor takes weights published after the intrusion",
+                lambda: grows(actor_url, "gspl_actor_policy_version", published),
+                PROGRESS_S,
+                logs,
+            )
         finally:
             intruder.close()
         page = scrape(actor_url)

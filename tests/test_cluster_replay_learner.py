@@ -42,7 +42,7 @@ from common.wire import (
 from services.replay.core import insert_slack_steps
 from services.replay.synthetic import synthetic_episode
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
 
 REPO = Path(__file__).resolve().parents[1]
 GRAPH = default_graph()

@@ -15,7 +15,7 @@ import pytest
 from common.metrics import scrape
 from common.run_secret import create_secret
 
-pytestmark = pytest.mark.timeout(150)
+pytestmark = [pytest.mark.timeout(150), pytest.mark.slow]
 STARTUP_S = 60.0
 PROGRESS_S = 75.0
 

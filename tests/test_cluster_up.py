@@ -14,7 +14,7 @@ import pytest
 from common.metrics import JSONL_TO_PROMETHEUS
 from common.run_dir import RunDir
 
-pytestmark = pytest.mark.timeout(480)
+pytestmark = [pytest.mark.timeout(480), pytest.mark.slow]
 STEPS = 200  # a short budget past learning_starts (40): about 20 s on 2 idle cores
 REPO = Path(__file__).resolve().parents[1]
 

@@ -419,6 +419,7 @@ def test_dry_run_prints_the_cost_as_json_and_does_no_work(tmp_path):
     assert not root.exists()
 
 
+@pytest.mark.slow
 def test_a_cluster_cell_runs_through_gspl_up_and_is_then_skipped(tmp_path):
     """One tiny cell on a one-actor cluster (replay, learner and actor processes, as
     `gspl up` starts them), then the same command again finds it done."""

@@ -227,7 +227,5 @@ def test_train_prints_a_plain_progress_line_when_stderr_is_not_a_terminal(tmp_pa
     assert result.exit_code == 0, result.stderr
     lines = result.stderr.splitlines()
     assert any(line.startswith("gspl train p: precision ") for line in lines)
-    steps = [
-        int(line.split(" env ")[1].split("/")[0]) for line in lines if "/48 steps," in line
-    ]
+    steps = [int(line.split(" env ")[1].split("/")[0]) for line in lines if "/48 steps," in line]
     assert len(steps) >= 10 and steps == sorted(steps) and steps[-1] >= 40

@@ -66,6 +66,7 @@ def test_each_method_trains_in_process(method: str, tmp_path: Path) -> None:
         assert goals.level_goals()[0] == trainer.graph.index("c__")
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("method", list(METHOD_DEFAULTS))
 def test_each_method_trains_through_the_cluster(method: str, tmp_path: Path) -> None:

@@ -84,6 +84,34 @@ def _peaks(text: str) -> dict[str, float]:
     return peaks
 
 
+@bench_app.command("threads")
+def threads_bench(
+    width: float = typer.Option(0.25, "--width", help="Network width (the cpu preset's)."),
+    batch_size: int = typer.Option(32, "--batch-size", min=1),
+    precision: str = typer.Option("fp32", "--precision", help="fp32 or bf16."),
+    threads: str = typer.Option("1,2", "--threads", help="Comma-separated torch thread counts."),
+    competitors: str = typer.Option(
+        "0,1", "--competitors", help="Comma-separated counts of busy processes beside it."
+    ),
+    seconds: float = typer.Option(8.0, "--seconds", min=0.5, help="Timed seconds per case."),
+) -> None:
+    """Updates/s at each thread count and OpenMP wait policy, alone and beside busy
+    processes: the measurement behind the OpenMP defaults and the thread plan."""
+    from common.precision import checked_precision
+    from services.local.thread_bench import run_thread_bench
+
+    _emit(
+        lambda: run_thread_bench(
+            width,
+            batch_size,
+            checked_precision(precision, "--precision"),
+            [int(n) for n in _listed(threads)],
+            [int(n) for n in _listed(competitors)],
+            seconds,
+        )
+    )
+
+
 @bench_app.command("classifier")
 def classifier(
     batches: int = typer.Option(40, "--batches", min=1, help="Training batches a round."),

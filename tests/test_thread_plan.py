@@ -1,0 +1,111 @@
+"""How a run divides the cores, the OpenMP defaults every process starts with, and the
+machine facts both rest on (CPU identity, load, device kind)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from common import hardware
+from common.hardware import competing_load, cpu_identity, device_type
+from common.thread_plan import (
+    OPENMP_DEFAULTS,
+    apply_openmp_defaults,
+    cluster_plan,
+    single_process_threads,
+)
+from services.cluster.processes import LaunchSpec
+from services.local.thread_bench import run_thread_bench
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize(
+    ("cores", "actors", "asked", "learner"),
+    [(2, 2, 0, 1), (2, 1, 0, 1), (4, 1, 0, 2), (16, 4, 0, 11), (2, 2, 2, 2), (1, 8, 0, 1)],
+)
+def test_the_learner_gets_what_actors_and_evaluation_leave(cores, actors, asked, learner):
+    plan = cluster_plan(cores, actors, asked)
+    assert (plan.learner, plan.actor, plan.replay, plan.cores) == (learner, 1, 1, cores)
+
+
+def test_the_single_process_trainer_takes_every_core_unless_told() -> None:
+    assert single_process_threads(2, 0) == 2
+    assert single_process_threads(16, 3) == 3
+
+
+def test_openmp_defaults_are_set_only_where_the_user_has_not() -> None:
+    env: dict[str, str] = {}
+    assert apply_openmp_defaults(env) == OPENMP_DEFAULTS == {"OMP_WAIT_POLICY": "PASSIVE"}
+    mine = {"OMP_WAIT_POLICY": "ACTIVE"}
+    assert apply_openmp_defaults(mine) == {} and mine == {"OMP_WAIT_POLICY": "ACTIVE"}
+    spin = {"GOMP_SPINCOUNT": "10000"}  # a spin count of the user's own: no policy over it
+    assert apply_openmp_defaults(spin) == {} and "OMP_WAIT_POLICY" not in spin
+
+
+def test_every_gspl_process_starts_with_the_defaults_before_torch_loads() -> None:
+    probe = (
+        "import os, sys; import services.cli.main; "
+        "print(os.environ.get('OMP_WAIT_POLICY'), 'torch' in sys.modules)"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run(
+        [sys.executable, "-c", probe], cwd=REPO, env=env, capture_output=True, text=True
+    )
+    assert out.stdout.split() == ["PASSIVE", "False"], out.stderr
+
+
+def test_a_cluster_spec_gives_learner_and_replay_their_planned_threads() -> None:
+    spec = LaunchSpec("r", "cpu", overrides=("run.torch_threads=0",), threads=cluster_plan(6, 2, 0))
+    learner, replay, actor = (spec.argv(role, 0, 9100) for role in ("learner", "replay", "actor"))
+    # the plan comes after the user's overrides, so it is what the process uses
+    assert learner[-4:-2] == ["--set", "run.torch_threads=3"]
+    assert replay[-4:-2] == ["--set", "run.torch_threads=1"]
+    assert not any("torch_threads=1" in a or "torch_threads=3" in a for a in actor)
+
+
+def test_cpu_identity_reads_model_family_and_the_bf16_flags() -> None:
+    text = (
+        "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n"
+        "model name\t: AMD EPYC 7B13\nflags\t\t: fpu avx avx2 fma\n\nprocessor\t: 1\n"
+        "model name\t: other\n"
+    )
+    cpu = cpu_identity(text)
+    assert (cpu.model_name, cpu.family, cpu.model) == ("AMD EPYC 7B13", "25", "1")
+    assert cpu.flags == ("avx2",)
+    assert cpu.describe() == "AMD EPYC 7B13 (no native bf16)"
+    native = cpu_identity("model name : X\nflags : avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n")
+    assert native.flags == ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+    assert native.describe() == "X (avx512_bf16, amx_bf16)"
+
+
+def test_load_beyond_the_runs_own_is_reported(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(os, "getloadavg", lambda: (2.5, 1.0, 1.0))
+    assert "load average is 2.5 on 2 cores" in (competing_load(2) or "")
+    assert competing_load(2, own_busy=2.0) is None
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.3, 0.1, 0.1))
+    assert competing_load(2) is None
+
+
+def test_device_type_asks_torch_only_where_a_driver_runs(monkeypatch, tmp_path) -> None:
+    monkeypatch.setattr(hardware, "NVIDIA_CONTROL", tmp_path / "absent")
+    assert [device_type(n) for n in ("auto", "cpu", "cuda", "cuda:1")] == [
+        "cpu",
+        "cpu",
+        "cuda",
+        "cuda",
+    ]
+
+
+def test_the_thread_bench_times_every_case_in_its_own_process() -> None:
+    result = run_thread_bench(0.0625, 2, "fp32", threads=(1,), competitors=(0, 1), seconds=0.3)
+    cases = {(c["threads"], c["wait_policy"], c["competitors"]) for c in result["cases"]}
+    assert cases == {(1, p, c) for p in ("default", "PASSIVE") for c in (0, 1)}
+    assert all(c["updates_per_s"] > 0 for c in result["cases"])
+    for busy, best in result["fastest_by_competitors"].items():
+        rates = [c["updates_per_s"] for c in result["cases"] if c["competitors"] == int(busy)]
+        assert best["updates_per_s"] == max(rates)
