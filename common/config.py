@@ -307,6 +307,11 @@ def validate(cfg: Config) -> None:
                 f"env.max_settle_steps: must be >= env.settle_steps ({cfg.env.settle_steps!r}), "
                 f"got {cfg.env.max_settle_steps!r}"
             )
+        if cfg.run.stop_at_success > 0 and cfg.eval.every_env_steps == 0:
+            problems.append(
+                "run.stop_at_success: needs periodic evaluations to stop at; set "
+                f"eval.every_env_steps above 0 (got stop_at_success {cfg.run.stop_at_success!r})"
+            )
         if cfg.run.init_from and cfg.run.method in META_CONTROLLER_METHODS:
             problems.append(
                 f"run.init_from: not supported with run.method {cfg.run.method!r} (its "

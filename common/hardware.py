@@ -10,13 +10,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 CPUINFO = Path("/proc/cpuinfo")
-SPEED_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+CPU_TOPOLOGY = Path("/sys/devices/system/cpu")
+SPEED_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "asimd", "bf16", "sve")
 """CPU flags that change which precision is fastest; part of a CPU's identity, since one
 model name ("AMD EPYC") covers generations with and without native bf16."""
 NVIDIA_CONTROL = Path("/dev/nvidiactl")
 """Present wherever an NVIDIA driver runs: without it torch cannot see a CUDA device."""
 BUSY_LOAD_MARGIN = 0.75
-"""A 1-minute load average above the cores' count by more than this is other work."""
+"""Load beyond a run's own below this is noise (a finished install, a shell), not work."""
 
 
 @dataclass(frozen=True)
@@ -48,32 +49,44 @@ def cpu_identity(cpuinfo: str | None = None) -> CpuIdentity:
             break  # the first processor describes them all
         name, _, value = line.partition(":")
         fields.setdefault(name.strip(), value.strip())
-    flags = set(fields.get("flags", "").split())
-    return CpuIdentity(
+    flags = set((fields.get("flags") or fields.get("Features", "")).split())
+    return CpuIdentity(  # Arm names its cores by implementer and part, not a model name
         model_name=fields.get("model name") or platform.processor() or platform.machine(),
-        family=fields.get("cpu family", ""),
-        model=fields.get("model", ""),
+        family=fields.get("cpu family") or fields.get("CPU implementer", ""),
+        model=fields.get("model") or fields.get("CPU part", ""),
         flags=tuple(f for f in SPEED_FLAGS if f in flags),
     )
 
 
-def usable_cores() -> int:
-    """The cores this process may run on (its affinity mask), at least 1."""
+def usable_cores(topology: Path = CPU_TOPOLOGY) -> int:
+    """The physical cores this process may run on (its affinity mask, SMT siblings counted
+    once, as torch counts its default threads), at least 1."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cpus = sorted(os.sched_getaffinity(0))
     except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
+        cpus = list(range(os.cpu_count() or 1))
+    cores: set[tuple[str, str]] = set()
+    for cpu in cpus:
+        folder = topology / f"cpu{cpu}" / "topology"
+        try:
+            package = (folder / "physical_package_id").read_text().strip()
+            cores.add((package, (folder / "core_id").read_text().strip()))
+        except OSError:
+            cores.add(("cpu", str(cpu)))
+    return max(1, len(cores))
 
 
-def competing_load(cores: int, own_busy: float = 0.0) -> str | None:
-    """A warning when the 1-minute load average, less ``own_busy`` (the caller's own busy
-    processes already running), shows other work on ``cores``; None when it does not."""
+def competing_load(cores: int, own_busy: float = 0.0, planned: float = 0.0) -> str | None:
+    """A warning when the 1-minute load average shows other work competing with a run for
+    ``cores``; None when it does not. ``own_busy`` is the run's own busy processes already
+    counted in the load, ``planned`` those it will have: other work competes once it is more
+    than ``BUSY_LOAD_MARGIN`` and more than the cores the run leaves free."""
     try:
         load = os.getloadavg()[0]
     except OSError:
         return None
     others = load - own_busy
-    if others <= BUSY_LOAD_MARGIN:
+    if others <= max(BUSY_LOAD_MARGIN, cores - planned):
         return None
     return (
         f"the 1-minute load average is {load:.1f} on {cores} cores: other work competes with "

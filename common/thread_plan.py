@@ -3,7 +3,8 @@
 ``run.torch_threads = 0`` (auto) means: in ``gspl up`` each actor gets 1 torch thread, the
 replay service 1, and the learner what remains after the actors and its own evaluation
 thread, at least 1; in ``gspl train``, where actor, learner and evaluation take turns in
-one process, the learner gets every core. A value above 0 is used as it is.
+one process, the learner gets every core. A value above 0 is used as it is. Cores are
+physical cores (``common.hardware.usable_cores``).
 
 OpenMP (libgomp, which torch's CPU build ships) spins a waiting thread for about 300,000
 iterations before it sleeps; with other processes on the same cores that spinning takes
@@ -15,7 +16,7 @@ in the environment before torch loads, unless the user has set them
 from __future__ import annotations
 
 import os
-from collections.abc import MutableMapping
+from collections.abc import Mapping, MutableMapping
 from dataclasses import dataclass
 
 OPENMP_DEFAULTS: dict[str, str] = {"OMP_WAIT_POLICY": "PASSIVE"}
@@ -23,6 +24,9 @@ OPENMP_DEFAULTS: dict[str, str] = {"OMP_WAIT_POLICY": "PASSIVE"}
 ``OMP_WAIT_POLICY`` at load: PASSIVE sets its spin count to 0)."""
 EVALUATION_THREADS = 1
 """The learner's periodic greedy evaluation: one thread beside the updates."""
+THREADS_ENV = "GSPL_TORCH_THREADS"
+"""How ``gspl up`` hands a service process its planned torch threads (so that the run's
+``config.toml`` keeps ``run.torch_threads`` as it was asked)."""
 
 
 def apply_openmp_defaults(env: MutableMapping[str, str] | None = None) -> dict[str, str]:
@@ -42,9 +46,14 @@ class ThreadPlan:
     """Torch threads per process of one cluster."""
 
     cores: int
+    actors: int
     actor: int
     replay: int
     learner: int
+
+    def busy(self, actors: int | None = None) -> int:
+        """Threads the cluster keeps busy with ``actors`` (default: the planned count)."""
+        return (self.actors if actors is None else actors) * self.actor + self.replay + self.learner
 
     def describe(self) -> str:
         """One line for the start of ``gspl up``."""
@@ -58,11 +67,30 @@ def cluster_plan(cores: int, actors: int, torch_threads: int) -> ThreadPlan:
     """The threads of a cluster of ``actors`` on ``cores``: ``torch_threads`` for the
     learner when above 0, else what the actors and the evaluation thread leave, at least 1."""
     if cores < 1 or actors < 0 or torch_threads < 0:
-        raise ValueError(f"need cores >= 1, actors >= 0, threads >= 0: {cores}, {actors}")
+        raise ValueError(
+            f"need cores >= 1, actors >= 0 and threads >= 0, got {cores}, {actors}, {torch_threads}"
+        )
     learner = torch_threads or max(1, cores - actors - EVALUATION_THREADS)
-    return ThreadPlan(cores=cores, actor=1, replay=1, learner=learner)
+    return ThreadPlan(cores=cores, actors=actors, actor=1, replay=1, learner=learner)
 
 
 def single_process_threads(cores: int, torch_threads: int) -> int:
     """Torch threads of ``gspl train``: ``torch_threads`` when above 0, else every core."""
     return torch_threads or max(1, cores)
+
+
+def service_threads(
+    cores: int, torch_threads: int, learner: bool, environ: Mapping[str, str] | None = None
+) -> int:
+    """Torch threads of a ``gspl serve`` process: ``torch_threads`` when above 0, else the
+    plan ``gspl up`` passed in ``THREADS_ENV``, else its own plan (a process started alone:
+    the learner every core but the evaluation's, replay 1). ValueError for a bad value."""
+    if torch_threads > 0:
+        return torch_threads
+    text = (os.environ if environ is None else environ).get(THREADS_ENV)
+    if text is not None:
+        if not text.isdigit() or int(text) < 1:
+            raise ValueError(f"{THREADS_ENV} must be a whole number >= 1, got {text!r}")
+        return int(text)
+    plan = cluster_plan(cores, 0, 0)
+    return plan.learner if learner else plan.replay

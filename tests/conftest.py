@@ -7,7 +7,9 @@ that load both cores; under pytest-xdist (``make test`` runs ``-n 2 --dist loadg
 they share one group, so they run one at a time while the other worker takes the rest.
 """
 
+import atexit
 import os
+import shutil
 import tempfile
 
 import pytest
@@ -15,7 +17,9 @@ import pytest
 from common.thread_plan import apply_openmp_defaults
 
 apply_openmp_defaults()
-os.environ.setdefault("GSPL_CACHE_DIR", tempfile.mkdtemp(prefix="gspl-test-cache-"))
+CACHE = tempfile.mkdtemp(prefix="gspl-test-cache-")
+os.environ["GSPL_CACHE_DIR"] = CACHE
+atexit.register(shutil.rmtree, CACHE, ignore_errors=True)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -86,6 +86,48 @@ def test_the_trainer_runs_its_budget_when_the_target_is_off(tmp_path) -> None:
     assert "target_env_steps" not in summary
 
 
+def test_a_final_evaluation_at_the_target_leaves_a_budget_run_a_budget_run(tmp_path) -> None:
+    cfg = load_config("smoke", overrides=[*TINY, "run.env_steps=100", "run.stop_at_success=0.9"])
+    run = RunDir("f", tmp_path)
+    trainer = LocalTrainer(cfg, run)
+    calls: list[int] = []
+    trainer.recorder.evaluate = scripted([0.0, 0.0, 1.0], calls)  # two periodic, then final
+    try:
+        summary = trainer.train()
+    finally:
+        trainer.close()
+    assert len(calls) == 3 and summary["eval/success"] == 1.0
+    assert summary["stop_reason"] == "budget"
+    assert not [r for r in run.read_metrics() if r.get("event") == "target_reached"]
+
+
+def test_a_run_resumed_after_its_target_stops_again_at_once(tmp_path) -> None:
+    sets = [*TINY, "run.stop_at_success=0.9"]
+    run = RunDir("r", tmp_path)
+    first = LocalTrainer(load_config("smoke", overrides=sets), run)
+    first.recorder.evaluate = scripted([0.95], [])
+    try:
+        done = first.train()
+    finally:
+        first.close()
+    again = LocalTrainer(load_config("smoke", overrides=sets), run, resume=True)
+    calls: list[int] = []
+    again.recorder.evaluate = scripted([0.0], calls)
+    try:
+        resumed = again.train()
+    finally:
+        again.close()
+    assert resumed["stop_reason"] == "target"
+    assert resumed["target_env_steps"] == done["target_env_steps"]
+    assert len(calls) == 1  # the final evaluation only
+    assert done["env_steps"] <= resumed["env_steps"] < 400  # one round, not the budget
+
+
+def test_a_target_needs_periodic_evaluations() -> None:
+    with pytest.raises(ValueError, match="run.stop_at_success: needs periodic evaluations"):
+        load_config("smoke", overrides=["run.stop_at_success=0.9", "eval.every_env_steps=0"])
+
+
 def status(env_steps: int) -> RunStatus:
     return RunStatus(env_steps, env_steps // 4, 10, env_steps, 0, False, 0.5, 0.5, {}, {}, {}, {})
 
@@ -132,7 +174,7 @@ def test_the_learner_service_finishes_the_run_at_the_target(tmp_path) -> None:
 @pytest.mark.parametrize("bad", ["-0.1", "1.5"])
 def test_a_target_outside_0_1_is_refused(bad: str) -> None:
     with pytest.raises(ValueError, match="run.stop_at_success: must be in"):
-        load_config("smoke", overrides=[f"run.stop_at_success={bad}"])
+        load_config("smoke", overrides=[f"run.stop_at_success={bad}", "eval.every_env_steps=50"])
 
 
 def test_the_cpu_preset_stops_at_95_percent_and_the_paper_preset_runs_its_budget() -> None:

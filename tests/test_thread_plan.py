@@ -11,11 +11,13 @@ from pathlib import Path
 import pytest
 
 from common import hardware
-from common.hardware import competing_load, cpu_identity, device_type
+from common.hardware import competing_load, cpu_identity, device_type, usable_cores
 from common.thread_plan import (
     OPENMP_DEFAULTS,
+    THREADS_ENV,
     apply_openmp_defaults,
     cluster_plan,
+    service_threads,
     single_process_threads,
 )
 from services.cluster.processes import LaunchSpec
@@ -31,6 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 def test_the_learner_gets_what_actors_and_evaluation_leave(cores, actors, asked, learner):
     plan = cluster_plan(cores, actors, asked)
     assert (plan.learner, plan.actor, plan.replay, plan.cores) == (learner, 1, 1, cores)
+    assert plan.busy() == actors + 1 + learner and plan.busy(0) == 1 + learner
 
 
 def test_the_single_process_trainer_takes_every_core_unless_told() -> None:
@@ -61,11 +64,34 @@ def test_every_gspl_process_starts_with_the_defaults_before_torch_loads() -> Non
 
 def test_a_cluster_spec_gives_learner_and_replay_their_planned_threads() -> None:
     spec = LaunchSpec("r", "cpu", overrides=("run.torch_threads=0",), threads=cluster_plan(6, 2, 0))
-    learner, replay, actor = (spec.argv(role, 0, 9100) for role in ("learner", "replay", "actor"))
-    # the plan comes after the user's overrides, so it is what the process uses
-    assert learner[-4:-2] == ["--set", "run.torch_threads=3"]
-    assert replay[-4:-2] == ["--set", "run.torch_threads=1"]
-    assert not any("torch_threads=1" in a or "torch_threads=3" in a for a in actor)
+    assert spec.environment("learner") == {THREADS_ENV: "3"}
+    assert spec.environment("replay") == {THREADS_ENV: "1"}
+    assert spec.environment("actor") == {}
+    # the command line keeps the run's own settings, so config.toml records them as asked
+    assert [a for a in spec.argv("learner", 0, 9100) if "torch_threads" in a] == [
+        "run.torch_threads=0"
+    ]
+    assert LaunchSpec("r", "cpu").environment("learner") == {}
+
+
+def test_a_service_takes_its_setting_then_the_plan_then_plans_for_itself() -> None:
+    assert service_threads(8, 3, learner=True, environ={THREADS_ENV: "5"}) == 3
+    assert service_threads(8, 0, learner=True, environ={THREADS_ENV: "5"}) == 5
+    assert service_threads(8, 0, learner=True, environ={}) == 7
+    assert service_threads(8, 0, learner=False, environ={}) == 1
+    with pytest.raises(ValueError, match="GSPL_TORCH_THREADS must be a whole number >= 1"):
+        service_threads(8, 0, learner=True, environ={THREADS_ENV: "two"})
+
+
+def test_usable_cores_counts_smt_siblings_once(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
+    for cpu, core in enumerate([0, 1, 0, 1]):  # cpu2 and cpu3 are siblings of cpu0, cpu1
+        folder = tmp_path / f"cpu{cpu}" / "topology"
+        folder.mkdir(parents=True)
+        (folder / "physical_package_id").write_text("0\n")
+        (folder / "core_id").write_text(f"{core}\n")
+    assert usable_cores(tmp_path) == 2
+    assert usable_cores(tmp_path / "none") == 4  # no topology: every CPU counts
 
 
 def test_cpu_identity_reads_model_family_and_the_bf16_flags() -> None:
@@ -85,10 +111,11 @@ def test_cpu_identity_reads_model_family_and_the_bf16_flags() -> None:
 
 def test_load_beyond_the_runs_own_is_reported(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(os, "getloadavg", lambda: (2.5, 1.0, 1.0))
-    assert "load average is 2.5 on 2 cores" in (competing_load(2) or "")
-    assert competing_load(2, own_busy=2.0) is None
-    monkeypatch.setattr(os, "getloadavg", lambda: (0.3, 0.1, 0.1))
-    assert competing_load(2) is None
+    assert "load average is 2.5 on 2 cores" in (competing_load(2, planned=4) or "")
+    assert competing_load(2, own_busy=2.0, planned=4) is None  # only the run's own
+    assert competing_load(64, planned=8) is None  # other work, but cores to spare
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.6, 0.1, 0.1))
+    assert competing_load(2, planned=4) is None  # a finished install's tail
 
 
 def test_device_type_asks_torch_only_where_a_driver_runs(monkeypatch, tmp_path) -> None:
@@ -101,6 +128,7 @@ def test_device_type_asks_torch_only_where_a_driver_runs(monkeypatch, tmp_path) 
     ]
 
 
+@pytest.mark.slow
 def test_the_thread_bench_times_every_case_in_its_own_process() -> None:
     result = run_thread_bench(0.0625, 2, "fp32", threads=(1,), competitors=(0, 1), seconds=0.3)
     cases = {(c["threads"], c["wait_policy"], c["competitors"]) for c in result["cases"]}

@@ -71,6 +71,8 @@ def learner(
 
 def _peaks(text: str) -> dict[str, float]:
     """``fp32=157,bf16=314`` as {precision: GFLOP/s}; ValueError naming a bad item."""
+    from common.precision import PRECISIONS
+
     peaks = {}
     for item in _listed(text):
         name, _, value = (part.strip() for part in item.partition("="))
@@ -78,7 +80,7 @@ def _peaks(text: str) -> dict[str, float]:
             rate = float(value)
         except ValueError:
             rate = 0.0
-        if name not in ("fp32", "bf16") or not rate > 0:
+        if name not in PRECISIONS or not rate > 0:
             raise ValueError(f"--peak-gflops: want fp32= or bf16= a positive rate, got {item!r}")
         peaks[name] = rate
     return peaks

@@ -176,7 +176,7 @@ def up(
     log(f"run {run!r}: {count} actors, preset {preset}, cluster file {run_dir.path}/cluster.json")
     assert spec.threads is not None
     log(f"threads: {spec.threads.describe()}")
-    if warning := competing_load(spec.threads.cores):
+    if warning := competing_load(spec.threads.cores, planned=spec.threads.busy()):
         log(f"warning: {warning}")
     run_cluster(sup, cfg.replay.capacity_episodes, stop, tui=not no_tui, console=console, echo=echo)
     if sup.finished:

@@ -90,16 +90,19 @@ def serve_roles(
     from common.model import torch_device
     from common.run_dir import RunDir
     from common.run_graph import run_graph
-    from common.thread_plan import cluster_plan
+    from common.thread_plan import service_threads
     from services.learner.service import LearnerService
     from services.local.evaluation import RunEvaluator
     from services.planner.search import Planner
     from services.planner.service import PlannerService
     from services.replay.service import ReplayService
 
-    # gspl up passes each role its planned threads; a process started alone plans for itself
-    plan = cluster_plan(usable_cores(), 0, cfg.run.torch_threads)
-    torch.set_num_threads(plan.learner if "learner" in roles else plan.replay)
+    try:
+        threads = service_threads(usable_cores(), cfg.run.torch_threads, "learner" in roles)
+    except ValueError as e:
+        _log(f"error: {e}")
+        raise typer.Exit(2) from None
+    torch.set_num_threads(threads)
     registry = CollectorRegistry()
     graph = run_graph(cfg)
     run_dir = RunDir(cfg.run.name, root)

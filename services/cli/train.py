@@ -66,10 +66,13 @@ def train(
         cfg = resolve_config(preset, config_file, sets)
     run_dir = RunDir(run, root)  # only once the config is known to be good
     from common.hardware import competing_load, usable_cores
+    from common.thread_plan import single_process_threads
     from services.cli.train_progress import run_training
     from services.local.trainer import LocalTrainer
 
-    if warning := competing_load(usable_cores()):
+    cores = usable_cores()
+    threads = single_process_threads(cores, cfg.run.torch_threads)
+    if warning := competing_load(cores, planned=threads):
         typer.echo(f"gspl train: warning: {warning}", err=True)
     try:
         trainer = LocalTrainer(cfg, run_dir, resume)

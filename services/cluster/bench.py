@@ -31,6 +31,8 @@ from pathlib import Path
 from typing import Any
 
 from common.config import Config
+from common.hardware import usable_cores
+from common.thread_plan import cluster_plan
 from services.cluster.dashboard import labelled, scrape_pages
 from services.cluster.processes import LaunchSpec, next_free_port
 from services.cluster.supervisor import Supervisor
@@ -226,7 +228,10 @@ def run_cluster_bench(
         log(f"in process: gspl train's loop for {seconds:.0f} s")
         in_process = run_in_process(cfg, seconds, root)
         log(f"cluster: replay, learner and {actors} actors for {seconds:.0f} s")
-        spec = LaunchSpec(spec.run, spec.preset, spec.config_file, spec.overrides, root)
+        threads = cluster_plan(usable_cores(), actors, cfg.run.torch_threads)
+        spec = LaunchSpec(
+            spec.run, spec.preset, spec.config_file, spec.overrides, root, threads=threads
+        )
         run_path = root / spec.run
         run_path.mkdir(parents=True)
         cluster = run_cluster(spec, cfg, actors, seconds, run_path)

@@ -9,8 +9,8 @@ the supervisor die without stopping them. Its stdout and stderr are appended to
 ``runs/<name>/logs/<role>-<id>.log``; the metrics URL is read from the ready line every
 service prints (``... metrics=<url> ...``), since a service takes the next free port
 when its first one is busy. A spec with a ``ThreadPlan`` gives the learner and replay
-their torch threads (actors always take 1); every child starts with the OpenMP defaults
-of ``common.thread_plan`` where the environment does not set them.
+their torch threads in ``GSPL_TORCH_THREADS`` (actors always take 1); every child starts
+with the OpenMP defaults of ``common.thread_plan`` where the environment does not set them.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from common.thread_plan import ThreadPlan, apply_openmp_defaults
+from common.thread_plan import THREADS_ENV, ThreadPlan, apply_openmp_defaults
 from services.cluster.cluster_file import ProcessRecord
 
 ROLES = ("replay", "learner", "actor")
@@ -43,6 +43,12 @@ class LaunchSpec:
     python: str = sys.executable
     threads: ThreadPlan | None = None  # torch threads by role (run.torch_threads of each)
 
+    def environment(self, role: str) -> dict[str, str]:
+        """What ``role`` adds to the environment: its planned torch threads, if planned."""
+        if self.threads is None or role not in ("replay", "learner"):
+            return {}
+        return {THREADS_ENV: str(getattr(self.threads, role))}
+
     def argv(self, role: str, ident: int, metrics_port: int) -> list[str]:
         """The command line of ``role`` number ``ident``."""
         if role not in ROLES:
@@ -56,8 +62,6 @@ class LaunchSpec:
             args += ["--config", str(self.config_file)]
         for override in self.overrides:
             args += ["--set", override]
-        if self.threads is not None and role in ("replay", "learner"):
-            args += ["--set", f"run.torch_threads={getattr(self.threads, role)}"]
         if self.root is not None:
             args += ["--root", str(self.root)]
         return [*args, "--metrics-port", str(metrics_port)]
@@ -114,7 +118,7 @@ class Child:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         with self.log_path.open("ab") as log:
             self._log_offset = log.tell()
-            env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+            env = {**os.environ, "PYTHONUNBUFFERED": "1", **self.spec.environment(self.role)}
             apply_openmp_defaults(env)
             guard = [sys.executable, "-m", "services.cluster.guard", str(os.getpid())]
             self.proc = subprocess.Popen(

@@ -33,8 +33,8 @@ def snapshot(sup: Supervisor, replay_capacity: int) -> Snapshot:
     plan = sup.spec.threads
     if plan is None:
         return snap
-    own = len(urls["actor"]) * plan.actor + plan.learner + plan.replay
-    return replace(snap, load_warning=competing_load(plan.cores, own_busy=own))
+    own = plan.busy(len(urls["actor"]))
+    return replace(snap, load_warning=competing_load(plan.cores, own_busy=own, planned=own))
 
 
 def run_cluster(

@@ -17,7 +17,9 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 from common.config import Config
+from common.hardware import usable_cores
 from common.precision import PRECISIONS
+from common.thread_plan import cluster_plan, single_process_threads
 from services.experiment.cost import Rates, acting_threads
 from services.experiment.grid import Experiment
 
@@ -36,15 +38,24 @@ def torch_threads(threads: int) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-def learner_rate(cfg: Config, updates: int) -> float:
-    """Updates/s of ``cfg``'s learner, timed over ``updates`` full updates (for ``auto``,
-    the faster precision's, which is what ``auto`` resolves to)."""
+def learner_threads(cfg: Config, runner: str) -> int:
+    """The torch threads the runner gives ``cfg``'s learner (``common.thread_plan``)."""
+    cores = usable_cores()
+    if runner == "cluster":
+        return cluster_plan(cores, cfg.cluster.actors, cfg.run.torch_threads).learner
+    return single_process_threads(cores, cfg.run.torch_threads)
+
+
+def learner_rate(cfg: Config, updates: int, threads: int = 0) -> float:
+    """Updates/s of ``cfg``'s learner at ``threads`` torch threads (0: as they are), timed
+    over ``updates`` full updates (for ``auto``, the faster precision's, which is what
+    ``auto`` resolves to)."""
     from common.model import torch_device
     from services.local.learner_bench import bench_width
 
     asked = cfg.learner.precision
     precisions = PRECISIONS if asked == "auto" else (asked,)
-    with torch_threads(cfg.run.torch_threads):
+    with torch_threads(threads):
         rates = [
             bench_width(
                 cfg.model.width,
@@ -87,7 +98,7 @@ def calibrate(
         raise ValueError(f"calibration needs >= 1 update and step, got {updates}, {steps}")
     learner, acting = known.missing(experiment)
     rates = Rates(dict(known.updates_per_s), dict(known.env_steps_per_s))
-    load, cores = os.getloadavg()[0], os.cpu_count() or 1
+    load, cores = os.getloadavg()[0], usable_cores()
     if (learner or acting) and load > cores / 2:
         log(
             f"warning: load average {load:.1f} on {cores} cores: other work shares the "
@@ -95,7 +106,8 @@ def calibrate(
         )
     for key, cfg in learner.items():
         log(f"calibrating the learner ({key}): {updates} updates")
-        rates.updates_per_s[key] = learner_rate(cfg, updates)
+        threads = learner_threads(cfg, experiment.runner)
+        rates.updates_per_s[key] = learner_rate(cfg, updates, threads)
     for key, cfg in acting.items():
         log(f"calibrating acting ({key}): {steps} env steps")
         rates.env_steps_per_s[key] = acting_rate(cfg, acting_threads(cfg, experiment.runner), steps)

@@ -48,7 +48,7 @@ def learner_key(cfg: Config) -> str:
 
 def acting_threads(cfg: Config, runner: str) -> int:
     """Torch threads of an acting process: one per cluster actor, the run's in process
-    (0 = torch's default)."""
+    (0 = every core, which `gspl train` takes)."""
     return 1 if runner == "cluster" else cfg.run.torch_threads
 
 

@@ -93,7 +93,8 @@ def _state(cell: Cell, path: Path, runner: str) -> CellState:
         return CellState("new", 0)
     _check_same_config(cell, path / "config.toml")  # a finished cell too: its result must fit
     finished = read_finished(path)
-    if finished is not None and int(finished.get("env_steps", 0)) >= cell.env_steps:
+    reached = finished is not None and finished.get("stop_reason") == "target"
+    if finished is not None and (reached or int(finished.get("env_steps", 0)) >= cell.env_steps):
         return CellState("done", int(finished["env_steps"]))
     if runner == "cluster":
         pid = _cluster_up(path)

@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from torch import nn
@@ -39,14 +39,15 @@ from common.precision import PRECISIONS, Precision
 from services.learner.ddqn import DDQNLearner
 
 MEASURE_BUDGET_S = 8.0
-"""The most the timed updates of a measurement may take (the warm-ups come on top, and
-are cut short by the same budget)."""
+"""The most a measurement's timed updates may take; one warm-up update of each precision
+comes first and is not cut short (on AVX2 alone a bf16 update can take seconds)."""
 TIMED_UPDATES = 3
 """Timed updates per precision when the budget allows them."""
 CACHE_ENV = "GSPL_CACHE_DIR"
 CACHE_VERSION = 1
 
 Clock = Callable[[], float]
+Source = Literal["forced", "cuda", "measured", "cached"]
 
 
 def gspl_cache_dir() -> Path:
@@ -63,7 +64,7 @@ class PrecisionChoice:
     (updates/s; empty unless measured or cached)."""
 
     precision: Precision
-    source: str  # forced | cuda | measured | cached
+    source: Source
     updates_per_s: Mapping[str, float] = field(default_factory=dict)
 
     def record(self) -> dict[str, Any]:
@@ -149,6 +150,7 @@ class ChoiceCache:
             "precision": choice.precision,
             "updates_per_s": dict(choice.updates_per_s),
             "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "load_average_1m": round(os.getloadavg()[0], 2),  # other work can skew a choice
         }
         text = (json.dumps(data, indent=2) + "\n").encode()
         with contextlib.suppress(OSError):

@@ -12,9 +12,11 @@ runs is skipped and logged as an ``eval_skipped`` event. The evaluation
 itself is injected (``Evaluate``) by the runner, since it needs the simulator, a layer
 above the learner.
 
-With ``run.stop_at_success`` > 0, the first evaluation whose success rate is at or above
-it sets ``target_reached`` (its env steps); the runner then ends the run as at the budget,
-and ``finish`` records why the run stopped: ``stop_reason`` ``target`` or ``budget``.
+With ``run.stop_at_success`` > 0, the first periodic evaluation whose success rate is at
+or above it sets ``target_reached`` (its env steps); the runner then ends the run as at
+the budget, and ``finish`` records why the run stopped: ``stop_reason`` ``target`` or
+``budget`` (the final evaluation never changes it). A run resumed after stopping at a
+target it still has ends again at once, as a run resumed after its budget does.
 """
 
 from __future__ import annotations
@@ -69,7 +71,7 @@ class RunRecorder:
         self.losses: list[float] = []
         self.meta_losses: list[float] = []
         self._eval_thread: threading.Thread | None = None
-        self.target_reached: int | None = None
+        self.target_reached: int | None = self._previous_target()
 
     def add_update(self, info: Mapping[str, float | int]) -> None:
         """Remember one update's TD losses (``DDQNLearner.update``'s figures) for the next
@@ -164,12 +166,13 @@ class RunRecorder:
         if self._eval_thread is not None:
             self._eval_thread.join()
 
-    def _evaluate(self, model: nn.Module, env_steps: int) -> dict[str, Any]:
+    def _evaluate(self, model: nn.Module, env_steps: int, final: bool = False) -> dict[str, Any]:
         assert self.evaluate is not None
         figures = self.evaluate(model, env_steps)
         self.run.log({"event": "eval", "env_steps": env_steps, **figures})
         target = self.cfg.run.stop_at_success
-        if target > 0 and self.target_reached is None and figures["eval/success"] >= target:
+        reached = target > 0 and figures["eval/success"] >= target
+        if reached and not final and self.target_reached is None:
             self.target_reached = env_steps
             self.run.log(
                 {"event": "target_reached", "env_steps": env_steps, "stop_at_success": target}
@@ -187,10 +190,11 @@ class RunRecorder:
         """The last record, a final evaluation and ``finished.json``; returns the summary,
         which says why the run stopped: ``target`` (``run.stop_at_success`` reached at
         ``target_env_steps``) or ``budget`` (``run.env_steps`` spent)."""
+        target_reached = self.target_reached  # an evaluation still running counts no more
         self.log(status, learner)
         self.wait_eval()
         final = (
-            self._evaluate(copy.deepcopy(learner.online).cpu(), status.env_steps)
+            self._evaluate(copy.deepcopy(learner.online).cpu(), status.env_steps, final=True)
             if self.evaluate is not None
             else {}
         )
@@ -203,13 +207,37 @@ class RunRecorder:
             "updates_per_env_step": round(self._ratio(learner, status.env_steps), 4),
             "wall_s": round(time.monotonic() - self.started, 1),
             **self.setup,
-            "stop_reason": "budget" if self.target_reached is None else "target",
-            **({} if self.target_reached is None else {"target_env_steps": self.target_reached}),
+            **self._stop_record(target_reached),
             **final,
         }
         self.run.log({"event": "finished", **summary})
         self.run.finished.write_text(json.dumps(summary, indent=2) + "\n")
         return summary
+
+    def _stop_record(self, target_reached: int | None) -> dict[str, Any]:
+        if target_reached is None:
+            return {"stop_reason": "budget"}
+        return {
+            "stop_reason": "target",
+            "stop_at_success": self.cfg.run.stop_at_success,
+            "target_env_steps": target_reached,
+        }
+
+    def _previous_target(self) -> int | None:
+        """The env steps at which an earlier incarnation of this run reached a target that
+        is still this run's (or a higher one), from its ``finished.json``; a resumed run
+        that stopped there stops again at once."""
+        try:
+            done = json.loads(self.run.finished.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+        target = self.cfg.run.stop_at_success
+        if not isinstance(done, dict) or done.get("stop_reason") != "target" or target <= 0:
+            return None
+        reached, at = done.get("stop_at_success"), done.get("target_env_steps")
+        if isinstance(reached, int | float) and reached >= target and isinstance(at, int):
+            return at
+        return None
 
 
 def _fraction(value: float) -> float | None:

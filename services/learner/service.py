@@ -362,9 +362,9 @@ class LearnerService:
             status = self.status
             if status is not None:
                 self.recorder.tick(status, self.learner)
-            if self.recorder.target_reached is not None:
-                finished = True
-                break
+                if self.recorder.target_reached is not None:
+                    finished = True
+                    break
             now = time.monotonic()
             if now - window_start >= RATE_WINDOW_S:
                 rate = (self.learner.updates - window_updates) / (now - window_start)
@@ -376,8 +376,9 @@ class LearnerService:
         if finished:
             self.publish()
             self.checkpoint()
+            # at a target, replay's latest status (actors go on until gspl up stops them)
             status = self._final_status() if self.recorder.target_reached is None else self.status
-            assert status is not None  # an evaluation ran, so a status had come
+            assert status is not None  # the target is checked only once a status has come
             self.recorder.finish(status, self.learner)
         else:
             self.checkpoint()

@@ -106,7 +106,7 @@ class _Setup(NamedTuple):
     config: LearnerConfig
 
 
-def _setup(
+def bench_setup(
     width: float, device: torch.device, precision: str, batch_size: int, seed: int
 ) -> _Setup:
     """The seeded replay store, one batch from it, a network and a learner config."""
@@ -126,7 +126,7 @@ def bench_width(
     precision: str = "fp32",
 ) -> dict[str, Any]:
     """Update figures for one network width at one learner precision."""
-    store, premade, network, config = _setup(width, device, precision, batch_size, seed)
+    store, premade, network, config = bench_setup(width, device, precision, batch_size, seed)
     learner = DDQNLearner(network, config, device)
 
     def bare() -> None:
@@ -185,7 +185,7 @@ def bench_options(
 ) -> dict[str, Any]:
     """Updates/s of each option variant (same weights, same batch), and each one's
     speed-up over the plain update."""
-    _, premade, network, config = _setup(width, device, precision, batch_size, seed)
+    _, premade, network, config = bench_setup(width, device, precision, batch_size, seed)
     learners = {
         name: DDQNLearner(copy.deepcopy(network), config, device, options)
         for name, options in option_variants(compile_too).items()
@@ -209,7 +209,7 @@ def profile_plain_update(
     width: float, device: torch.device, precision: str, batch_size: int = 32, seed: int = 0
 ) -> dict[str, Any]:
     """``update_profile`` of the plain update at one width and precision."""
-    _, premade, network, config = _setup(width, device, precision, batch_size, seed)
+    _, premade, network, config = bench_setup(width, device, precision, batch_size, seed)
     learner = DDQNLearner(network, config, device, PLAIN)
     return {
         "width": width,
@@ -252,7 +252,7 @@ def fastest_over_plain(options: Sequence[dict[str, Any]]) -> list[dict[str, Any]
 
 def flops_of_update(width: float, device: torch.device, batch_size: int, seed: int = 0) -> int:
     """The FLOPs of one update at ``width`` (the same at either precision)."""
-    _, premade, network, config = _setup(width, device, "fp32", batch_size, seed)
+    _, premade, network, config = bench_setup(width, device, "fp32", batch_size, seed)
     return update_flops(DDQNLearner(network, config, device), premade)
 
 
@@ -272,7 +272,8 @@ def efficiency(
 
 
 def auto_choices(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per width measured at both precisions: the full-update rates and auto's choice."""
+    """Per width measured at both precisions: the full-update rates and the faster of
+    them, which is what ``learner.precision = auto`` measures for and chooses."""
     choices = []
     for width in dict.fromkeys(r["width"] for r in rows):
         rates = {r["precision"]: r["updates_per_s"] for r in rows if r["width"] == width}

@@ -29,10 +29,10 @@ def _worker(width: float, batch_size: int, precision: str, threads: int, seconds
     import torch
 
     from services.learner.ddqn import DDQNLearner
-    from services.local.learner_bench import _setup
+    from services.local.learner_bench import bench_setup
 
     torch.set_num_threads(threads)
-    _, batch, network, config = _setup(width, torch.device("cpu"), precision, batch_size, 0)
+    _, batch, network, config = bench_setup(width, torch.device("cpu"), precision, batch_size, 0)
     learner = DDQNLearner(network, config)
     learner.update(batch)
     count, start = 0, time.perf_counter()
