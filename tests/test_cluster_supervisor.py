@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import cluster_testing as ct
@@ -210,6 +211,10 @@ def test_snapshot_reads_run_totals_from_replay_and_rates_from_actors() -> None:
                 "gspl_eval_env_steps": 15_000.0,
                 'gspl_eval_success{goal="all"}': 0.9,
                 'gspl_eval_success{goal="c_c"}': 0.7,
+                'gspl_learner_precision{precision="bf16",source="measured"}': 1.0,
+                'gspl_learner_precision_updates_per_s{precision="fp32"}': 2.75,
+                'gspl_learner_precision_updates_per_s{precision="bf16"}': 5.25,
+                "gspl_learner_threads": 1.0,
             }
         ],
     }
@@ -230,6 +235,10 @@ def test_snapshot_reads_run_totals_from_replay_and_rates_from_actors() -> None:
     line = summary_line(s, 12.0)
     assert "actors 2/3" in line and "15.5/s" in line and "v8" in line and "end 41.7%" in line
     assert "eval 90.0% at 15,000" in line
+    assert s.precision == "bf16" and s.learner_threads == 1.0
+    assert "bf16 (bf16 5.25/s, fp32 2.75/s) x1" in line
+    warned = summary_line(replace(s, load_warning="the 1-minute load average is 5.0"), 12.0)
+    assert warned.endswith("| warning: the 1-minute load average is 5.0")
     one_left = build_snapshot({**pages, "actor": pages["actor"][:1]}, 3, 2, 1000)
     assert (one_left.env_steps, one_left.episodes) == (15_970.0, 4000.0)
     out = io.StringIO()
@@ -237,6 +246,7 @@ def test_snapshot_reads_run_totals_from_replay_and_rates_from_actors() -> None:
     text = out.getvalue()
     assert "c_c" in text and "50.0%" in text and "75.0%" in text and "'demo'" in text
     assert "greedy" in text and "15,000" in text and "70.0%" in text
+    assert "precision" in text and "bf16 (bf16 5.25/s, fp32 2.75/s)" in text
     empty = build_snapshot({}, 1, 0, 10)
     assert empty.actors_alive == 0 and empty.replay_fill is None
     assert empty.success_rate("end_goal") is None and "replay - ep" in summary_line(empty, 0)

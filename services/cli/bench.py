@@ -43,6 +43,7 @@ def learner(
     profile: bool = typer.Option(
         False, "--profile", help="Also profile the plain update: the convolutions' share (CPU)."
     ),
+    widths: str = typer.Option("1,0.25", "--widths", help="Comma-separated network widths."),
     peak_gflops: str = typer.Option(
         "",
         "--peak-gflops",
@@ -65,8 +66,20 @@ def learner(
             compile_too=compile_too,
             profile=profile,
             nominal_peak_gflops=_peaks(peak_gflops),
+            widths=_widths(widths),
         )
     )
+
+
+def _widths(text: str) -> list[float]:
+    """``1,0.25`` as widths; ValueError naming a bad one."""
+    try:
+        widths = [float(w) for w in _listed(text)]
+    except ValueError:
+        widths = []
+    if not widths or min(widths) <= 0:
+        raise ValueError(f"--widths: expected positive widths such as 1,0.25, got {text!r}")
+    return widths
 
 
 def _peaks(text: str) -> dict[str, float]:

@@ -198,7 +198,7 @@ def summary_line(s: Snapshot, elapsed_s: float) -> str:
         f"eps {_num(s.episodes, 0)} | replay {_num(s.replay_episodes, 0)} ep "
         f"{_num(s.replay_steps, 0)} st ({_pct(s.replay_fill)}) spi {_num(s.samples_per_insert)} "
         f"| learner {_num(s.updates, 0)} upd {_num(s.updates_per_s)}/s "
-        f"{s.precision or '-'} x{_num(s.learner_threads, 0)} "
+        f"{s.precision_text} x{_num(s.learner_threads, 0)} "
         f"loss {_num(s.loss, 4)} v{_num(s.weights_version, 0)} lag {_num(s.policy_lag, 0)} "
         f"| success end {_pct(s.success_rate('end_goal'))} sub {_pct(s.success_rate('subgoal'))}"
         f" | eval {_pct(s.eval_success.get('all'))} at {_num(s.eval_env_steps, 0)}"
