@@ -76,15 +76,20 @@ def usable_cores(topology: Path = CPU_TOPOLOGY) -> int:
     return max(1, len(cores))
 
 
+def load_average() -> float:
+    """The 1-minute load average (0 where the system gives none)."""
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return 0.0
+
+
 def competing_load(cores: int, own_busy: float = 0.0, planned: float = 0.0) -> str | None:
     """A warning when the 1-minute load average shows other work competing with a run for
     ``cores``; None when it does not. ``own_busy`` is the run's own busy processes already
     counted in the load, ``planned`` those it will have: other work competes once it is more
     than ``BUSY_LOAD_MARGIN`` and more than the cores the run leaves free."""
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        return None
+    load = load_average()
     others = load - own_busy
     if others <= max(BUSY_LOAD_MARGIN, cores - planned):
         return None

@@ -1,26 +1,32 @@
-"""How a run divides the machine's cores, and the OpenMP settings every process starts with.
+"""How a run divides the machine's cores, and the OpenMP wait policy of its processes.
 
 ``run.torch_threads = 0`` (auto) means: in ``gspl up`` each actor gets 1 torch thread, the
 replay service 1, and the learner what remains after the actors and its own evaluation
-thread, at least 1; in ``gspl train``, where actor, learner and evaluation take turns in
-one process, the learner gets every core. A value above 0 is used as it is. Cores are
-physical cores (``common.hardware.usable_cores``).
+thread, at least 1. In ``gspl train``, where actor, learner and evaluation take turns in
+one process, the learner gets every core, less those other work already keeps busy. A
+value above 0 is used as it is. Cores are physical cores
+(``common.hardware.usable_cores``).
 
 OpenMP (libgomp, which torch's CPU build ships) spins a waiting thread for about 300,000
-iterations before it sleeps; with other processes on the same cores that spinning takes
-the time they need. ``OPENMP_DEFAULTS`` make waiting threads sleep at once: they are set
-in the environment before torch loads, unless the user has set them
-(``apply_openmp_defaults``); docs/results.md has the measurements behind them.
+iterations before it sleeps. With the cores to itself that is faster; beside other
+processes the spinning takes the time they need. So processes that share cores by design
+(every process of a cluster) start with ``OPENMP_DEFAULTS`` (waiting threads sleep at
+once), and ``gspl train`` does so only when other work competes for its cores; a setting
+of the user's own is always kept (``apply_openmp_defaults``). docs/results.md has the
+measurements behind both.
 """
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping, MutableMapping
 from dataclasses import dataclass
 
+from common.hardware import BUSY_LOAD_MARGIN
+
 OPENMP_DEFAULTS: dict[str, str] = {"OMP_WAIT_POLICY": "PASSIVE"}
-"""Environment defaults for every process the project starts (libgomp reads
+"""Environment defaults of a process that shares its cores (libgomp reads
 ``OMP_WAIT_POLICY`` at load: PASSIVE sets its spin count to 0)."""
 EVALUATION_THREADS = 1
 """The learner's periodic greedy evaluation: one thread beside the updates."""
@@ -74,9 +80,13 @@ def cluster_plan(cores: int, actors: int, torch_threads: int) -> ThreadPlan:
     return ThreadPlan(cores=cores, actors=actors, actor=1, replay=1, learner=learner)
 
 
-def single_process_threads(cores: int, torch_threads: int) -> int:
-    """Torch threads of ``gspl train``: ``torch_threads`` when above 0, else every core."""
-    return torch_threads or max(1, cores)
+def single_process_threads(cores: int, torch_threads: int, other_load: float = 0.0) -> int:
+    """Torch threads of ``gspl train``: ``torch_threads`` when above 0, else every core but
+    those the 1-minute load ``other_load`` of other work keeps busy, at least 1."""
+    if torch_threads:
+        return torch_threads
+    busy = math.ceil(other_load - BUSY_LOAD_MARGIN) if other_load > BUSY_LOAD_MARGIN else 0
+    return max(1, cores - busy)
 
 
 def service_threads(

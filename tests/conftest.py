@@ -1,6 +1,7 @@
-"""Settings every test process (and every process a test starts) shares: gspl's OpenMP
-defaults before torch loads, and a precision-choice cache of this test session's own, so
-that tests neither read nor write the user's cache.
+"""Settings every test process (and every process a test starts) shares: the OpenMP
+defaults of gspl's processes that share cores (tests run beside each other), set before
+torch loads, and a precision-choice cache of this test session's own, so that tests
+neither read nor write the user's cache.
 
 Tests marked ``slow`` start real processes (a cluster, a router, service subprocesses)
 that load both cores; under pytest-xdist (``make test`` runs ``-n 2 --dist loadgroup``)

@@ -20,8 +20,10 @@ from common.thread_plan import (
     service_threads,
     single_process_threads,
 )
-from services.cluster.processes import LaunchSpec
+from services.cluster.processes import LaunchSpec, next_free_port
+from services.cluster.supervisor import Supervisor
 from services.local.thread_bench import run_thread_bench
+from tests.cluster_testing import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -50,16 +52,68 @@ def test_openmp_defaults_are_set_only_where_the_user_has_not() -> None:
     assert apply_openmp_defaults(spin) == {} and "OMP_WAIT_POLICY" not in spin
 
 
-def test_every_gspl_process_starts_with_the_defaults_before_torch_loads() -> None:
+FAKE_CHILD = """#!/bin/bash
+role="$3"
+port="${@: -1}"
+echo "env omp=${OMP_WAIT_POLICY:-unset} threads=${GSPL_TORCH_THREADS:-unset}"
+echo "gspl $role ready: role=$role pid=$$ metrics=http://127.0.0.1:$port/metrics zenoh=x"
+sleep 60 &
+wait $!
+"""
+
+
+def test_cluster_children_start_with_the_defaults_and_their_planned_threads(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    script = tmp_path / "fake-python"
+    script.write_text(FAKE_CHILD)
+    script.chmod(0o755)
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    spec = LaunchSpec("t", "smoke", python=str(script), threads=cluster_plan(5, 1, 0))
+    run_path = tmp_path / "runs" / "t"
+    run_path.mkdir(parents=True)
+    sup = Supervisor(spec, run_path, 1, next_free_port(21000, set()), "tcp/127.0.0.1:1", tmp_path)
+    logs = {role: run_path / "logs" / f"{role}-0.log" for role in ("replay", "learner", "actor")}
+
+    def lines() -> dict[str, str]:
+        found = {}
+        for role, log in logs.items():
+            text = log.read_text() if log.exists() else ""
+            for line in text.splitlines():
+                if line.startswith("env "):
+                    found[role] = line
+        return found
+
+    sup.start()
+    try:
+        wait_for("every child's environment line", lambda: len(lines()) == 3 or None, 30.0)
+    finally:
+        sup.stop()
+    assert lines() == {
+        "replay": "env omp=PASSIVE threads=1",
+        "learner": "env omp=PASSIVE threads=3",
+        "actor": "env omp=PASSIVE threads=unset",
+    }
+
+
+def test_gspl_train_plans_around_other_work() -> None:
+    assert single_process_threads(2, 0, other_load=0.5) == 2  # quiet: every core
+    assert single_process_threads(2, 0, other_load=1.0) == 1  # one busy core left alone
+    assert single_process_threads(2, 0, other_load=3.0) == 1
+    assert single_process_threads(16, 0, other_load=4.2) == 12
+    assert single_process_threads(2, 2, other_load=3.0) == 2  # asked for: as asked
+
+
+def test_light_commands_leave_openmp_alone() -> None:
     probe = (
-        "import os, sys; import services.cli.main; "
+        "import os, sys; from services.cli.main import app; "
         "print(os.environ.get('OMP_WAIT_POLICY'), 'torch' in sys.modules)"
     )
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     out = subprocess.run(
         [sys.executable, "-c", probe], cwd=REPO, env=env, capture_output=True, text=True
     )
-    assert out.stdout.split() == ["PASSIVE", "False"], out.stderr
+    assert out.stdout.split() == ["None", "False"], out.stderr
 
 
 def test_a_cluster_spec_gives_learner_and_replay_their_planned_threads() -> None:

@@ -72,6 +72,9 @@ def actor(
         preset, config_file, [f"run.name={run}", *(overrides or [])], distributed=True
     )
     key = load_run_key(cfg.run.name, root)
+    from common.thread_plan import apply_openmp_defaults
+
+    apply_openmp_defaults()  # before torch loads: an actor shares its cores by design
     import zenoh
 
     from common.bus import CredentialsError, credentials_from_env

@@ -73,6 +73,9 @@ def serve_roles(
     root: Path,
 ) -> None:
     """Run ``roles`` in this process until SIGINT/SIGTERM."""
+    from common.thread_plan import apply_openmp_defaults
+
+    apply_openmp_defaults()  # before torch loads: a service shares its cores by design
     cfg = resolve_config(
         preset, config_file, [f"run.name={run}", *(overrides or [])], distributed=True
     )

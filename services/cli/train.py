@@ -65,17 +65,23 @@ def train(
     else:
         cfg = resolve_config(preset, config_file, sets)
     run_dir = RunDir(run, root)  # only once the config is known to be good
-    from common.hardware import competing_load, usable_cores
-    from common.thread_plan import single_process_threads
+    from common.hardware import competing_load, load_average, usable_cores
+    from common.thread_plan import apply_openmp_defaults, single_process_threads
+
+    cores = usable_cores()  # decided before torch loads: OpenMP reads its settings then
+    threads = single_process_threads(cores, cfg.run.torch_threads, load_average())
+    if warning := competing_load(cores, planned=cores):
+        apply_openmp_defaults()
+        typer.echo(
+            f"gspl train: warning: {warning}; it takes {threads} torch thread(s), "
+            "and OpenMP threads sleep while they wait",
+            err=True,
+        )
     from services.cli.train_progress import run_training
     from services.local.trainer import LocalTrainer
 
-    cores = usable_cores()
-    threads = single_process_threads(cores, cfg.run.torch_threads)
-    if warning := competing_load(cores, planned=threads):
-        typer.echo(f"gspl train: warning: {warning}", err=True)
     try:
-        trainer = LocalTrainer(cfg, run_dir, resume)
+        trainer = LocalTrainer(cfg, run_dir, resume, threads)
     except (ValueError, FileNotFoundError) as exc:  # a bad checkpoint, config or replay
         raise _fail(str(exc)) from None
     summary = run_training(trainer)

@@ -54,8 +54,10 @@ RESTORE_CHUNK = 256
 class LocalTrainer:
     """Actor 0, the replay core and the learner of one run, in one process."""
 
-    def __init__(self, cfg: Config, run: RunDir, resume: bool = False) -> None:
-        self.threads = single_process_threads(usable_cores(), cfg.run.torch_threads)
+    def __init__(
+        self, cfg: Config, run: RunDir, resume: bool = False, threads: int | None = None
+    ) -> None:
+        self.threads = threads or single_process_threads(usable_cores(), cfg.run.torch_threads)
         torch.set_num_threads(self.threads)
         np.random.seed(cfg.run.seed % 2**32)
         self.device = torch_device(cfg.run.device)
