@@ -138,11 +138,12 @@ def test_the_learner_service_finishes_the_run_at_the_target(tmp_path) -> None:
     cfg = load_config("smoke", overrides=[*TINY, "run.stop_at_success=0.95", "run.name=c"])
     run = RunDir("c", tmp_path)
     calls: list[int] = []
+    registry = CollectorRegistry()
     service = LearnerService(
         cfg,
         run,
         default_graph(),
-        LearnerMetrics(CollectorRegistry()),
+        LearnerMetrics(registry),
         torch.device("cpu"),
         scripted([0.9, 0.95], calls),
         key=RunKey("c", b"k" * 32),
@@ -169,6 +170,17 @@ def test_the_learner_service_finishes_the_run_at_the_target(tmp_path) -> None:
     assert summary["stop_reason"] == "target" and summary["target_env_steps"] == calls[1]
     assert len(calls) == 3  # two periodic evaluations, then the final one
     assert run.latest_checkpoint.exists()
+    # the resolved precision is recorded where a user looks, the same everywhere
+    chosen = summary["precision"]
+    assert summary["torch_threads"] == torch.get_num_threads()
+    labels = {"precision": chosen, "source": summary["precision_source"]}
+    assert registry.get_sample_value("gspl_learner_precision", labels) == 1.0
+    for precision, rate in summary["precision_rates"].items():
+        name = "gspl_learner_precision_updates_per_s"
+        got = registry.get_sample_value(name, {"precision": precision})
+        assert got == pytest.approx(rate, rel=1e-3)
+    (event,) = [r for r in run.read_metrics() if r.get("event") == "precision"]
+    assert event["precision"] == chosen and event["source"] == summary["precision_source"]
 
 
 @pytest.mark.parametrize("bad", ["-0.1", "1.5"])

@@ -34,7 +34,7 @@ from common.atomic_file import atomic_write
 from common.batch import TensorBatch
 from common.config import Config, LearnerConfig
 from common.episode import HEIGHTMAP_SIZE, IN_HAND_SIZE
-from common.hardware import cpu_identity
+from common.hardware import cpu_identity, load_average
 from common.precision import PRECISIONS, Precision
 from services.learner.ddqn import DDQNLearner
 
@@ -150,7 +150,7 @@ class ChoiceCache:
             "precision": choice.precision,
             "updates_per_s": dict(choice.updates_per_s),
             "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "load_average_1m": round(os.getloadavg()[0], 2),  # other work can skew a choice
+            "load_average_1m": round(load_average(), 2),  # other work can skew a choice
         }
         text = (json.dumps(data, indent=2) + "\n").encode()
         with contextlib.suppress(OSError):
