@@ -225,8 +225,9 @@ def test_the_learner_service_starts_where_the_trainer_starts(base_run, tmp_path)
         assert all(torch.equal(ours[n], theirs[n]) for n in ours)
     finally:
         trainer.close()
-    events = RunDir("svc", tmp_path / "cluster").read_metrics()
-    assert [e["event"] for e in events] == ["init_from"]
+    cluster, local = (RunDir("svc", tmp_path / r).read_metrics() for r in ("cluster", "local"))
+    assert [e["event"] for e in cluster] == ["precision", "init_from"]
+    assert [e["event"] for e in local] == ["precision", "init_from"]
 
 
 @pytest.mark.parametrize(
