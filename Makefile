@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 # Two workers: the tests that start real processes run one at a time on one of them
-# (tests/conftest.py), the rest on the other.
+# (tests/conftest.py), the rest wherever a worker is free.
 test: install
 	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadgroup
 
@@ -31,7 +31,7 @@ smoke: install
 	$(PY) -m pytest tests/test_cluster_smoke.py
 
 # The whole distributed run on this machine (embedded Zenoh peers, no router or Docker):
-# it stops by itself at the preset's env-step budget after a final evaluation; Ctrl-C or
+# it stops by itself at run.stop_at_success or the env-step budget, after a final evaluation; Ctrl-C or
 # `make down` stops it earlier. UP_FLAGS=--no-tui prints a line every few seconds instead.
 up: install
 	$(GSPL) up --run $(RUN) --actors $(ACTORS) --preset $(PRESET) --seed $(SEED) $(UP_FLAGS)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 CPUINFO = Path("/proc/cpuinfo")
 CPU_TOPOLOGY = Path("/sys/devices/system/cpu")
+LOADAVG = Path("/proc/loadavg")
 SPEED_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "asimd", "bf16", "sve")
 """CPU flags that change which precision is fastest; part of a CPU's identity, since one
 model name ("AMD EPYC") covers generations with and without native bf16."""
@@ -84,17 +85,32 @@ def load_average() -> float:
         return 0.0
 
 
-def competing_load(cores: int, own_busy: float = 0.0, planned: float = 0.0) -> str | None:
-    """A warning when the 1-minute load average shows other work competing with a run for
-    ``cores``; None when it does not. ``own_busy`` is the run's own busy processes already
-    counted in the load, ``planned`` those it will have: other work competes once it is more
-    than ``BUSY_LOAD_MARGIN`` and more than the cores the run leaves free."""
-    load = load_average()
+def other_work(loadavg: Path = LOADAVG) -> float:
+    """Work on the cores beside this process now: the smaller of the 1-minute load average
+    and the processes runnable this instant less this one, so that the tail of a command
+    that just ended (an install) does not count."""
+    average = load_average()
+    try:
+        running = int(loadavg.read_text().split()[3].split("/")[0]) - 1
+    except (OSError, IndexError, ValueError):
+        return average
+    return max(0.0, min(average, float(running)))
+
+
+def competing_load(
+    cores: int, own_busy: float = 0.0, planned: float = 0.0, load: float | None = None
+) -> str | None:
+    """A warning when the load (default: the 1-minute load average) shows other work
+    competing with a run for ``cores``; None when it does not. ``own_busy`` is the run's own
+    busy processes already counted in the load, ``planned`` those it will have: other work
+    competes once it is more than ``BUSY_LOAD_MARGIN`` and more than the cores the run
+    leaves free."""
+    load = load_average() if load is None else load
     others = load - own_busy
     if others <= max(BUSY_LOAD_MARGIN, cores - planned):
         return None
     return (
-        f"the 1-minute load average is {load:.1f} on {cores} cores: other work competes with "
+        f"the load is {load:.1f} on {cores} cores: other work competes with "
         "this run for them, so it will run slower than its measured rates"
     )
 

@@ -47,7 +47,7 @@ class RunDir:
 
     @property
     def finished(self) -> Path:
-        """The summary a run writes when it has spent its env-step budget."""
+        """The summary a run writes when it ends (at its target or its env-step budget)."""
         return self.path / "finished.json"
 
     @property

@@ -92,9 +92,11 @@ def single_process_threads(cores: int, torch_threads: int, other_load: float = 0
 def service_threads(
     cores: int, torch_threads: int, learner: bool, environ: Mapping[str, str] | None = None
 ) -> int:
-    """Torch threads of a ``gspl serve`` process: ``torch_threads`` when above 0, else the
-    plan ``gspl up`` passed in ``THREADS_ENV``, else its own plan (a process started alone:
-    the learner every core but the evaluation's, replay 1). ValueError for a bad value."""
+    """Torch threads of a ``gspl serve`` process: 1 without the learner role; with it,
+    ``torch_threads`` when above 0, else the plan ``gspl up`` passed in ``THREADS_ENV``,
+    else every core but the evaluation's. ValueError for a bad value."""
+    if not learner:
+        return 1  # replay and the planner run numpy, not torch's kernels
     if torch_threads > 0:
         return torch_threads
     text = (os.environ if environ is None else environ).get(THREADS_ENV)
@@ -102,5 +104,4 @@ def service_threads(
         if not text.isdigit() or int(text) < 1:
             raise ValueError(f"{THREADS_ENV} must be a whole number >= 1, got {text!r}")
         return int(text)
-    plan = cluster_plan(cores, 0, 0)
-    return plan.learner if learner else plan.replay
+    return cluster_plan(cores, 0, 0).learner

@@ -5,7 +5,8 @@ neither read nor write the user's cache.
 
 Tests marked ``slow`` start real processes (a cluster, a router, service subprocesses)
 that load both cores; under pytest-xdist (``make test`` runs ``-n 2 --dist loadgroup``)
-they share one group, so they run one at a time while the other worker takes the rest.
+they share one group, so they run one at a time; the other tests go to whichever worker
+is free.
 """
 
 import atexit

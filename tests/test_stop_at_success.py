@@ -172,7 +172,7 @@ def test_the_learner_service_finishes_the_run_at_the_target(tmp_path) -> None:
     assert run.latest_checkpoint.exists()
     # the resolved precision is recorded where a user looks, the same everywhere
     chosen = summary["precision"]
-    assert summary["torch_threads"] == torch.get_num_threads()
+    assert registry.get_sample_value("gspl_learner_threads") == summary["torch_threads"] >= 1
     labels = {"precision": chosen, "source": summary["precision_source"]}
     assert registry.get_sample_value("gspl_learner_precision", labels) == 1.0
     for precision, rate in summary["precision_rates"].items():
@@ -181,6 +181,7 @@ def test_the_learner_service_finishes_the_run_at_the_target(tmp_path) -> None:
         assert got == pytest.approx(rate, rel=1e-3)
     (event,) = [r for r in run.read_metrics() if r.get("event") == "precision"]
     assert event["precision"] == chosen and event["source"] == summary["precision_source"]
+    assert event["threads"] == summary["torch_threads"]
 
 
 @pytest.mark.parametrize("bad", ["-0.1", "1.5"])

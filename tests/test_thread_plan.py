@@ -9,9 +9,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from cluster_testing import wait_for
 
 from common import hardware
-from common.hardware import competing_load, cpu_identity, device_type, usable_cores
+from common.hardware import competing_load, cpu_identity, device_type, other_work, usable_cores
 from common.thread_plan import (
     OPENMP_DEFAULTS,
     THREADS_ENV,
@@ -23,7 +24,6 @@ from common.thread_plan import (
 from services.cluster.processes import LaunchSpec, next_free_port
 from services.cluster.supervisor import Supervisor
 from services.local.thread_bench import run_thread_bench
-from tests.cluster_testing import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -110,9 +110,8 @@ def test_light_commands_leave_openmp_alone() -> None:
         "print(os.environ.get('OMP_WAIT_POLICY'), 'torch' in sys.modules)"
     )
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    out = subprocess.run(
-        [sys.executable, "-c", probe], cwd=REPO, env=env, capture_output=True, text=True
-    )
+    argv = [sys.executable, "-c", probe]
+    out = subprocess.run(argv, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert out.stdout.split() == ["None", "False"], out.stderr
 
 
@@ -133,6 +132,7 @@ def test_a_service_takes_its_setting_then_the_plan_then_plans_for_itself() -> No
     assert service_threads(8, 0, learner=True, environ={THREADS_ENV: "5"}) == 5
     assert service_threads(8, 0, learner=True, environ={}) == 7
     assert service_threads(8, 0, learner=False, environ={}) == 1
+    assert service_threads(8, 4, learner=False, environ={THREADS_ENV: "1"}) == 1  # replay
     with pytest.raises(ValueError, match="GSPL_TORCH_THREADS must be a whole number >= 1"):
         service_threads(8, 0, learner=True, environ={THREADS_ENV: "two"})
 
@@ -165,11 +165,23 @@ def test_cpu_identity_reads_model_family_and_the_bf16_flags() -> None:
 
 def test_load_beyond_the_runs_own_is_reported(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(os, "getloadavg", lambda: (2.5, 1.0, 1.0))
-    assert "load average is 2.5 on 2 cores" in (competing_load(2, planned=4) or "")
+    assert "the load is 2.5 on 2 cores" in (competing_load(2, planned=4) or "")
     assert competing_load(2, own_busy=2.0, planned=4) is None  # only the run's own
     assert competing_load(64, planned=8) is None  # other work, but cores to spare
     monkeypatch.setattr(os, "getloadavg", lambda: (0.6, 0.1, 0.1))
     assert competing_load(2, planned=4) is None  # a finished install's tail
+
+
+def test_other_work_leaves_out_what_has_stopped(monkeypatch, tmp_path: Path) -> None:
+    loadavg = tmp_path / "loadavg"
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.2, 0.5, 0.2))
+    loadavg.write_text("1.20 0.50 0.20 1/300 4242\n")  # an install just ended: only us
+    assert other_work(loadavg) == 0.0
+    loadavg.write_text("1.20 0.50 0.20 3/300 4242\n")  # two others runnable now
+    assert other_work(loadavg) == 1.2
+    assert other_work(tmp_path / "absent") == 1.2
+    assert competing_load(2, planned=2, load=0.0) is None
+    assert "the load is 1.2 on 2 cores" in (competing_load(2, planned=2, load=1.2) or "")
 
 
 def test_device_type_asks_torch_only_where_a_driver_runs(monkeypatch, tmp_path) -> None:

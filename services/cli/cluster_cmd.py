@@ -101,14 +101,15 @@ def up(
     ] = False,
     root: RootOption = Path("runs"),
 ) -> None:
-    """Launch replay, learner and N actors; supervise them until the budget is spent.
+    """Launch replay, learner and N actors; supervise them until the run ends.
 
-    The run stops by itself after its final evaluation at run.env_steps (or --steps), or
-    earlier on Ctrl-C; crashed actors are restarted. With --init-from a fresh run's
-    learner starts from that checkpoint's network, widened to the run's goal graph."""
+    The run stops by itself after its final evaluation, at run.stop_at_success or at
+    run.env_steps (or --steps), or earlier on Ctrl-C; crashed actors are restarted. With
+    --init-from a fresh run's learner starts from that checkpoint's network, widened to
+    the run's goal graph."""
     from rich.console import Console
 
-    from common.hardware import competing_load, usable_cores
+    from common.hardware import competing_load, other_work, usable_cores
     from common.run_dir import RunDir
     from common.run_secret import SecretError, ensure_secret
     from common.thread_plan import cluster_plan
@@ -176,7 +177,8 @@ def up(
     log(f"run {run!r}: {count} actors, preset {preset}, cluster file {run_dir.path}/cluster.json")
     assert spec.threads is not None
     log(f"threads: {spec.threads.describe()}")
-    if warning := competing_load(spec.threads.cores, planned=spec.threads.busy()):
+    plan = spec.threads
+    if warning := competing_load(plan.cores, planned=plan.busy(), load=other_work()):
         log(f"warning: {warning}")
     run_cluster(sup, cfg.replay.capacity_episodes, stop, tui=not no_tui, console=console, echo=echo)
     if sup.finished:

@@ -65,12 +65,12 @@ def train(
     else:
         cfg = resolve_config(preset, config_file, sets)
     run_dir = RunDir(run, root)  # only once the config is known to be good
-    from common.hardware import competing_load, load_average, usable_cores
+    from common.hardware import competing_load, other_work, usable_cores
     from common.thread_plan import apply_openmp_defaults, single_process_threads
 
-    cores = usable_cores()  # decided before torch loads: OpenMP reads its settings then
-    threads = single_process_threads(cores, cfg.run.torch_threads, load_average())
-    if warning := competing_load(cores, planned=cores):
+    cores, load = usable_cores(), other_work()  # before torch loads: OpenMP reads them then
+    threads = single_process_threads(cores, cfg.run.torch_threads, load)
+    if warning := competing_load(cores, planned=cfg.run.torch_threads or cores, load=load):
         apply_openmp_defaults()
         typer.echo(
             f"gspl train: warning: {warning}; it takes {threads} torch thread(s), "

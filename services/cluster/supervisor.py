@@ -8,10 +8,11 @@ streak resets once a process has run ``STABLE_S`` seconds. Scaling: ``scale.json
 ones are the highest ids, stopped with SIGTERM and not restarted. Stopping: actors first
 (so they can flush their episodes), then the learner (it checkpoints), then replay, each
 group SIGTERMed and given ``STOP_TIMEOUT_S`` before SIGKILL. The end: once the learner
-exits 0 having written ``finished.json`` (the run spent its env-step budget and was
-evaluated), ``finished`` is set and nothing is restarted. Before the first process starts,
-the run's secret is made if absent (``run_secret.ensure_secret``): the learner signs its
-weights with it and the actors check them.
+exits 0 having written ``finished.json`` (the run reached ``run.stop_at_success`` or spent
+its env-step budget, and was evaluated), ``finished`` is set and nothing is restarted.
+Before the first process starts, the run's secret is made if absent
+(``run_secret.ensure_secret``): the learner signs its weights with it and the actors check
+them.
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
 """Running a grid cell by cell, each cell the run of its name under ``<root>/<experiment>/``.
 
-A cell is done when its run folder holds ``finished.json`` for at least its budget; it is
-then skipped. Any other cell is started as its runner starts a run of that name, and both
-runners resume what the folder holds: ``LocalTrainer(resume=True)`` (``gspl train
---resume``) from ``checkpoints/latest.pt`` and the replay segments, the cluster's learner
+A cell is done when its run folder holds ``finished.json`` for at least its budget, or one
+that stopped at its ``run.stop_at_success``; it is then skipped. Any other cell is started
+as its runner starts a run of that name, and both runners resume what the folder holds:
+``LocalTrainer(resume=True)`` (``gspl train --resume``) from ``checkpoints/latest.pt`` and
+the replay segments, the cluster's learner
 from the same checkpoint and its replay from its segments (``gspl up`` again). Before any
 work, ``plan`` refuses a folder that cannot be resumed: one made with other settings (only
 ``RESUMABLE_CHANGES`` may differ), one whose cluster is up, and, in process, one with

@@ -57,6 +57,7 @@ class RunRecorder:
         metrics: LearnerMetrics | None = None,
         background: bool = False,
         setup: Mapping[str, Any] | None = None,
+        resumed: bool = False,
     ) -> None:
         self.cfg, self.run, self.evaluate = cfg, run, evaluate
         self.setup = dict(setup or {})  # what the learner resolved: precision, threads
@@ -65,13 +66,13 @@ class RunRecorder:
         self.started = time.monotonic()
         self.last_log_steps = -1
         self.start_steps: int | None = None
-        every = cfg.eval.every_env_steps
-        self.eval_every = every
+        self.eval_every = cfg.eval.every_env_steps
         self.next_eval: int | None = None
         self.losses: list[float] = []
         self.meta_losses: list[float] = []
         self._eval_thread: threading.Thread | None = None
-        self.target_reached: int | None = self._previous_target()
+        self.target_reached: int | None = self._previous_target() if resumed else None
+        self._finishing = False
 
     def add_update(self, info: Mapping[str, float | int]) -> None:
         """Remember one update's TD losses (``DDQNLearner.update``'s figures) for the next
@@ -172,7 +173,7 @@ class RunRecorder:
         self.run.log({"event": "eval", "env_steps": env_steps, **figures})
         target = self.cfg.run.stop_at_success
         reached = target > 0 and figures["eval/success"] >= target
-        if reached and not final and self.target_reached is None:
+        if reached and not final and not self._finishing and self.target_reached is None:
             self.target_reached = env_steps
             self.run.log(
                 {"event": "target_reached", "env_steps": env_steps, "stop_at_success": target}
@@ -190,7 +191,8 @@ class RunRecorder:
         """The last record, a final evaluation and ``finished.json``; returns the summary,
         which says why the run stopped: ``target`` (``run.stop_at_success`` reached at
         ``target_env_steps``) or ``budget`` (``run.env_steps`` spent)."""
-        target_reached = self.target_reached  # an evaluation still running counts no more
+        self._finishing = True  # an evaluation still running counts no more
+        target_reached = self.target_reached
         self.log(status, learner)
         self.wait_eval()
         final = (

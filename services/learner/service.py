@@ -151,6 +151,7 @@ class LearnerService:
             metrics,
             background=True,
             setup={**self.precision.setup(), "torch_threads": torch.get_num_threads()},
+            resumed=resuming,
         )
         self.status: RunStatus | None = None
         self._finished = threading.Event()

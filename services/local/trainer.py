@@ -82,6 +82,7 @@ class LocalTrainer:
             self.evaluator,
             background=False,
             setup={**self.precision.setup(), "torch_threads": self.threads},
+            resumed=resume,
         )
         self.beta = LinearSchedule(cfg.replay.importance_exponent, 1.0, cfg.run.env_steps)
         self.rngs = {
