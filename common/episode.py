@@ -44,7 +44,7 @@ def check_heightmap_range(heightmap_max_m: float, max_height: int) -> None:
 
 
 def max_episode_steps(subgoal_max_steps: int, max_height: int) -> int:
-    """The episode limit of PAPER.md: (m + 1) * H actions."""
+    """The episode limit of docs/reference.md: (m + 1) * H actions."""
     return (subgoal_max_steps + 1) * max_height
 
 

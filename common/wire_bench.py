@@ -1,6 +1,6 @@
 """Wire-format benchmark on synthetic block-scene episodes (numpy only, no PyBullet).
 
-Scenes follow the PyBullet domain's geometry (PAPER.md): a flat table at 0 m, the platform
+Scenes follow the geometry of docs/reference.md: a flat table at 0 m, the platform
 box 0.01 m high, cubes (9x9 px, 0.03 m), bricks (9x27 px, long axis along y) and roofs
 (9x25 px, ridge along y) loose on the table or stacked on the platform. An episode builds an
 end goal block by block (pick, place; some places miss and drop the block on the table), so

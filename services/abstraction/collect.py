@@ -58,7 +58,7 @@ class CollectOptions:
     place_jitter_px: int = 2  # every place, in x and y; a stacked cube may stray 2.25 px
     footprint_shift_m: tuple[float, float] = (0.02, 0.01)  # bottom layer, per scene
     yaw_noise_rad: float = 0.05
-    max_steps: int = 25  # per scene: the episode limit (m + 1) * H of PAPER.md
+    max_steps: int = 25  # per scene: the episode limit (m + 1) * H of docs/reference.md
     side_supersample: int = SIDE_SUPERSAMPLE  # rays per side-view pixel side
     depth_bits: int = 8  # of the stored side views: 8 or 16
     distinct_frames: bool = False  # skip a frame that repeats its scene's previous one

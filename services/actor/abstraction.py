@@ -1,6 +1,6 @@
 """The abstraction function: true block poses -> (structure index, clutter flag).
 
-The rules are the reference implementation's (PAPER.md, "Exact abstraction rules of
+The rules are the reference implementation's (docs/reference.md, "Abstraction rules of
 the reference"). b = 0.03 m is the block size; every distance is 2-D, in xy; a
 block's xy box is the bounding box of its vertices.
 

@@ -30,7 +30,7 @@ The arm is not simulated; a step models what matters for learning:
 - A block (not the held one) whose centre leaves the workspace rectangle is reported
   by ``left_workspace``; the episode loop ends the episode there.
 
-Masses, friction, gravity and rate follow PAPER.md. The scene is created in the
+Masses, friction, gravity and rate follow docs/reference.md. The scene is created in the
 constructor: build the environment in the process that uses it.
 """
 

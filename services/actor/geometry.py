@@ -1,4 +1,4 @@
-"""Geometry of the block domain (PAPER.md): workspace, pixel grid, platform, block shapes.
+"""Geometry of the block domain (docs/reference.md): workspace, pixel grid, platform, block shapes.
 
 Frames and conventions, used by every module of the domain:
 
@@ -183,7 +183,7 @@ def in_workspace(x: float, y: float) -> bool:
 
 
 def layer_of(z: float) -> int:
-    """Layer index of a block whose centre is at height z (PAPER.md)."""
+    """Layer index of a block whose centre is at height z (docs/reference.md)."""
     return int(round((z - LAYER_HEIGHT / 2 - PLATFORM_TOP) / LAYER_HEIGHT))
 
 

@@ -143,7 +143,7 @@ class Oracle:
 
     def run(self, goal: int, max_steps: int = 25) -> OracleResult:
         """Reset the env for ``goal`` and build it in at most ``max_steps`` actions (25 is
-        the episode limit (m + 1) * H of PAPER.md)."""
+        the episode limit (m + 1) * H of docs/reference.md)."""
         env = self.env
         env.reset(goal)
         plan = build_plan(self.graph, goal)
