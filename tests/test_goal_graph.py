@@ -1,4 +1,4 @@
-"""The goal graph: counts from docs/reference.md, indices, names, encodings and the novel extension."""
+"""The goal graph: counts from docs/reference.md, indices, names, encodings, novel objects."""
 
 from __future__ import annotations
 
