@@ -15,6 +15,7 @@ from prometheus_client import CollectorRegistry
 
 from common.config import load_config
 from common.goal_graph import default_graph
+from common.hardware import cpu_identity
 from common.metrics import LearnerMetrics
 from common.run_dir import RunDir
 from common.run_secret import RunKey
@@ -180,8 +181,9 @@ def test_the_learner_service_finishes_the_run_at_the_target(tmp_path) -> None:
         got = registry.get_sample_value(name, {"precision": precision})
         assert got == pytest.approx(rate, rel=1e-3)
     (event,) = [r for r in run.read_metrics() if r.get("event") == "precision"]
-    assert event["precision"] == chosen and event["source"] == summary["precision_source"]
-    assert event["threads"] == summary["torch_threads"]
+    assert event["precision"] == chosen and event["precision_source"] == summary["precision_source"]
+    assert event["torch_threads"] == summary["torch_threads"]
+    assert event["cpu"] == summary["cpu"] == cpu_identity().describe()
 
 
 @pytest.mark.parametrize("bad", ["-0.1", "1.5"])

@@ -67,22 +67,15 @@ class PrecisionChoice:
     source: Source
     updates_per_s: Mapping[str, float] = field(default_factory=dict)
 
-    def record(self) -> dict[str, Any]:
-        """The run log's ``precision`` event."""
-        return {
-            "event": "precision",
-            "precision": self.precision,
-            "source": self.source,
-            "updates_per_s": {k: round(v, 4) for k, v in self.updates_per_s.items()},
-        }
-
-    def setup(self) -> dict[str, Any]:
-        """The choice as ``finished.json`` records it."""
-        rates = {k: round(v, 4) for k, v in self.updates_per_s.items()}
+    def setup(self, threads: int) -> dict[str, Any]:
+        """What a learner runs with, as the run log's ``precision`` event and
+        ``finished.json`` record it: the choice, its rates, the torch threads and the CPU."""
         return {
             "precision": self.precision,
             "precision_source": self.source,
-            "precision_rates": rates,
+            "precision_rates": {k: round(v, 4) for k, v in self.updates_per_s.items()},
+            "torch_threads": threads,
+            "cpu": cpu_identity().describe(),
         }
 
     def describe(self) -> str:

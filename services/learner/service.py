@@ -134,7 +134,6 @@ class LearnerService:
         check_weights_fit(network, cfg.cluster.max_message_bytes)
         learner_config, self.precision = run_learner_config(cfg, network, device)
         self.cfg, self.run_dir, self.metrics, self.device = cfg, run, metrics, device
-        self._record_precision()
         self.meta_actions = network.meta_actions
         resuming = run.latest_checkpoint.exists()
         init = None
@@ -150,9 +149,10 @@ class LearnerService:
             evaluate,
             metrics,
             background=True,
-            setup={**self.precision.setup(), "torch_threads": torch.get_num_threads()},
+            setup=self.precision.setup(torch.get_num_threads()),
             resumed=resuming,
         )
+        self._record_precision()
         self.status: RunStatus | None = None
         self._finished = threading.Event()
         self.version = -1  # version of the last published weights
@@ -177,11 +177,11 @@ class LearnerService:
     def _record_precision(self) -> None:
         """The resolved precision, its rates and the threads in the run log and metrics."""
         choice = self.precision
-        self.run_dir.log({**choice.record(), "threads": torch.get_num_threads()})
+        self.run_dir.log({"event": "precision", **self.recorder.setup})
         self.metrics.precision.labels(precision=choice.precision, source=choice.source).set(1)
         for precision, rate in choice.updates_per_s.items():
             self.metrics.precision_rate.labels(precision=precision).set(rate)
-        self.metrics.threads.set(torch.get_num_threads())
+        self.metrics.threads.set(self.recorder.setup["torch_threads"])
 
     # -- checkpoints ---------------------------------------------------------------------------
     def _resume(self) -> None:

@@ -81,7 +81,7 @@ class LocalTrainer:
             run,
             self.evaluator,
             background=False,
-            setup={**self.precision.setup(), "torch_threads": self.threads},
+            setup=self.precision.setup(self.threads),
             resumed=resume,
         )
         self.beta = LinearSchedule(cfg.replay.importance_exponent, 1.0, cfg.run.env_steps)
@@ -92,7 +92,7 @@ class LocalTrainer:
         }
         self.version = -1
         self._pending: deque[EpisodeMessage] = deque()
-        run.log({**self.precision.record(), "threads": self.threads})
+        run.log({"event": "precision", **self.recorder.setup})
         if resume:
             self._resume()
         elif init is not None:
