@@ -14,18 +14,19 @@ from typer.testing import CliRunner
 
 from common.goal_graph import AbstractState, default_graph
 from services.abstraction.classifier import SideViewNet, save_classifier
-from services.actor import geometry as g
 from services.actor.acting_comparison import (
     compare_abstractions,
     comparison_json,
     comparison_markdown,
     paired_standard_error,
 )
-from services.actor.env import BlockEnv
 from services.actor.episode_loop import PolicyInput
 from services.actor.evaluate import evaluate
 from services.actor.learned_abstraction import LearnedAbstractionEnv, privileged_score
-from services.actor.oracle import Oracle, Target, next_target, subgoal_policy
+from services.actor.oracle_policy import subgoal_policy
+from services.blocks import geometry as g
+from services.blocks.env import BlockEnv
+from services.blocks.oracle import Oracle, Target, next_target
 from services.cli.main import app
 from services.methods import acting_rule
 

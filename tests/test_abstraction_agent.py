@@ -17,10 +17,10 @@ from common.goal_graph import default_graph
 from services.abstraction.agent_collect import AgentCollectOptions, collect_from_agent
 from services.abstraction.dataset import IMAGE_MAX_M, load_pairs
 from services.abstraction.train import fingerprint, trained_on
-from services.actor.env import BlockEnv
 from services.actor.episode_loop import PolicyInput
 from services.actor.evaluate import evaluate
-from services.actor.oracle import Oracle, build_plan
+from services.blocks.env import BlockEnv
+from services.blocks.oracle import Oracle, build_plan
 from services.cli.main import app
 from services.methods import acting_rule
 from tests.tiny_run import train_tiny

@@ -27,9 +27,10 @@ from services.abstraction.compare import Entrant, compare_classifiers
 from services.abstraction.dataset import IMAGE_MAX_M, MANIFEST, DataError, image_views, load_pairs
 from services.abstraction.evaluate import evaluate_classifier
 from services.abstraction.train import TrainOptions, checkpoint_meta, train_classifier
-from services.actor import geometry as g
-from services.actor.env import BlockEnv
-from services.actor.heightmap import (
+from services.actor.learned_abstraction import LearnedAbstractionEnv
+from services.blocks import geometry as g
+from services.blocks.env import BlockEnv
+from services.blocks.heightmap import (
     CROSS_PLANE_Y,
     CROSS_X0,
     SIDE_FAR,
@@ -39,7 +40,6 @@ from services.actor.heightmap import (
     side_view,
     solid,
 )
-from services.actor.learned_abstraction import LearnedAbstractionEnv
 from services.cli.main import app
 
 GRAPH = default_graph()

@@ -41,9 +41,9 @@ from services.abstraction.train import (
     scene_split,
     train_classifier,
 )
-from services.actor.abstraction import RULES, touches_platform
-from services.actor.env import BlockEnv
-from services.actor.oracle import build_plan
+from services.blocks.abstraction import RULES, touches_platform
+from services.blocks.env import BlockEnv
+from services.blocks.oracle import build_plan
 from tests.classifier_files import round_trip
 
 GRAPH = default_graph()

@@ -16,10 +16,10 @@ from services.abstraction.classifier import predict
 from services.abstraction.collect import CollectOptions, collect, read_frame, scene_steps
 from services.abstraction.dataset import load_pairs
 from services.abstraction.train import TrainOptions, mirror_some, train_classifier
-from services.actor import geometry as g
-from services.actor.abstraction import read_structure
-from services.actor.env import BlockEnv
-from services.actor.heightmap import side_view, solid
+from services.blocks import geometry as g
+from services.blocks.abstraction import read_structure
+from services.blocks.env import BlockEnv
+from services.blocks.heightmap import side_view, solid
 
 REFLECT_Y = np.diag([1.0, -1.0, 1.0])
 

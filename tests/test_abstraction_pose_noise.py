@@ -16,7 +16,7 @@ from services.abstraction.collect import CollectOptions, collect
 from services.abstraction.dataset import load_pairs
 from services.abstraction.evaluate import accuracy_report
 from services.abstraction.pose_noise import PoseError, perturbed, pose_noise, unit_draws
-from services.actor import geometry as g
+from services.blocks import geometry as g
 from services.cli.main import app
 
 GRAPH = default_graph()

@@ -10,7 +10,7 @@ import torch
 from typer.testing import CliRunner
 
 from common.goal_graph import default_graph
-from services.abstraction.bench import synthetic_pairs
+from services.bench.classifier import synthetic_pairs
 from services.cli.main import app
 
 

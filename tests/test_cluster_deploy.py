@@ -15,7 +15,7 @@ import pytest
 from prometheus_client import CollectorRegistry
 
 from common.metrics import ActorMetrics, LearnerMetrics, ReplayMetrics
-from services.cluster.bench import histogram_quantile
+from services.bench.cluster import histogram_quantile
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 DASHBOARD = DEPLOY / "grafana" / "dashboards" / "gspl.json"

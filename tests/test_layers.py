@@ -14,8 +14,11 @@ import pytest
 ALLOWED: dict[str, frozenset[str]] = {
     "common": frozenset(),
     "services.planner": frozenset({"common"}),
+    "services.blocks": frozenset({"common"}),
     "services.methods": frozenset({"common", "services.planner"}),
-    "services.actor": frozenset({"common", "services.planner", "services.methods"}),
+    "services.actor": frozenset(
+        {"common", "services.planner", "services.methods", "services.blocks"}
+    ),
     "services.replay": frozenset({"common", "services.methods"}),
     "services.learner": frozenset({"common"}),
     "services.router": frozenset({"common"}),
@@ -25,13 +28,16 @@ ALLOWED: dict[str, frozenset[str]] = {
             "services.planner",
             "services.methods",
             "services.actor",
+            "services.blocks",
             "services.replay",
             "services.learner",
         }
     ),
-    "services.report": frozenset({"common", "services.planner", "services.actor"}),
+    "services.report": frozenset(
+        {"common", "services.planner", "services.actor", "services.blocks"}
+    ),
     "services.abstraction": frozenset(
-        {"common", "services.planner", "services.methods", "services.actor"}
+        {"common", "services.planner", "services.methods", "services.actor", "services.blocks"}
     ),
     "services.cluster": frozenset(
         {
@@ -39,9 +45,24 @@ ALLOWED: dict[str, frozenset[str]] = {
             "services.planner",
             "services.methods",
             "services.actor",
+            "services.blocks",
             "services.replay",
             "services.learner",
             "services.local",
+        }
+    ),
+    "services.bench": frozenset(
+        {
+            "common",
+            "services.planner",
+            "services.methods",
+            "services.actor",
+            "services.blocks",
+            "services.replay",
+            "services.learner",
+            "services.local",
+            "services.cluster",
+            "services.abstraction",
         }
     ),
     "services.experiment": frozenset(
@@ -49,10 +70,12 @@ ALLOWED: dict[str, frozenset[str]] = {
             "common",
             "services.planner",
             "services.actor",
+            "services.blocks",
             "services.replay",
             "services.learner",
             "services.local",
             "services.cluster",
+            "services.bench",
         }
     ),
     "services.cli": frozenset(
@@ -61,6 +84,7 @@ ALLOWED: dict[str, frozenset[str]] = {
             "services.planner",
             "services.methods",
             "services.actor",
+            "services.blocks",
             "services.replay",
             "services.learner",
             "services.local",
@@ -69,6 +93,7 @@ ALLOWED: dict[str, frozenset[str]] = {
             "services.router",
             "services.report",
             "services.abstraction",
+            "services.bench",
         }
     ),
 }
@@ -183,14 +208,14 @@ def test_every_import_form_is_seen() -> None:
         "    from services.learner import ddqn\n"
         "    import services.cli.main as m\n"
     )
-    known = frozenset({"services.actor.geometry", "services.planner", "services.learner.ddqn"})
-    got = [t for _, t in imported_modules(source, "services.actor.env", False, known)]
+    known = frozenset({"services.blocks.geometry", "services.planner", "services.learner.ddqn"})
+    got = [t for _, t in imported_modules(source, "services.blocks.env", False, known)]
     assert got == [
         "os",
         "services.replay.store",
         "common.wire",
-        "services.actor.geometry",
-        "services.actor.env",
+        "services.blocks.geometry",
+        "services.blocks.env",
         "services.planner",
         "services.replay.store",
         "services.learner.ddqn",
@@ -220,11 +245,11 @@ def test_a_violation_is_caught_and_named() -> None:
 @pytest.mark.parametrize(
     ("module", "source"),
     [
-        ("common.wire", "from services.actor.env import BlockEnv"),
+        ("common.wire", "from services.blocks.env import BlockEnv"),
         ("services.cluster.up", "from services.cli.main import app"),
         ("services.local.trainer", "import services.cluster.supervisor"),
         ("services.replay.core", "from services.learner.ddqn import DDQNLearner"),
-        ("services.actor.env", "from tests.cluster_testing import helper"),
+        ("services.blocks.env", "from tests.cluster_testing import helper"),
         ("services.planner.search", "import services"),
     ],
 )

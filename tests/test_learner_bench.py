@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from services.local.learner_bench import fastest_over_plain, flops_of_update, run_learner_bench
-from services.local.update_profile import (
+from services.bench.learner import fastest_over_plain, flops_of_update, run_learner_bench
+from services.bench.update_profile import (
     CONVOLUTION_BACKWARD,
     CONVOLUTION_FORWARD,
     update_profile,

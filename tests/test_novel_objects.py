@@ -16,10 +16,10 @@ import pytest
 from common.goal_graph import AbstractState, GoalGraph, default_graph, novel_graph, parse_objects
 from common.goal_sets import TRANSFER_GOALS, parse_goal_set
 from common.graph_stats import graph_stats
-from services.actor import geometry as g
-from services.actor.abstraction import abstract_state, read_structure
-from services.actor.env import BlockEnv
-from services.actor.oracle import Oracle, Target, build_plan
+from services.blocks import geometry as g
+from services.blocks.abstraction import abstract_state, read_structure
+from services.blocks.env import BlockEnv
+from services.blocks.oracle import Oracle, Target, build_plan
 
 BASE = default_graph()
 NOVEL = novel_graph("t,y")

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from common.goal_graph import AbstractState, GoalGraph, default_graph
-from services.actor import geometry as g
-from services.actor.abstraction import (
+from services.blocks import geometry as g
+from services.blocks.abstraction import (
     RULES,
     abstract_state,
     block_yaw,

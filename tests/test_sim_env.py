@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from common.goal_graph import AbstractState, default_graph
-from services.actor import geometry as g
-from services.actor.abstraction import touches_platform
-from services.actor.env import BlockEnv
-from services.actor.oracle import Oracle
-from services.actor.scene import p
+from services.blocks import geometry as g
+from services.blocks.abstraction import touches_platform
+from services.blocks.env import BlockEnv
+from services.blocks.oracle import Oracle
+from services.blocks.scene import p
 
 G = default_graph()
 XC, YC = g.PLATFORM_CENTER

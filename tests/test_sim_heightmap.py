@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.actor import geometry as g
-from services.actor.heightmap import (
+from services.blocks import geometry as g
+from services.blocks.heightmap import (
     SIDE_FAR,
     SIDE_PLANE_X,
     SIDE_RES,
@@ -17,8 +17,8 @@ from services.actor.heightmap import (
     side_view,
     solid,
 )
-from services.actor.layout import LayoutError, spawn_layout
-from services.actor.scene import Scene, p
+from services.blocks.layout import LayoutError, spawn_layout
+from services.blocks.scene import Scene, p
 
 
 def test_pixel_convention_round_trips() -> None:
@@ -131,10 +131,8 @@ def test_spawn_layout_keeps_gaps_and_stays_off_the_platform() -> None:
 
 
 def test_the_heightmap_range_matches_the_simulated_blocks() -> None:
-    """common.episode cannot import the simulator's geometry; its constants must agree."""
-    from common.episode import BLOCK_SIZE_M, PLATFORM_TOP_M, reference_heightmap_max_m
+    """A cube on the platform reaches the top of the height-1 heightmap range."""
+    from common.episode import reference_heightmap_max_m
 
-    assert abs(g.PLATFORM_TOP - PLATFORM_TOP_M) < 1e-12
-    assert abs(g.LAYER_HEIGHT - BLOCK_SIZE_M) < 1e-12
     top = g.block_pose("cube", g.PLATFORM_CENTER[0], g.PLATFORM_CENTER[1], g.PLATFORM_TOP + 0.015)
     assert float(top.bounds[1][2]) == pytest.approx(reference_heightmap_max_m(1))

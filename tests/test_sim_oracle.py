@@ -9,9 +9,9 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from common.goal_graph import default_graph
-from services.actor.bench import run_sim_bench
-from services.actor.env import BlockEnv
-from services.actor.oracle import Oracle, Target, build_plan
+from services.bench.sim import run_sim_bench
+from services.blocks.env import BlockEnv
+from services.blocks.oracle import Oracle, Target, build_plan
 from services.cli.main import app
 
 G = default_graph()

@@ -21,9 +21,9 @@ from common.thread_plan import (
     service_threads,
     single_process_threads,
 )
+from services.bench.threads import run_thread_bench
 from services.cluster.processes import LaunchSpec, next_free_port
 from services.cluster.supervisor import Supervisor
-from services.local.thread_bench import run_thread_bench
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -8,7 +8,7 @@ import pytest
 from common.episode import quantize
 from common.goal_graph import default_graph
 from common.wire import EpisodeMessage, decode, encode
-from common.wire_bench import (
+from services.bench.wire import (
     HEIGHTMAP_MAX_M,
     PLATFORM_PX,
     PLATFORM_PY,

@@ -25,8 +25,8 @@ from common.episode import Observation
 from common.goal_graph import AbstractState, GoalGraph
 from services.abstraction.collect import Frame, read_frame
 from services.abstraction.dataset import ChunkWriter, checked_depth_bits
-from services.actor.env import BlockEnv
-from services.actor.heightmap import SIDE_SUPERSAMPLE, checked_supersample
+from services.blocks.env import BlockEnv
+from services.blocks.heightmap import SIDE_SUPERSAMPLE, checked_supersample
 
 MAX_ENVS = 64
 

@@ -76,7 +76,7 @@ from services.abstraction.dataset import (
     image_views,
     side_supersample,
 )
-from services.actor.heightmap import checked_supersample
+from services.blocks.heightmap import checked_supersample
 
 FORMAT = 1
 KIND = "gspl-abstraction-classifier"

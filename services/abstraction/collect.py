@@ -2,7 +2,7 @@
 
 A scene resets the environment for a goal drawn uniformly from the goals of Λ_H, with
 small yaw noise on every spawned block, and builds it with the scripted oracle's pick and
-place pixels (``services.actor.oracle``), recording the side view and the privileged
+place pixels (``services.blocks.oracle``), recording the side view and the privileged
 abstract state at reset and after every action. The oracle builds on the platform's centre
 line, a pair left block first, and places exactly; a learned policy does none of these, so
 here the bottom layer lands shifted by up to ``footprint_shift_m`` (x, y; drawn per scene;
@@ -39,9 +39,9 @@ import numpy as np
 
 from common.goal_graph import AbstractState, GoalGraph
 from services.abstraction.dataset import ChunkWriter, checked_depth_bits
-from services.actor.env import BlockEnv
-from services.actor.heightmap import SIDE_SUPERSAMPLE, checked_supersample
-from services.actor.oracle import Oracle, Target, build_plan, moved_pixel
+from services.blocks.env import BlockEnv
+from services.blocks.heightmap import SIDE_SUPERSAMPLE, checked_supersample
+from services.blocks.oracle import Oracle, Target, build_plan, moved_pixel
 
 TALL_FROM_HEIGHT = 3
 """The height a tall scene records from unless told; the only value without a tall share."""

@@ -14,7 +14,7 @@ arrays with one row per pair:
 - ``margins``: float32 (n,), the reading's distance in metres from a rule's boundary
   (``Reading.margin_m``; inf when no test ran)
 - ``rules``: int8 (n,), the rule that margin comes from, an index into
-  ``services.actor.abstraction.RULES`` (``Reading.margin_rule``; -1 when no test ran)
+  ``services.blocks.abstraction.RULES`` (``Reading.margin_rule``; -1 when no test ran)
 
 Format 1 folders, written before margins were recorded, have the first four; they load
 with every margin NaN (unknown). Format 1 and 2 folders, written before rules were
@@ -51,8 +51,8 @@ import numpy as np
 from common.atomic_file import atomic_write
 from common.episode import quantize
 from common.goal_graph import AbstractState, GoalGraph, novel_graph
-from services.actor.abstraction import RULES, rule_index
-from services.actor.heightmap import SIDE_FAR, SIDE_SIZE, checked_supersample
+from services.blocks.abstraction import RULES, rule_index
+from services.blocks.heightmap import SIDE_FAR, SIDE_SIZE, checked_supersample
 
 FORMAT = 3
 READABLE_FORMATS = (1, 2, 3)

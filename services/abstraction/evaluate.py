@@ -38,7 +38,7 @@ from services.abstraction.dataset import (
     side_supersample,
 )
 from services.abstraction.train import held_out_mask, same_collection, trained_on
-from services.actor.abstraction import RULES
+from services.blocks.abstraction import RULES
 
 TOP_CONFUSIONS = 10
 MARGIN_EDGES_MM = (0.5, 1.0, 2.0, 5.0)

@@ -27,8 +27,8 @@ from common.goal_graph import GoalGraph
 from services.abstraction.collect import CollectOptions, scripted_env, scripted_states
 from services.abstraction.dataset import IMAGE_SIZE, Pairs
 from services.abstraction.evaluate import accuracy_report
-from services.actor import geometry as g
-from services.actor.abstraction import read_structure, rule_index
+from services.blocks import geometry as g
+from services.blocks.abstraction import read_structure, rule_index
 
 
 @dataclass(frozen=True)

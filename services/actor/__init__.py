@@ -1,1 +1,2 @@
-"""Actor: the PyBullet block domain, abstraction, policy and episode loop."""
+"""Acting: the episode loop (Algorithm 1), the policy, the outbox and weights inbox, and the
+actor service."""

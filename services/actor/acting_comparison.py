@@ -16,7 +16,6 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from common.goal_graph import AbstractState, GoalGraph
-from services.actor.env import BlockEnv
 from services.actor.episode_loop import Env
 from services.actor.evaluate import GoalResult, Score, results_json, summary
 from services.actor.learned_abstraction import (
@@ -24,6 +23,7 @@ from services.actor.learned_abstraction import (
     StateClassifier,
     privileged_score,
 )
+from services.blocks.env import BlockEnv
 
 RunEvaluation = Callable[[Sequence[Env], Sequence[BlockEnv], Score | None], list[GoalResult]]
 """One evaluation over the given envs (with the simulators under them: the same objects

@@ -32,10 +32,10 @@ from common.network import build_network
 from common.run_graph import run_graph
 from common.schedule import epsilon_schedule
 from common.wire import EpisodeMessage, WeightsMessage
-from services.actor.env import BlockEnv
 from services.actor.episode_loop import EpisodeOutcome, PolicyInput
 from services.actor.episode_pool import EpisodePool, training_episodes
 from services.actor.policy import Policy, novelty_exploration
+from services.blocks.env import BlockEnv
 from services.methods import build_method, training_goals
 
 

@@ -34,7 +34,7 @@ from services.planner.search import NoPathError
 
 
 class Env(Protocol):
-    """The part of ``services.actor.env.BlockEnv`` the loop uses."""
+    """The part of ``services.blocks.env.BlockEnv`` the loop uses."""
 
     def reset(self, goal: int) -> Observation: ...
 

@@ -23,9 +23,9 @@ import numpy as np
 
 from common.episode import Observation
 from common.goal_graph import AbstractState
-from services.actor.env import BlockEnv
 from services.actor.episode_loop import EpisodeOutcome, reached
 from services.actor.evaluate import Score
+from services.blocks.env import BlockEnv
 
 
 class StateClassifier(Protocol):

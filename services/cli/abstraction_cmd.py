@@ -22,7 +22,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from services.actor.heightmap import SIDE_SUPERSAMPLE, SIDE_SUPERSAMPLE_MAX
+from services.blocks.heightmap import SIDE_SUPERSAMPLE, SIDE_SUPERSAMPLE_MAX
 from services.cli.graph import OBJECTS_HELP, graph_for
 
 if TYPE_CHECKING:
@@ -32,9 +32,9 @@ if TYPE_CHECKING:
     from services.abstraction.agent_collect import AgentCollectOptions, RecordingEnv
     from services.abstraction.classifier import LearnedAbstraction
     from services.actor.acting_comparison import AbstractionComparison
-    from services.actor.env import BlockEnv
     from services.actor.episode_loop import Env
     from services.actor.evaluate import GoalResult, Score
+    from services.blocks.env import BlockEnv
     from services.cli.train_progress import EvalRequest
 
 abstraction_app = typer.Typer(
@@ -271,7 +271,7 @@ def _agent_collection(
     from common.episode import check_heightmap_range
     from common.run_graph import run_graph
     from services.abstraction.agent_collect import collect_from_agent
-    from services.actor.env import BlockEnv
+    from services.blocks.env import BlockEnv
     from services.local.evaluation import greedy_evaluation, policy_from_checkpoint
 
     try:
@@ -707,9 +707,9 @@ def act(
     from common.episode import reference_heightmap_max_m
     from common.goal_sets import parse_goal_set
     from services.actor.acting_comparison import comparison_json, comparison_markdown
-    from services.actor.env import BlockEnv
     from services.actor.evaluate import evaluate as run_trials
-    from services.actor.oracle import subgoal_policy
+    from services.actor.oracle_policy import subgoal_policy
+    from services.blocks.env import BlockEnv
     from services.methods import acting_rule
 
     if (max_height is None) == (goals is None):
@@ -835,8 +835,8 @@ def learned_evaluation(abstraction: str, request: EvalRequest) -> tuple[dict[str
     the classifier (scored by the privileged one); writes privileged/ and learned/ reports
     and comparison.json, returns (comparison, markdown)."""
     from services.actor.acting_comparison import comparison_json, comparison_markdown
-    from services.actor.env import BlockEnv
     from services.actor.evaluate import markdown_table, write_report
+    from services.blocks.env import BlockEnv
     from services.cli.train_progress import evaluation_setup
     from services.local.evaluation import greedy_evaluation
 

@@ -55,7 +55,7 @@ def learner(
     `auto` chooses, and the speed-up of each update option over the plain update."""
     # Imported here so other `gspl` commands do not pay torch's import time.
     from common.model import torch_device
-    from services.local.learner_bench import run_learner_bench
+    from services.bench.learner import run_learner_bench
 
     _emit(
         lambda: run_learner_bench(
@@ -113,7 +113,7 @@ def threads_bench(
     """Updates/s at each thread count and OpenMP wait policy, alone and beside busy
     processes: the measurement behind the OpenMP defaults and the thread plan."""
     from common.precision import checked_precision
-    from services.local.thread_bench import run_thread_bench
+    from services.bench.threads import run_thread_bench
 
     _emit(
         lambda: run_thread_bench(
@@ -149,8 +149,8 @@ def classifier(
 
     from common.goal_graph import default_graph
     from common.model import torch_device
-    from services.abstraction.bench import run_classifier_bench
     from services.abstraction.train import TrainOptions
+    from services.bench.classifier import run_classifier_bench
 
     if threads > 0:
         torch.set_num_threads(threads)
@@ -174,7 +174,7 @@ def wire(
     seed: int = typer.Option(0, "--seed", help="Scene generator seed."),
 ) -> None:
     """Wire encode/decode throughput and bytes per transition on synthetic block scenes."""
-    from common.wire_bench import run_wire_bench
+    from services.bench.wire import run_wire_bench
 
     typer.echo(json.dumps(run_wire_bench(episodes, steps_per_episode, seed)))
 
@@ -189,7 +189,7 @@ def sim(
     seed: int = typer.Option(0, "--seed", help="Environment seed."),
 ) -> None:
     """Block domain: oracle and random steps/s, reset and render times, peak RSS."""
-    from services.actor.bench import run_sim_bench
+    from services.bench.sim import run_sim_bench
 
     if quick:
         episodes, random_episodes = 124, 40
@@ -209,8 +209,8 @@ def cluster(
 ) -> None:
     """The cluster vs `gspl train`'s loop at the real update ratio (env steps/s and updates
     per env step, measured against configured), and vs actors without transport."""
+    from services.bench.cluster import run_cluster_bench
     from services.cli.config_cmd import resolve_config
-    from services.cluster.bench import run_cluster_bench
     from services.cluster.processes import LaunchSpec, next_free_port
 
     sets = [

@@ -49,8 +49,8 @@ def oracle(
     from rich.progress import Progress
     from rich.table import Table
 
-    from services.actor.env import BlockEnv
-    from services.actor.oracle import Oracle
+    from services.blocks.env import BlockEnv
+    from services.blocks.oracle import Oracle
 
     graph, indices = _graph_and_goals(goals, objects, novel)
     env = BlockEnv(graph, seed=seed)
@@ -112,8 +112,8 @@ def snapshot(
     """Build a goal with the oracle and write an RGB picture of the scene."""
     from PIL import Image
 
-    from services.actor.env import BlockEnv
-    from services.actor.oracle import Oracle
+    from services.blocks.env import BlockEnv
+    from services.blocks.oracle import Oracle
 
     graph, indices = _graph_and_goals(goal, objects, novel)
     if len(indices) != 1:

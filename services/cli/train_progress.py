@@ -17,8 +17,8 @@ from common.goal_sets import parse_goal_set
 from common.model import QNetwork, torch_device
 from common.run_graph import run_graph
 from common.wire import RunStatus
-from services.actor.env import BlockEnv
 from services.actor.evaluate import markdown_table, results_json, write_report
+from services.blocks.env import BlockEnv
 from services.local.evaluation import greedy_evaluation, policy_from_checkpoint
 from services.local.trainer import LocalTrainer
 

@@ -1,6 +1,6 @@
 """A short calibration on this machine: the rates a grid's cost is computed at.
 
-Learner updates/s come from the learner benchmark (``services.local.learner_bench``: a full
+Learner updates/s come from the learner benchmark (``services.bench.learner``: a full
 update, replay sampling and tensor conversion included) for each distinct (width,
 precision, batch size, device) of the grid. Acting env steps/s come from the training's
 own acting code, ``ActorLoop.step`` (simulators, planner, batched policy forward pass),
@@ -51,7 +51,7 @@ def learner_rate(cfg: Config, updates: int, threads: int = 0) -> float:
     over ``updates`` full updates (for ``auto``, the faster precision's, which is what
     ``auto`` resolves to)."""
     from common.model import torch_device
-    from services.local.learner_bench import bench_width
+    from services.bench.learner import bench_width
 
     asked = cfg.learner.precision
     precisions = PRECISIONS if asked == "auto" else (asked,)

@@ -16,10 +16,10 @@ from common.model import QNetwork
 from common.network import build_network
 from common.run_dir import RunDir
 from common.run_graph import evaluation_goals, run_graph
-from services.actor.env import BlockEnv
 from services.actor.episode_loop import Env, EpisodeOutcome, PolicyInput
 from services.actor.evaluate import GoalResult, Score, evaluate, summary, write_report
 from services.actor.policy import Policy
+from services.blocks.env import BlockEnv
 from services.learner.checkpoint import read_checkpoint
 from services.methods import build_method
 

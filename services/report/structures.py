@@ -53,8 +53,8 @@ def render_structures(
             images[goal] = StructureImage(goal, graph.name(goal), path, True, True)
     todo = [g for g in goals if g not in images]
     if todo:
-        from services.actor.env import BlockEnv
-        from services.actor.oracle import Oracle
+        from services.blocks.env import BlockEnv
+        from services.blocks.oracle import Oracle
 
         with BlockEnv(graph, seed=seed) as env:
             oracle = Oracle(env)

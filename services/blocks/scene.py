@@ -35,7 +35,7 @@ from types import ModuleType
 
 import numpy as np
 
-from services.actor import geometry as g
+from services.blocks import geometry as g
 
 
 def _import_pybullet() -> ModuleType:

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.actor import geometry as g
+from services.blocks import geometry as g
 
 HEIGHTMAP_CAMERA_Z = 1.0
 SIDE_SIZE = 72

@@ -35,10 +35,12 @@ from functools import cached_property
 
 import numpy as np
 
+from common.episode import BLOCK_SIZE_M, HEIGHTMAP_SIZE, PLATFORM_TOP_M
+
 # -- workspace and pixels ------------------------------------------------------------------------
 WORKSPACE_X = (0.35, 0.65)
 WORKSPACE_Y = (-0.15, 0.15)
-IMAGE_SIZE = 90
+IMAGE_SIZE = HEIGHTMAP_SIZE
 RES = 0.3 / IMAGE_SIZE
 WINDOW_HALF_PX = 4  # the +-4.5 px window: pixels px-4..px+4
 GRIPPER_PICK_DEPTH = 0.01  # pick: gripper at window max - 0.01 m
@@ -46,13 +48,13 @@ PLACE_CLEARANCE = 0.01  # place: lowest point of the held block at support + 0.0
 
 # -- platform ------------------------------------------------------------------------------------
 PLATFORM_CENTER = (0.595, -0.075)
-PLATFORM_HALF = (0.04, 0.06, 0.005)
+PLATFORM_HALF = (0.04, 0.06, PLATFORM_TOP_M / 2)
 PLATFORM_TOP = 2 * PLATFORM_HALF[2]
 PLATFORM_X = (PLATFORM_CENTER[0] - PLATFORM_HALF[0], PLATFORM_CENTER[0] + PLATFORM_HALF[0])
 PLATFORM_Y = (PLATFORM_CENTER[1] - PLATFORM_HALF[1], PLATFORM_CENTER[1] + PLATFORM_HALF[1])
 
 # -- layers --------------------------------------------------------------------------------------
-LAYER_HEIGHT = 0.03
+LAYER_HEIGHT = BLOCK_SIZE_M
 CUBE_SIDE_OFFSET = 0.0225  # a left/right cube's target offset from the centre line along y
 
 # -- physics constants ---------------------------------------------------------------------------

@@ -44,9 +44,9 @@ import numpy as np
 from common.config import EnvConfig
 from common.episode import IN_HAND_MAX_M, IN_HAND_SIZE, Observation
 from common.goal_graph import AbstractState, GoalGraph
-from services.actor import geometry as g
-from services.actor.abstraction import Reading, read_structure
-from services.actor.heightmap import (
+from services.blocks import geometry as g
+from services.blocks.abstraction import Reading, read_structure
+from services.blocks.heightmap import (
     HEIGHTMAP_CAMERA_Z,
     SIDE_SUPERSAMPLE,
     AreaSampledView,
@@ -56,8 +56,8 @@ from services.actor.heightmap import (
     side_view,
     solid,
 )
-from services.actor.layout import spawn_layout
-from services.actor.scene import Scene
+from services.blocks.layout import spawn_layout
+from services.blocks.scene import Scene
 
 PICK_XY_TOL = 0.05
 PICK_Z_TOL = 0.025

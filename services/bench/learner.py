@@ -42,10 +42,10 @@ from common.goal_graph import AbstractState, GoalGraph, default_graph
 from common.model import QNetwork, parameter_count
 from common.precision import PRECISIONS, checked_precisions
 from services.actor.policy import Policy
+from services.bench.update_flops import gemm_gflops, update_flops
+from services.bench.update_profile import op_self_ms, update_profile
 from services.learner.ddqn import PLAIN, DDQNLearner, UpdateOptions
 from services.learner.precision_choice import faster
-from services.local.update_flops import gemm_gflops, update_flops
-from services.local.update_profile import op_self_ms, update_profile
 from services.replay.store import ReplayStore
 from services.replay.synthetic import synthetic_episode
 

@@ -7,7 +7,7 @@ torch threads and ``OMP_WAIT_POLICY`` unset (libgomp's default: spin, then sleep
 loop each, as an actor's simulator is). A case is timed for ``seconds`` after a warm-up;
 cases run one after another, so they do not load each other.
 
-Run as a module (``python -m services.local.thread_bench WIDTH BATCH PRECISION THREADS
+Run as a module (``python -m services.bench.threads WIDTH BATCH PRECISION THREADS
 SECONDS``) it is one case's worker and prints its updates/s as JSON.
 """
 
@@ -28,8 +28,8 @@ BUSY_LOOP = "while True: pass"
 def _worker(width: float, batch_size: int, precision: str, threads: int, seconds: float) -> None:
     import torch
 
+    from services.bench.learner import bench_setup
     from services.learner.ddqn import DDQNLearner
-    from services.local.learner_bench import bench_setup
 
     torch.set_num_threads(threads)
     _, batch, network, config = bench_setup(width, torch.device("cpu"), precision, batch_size, 0)

@@ -69,7 +69,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.goal_graph import PAIRED_BLOCKS, AbstractState, GoalGraph
-from services.actor import geometry as g
+from services.blocks import geometry as g
 
 B = g.LAYER_HEIGHT  # block size b
 EDGE_MARGIN = 0.25 * B  # the platform shrunk by this much decides what counts

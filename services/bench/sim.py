@@ -23,10 +23,10 @@ import numpy as np
 
 from common.config import EnvConfig
 from common.goal_graph import GoalGraph, default_graph
-from services.actor import geometry as g
-from services.actor.env import BlockEnv
-from services.actor.heightmap import SIDE_SUPERSAMPLE, heightmap_view, heights, solid
-from services.actor.oracle import Oracle
+from services.blocks import geometry as g
+from services.blocks.env import BlockEnv
+from services.blocks.heightmap import SIDE_SUPERSAMPLE, heightmap_view, heights, solid
+from services.blocks.oracle import Oracle
 
 RANDOM_MAX_STEPS = 25
 RENDER_SAMPLES = 50

@@ -27,20 +27,21 @@ from common.episode import (
 )
 from common.goal_graph import GoalGraph, default_graph
 from common.wire import EpisodeMessage, decode, encode
+from services.blocks import geometry as g
 
-RES_M = 0.30 / HEIGHTMAP_SIZE
-WORKSPACE_X0 = 0.35
-WORKSPACE_Y0 = -0.15
-PLATFORM_X = (0.555, 0.635)
-PLATFORM_Y = (-0.135, -0.015)
-PLATFORM_H = 0.01
-BLOCK_H = 0.03
-ROOF_H = 0.029
-CUBE_PAIR_OFFSET_M = 0.0225
+RES_M = g.RES
+WORKSPACE_X0 = g.WORKSPACE_X[0]
+WORKSPACE_Y0 = g.WORKSPACE_Y[0]
+PLATFORM_H = g.PLATFORM_TOP
+BLOCK_H = g.LAYER_HEIGHT
+ROOF_H = g.shape("roof").size[2]
 MISS_PROB = 0.15
 HEIGHTMAP_MAX_M = reference_heightmap_max_m(5)  # height-5 goals, as built below
-FOOTPRINTS = {"cube": (9, 9), "brick": (9, 27), "roof": (9, 25)}
-"""Block footprint in pixels (along x, along y)."""
+FOOTPRINTS = {
+    kind: (round(g.shape(kind).size[0] / RES_M), round(g.shape(kind).size[1] / RES_M))
+    for kind in ("cube", "brick", "roof")
+}
+"""Block footprint in pixels (along x, along y), from the domain's shapes."""
 TARGET_TRANSITIONS_PER_S = 20_000
 TARGET_BYTES_PER_TRANSITION = 3_000
 REPEATS = 3
@@ -59,8 +60,8 @@ def _edge(pixels: float) -> int:
     return math.floor(pixels + 0.5 + 1e-9)
 
 
-PLATFORM_PX = (_edge(_px(PLATFORM_X[0])), _edge(_px(PLATFORM_X[1])))
-PLATFORM_PY = (_edge(_py(PLATFORM_Y[0])), _edge(_py(PLATFORM_Y[1])))
+PLATFORM_PX = (_edge(_px(g.PLATFORM_X[0])), _edge(_px(g.PLATFORM_X[1])))
+PLATFORM_PY = (_edge(_py(g.PLATFORM_Y[0])), _edge(_py(g.PLATFORM_Y[1])))
 PLATFORM_CENTRE = (sum(PLATFORM_PX) // 2, sum(PLATFORM_PY) // 2)
 
 
@@ -151,7 +152,7 @@ def _layout(rng: np.random.Generator, kinds: list[str]) -> list[Block]:
 def _targets(graph: GoalGraph, goal: int) -> list[Block]:
     """Where each block of the goal structure sits on the platform, bottom first."""
     cx, cy = PLATFORM_CENTRE
-    offset = round(CUBE_PAIR_OFFSET_M / RES_M)
+    offset = round(g.CUBE_SIDE_OFFSET / RES_M)
     out = []
     for level, name in enumerate(graph.structures[goal]):
         base = PLATFORM_H + BLOCK_H * level

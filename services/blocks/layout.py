@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from services.actor import geometry as g
+from services.blocks import geometry as g
 
 SPAWN_MARGIN = 0.01
 TRIES_PER_BLOCK = 200
