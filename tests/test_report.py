@@ -281,6 +281,19 @@ def test_report_writes_figures_and_markdown(experiment: Path, tmp_path: Path):
     assert "3 finished, 1 still training" in md
 
 
+def test_the_report_names_run_folders_without_paths(experiment: Path, tmp_path: Path):
+    """Inputs in a tmp folder, the report elsewhere: the folder column holds run folder
+    names only, no absolute path and no ``..`` leading out of the report's folder."""
+    for out in (tmp_path / "out", experiment / "report"):
+        md = make_report(load_runs([experiment]), out, structures=False).markdown.read_text()
+        assert str(tmp_path) not in md
+        assert ".." not in md
+        rows = [line for line in md.splitlines() if "-h1-s" in line and line.startswith("| ")]
+        folders = [row.rstrip(" |").rsplit("| ", 1)[1] for row in rows]
+        assert folders == [f"`{r.path.name}`" for r in load_runs([experiment])]
+        assert all("/" not in f for f in folders)
+
+
 def test_a_refresh_redraws_from_what_the_run_holds_now(tmp_path: Path):
     run = write_run(tmp_path / "runs", "live", "ours", 0, EVALS[("ours", 0)][:1], finished=False)
     out = tmp_path / "out"

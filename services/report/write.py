@@ -25,14 +25,18 @@ def _final_cell(run: RunRecord, key: str) -> str:
     return value if run.finished else f"{value} (latest, at {final.env_steps:,})"
 
 
-def runs_markdown(runs: Sequence[RunRecord], out: Path) -> str:
-    """The table of runs included: name, method, H, seed, env steps, status, final figures."""
+def runs_markdown(runs: Sequence[RunRecord]) -> str:
+    """The table of runs included: name, method, H, seed, env steps, status, final figures.
+
+    The folder column holds the run folder's own name, never a path: a path to an input
+    (absolute, or relative to the report's folder with ``..``) would tie the report to one machine's
+    file tree and outlive the inputs it names."""
     lines = [
         "| run | method | H | seed | env steps | budget | status | success | progress | folder |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in runs:
-        folder = os.path.relpath(r.path, out)
+        folder = r.path.name
         lines.append(
             f"| {r.name} | {r.method} | {r.max_height} | {r.seed} | {r.env_steps:,} "
             f"| {r.budget:,} | {run_status(r)} | {_final_cell(r, 'success')} "
@@ -61,7 +65,7 @@ def report_markdown(
         f"{training} still training. Run the same `gspl report` again to redraw from what "
         "the run folders hold now.\n",
         "## Runs\n",
-        runs_markdown(runs, out),
+        runs_markdown(runs),
         "## Final evaluation\n",
         "Greedy evaluation, mean ± standard deviation over seeds (population, ddof 0); a run "
         "still training counts with its latest evaluation.\n",
