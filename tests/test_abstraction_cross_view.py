@@ -27,7 +27,7 @@ from services.abstraction.compare import Entrant, compare_classifiers
 from services.abstraction.dataset import IMAGE_MAX_M, MANIFEST, DataError, image_views, load_pairs
 from services.abstraction.evaluate import evaluate_classifier
 from services.abstraction.train import TrainOptions, checkpoint_meta, train_classifier
-from services.actor.learned_abstraction import LearnedAbstractionEnv
+from services.abstraction.learned_env import LearnedAbstractionEnv
 from services.blocks import geometry as g
 from services.blocks.env import BlockEnv
 from services.blocks.heightmap import (

@@ -291,7 +291,7 @@ def predict(
 
 class LearnedAbstraction:
     """A trained classifier as the abstraction function (``StateClassifier`` of
-    ``services.actor.learned_abstraction``): side views in metres (with the cross view when
+    ``services.abstraction.learned_env``): side views in metres (with the cross view when
     the net reads two views), rendered with ``supersample`` rays per pixel side and stored
     with ``bits`` depth bits as its training data were, -> abstract states."""
 

@@ -31,7 +31,7 @@ if TYPE_CHECKING:
     from common.goal_graph import GoalGraph
     from services.abstraction.agent_collect import AgentCollectOptions, RecordingEnv
     from services.abstraction.classifier import LearnedAbstraction
-    from services.actor.acting_comparison import AbstractionComparison
+    from services.abstraction.acting_comparison import AbstractionComparison
     from services.actor.episode_loop import Env
     from services.actor.evaluate import GoalResult, Score
     from services.blocks.env import BlockEnv
@@ -272,7 +272,7 @@ def _agent_collection(
     from common.run_graph import run_graph
     from services.abstraction.agent_collect import collect_from_agent
     from services.blocks.env import BlockEnv
-    from services.local.evaluation import greedy_evaluation, policy_from_checkpoint
+    from services.evaluation.greedy import greedy_evaluation, policy_from_checkpoint
 
     try:
         model, cfg = policy_from_checkpoint(Path(options.checkpoint), device)
@@ -706,7 +706,7 @@ def act(
     it means to (or, with ``--place-jitter-px``, about where)."""
     from common.episode import reference_heightmap_max_m
     from common.goal_sets import parse_goal_set
-    from services.actor.acting_comparison import comparison_json, comparison_markdown
+    from services.abstraction.acting_comparison import comparison_json, comparison_markdown
     from services.actor.evaluate import evaluate as run_trials
     from services.actor.oracle_policy import subgoal_policy
     from services.blocks.env import BlockEnv
@@ -791,7 +791,7 @@ def _compare_with_bar(
 ) -> AbstractionComparison:
     """``compare_abstractions`` of ``run_episodes`` (envs, simulators, score, a callback per
     episode), ``episodes`` a run, under one progress bar over both runs."""
-    from services.actor.acting_comparison import compare_abstractions
+    from services.abstraction.acting_comparison import compare_abstractions
 
     with _bar(name, quiet) as bar:
         task = bar.add_task(name, total=2 * episodes, info="privileged")
@@ -834,11 +834,11 @@ def learned_evaluation(abstraction: str, request: EvalRequest) -> tuple[dict[str
     set twice on the same simulator seeds, with the privileged abstraction and acting with
     the classifier (scored by the privileged one); writes privileged/ and learned/ reports
     and comparison.json, returns (comparison, markdown)."""
-    from services.actor.acting_comparison import comparison_json, comparison_markdown
+    from services.abstraction.acting_comparison import comparison_json, comparison_markdown
     from services.actor.evaluate import markdown_table, write_report
     from services.blocks.env import BlockEnv
     from services.cli.train_progress import evaluation_setup
-    from services.local.evaluation import greedy_evaluation
+    from services.evaluation.greedy import greedy_evaluation
 
     kind, _, classifier_path = abstraction.partition(":")
     if kind != "learned" or not classifier_path:

@@ -18,7 +18,7 @@ from typing import Any
 from common.goal_graph import AbstractState, GoalGraph
 from services.actor.episode_loop import Env
 from services.actor.evaluate import GoalResult, Score, results_json, summary
-from services.actor.learned_abstraction import (
+from services.abstraction.learned_env import (
     LearnedAbstractionEnv,
     StateClassifier,
     privileged_score,
