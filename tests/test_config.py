@@ -228,7 +228,7 @@ def test_malformed_override_suggests_the_dotted_key() -> None:
         ("policy.random_pixel_prob=-0.1", "policy.random_pixel_prob"),
         ("run.method=random", "run.method"),
         ("eval.policy=noisy", "eval.policy"),
-        ("replay.priority_exponent=2", "replay.priority_exponent"),
+        ("replay.relabel_prob=2", "replay.relabel_prob"),
         ("replay.capacity_episodes=0", "replay.capacity_episodes"),
         ("learner.lr=0", "learner.lr"),
         ("learner.batch_size=-32", "learner.batch_size"),

@@ -134,10 +134,6 @@ BASE = 'name = "g"\npreset = "smoke"\nmethods = ["ours"]\nmax_heights = [1]\nsee
             r"\(did you mean 'learner\.batch_size'\?\)",
         ),
         (BASE + 'overrides = ["model.width=wide"]\n', r"cell 'ours-h1-s0': model\.width"),
-        (
-            BASE + 'runner = "cluster"\noverrides = ["replay.priority_exponent=0.5"]\n',
-            r"cell 'ours-h1-s0': replay\.priority_exponent",
-        ),
         (BASE + "seed = 1\n", r"unknown key 'seed' \(did you mean 'seeds'\?\)"),
         (BASE + 'overrides = ["run.seed=4"]\n', r"overrides\[0\]: 'run\.seed=4' sets run\.seed"),
         (

@@ -22,6 +22,16 @@ ALLOWED: dict[str, frozenset[str]] = {
     "services.replay": frozenset({"common", "services.methods"}),
     "services.learner": frozenset({"common"}),
     "services.router": frozenset({"common"}),
+    "services.evaluation": frozenset(
+        {
+            "common",
+            "services.planner",
+            "services.methods",
+            "services.actor",
+            "services.blocks",
+            "services.learner",
+        }
+    ),
     "services.local": frozenset(
         {
             "common",
@@ -31,13 +41,22 @@ ALLOWED: dict[str, frozenset[str]] = {
             "services.blocks",
             "services.replay",
             "services.learner",
+            "services.evaluation",
         }
     ),
     "services.report": frozenset(
         {"common", "services.planner", "services.actor", "services.blocks"}
     ),
     "services.abstraction": frozenset(
-        {"common", "services.planner", "services.methods", "services.actor", "services.blocks"}
+        {
+            "common",
+            "services.planner",
+            "services.methods",
+            "services.actor",
+            "services.blocks",
+            "services.learner",
+            "services.evaluation",
+        }
     ),
     "services.cluster": frozenset(
         {
@@ -48,6 +67,7 @@ ALLOWED: dict[str, frozenset[str]] = {
             "services.blocks",
             "services.replay",
             "services.learner",
+            "services.evaluation",
             "services.local",
         }
     ),
@@ -60,6 +80,7 @@ ALLOWED: dict[str, frozenset[str]] = {
             "services.blocks",
             "services.replay",
             "services.learner",
+            "services.evaluation",
             "services.local",
             "services.cluster",
             "services.abstraction",
@@ -73,6 +94,7 @@ ALLOWED: dict[str, frozenset[str]] = {
             "services.blocks",
             "services.replay",
             "services.learner",
+            "services.evaluation",
             "services.local",
             "services.cluster",
             "services.bench",
@@ -87,6 +109,7 @@ ALLOWED: dict[str, frozenset[str]] = {
             "services.blocks",
             "services.replay",
             "services.learner",
+            "services.evaluation",
             "services.local",
             "services.cluster",
             "services.experiment",

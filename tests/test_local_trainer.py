@@ -154,24 +154,6 @@ def test_eval_cli_rejects_bad_arguments(trained):
     assert bad.exit_code == 2 and "unknown layer" in bad.stderr
 
 
-def test_prioritized_replay_trains_and_moves_priorities(tmp_path):
-    cfg = load_config("smoke", overrides=[*TINY, "replay.priority_exponent=0.6"])
-    trainer = LocalTrainer(cfg, RunDir("per", tmp_path))
-    try:
-        summary = trainer.train()
-        store = trainer.replay.store
-        priorities = store.priorities
-        assert priorities is not None and summary["updates"] > 0
-        assert np.isfinite(_last_record(RunDir("per", tmp_path))["losses/td_loss"])
-        episodes = store.episodes()  # slot order while the store is not full
-        assert len(episodes) < store.capacity
-        stored = [(s, t) for s, e in enumerate(episodes) for t in range(e.num_steps)]
-        chances = {round(priorities.probability(s, t), 9) for s, t in stored}
-        assert len(chances) > 1  # sampled steps left the shared top priority
-    finally:
-        trainer.close()
-
-
 def test_eval_cli_takes_the_evaluation_policy(trained, tmp_path):
     root, _, _ = trained
     ckpt = str(RunDir("t", root).latest_checkpoint)

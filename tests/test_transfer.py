@@ -30,6 +30,7 @@ from services.actor.actor_loop import ActorLoop
 from services.actor.episode_loop import PolicyInput
 from services.actor.policy import Policy, novelty_exploration
 from services.cli.main import app
+from services.evaluation.greedy import RunEvaluator
 from services.experiment.grid import load_experiment, parse_experiment
 from services.experiment.progress import PlainProgress
 from services.experiment.runner import plan, run_grid
@@ -41,7 +42,6 @@ from services.learner.transfer import (
     input_columns,
     widen_state_goal,
 )
-from services.local.evaluation import RunEvaluator
 from services.local.trainer import LocalTrainer
 from services.methods import training_goals
 from tests.tiny_run import TINY, train_tiny

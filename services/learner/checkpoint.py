@@ -129,15 +129,27 @@ def load_checkpoint(
     """Restore a checkpoint into ``learner``, the global RNGs and ``generators`` (in place);
     returns ``extra``. Raises ValueError naming a wrong format or a missing generator."""
     payload = read_checkpoint(path)
-    saved = payload["generators"]
     for name in generators or {}:
-        if name not in saved:
+        if name not in payload["generators"]:
             raise ValueError(f"{path}: checkpoint holds no state for generator {name!r}")
+    return restore_checkpoint(path, payload, learner, generators)
+
+
+def restore_checkpoint(
+    path: str | Path,
+    payload: Mapping[str, Any],
+    learner: DDQNLearner,
+    generators: Mapping[str, np.random.Generator] | None = None,
+) -> dict[str, Any]:
+    """Restore a read checkpoint (``read_checkpoint``) into ``learner``, the global RNGs
+    and those of ``generators`` it holds a state for; returns ``extra``."""
     try:
         learner.load_state_dict(payload["learner"])
     except (KeyError, RuntimeError, TypeError) as exc:
         raise ValueError(f"{path}: the checkpoint's networks do not fit this run: {exc}") from None
     _restore_rng(payload["rng"])
+    saved = payload["generators"]
     for name, g in (generators or {}).items():
-        g.bit_generator.state = saved[name]
+        if name in saved:
+            g.bit_generator.state = saved[name]
     return payload["extra"]

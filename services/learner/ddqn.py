@@ -115,7 +115,6 @@ class DDQNLearner:
             self._target_fn = torch.compile(self.target)
         self.updates = 0
         self.target_syncs = 0
-        self.last_td_errors = torch.zeros(0)
 
     def _autocast(self) -> contextlib.AbstractContextManager[None]:
         return forward_precision(self.precision, self.device)
@@ -137,23 +136,15 @@ class DDQNLearner:
             )
         return target.clone() if self.options.inference_targets else target
 
-    def update(
-        self, batch: TensorBatch, weights: torch.Tensor | None = None
-    ) -> dict[str, float | int]:
+    def update(self, batch: TensorBatch) -> dict[str, float | int]:
         """One optimizer step on a batch; returns loss, mean Q(s, a) and target_syncs (and
-        meta_loss, the meta-controller's, when the batch carries its choices).
-        ``weights`` (B,) are importance weights of prioritized replay: the loss becomes
-        their weighted mean of squared TD errors. ``last_td_errors`` then holds |TD error|."""
+        meta_loss, the meta-controller's, when the batch carries its choices)."""
         target = self.targets(batch)
         with self._autocast():
             q = self._online_fn(batch.heightmap, batch.in_hand, batch.state_goal, batch.holding)
         rows = torch.arange(q.shape[0], device=q.device)
         q_taken = q[rows, batch.action[:, 0], batch.action[:, 1]].float()
-        if weights is None:
-            loss = F.mse_loss(q_taken, target)
-        else:
-            loss = torch.mean(weights * (q_taken - target) ** 2)
-        self.last_td_errors = (q_taken - target).detach().abs()
+        loss = F.mse_loss(q_taken, target)
         figures: dict[str, float | int] = {"loss": float(loss.detach())}
         if batch.meta is not None:
             meta_loss = self._meta_loss(batch.meta)
@@ -179,8 +170,7 @@ class DDQNLearner:
         }
 
     def _meta_loss(self, meta: MetaTensors) -> torch.Tensor:
-        """The meta-controller's mean squared double-DQN error (unweighted: prioritized
-        replay weighs the steps, not the subgoal choices)."""
+        """The meta-controller's mean squared double-DQN error."""
         with torch.no_grad():
             target = td_target(
                 meta.reward,

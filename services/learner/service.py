@@ -13,12 +13,12 @@
   Version 0 is the initial network, published at start; each publish adds one. Every
   payload is the encoded message signed with the run's key (``run_secret``): actors apply
   only weights that carry this signature.
-- Checkpoints (``runs/<run>/checkpoints/latest.pt``, extra: weights version, config,
-  state size) are written every ``checkpoint_every_s`` and when the loop stops. A
-  restart resumes from it: the update count carries on (gspl_learner_updates_total and
+- The learner, its checkpoints (``runs/<run>/checkpoints/latest.pt``, every
+  ``checkpoint_every_s`` and when the loop stops), the update-and-publish step and the run
+  record are the agent's (``services.learner.agent``), as in ``gspl train``. A restart
+  resumes from the checkpoint: the update count carries on (gspl_learner_updates_total and
   target_syncs_total start from the saved counts) and the first publish is one past the
-  last version published (``weights_version`` in the run folder, written at every
-  publish), so actors, which accept only newer versions, take it at once.
+  last version published, so actors, which accept only newer versions, take it at once.
 - The run record (``run_record``): a poller thread asks replay for its RunStatus every
   ``STATUS_EVERY_S``; the loop appends metrics lines to ``runs/<run>/metrics.jsonl`` and
   starts a greedy evaluation in a thread at every ``eval.every_env_steps``. Once replay
@@ -26,18 +26,13 @@
   evaluation reaches ``run.stop_at_success``, the loop publishes the final weights,
   checkpoints, writes the last metrics record, evaluates the final weights, writes
   ``finished.json`` and returns True; the process exits 0 (and ``gspl up`` stops the rest).
-- ``learner.precision = "auto"`` is resolved before the learner is built
-  (``precision_choice``); the choice, its measured rates and the torch threads go into the
-  run log, the metrics and ``finished.json``.
-- The network is built after ``torch.manual_seed(run.seed)``, as in ``gspl train``; a
-  fresh run with ``run.init_from`` then takes that checkpoint's online weights, widened
-  to the run's graph (``transfer``), and publishes them as version 0.
+- ``learner.precision = "auto"`` is resolved by the builder; the choice, its measured rates
+  and the torch threads go into the run log, the metrics and ``finished.json``.
 """
 
 from __future__ import annotations
 
 import itertools
-import os
 import queue
 import threading
 import time
@@ -46,10 +41,9 @@ from typing import Any
 import torch
 import zenoh
 
-from common.augment import batch_augmenter
 from common.batch import TensorBatch, batch_from_arrays, batch_to_tensors
 from common.bus import Keys
-from common.config import Config, config_to_dict
+from common.config import Config
 from common.goal_graph import GoalGraph
 from common.metrics import LearnerMetrics
 from common.network import build_network
@@ -67,14 +61,9 @@ from common.wire import (
     encode,
     weights_message_bytes,
 )
-from services.learner.checkpoint import check_same_model, load_checkpoint, save_checkpoint
-from services.learner.ddqn import DDQNLearner
-from services.learner.precision_choice import run_learner_config
-from services.learner.run_record import Evaluate, RunRecorder
-from services.learner.transfer import init_from_checkpoint
+from services.learner.agent import CheckpointClock, build_agent
+from services.learner.run_record import Evaluate
 
-VERSION_FILE = "weights_version"
-"""The last published weights version, in the run folder (a restart goes on from it)."""
 STATUS_EVERY_S = 1.0
 """Period of the replay status query behind the run record."""
 IN_FLIGHT = 3
@@ -111,7 +100,7 @@ def check_run_weights_fit(cfg: Config) -> None:
 
 
 class LearnerService:
-    """Owns the DDQN learner, its fetchers, weight publishing and checkpoints."""
+    """Drives the run's agent from sampled batches: fetchers, signed weights, checkpoints."""
 
     def __init__(
         self,
@@ -129,105 +118,54 @@ class LearnerService:
         self.key = key
         self.keys = Keys(run.name)
         self.state_size = graph.state_size
-        torch.manual_seed(cfg.run.seed)
-        network = build_network(graph, cfg)
-        check_weights_fit(network, cfg.cluster.max_message_bytes)
-        learner_config, self.precision = run_learner_config(cfg, network, device)
         self.cfg, self.run_dir, self.metrics, self.device = cfg, run, metrics, device
-        self.meta_actions = network.meta_actions
-        resuming = run.latest_checkpoint.exists()
-        init = None
-        if cfg.run.init_from and not resuming:
-            init = init_from_checkpoint(network, cfg.run.init_from, cfg, graph)
-        self.learner = DDQNLearner(network, learner_config, device)
-        self.augment = batch_augmenter(
-            cfg.learner.heightmap_augment, cfg.model.heightmap_max_m, cfg.run.seed
-        )
-        self.recorder = RunRecorder(
+        self._latest: bytes = b""
+        self._latest_lock = threading.Lock()
+        self._publisher: zenoh.Publisher | None = None
+        self.agent = build_agent(
             cfg,
             run,
-            evaluate,
-            metrics,
+            graph,
+            device,
+            self._send_weights,
+            threads=torch.get_num_threads(),
+            evaluate=evaluate,
+            resume=run.latest_checkpoint.exists(),
             background=True,
-            setup=self.precision.setup(torch.get_num_threads()),
-            resumed=resuming,
+            metrics=metrics,
+            check_network=lambda net: check_weights_fit(net, cfg.cluster.max_message_bytes),
         )
-        self._record_precision()
+        self.learner, self.recorder = self.agent.learner, self.agent.recorder
+        self.meta_actions = self.learner.online.meta_actions
         self.status: RunStatus | None = None
         self._finished = threading.Event()
-        self.version = -1  # version of the last published weights
-        if resuming:
-            self._resume()
-        elif init is not None:
-            run.log(init)
-        # A learner killed after its last checkpoint may have published later versions;
-        # actors accept only newer ones, so the sequence goes on from the last published.
-        self.version = max(self.version, self._last_published())
-        self.metrics.updates.inc(self.learner.updates)
-        self.metrics.target_syncs.inc(self.learner.target_syncs)
         self._batches: queue.Queue[TensorBatch] = queue.Queue(IN_FLIGHT)
         self._stop = threading.Event()
         self._ids = itertools.count()
         self._threads: list[threading.Thread] = []
-        self._latest: bytes = b""
-        self._latest_lock = threading.Lock()
-        self._publisher: zenoh.Publisher | None = None
         self._declared: list[Any] = []
 
-    def _record_precision(self) -> None:
-        """The resolved precision, its rates and the threads in the run log and metrics."""
-        choice = self.precision
-        self.run_dir.log({"event": "precision", **self.recorder.setup})
-        self.metrics.precision.labels(precision=choice.precision, source=choice.source).set(1)
-        for precision, rate in choice.updates_per_s.items():
-            self.metrics.precision_rate.labels(precision=precision).set(rate)
-        self.metrics.threads.set(self.recorder.setup["torch_threads"])
-
-    # -- checkpoints ---------------------------------------------------------------------------
-    def _resume(self) -> None:
-        path = self.run_dir.latest_checkpoint
-        extra = load_checkpoint(path, self.learner)
-        check_same_model(path, extra, self.state_size, self.cfg.model)
-        self.version = int(extra["weights_version"])
-
-    def _last_published(self) -> int:
-        path = self.run_dir.path / VERSION_FILE
-        try:
-            return int(path.read_text(encoding="ascii"))
-        except (FileNotFoundError, ValueError):
-            return -1
-
-    def _record_published(self) -> None:
-        path = self.run_dir.path / VERSION_FILE
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(str(self.version), encoding="ascii")
-        os.replace(tmp, path)
+    @property
+    def version(self) -> int:
+        """Version of the last published weights."""
+        return self.agent.version
 
     def checkpoint(self) -> None:
-        """Write ``latest.pt`` with the weights version and the config."""
-        extra = {
-            "weights_version": self.version,
-            "config": config_to_dict(self.cfg),
-            "state_size": self.state_size,
-        }
-        save_checkpoint(self.run_dir.latest_checkpoint, self.learner, extra)
-        self.metrics.checkpoints.inc()
+        """Write the agent's ``latest.pt``."""
+        self.agent.checkpoint()
 
     # -- weights -------------------------------------------------------------------------------
     def publish(self) -> None:
-        """Publish the online weights, signed, as the next version and keep them as the
-        latest."""
-        self.version += 1
-        message = WeightsMessage.from_state_dict(
-            self.learner.online.state_dict(), self.version, self.learner.updates
-        )
+        """Publish the online weights, signed, as the next version."""
+        self.agent.publish()
+
+    def _send_weights(self, message: WeightsMessage) -> None:
+        """The agent's weights sink: sign, keep as the latest, broadcast."""
         data = self.key.sign(encode(message))
-        self._record_published()
         with self._latest_lock:
             self._latest = data
         if self._publisher is not None:
             self._publisher.put(data)
-        self.metrics.weights_version.set(self.version)
 
     def _on_weights_query(self, query: zenoh.Query) -> None:
         with query:
@@ -339,8 +277,7 @@ class LearnerService:
     def run(self, stop: threading.Event) -> bool:
         """Update until ``stop`` is set or the run is finished, then checkpoint; True when
         the run finished (its summary is in ``finished.json``)."""
-        every = self.cfg.learner.publish_every_updates
-        last_ckpt = time.monotonic()
+        clock = CheckpointClock(self.cfg.learner.checkpoint_every_s)
         window_start, window_updates = time.monotonic(), self.learner.updates
         finished = False
         while not stop.is_set():
@@ -349,14 +286,7 @@ class LearnerService:
             except queue.Empty:
                 batch = None
             if batch is not None:
-                syncs = self.learner.target_syncs
-                info = self.learner.update(self.augment(batch, self.learner.updates))
-                self.recorder.add_update(info)
-                self.metrics.updates.inc()
-                self.metrics.loss.set(float(info["loss"]))
-                self.metrics.target_syncs.inc(self.learner.target_syncs - syncs)
-                if self.learner.updates % every == 0:
-                    self.publish()
+                self.agent.learn(batch)
             elif self._finished.is_set() and self._batches.empty():
                 finished = True
                 break
@@ -371,16 +301,13 @@ class LearnerService:
                 rate = (self.learner.updates - window_updates) / (now - window_start)
                 self.metrics.updates_per_s.set(rate)
                 window_start, window_updates = now, self.learner.updates
-            if now - last_ckpt >= self.cfg.learner.checkpoint_every_s:
+            if clock.due():
                 self.checkpoint()
-                last_ckpt = now
         if finished:
-            self.publish()
-            self.checkpoint()
             # at a target, replay's latest status (actors go on until gspl up stops them)
             status = self._final_status() if self.recorder.target_reached is None else self.status
             assert status is not None  # the target is checked only once a status has come
-            self.recorder.finish(status, self.learner)
+            self.agent.finish(status)
         else:
             self.checkpoint()
         return finished

@@ -39,10 +39,9 @@ from common.run_totals import RunTotals
 from common.wire import EpisodeMessage, InsertReply, RunStatus, encode
 from services.methods import build_method
 from services.replay.dedup import RecentEpisodes, episode_digest, payload_digest
-from services.replay.priorities import StepPriorities
 from services.replay.rate_limiter import SampleToInsertRatio
 from services.replay.segments import ReadStats, SegmentWriter, read_segments
-from services.replay.store import PrioritizedSample, ReplayStore
+from services.replay.store import ReplayStore
 
 DEDUP_WINDOW = 65_536
 """Most recent stored episodes whose resends are recognised."""
@@ -68,15 +67,6 @@ def insert_slack_steps(cfg: Config) -> int:
     return 2 * longest * cfg.cluster.actors
 
 
-def step_priorities(cfg: Config) -> StepPriorities | None:
-    """Prioritized replay's step priorities when ``replay.priority_exponent`` > 0."""
-    alpha = cfg.replay.priority_exponent
-    if alpha <= 0:
-        return None
-    longest = max_episode_steps(cfg.policy.subgoal_max_steps, cfg.run.max_height)
-    return StepPriorities(cfg.replay.capacity_episodes, longest, alpha)
-
-
 class ReplayCore:
     """Everything replay does for one run, in ``folder`` (``runs/<name>/replay``)."""
 
@@ -89,7 +79,6 @@ class ReplayCore:
             graph,
             build_method(graph, cfg),
             seed=cfg.run.seed,
-            priorities=step_priorities(cfg),
         )
         self.limiter = SampleToInsertRatio(
             spi=cfg.replay.samples_per_insert,
@@ -175,19 +164,6 @@ class ReplayCore:
             batch = self.store.sample(n)
             self.limiter.sample(n)
             return batch
-
-    def sample_prioritized(self, n: int, beta: float) -> PrioritizedSample:
-        """As ``sample``, drawn by priority with importance exponent ``beta``."""
-        with self.lock:
-            self._check_sample(n)
-            sample = self.store.sample_prioritized(n, beta)
-            self.limiter.sample(n)
-            return sample
-
-    def update_priorities(self, sample: PrioritizedSample, td_errors) -> None:
-        """New priorities for the steps of a prioritized sample."""
-        with self.lock:
-            self.store.update_priorities(sample, td_errors)
 
     # -- status -------------------------------------------------------------------------------
     def status(self) -> RunStatus:

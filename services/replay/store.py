@@ -1,18 +1,15 @@
 """Episode replay: whole episodes in a bounded store, uniform sampling, goal labelling.
 
 Sampling picks a stored episode uniformly, then one of its steps uniformly (the
-paper's rule); a store built with ``StepPriorities`` can instead draw steps by
-priority (``sample_prioritized``, with importance weights). The goal a step is trained
-towards and its reward come from the run's method (``services.methods``: ``label``, e.g.
-the subgoal pursued at that step for ``ours``, a relabelled goal for ``her``; ``reward``,
-the paper's -1 per step and 0 on reaching the label, or the shaped reward). A method with
-a meta-controller adds its subgoal choices drawn from the batch's episodes
-(``Method.meta_batch``). Pure logic: no threads, no I/O.
+paper's rule). The goal a step is trained towards and its reward come from the run's
+method (``services.methods``: ``label``, e.g. the subgoal pursued at that step for
+``ours``, a relabelled goal for ``her``; ``reward``, the paper's -1 per step and 0 on
+reaching the label, or the shaped reward). A method with a meta-controller adds its
+subgoal choices drawn from the batch's episodes (``Method.meta_batch``). Pure logic: no
+threads, no I/O.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,17 +18,6 @@ from common.episode import HEIGHTMAP_SIZE, Episode
 from common.goal_graph import AbstractState, GoalGraph
 from services.methods import Method
 from services.methods.ours import Ours
-from services.replay.priorities import StepPriorities
-
-
-@dataclass
-class PrioritizedSample:
-    """A batch drawn by priority, with where its steps live and their importance weights."""
-
-    batch: Batch
-    slots: np.ndarray  # int64 (B,)
-    steps: np.ndarray  # int64 (B,)
-    weights: np.ndarray  # float32 (B,), the largest 1
 
 
 class ReplayStore:
@@ -44,14 +30,10 @@ class ReplayStore:
         graph: GoalGraph,
         method: Method | None = None,
         seed: int = 0,
-        priorities: StepPriorities | None = None,
     ) -> None:
         if capacity < 1:
             raise ValueError(f"replay capacity must be >= 1 episode, got {capacity}")
-        if priorities is not None and priorities.capacity != capacity:
-            raise ValueError("step priorities must have one row per episode slot")
         self.capacity = capacity
-        self.priorities = priorities
         self.graph = graph
         self.method = method or Ours(graph)
         self.rng = np.random.default_rng(seed)
@@ -90,8 +72,6 @@ class ReplayStore:
         """Store an episode (``check``ed first), evicting the oldest when full."""
         self.check(episode)
         slot = self._next
-        if self.priorities is not None:
-            self.priorities.store(slot, episode.num_steps)
         if len(self._episodes) < self.capacity:
             self._episodes.append(episode)
         else:
@@ -124,21 +104,6 @@ class ReplayStore:
     def sample(self, batch_size: int) -> Batch:
         """A batch of uniformly sampled, labelled transitions."""
         return self._batch(*self.sample_indices(batch_size))
-
-    def sample_prioritized(self, batch_size: int, beta: float) -> PrioritizedSample:
-        """A batch drawn by step priority with importance exponent ``beta``."""
-        if self.priorities is None:
-            raise ValueError("this replay store was built without step priorities")
-        if batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        slots, steps, weights = self.priorities.sample(self.rng, batch_size, beta)
-        return PrioritizedSample(self._batch(slots, steps), slots, steps, weights)
-
-    def update_priorities(self, sample: PrioritizedSample, td_errors: np.ndarray) -> None:
-        """Set the priorities of a prioritized sample's steps from their TD errors."""
-        if self.priorities is None:
-            raise ValueError("this replay store was built without step priorities")
-        self.priorities.update(sample.slots, sample.steps, td_errors)
 
     def _batch(self, slots: np.ndarray, steps: np.ndarray) -> Batch:
         picked = [self._episodes[s] for s in slots]
