@@ -59,6 +59,7 @@ class RunConfig:
     goal_set: str = ""  # training and evaluation end goals: "" = Λ_h | a goal set (transfer)
     init_from: str = ""  # a checkpoint whose online weights a fresh run starts from
     stop_at_success: float = 0.0  # end at the first greedy evaluation at or above it; 0 = off
+    tensorboard: bool = False  # also write TensorBoard event files beside metrics.jsonl
 
 
 @dataclass
@@ -574,6 +575,7 @@ _RULES: dict[str, Rule] = {
     "run.goal_set": lambda v: None,  # checked against the graph in `validate`
     "run.init_from": lambda v: None,  # read when a fresh run starts
     "run.stop_at_success": _PROBABILITY,
+    "run.tensorboard": lambda v: None,  # a bool, checked by its type
     "env.sim_hz": _positive,
     "env.settle_steps": _positive,
     "env.max_settle_steps": _positive,

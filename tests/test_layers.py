@@ -11,116 +11,36 @@ from pathlib import Path
 
 import pytest
 
-ALLOWED: dict[str, frozenset[str]] = {
-    "common": frozenset(),
-    "services.planner": frozenset({"common"}),
-    "services.blocks": frozenset({"common"}),
-    "services.methods": frozenset({"common", "services.planner"}),
-    "services.actor": frozenset(
-        {"common", "services.planner", "services.methods", "services.blocks"}
-    ),
-    "services.replay": frozenset({"common", "services.methods"}),
-    "services.learner": frozenset({"common"}),
-    "services.router": frozenset({"common"}),
-    "services.evaluation": frozenset(
-        {
-            "common",
-            "services.planner",
-            "services.methods",
-            "services.actor",
-            "services.blocks",
-            "services.learner",
-        }
-    ),
-    "services.local": frozenset(
-        {
-            "common",
-            "services.planner",
-            "services.methods",
-            "services.actor",
-            "services.blocks",
-            "services.replay",
-            "services.learner",
-            "services.evaluation",
-        }
-    ),
-    "services.report": frozenset(
-        {"common", "services.planner", "services.actor", "services.blocks"}
-    ),
-    "services.abstraction": frozenset(
-        {
-            "common",
-            "services.planner",
-            "services.methods",
-            "services.actor",
-            "services.blocks",
-            "services.learner",
-            "services.evaluation",
-        }
-    ),
-    "services.cluster": frozenset(
-        {
-            "common",
-            "services.planner",
-            "services.methods",
-            "services.actor",
-            "services.blocks",
-            "services.replay",
-            "services.learner",
-            "services.evaluation",
-            "services.local",
-        }
-    ),
-    "services.bench": frozenset(
-        {
-            "common",
-            "services.planner",
-            "services.methods",
-            "services.actor",
-            "services.blocks",
-            "services.replay",
-            "services.learner",
-            "services.evaluation",
-            "services.local",
-            "services.cluster",
-            "services.abstraction",
-        }
-    ),
-    "services.experiment": frozenset(
-        {
-            "common",
-            "services.planner",
-            "services.actor",
-            "services.blocks",
-            "services.replay",
-            "services.learner",
-            "services.evaluation",
-            "services.local",
-            "services.cluster",
-            "services.bench",
-        }
-    ),
-    "services.cli": frozenset(
-        {
-            "common",
-            "services.planner",
-            "services.methods",
-            "services.actor",
-            "services.blocks",
-            "services.replay",
-            "services.learner",
-            "services.evaluation",
-            "services.local",
-            "services.cluster",
-            "services.experiment",
-            "services.router",
-            "services.report",
-            "services.abstraction",
-            "services.bench",
-        }
-    ),
+DEPENDS: dict[str, tuple[str, ...]] = {
+    "common": (),
+    "services.planner": ("common",),
+    "services.blocks": ("common",),
+    "services.learner": ("common",),
+    "services.router": ("common",),
+    "services.methods": ("services.planner",),
+    "services.replay": ("services.methods",),
+    "services.actor": ("services.methods", "services.blocks"),
+    "services.report": ("services.actor",),
+    "services.evaluation": ("services.actor", "services.learner"),
+    "services.abstraction": ("services.evaluation",),
+    "services.local": ("services.evaluation", "services.replay"),
+    "services.cluster": ("services.local",),
+    "services.bench": ("services.cluster", "services.abstraction"),
+    "services.experiment": ("services.bench",),
+    "services.cli": ("services.experiment", "services.report", "services.router"),
 }
-"""Layer (package prefix) -> the other layers it may import; a layer may always import itself."""
+"""Layer (package prefix) -> the layers right below it; it may use those and all they may."""
+
+
+def _below(layer: str) -> frozenset[str]:
+    found: set[str] = set()
+    for lower in DEPENDS[layer]:
+        found |= {lower, *_below(lower)}
+    return frozenset(found)
+
+
+ALLOWED: dict[str, frozenset[str]] = {layer: _below(layer) for layer in DEPENDS}
+"""Layer -> every layer it may import; a layer may always import itself."""
 
 ROOT = Path(__file__).resolve().parent.parent
 SCANNED = ("common", "services")

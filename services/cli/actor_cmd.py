@@ -15,6 +15,8 @@ from typing import Annotated
 
 import typer
 
+from common.logs import setup_logging
+from services.cli.choices import DEFAULT_PRESET
 from services.cli.config_cmd import (
     ConfigFileOption,
     OverridesOption,
@@ -53,7 +55,7 @@ def actor(
         str, typer.Option("--id", help="Actor id: a number, or auto (env GSPL_ACTOR_ID/hostname).")
     ],
     run: Annotated[str, typer.Option("--run", help="Run name (the key prefix).")] = "local",
-    preset: PresetOption = "paper",
+    preset: PresetOption = DEFAULT_PRESET,
     config_file: ConfigFileOption = None,
     overrides: OverridesOption = None,
     metrics_port: Annotated[
@@ -68,6 +70,7 @@ def actor(
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+    setup_logging(f"actor-{ident}")
     cfg = resolve_config(
         preset, config_file, [f"run.name={run}", *(overrides or [])], distributed=True
     )

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import signal
 import sys
@@ -20,13 +21,16 @@ from typing import Annotated, TextIO
 import typer
 
 from common.config import Config
+from services.cli.choices import DEFAULT_PRESET
 from services.cli.config_cmd import (
     ConfigFileOption,
     OverridesOption,
     PresetOption,
+    check_tensorboard_installed,
     resolve_config,
 )
 
+log = logging.getLogger(__name__)
 RunOption = Annotated[str, typer.Option("--run", help="Run name: keys gspl/<name>/, runs/<name>/.")]
 RootOption = Annotated[Path, typer.Option("--root", help="Folder of runs.")]
 DOWN_WAIT_S = 60.0
@@ -72,7 +76,7 @@ def _supervisor_stop_event() -> threading.Event:
 
     def handler(signum: int, frame: object) -> None:
         if stop.is_set():
-            _say("gspl up: stopping the cluster, please wait", sys.stderr)
+            log.info("stopping the cluster, please wait")
         stop.set()
 
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
@@ -85,7 +89,7 @@ def up(
     actors: Annotated[
         int | None, typer.Option("--actors", min=0, help="Actors (default cluster.actors).")
     ] = None,
-    preset: PresetOption = "cpu",
+    preset: PresetOption = DEFAULT_PRESET,
     config_file: ConfigFileOption = None,
     overrides: OverridesOption = None,
     steps: Annotated[
@@ -98,6 +102,9 @@ def up(
     ] = None,
     no_tui: Annotated[
         bool, typer.Option("--no-tui", help="Print a one-line summary instead of the dashboard.")
+    ] = False,
+    tensorboard: Annotated[
+        bool, typer.Option("--tensorboard", help="Also write TensorBoard events (run.tensorboard).")
     ] = False,
     root: RootOption = Path("runs"),
 ) -> None:
@@ -158,12 +165,12 @@ def up(
     def echo(line: str) -> None:
         _say(line, sys.stdout)
 
-    def log(line: str) -> None:
+    def say(line: str, level: int = logging.INFO) -> None:
         if no_tui:
-            _say(f"gspl up: {line}", sys.stderr)
+            log.log(level, "%s", line)
         else:
             with contextlib.suppress(OSError):
-                console.log(line)
+                console.log(f"warning: {line}" if level >= logging.WARNING else line)
 
     sup = Supervisor(
         spec,
@@ -171,20 +178,20 @@ def up(
         count,
         first_port=cfg.cluster.metrics_port,
         zenoh=cfg.cluster.zenoh_router or cfg.cluster.zenoh_listen,
-        log=log,
+        log=say,
     )
     stop = _supervisor_stop_event()
-    log(f"run {run!r}: {count} actors, preset {preset}, cluster file {run_dir.path}/cluster.json")
+    say(f"run {run!r}: {count} actors, preset {preset}, cluster file {run_dir.path}/cluster.json")
     assert spec.threads is not None
-    log(f"threads: {spec.threads.describe()}")
+    say(f"threads: {spec.threads.describe()}")
     plan = spec.threads
     if warning := competing_load(plan.cores, planned=plan.busy(), load=other_work()):
-        log(f"warning: {warning}")
+        say(warning, logging.WARNING)
     run_cluster(sup, cfg.replay.capacity_episodes, stop, tui=not no_tui, console=console, echo=echo)
     if sup.finished:
         summary = json.loads(run_dir.finished.read_text(encoding="utf-8"))
         _say(json.dumps(summary), sys.stdout)
-    log("stopped")
+    say("stopped")
 
 
 def _check_weights_fit(cfg: Config) -> None:

@@ -18,13 +18,12 @@ from common.config import (
     dump_toml,
     load_config,
 )
+from services.cli.choices import DEFAULT_PRESET, PRESET_HELP
 
 config_app = typer.Typer(help="Inspect the run configuration.", no_args_is_help=True)
 
 # The config flags, shared by every command that takes a config (`gspl train`, `gspl actor`, ...).
-PresetOption = Annotated[
-    str, typer.Option("--preset", "-p", help=f"Preset: {', '.join(available_presets())}.")
-]
+PresetOption = Annotated[str, typer.Option("--preset", "-p", help=PRESET_HELP)]
 ConfigFileOption = Annotated[
     Path | None,
     typer.Option("--config", "-c", help="TOML file laid over the preset (e.g. a saved run)."),
@@ -53,9 +52,21 @@ def resolve_config(
         raise typer.Exit(2) from None
 
 
+def check_tensorboard_installed(cfg: Config) -> None:
+    """Refuse (exit 2) a run with ``run.tensorboard`` when its package is not installed."""
+    from services.learner.tensorboard import check_tensorboard
+
+    if cfg.run.tensorboard:
+        try:
+            check_tensorboard()
+        except ValueError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+
+
 @config_app.command("show")
 def show(
-    preset: PresetOption = "paper",
+    preset: PresetOption = DEFAULT_PRESET,
     config_file: ConfigFileOption = None,
     overrides: OverridesOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of TOML.")] = False,

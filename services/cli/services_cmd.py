@@ -9,6 +9,7 @@ The roles run in ``services.cluster.serve`` until SIGINT/SIGTERM.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -73,40 +74,32 @@ def serve_command(
         raise typer.Exit(2) from None
 
 
-def replay(
-    run: RunOption = "local",
-    preset: PresetOption = DEFAULT_PRESET,
-    config_file: ConfigFileOption = None,
-    overrides: OverridesOption = None,
-    metrics_port: MetricsPortOption = None,
-    root: RootOption = Path("runs"),
-) -> None:
-    """Run the replay service: confirmed inserts, sampling, rate limiting, persistence."""
-    serve_command("replay", ["replay"], run, preset, config_file, overrides, metrics_port, root)
+def _role_command(role: str, summary: str) -> Callable[..., None]:
+    """The command ``gspl <role>``: that one role in a process of its own."""
+
+    def command(
+        run: RunOption = "local",
+        preset: PresetOption = DEFAULT_PRESET,
+        config_file: ConfigFileOption = None,
+        overrides: OverridesOption = None,
+        metrics_port: MetricsPortOption = None,
+        root: RootOption = Path("runs"),
+    ) -> None:
+        serve_command(role, [role], run, preset, config_file, overrides, metrics_port, root)
+
+    command.__doc__ = summary
+    return command
 
 
-def learner(
-    run: RunOption = "local",
-    preset: PresetOption = DEFAULT_PRESET,
-    config_file: ConfigFileOption = None,
-    overrides: OverridesOption = None,
-    metrics_port: MetricsPortOption = None,
-    root: RootOption = Path("runs"),
-) -> None:
-    """Run the learner: DDQN on sampled batches, versioned weights, checkpoints."""
-    serve_command("learner", ["learner"], run, preset, config_file, overrides, metrics_port, root)
-
-
-def planner(
-    run: RunOption = "local",
-    preset: PresetOption = DEFAULT_PRESET,
-    config_file: ConfigFileOption = None,
-    overrides: OverridesOption = None,
-    metrics_port: MetricsPortOption = None,
-    root: RootOption = Path("runs"),
-) -> None:
-    """Run the planner service: JSON plan queries over the goal graph."""
-    serve_command("planner", ["planner"], run, preset, config_file, overrides, metrics_port, root)
+replay = _role_command(
+    "replay", "Run the replay service: confirmed inserts, sampling, rate limiting, persistence."
+)
+learner = _role_command(
+    "learner", "Run the learner: DDQN on sampled batches, versioned weights, checkpoints."
+)
+planner = _role_command(
+    "planner", "Run the planner service: JSON plan queries over the goal graph."
+)
 
 
 def serve(
