@@ -132,7 +132,10 @@ def up(
         sets.append(f"run.seed={seed}")
     if init_from is not None:
         sets.append(f"run.init_from={init_from.resolve()}")
+    if tensorboard:
+        sets.append("run.tensorboard=true")
     cfg = resolve_config(preset, config_file, sets, distributed=True)
+    check_tensorboard_installed(cfg)
     _check_weights_fit(cfg)
     count = cfg.cluster.actors if actors is None else actors
     sets.append(f"cluster.actors={max(count, 1)}")

@@ -12,7 +12,6 @@ import typer
 from common.config import (
     Config,
     ConfigError,
-    available_presets,
     check_distributed,
     config_to_dict,
     dump_toml,

@@ -1,1 +1,1 @@
-"""Single-process runner: the whole method in one process (trainer, evaluation driver)."""
+"""Single-process runner: `gspl train` drives the agent, replay core and actor 0 in turn."""
