@@ -1,9 +1,15 @@
-"""Entry point of the `gspl` command: one typer app with a sub-app per area."""
+"""Entry point of the `gspl` command: one typer app with a sub-app per area; its options
+(``--log-level``, ``--version``) come before the command."""
 
 from __future__ import annotations
 
+import os
+from importlib.metadata import PackageNotFoundError, version
+from typing import Annotated
+
 import typer
 
+from common.logs import LEVEL_ENV, LEVELS, setup_logging
 from services.cli.abstraction_cmd import abstraction_app
 from services.cli.actor_cmd import actor
 from services.cli.bench import bench_app
@@ -23,6 +29,47 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
 )
+
+
+def _show_version(show: bool) -> None:
+    if show:
+        try:
+            typer.echo(f"gspl {version('gspl')}")
+        except PackageNotFoundError:
+            typer.echo("error: the gspl package is not installed (pip install -e .)", err=True)
+            raise typer.Exit(2) from None
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    ctx: typer.Context,
+    log_level: Annotated[
+        str | None,
+        typer.Option(
+            "--log-level",
+            envvar=LEVEL_ENV,
+            help=f"Log level: {' | '.join(LEVELS)} (default info); processes started by"
+            " `gspl up` take it too.",
+        ),
+    ] = None,
+    _version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_show_version, is_eager=True, help="Print the version and exit."
+        ),
+    ] = False,
+) -> None:
+    """Log as the command's role (its name), at --log-level, before the command runs."""
+    try:
+        setup_logging(ctx.invoked_subcommand or "gspl", log_level)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    if log_level is not None:
+        os.environ[LEVEL_ENV] = log_level  # inherited by the processes `gspl up` starts
+
+
 app.add_typer(graph_app, name="graph")
 app.add_typer(sim_app, name="sim")
 app.add_typer(bench_app, name="bench")
