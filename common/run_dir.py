@@ -10,14 +10,16 @@ from typing import Any
 
 
 class RunDir:
-    """Paths and writers of one run."""
+    """Paths and writers of one run; its folders are made unless ``create`` is False (a
+    run only read)."""
 
-    def __init__(self, name: str, root: Path | str = "runs") -> None:
+    def __init__(self, name: str, root: Path | str = "runs", create: bool = True) -> None:
         self.check_name(name)
         self.name = name
         self.path = Path(root) / name
-        self.path.mkdir(parents=True, exist_ok=True)
-        self.checkpoints.mkdir(exist_ok=True)
+        if create:
+            self.path.mkdir(parents=True, exist_ok=True)
+            self.checkpoints.mkdir(exist_ok=True)
 
     @staticmethod
     def check_name(name: str) -> None:

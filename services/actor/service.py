@@ -19,8 +19,8 @@ and the epsilon rule: ``actor_loop``.
 
 from __future__ import annotations
 
+import logging
 import os
-import sys
 import threading
 import time
 from collections import Counter
@@ -61,9 +61,7 @@ DRAIN_S = 3.0
 MALFORMED_LOGGED = 5
 """Malformed messages (and rejected weights) logged one by one; after that every hundredth."""
 
-
-def _log(message: str) -> None:
-    print(message, file=sys.stderr, flush=True)
+log = logging.getLogger(__name__)
 
 
 class ActorService:
@@ -112,7 +110,7 @@ class ActorService:
             keys.weights, lambda sample: inbox.offer(sample.payload.to_bytes())
         )
         endpoint = cluster.zenoh_router or cluster.zenoh_listen
-        _log(
+        log.info(
             f"gspl actor ready: role=actor id={self.actor_id} pid={os.getpid()} "
             f"metrics={url} zenoh={endpoint}"
         )
@@ -122,14 +120,16 @@ class ActorService:
         try:
             if self._await_weights(session, inbox, loop, stop):
                 self._await_run_steps(session, loop, stop)
-                _log(
-                    f"gspl actor {self.actor_id}: acting with weights version {loop.version} "
-                    f"at run step {loop.run_steps()} (epsilon {loop.epsilon():.3f})"
+                log.info(
+                    "acting with weights version %d at run step %d (epsilon %.3f)",
+                    loop.version,
+                    loop.run_steps(),
+                    loop.epsilon(),
                 )
                 sender.start()
                 self._act(session, loop, inbox, stop, sender.finished)
                 if not self.outbox.wait_empty(DRAIN_S):
-                    _log(f"gspl actor {self.actor_id}: {len(self.outbox)} episodes unconfirmed")
+                    log.warning("%d episodes unconfirmed", len(self.outbox))
         finally:
             if sender.is_alive():
                 sender.stop()
@@ -184,7 +184,7 @@ class ActorService:
         self.metrics.malformed.inc()
         self.malformed_count += 1
         if self.malformed_count <= MALFORMED_LOGGED or self.malformed_count % 100 == 0:
-            _log(f"gspl actor {self.actor_id}: malformed message #{self.malformed_count}: {reason}")
+            log.warning("malformed message #%d: %s", self.malformed_count, reason)
 
     def _rejected(self, reason: str, detail: str) -> None:
         """Count weights the inbox dropped; undecodable ones are also malformed messages."""
@@ -194,10 +194,7 @@ class ActorService:
             return
         self.rejected_count += 1
         if self.rejected_count <= MALFORMED_LOGGED or self.rejected_count % 100 == 0:
-            _log(
-                f"gspl actor {self.actor_id}: rejected weights #{self.rejected_count} "
-                f"({reason}): {detail}"
-            )
+            log.warning("rejected weights #%d (%s): %s", self.rejected_count, reason, detail)
 
     # -- acting -------------------------------------------------------------------------------
     def _act(
@@ -211,7 +208,7 @@ class ActorService:
         last_stats, last_steps = time.monotonic(), loop.env_steps
         while not stop.is_set():
             if budget_spent.is_set():
-                _log(f"gspl actor {self.actor_id}: the run's env-step budget is spent; idle")
+                log.info("the run's env-step budget is spent; idle")
                 stop.wait()
                 break
             self._apply(inbox, loop)
@@ -269,5 +266,5 @@ class ActorService:
         elif result.status == "bad_reply":
             self._malformed(result.detail)
         elif result.status in ("rejected", "unanswered") and result.detail:
-            _log(f"gspl actor {self.actor_id}: insert {result.status}: {result.detail}")
+            log.warning("insert %s: %s", result.status, result.detail)
         self.metrics.buffered_episodes.set(len(self.outbox))

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import json
-import sys
+import logging
 from collections.abc import Callable
 from typing import Any
 
 import typer
 
+from common.precision import PRECISIONS
+from services.cli.choices import DEFAULT_PRESET, one_of, precisions_help
 from services.cli.config_cmd import ConfigFileOption, OverridesOption, PresetOption
 
+log = logging.getLogger(__name__)
 bench_app = typer.Typer(help="Benchmarks; each prints one JSON object.", no_args_is_help=True)
 
 
@@ -34,9 +37,7 @@ def learner(
     updates: int = typer.Option(5, "--updates", help="Timed updates per width and path."),
     threads: int = typer.Option(0, "--threads", help="Torch threads; 0 = torch default."),
     device: str = typer.Option("cpu", "--device", help="auto | cpu | cuda | cuda:N."),
-    precision: str = typer.Option(
-        "fp32,bf16", "--precision", help="Comma-separated learner precisions: fp32, bf16."
-    ),
+    precision: str = typer.Option("fp32,bf16", "--precision", help=precisions_help("learner")),
     compile_too: bool = typer.Option(
         False, "--compile", help="Also time torch.compile (compiles for minutes on a CPU)."
     ),
@@ -103,7 +104,7 @@ def _peaks(text: str) -> dict[str, float]:
 def threads_bench(
     width: float = typer.Option(0.25, "--width", help="Network width (the cpu preset's)."),
     batch_size: int = typer.Option(32, "--batch-size", min=1),
-    precision: str = typer.Option("fp32", "--precision", help="fp32 or bf16."),
+    precision: str = typer.Option("fp32", "--precision", help=f"{one_of(PRECISIONS)}."),
     threads: str = typer.Option("1,2", "--threads", help="Comma-separated torch thread counts."),
     competitors: str = typer.Option(
         "0,1", "--competitors", help="Comma-separated counts of busy processes beside it."
@@ -133,9 +134,7 @@ def classifier(
     repeats: int = typer.Option(3, "--repeats", min=1, help="Interleaved rounds (median)."),
     threads: int = typer.Option(0, "--threads", help="Torch threads; 0 = torch default."),
     device: str = typer.Option("cpu", "--device", help="auto | cpu | cuda | cuda:N."),
-    precision: str = typer.Option(
-        "fp32,bf16", "--precision", help="Comma-separated training precisions: fp32, bf16."
-    ),
+    precision: str = typer.Option("fp32,bf16", "--precision", help=precisions_help("training")),
     width: int = typer.Option(16, "--width", min=1, help="The classifier's first-stage channels."),
     batch_size: int = typer.Option(64, "--batch-size", min=1),
     views: int = typer.Option(1, "--views", min=1, max=2, help="2: side and cross views."),
@@ -203,7 +202,7 @@ def cluster(
     spi: float = typer.Option(
         0.0, "--spi", min=0.0, help="Replay samples per insert; 0 = the config's real ratio."
     ),
-    preset: PresetOption = "smoke",
+    preset: PresetOption = DEFAULT_PRESET,
     config_file: ConfigFileOption = None,
     overrides: OverridesOption = None,
 ) -> None:
@@ -225,11 +224,8 @@ def cluster(
     cfg = resolve_config(preset, config_file, sets)
     spec = LaunchSpec("bench", preset, config_file.resolve() if config_file else None, tuple(sets))
 
-    def log(line: str) -> None:
-        print(f"gspl bench cluster: {line}", file=sys.stderr, flush=True)
-
     try:
-        result = run_cluster_bench(cfg, spec, actors, seconds, log)
+        result = run_cluster_bench(cfg, spec, actors, seconds, log.info)
     except (ValueError, TimeoutError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import signal
 import sys
 import threading
@@ -16,9 +17,12 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from services.cli.out_paths import out_file
 from services.experiment.cost import GridCost, Rates
 from services.experiment.grid import Experiment
 from services.experiment.runner import CellState, Outcome
+
+log = logging.getLogger(__name__)
 
 FORMULAS = {
     "local": "time = learner + acting + eval (in process: actor and learner take turns)",
@@ -70,14 +74,13 @@ def experiment(
     from services.experiment.grid import ExperimentError, load_experiment
     from services.experiment.runner import plan
 
-    def log(line: str) -> None:
-        typer.echo(f"gspl experiment: {line}", err=True)
-
+    if save_rates is not None:
+        out_file(save_rates, "--save-rates")
     try:
         exp = load_experiment(file, cells or ())
         states = plan(exp, root)
         known = Rates.load(rates_file) if rates_file is not None else Rates()
-        rates = calibrate(exp, known, calibrate_updates, calibrate_steps, log)
+        rates = calibrate(exp, known, calibrate_updates, calibrate_steps, log.info)
         cost = grid_cost(exp, rates)
     except (ExperimentError, RatesError, ValueError) as exc:
         raise _fail(str(exc)) from None
@@ -231,7 +234,7 @@ def _run(exp: Experiment, root: Path, states: dict[str, CellState], no_tui: bool
             finally:
                 progress.close()
     except Stopped as exc:
-        typer.echo(f"gspl experiment: {exc}; run the same command again to resume", err=True)
+        log.warning("%s; run the same command again to resume", exc)
         raise typer.Exit(130) from None
     except ExperimentError as exc:
         raise _fail(str(exc)) from None

@@ -10,12 +10,10 @@ import typer
 from common.goal_graph import NOVEL_OBJECTS, GoalGraph, StructureError, novel_graph
 from common.graph_stats import graph_stats
 from common.structure_art import draw
+from services.cli.choices import NOVEL_HELP, OBJECTS_HELP
 from services.planner.search import NoPathError, Planner
 
 graph_app = typer.Typer(help="Inspect the goal graph and plan in it.", no_args_is_help=True)
-
-OBJECTS_HELP = "Extend the graph with novel objects, a comma list: t (small roof), y (cylinder)."
-NOVEL_HELP = "Extend the graph with every novel object (the same as --objects t,y)."
 
 
 def _fail(message: str) -> typer.Exit:

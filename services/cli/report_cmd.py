@@ -8,6 +8,8 @@ from typing import Annotated
 
 import typer
 
+from services.cli.out_paths import out_folder
+
 INPUTS_HELP = (
     "Run folders (runs/NAME/) or folders searched recursively for them "
     "(a folder with config.toml and metrics.jsonl is a run)."
@@ -45,7 +47,7 @@ def report(
     except ReportError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
-    result = make_report(runs, out or inputs[0] / "report", group_by, structures)
+    result = make_report(runs, out_folder(out or inputs[0] / "report"), group_by, structures)
     if as_json:
         typer.echo(json.dumps(result.summary()))
         return

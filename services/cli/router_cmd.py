@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import sys
+import logging
 from pathlib import Path
 from typing import Annotated
 
@@ -11,6 +11,8 @@ import typer
 from common.config import ClusterConfig
 from services.cli.services_cmd import RunOption
 from services.cli.signals import stop_on_signals
+
+log = logging.getLogger(__name__)
 
 
 def router(
@@ -49,34 +51,25 @@ def router(
     from services.router.service import RouterSettings, open_router
 
     if users is None and not insecure:
-        print(
+        typer.echo(
             "error: the router needs --users (credentials and access control); "
             "--insecure serves an open router, for a trusted network only",
-            file=sys.stderr,
-            flush=True,
+            err=True,
         )
         raise typer.Exit(2)
     endpoints = tuple(listen or ["tcp/0.0.0.0:7447"])
     settings = RouterSettings(run, endpoints, users, tls_cert, tls_key, max_message_bytes)
     if users is not None and tls_cert is None:
-        print(
-            "gspl router: warning: no TLS, passwords and data cross the network in clear",
-            file=sys.stderr,
-            flush=True,
-        )
+        log.warning("no TLS, passwords and data cross the network in clear")
     stop = stop_on_signals()
     try:
         RunDir.check_name(run)
         session = open_router(settings)
     except (ValueError, zenoh.ZError) as exc:
-        print(f"error: cannot start the router: {exc}", file=sys.stderr, flush=True)
+        typer.echo(f"error: cannot start the router: {exc}", err=True)
         raise typer.Exit(2) from None
     access = "credentials and access control" if users else "open (no credentials)"
-    print(
-        f"gspl router ready: run={run} listen={','.join(settings.listen)} {access}",
-        file=sys.stderr,
-        flush=True,
-    )
+    log.info("gspl router ready: run=%s listen=%s %s", run, ",".join(settings.listen), access)
     try:
         stop.wait()
     finally:

@@ -11,14 +11,11 @@ import typer
 
 from common.goal_graph import GoalGraph
 from common.goal_sets import parse_goal_set
-from services.cli.graph import NOVEL_HELP, OBJECTS_HELP, graph_for
+from services.cli.choices import GOAL_SET_HELP, NOVEL_HELP, OBJECTS_HELP
+from services.cli.graph import graph_for
+from services.cli.out_paths import out_file
 
 sim_app = typer.Typer(help="The PyBullet block domain.", no_args_is_help=True)
-
-GOALS_HELP = (
-    "all | h<N> | end<N> | novel<N> | transfer | structure names separated by ';'"
-    " (e.g. 'c_c,_b_;_b_,_r_')."
-)
 
 
 def _fail(message: str) -> typer.Exit:
@@ -36,7 +33,7 @@ def _graph_and_goals(spec: str, objects: str | None, novel: bool) -> tuple[GoalG
 
 @sim_app.command("oracle")
 def oracle(
-    goals: str = typer.Option("all", "--goals", help=GOALS_HELP),
+    goals: str = typer.Option("all", "--goals", help=GOAL_SET_HELP),
     trials: int = typer.Option(3, "--trials", min=1, help="Episodes per goal."),
     seed: int = typer.Option(0, "--seed", help="Environment seed."),
     max_steps: int = typer.Option(25, "--max-steps", min=1, help="Step limit per episode."),
@@ -118,6 +115,7 @@ def snapshot(
     graph, indices = _graph_and_goals(goal, objects, novel)
     if len(indices) != 1:
         raise _fail(f"snapshot takes one structure, got {len(indices)} in {goal!r}")
+    out_file(out)
     index = indices[0]
     with BlockEnv(graph, seed=seed) as env:
         result = Oracle(env).run(index)

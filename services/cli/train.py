@@ -3,18 +3,24 @@
 from __future__ import annotations
 
 import json
+import logging
 from functools import partial
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from services.cli.choices import DEFAULT_PRESET, GOAL_SET_HELP, METHOD_HELP, POLICY_HELP
 from services.cli.config_cmd import (
     ConfigFileOption,
     OverridesOption,
     PresetOption,
+    check_tensorboard_installed,
     resolve_config,
 )
+from services.cli.out_paths import out_folder
+
+log = logging.getLogger(__name__)
 
 
 def _fail(message: str) -> typer.Exit:
@@ -22,12 +28,9 @@ def _fail(message: str) -> typer.Exit:
     return typer.Exit(2)
 
 
-METHOD_HELP = "ours | uvfa | her | neighbor | shaped | curriculum (README: Training methods)."
-
-
 def train(
     run: Annotated[str, typer.Option("--run", help="Run name: writes runs/<name>/.")] = "local",
-    preset: PresetOption = "paper",
+    preset: PresetOption = DEFAULT_PRESET,
     config_file: ConfigFileOption = None,
     overrides: OverridesOption = None,
     max_height: Annotated[int | None, typer.Option("--max-height", help="Λ_h.")] = None,
@@ -40,6 +43,9 @@ def train(
         Path | None,
         typer.Option("--init-from", help="Start from this checkpoint's network (run.init_from)."),
     ] = None,
+    tensorboard: Annotated[
+        bool, typer.Option("--tensorboard", help="Also write TensorBoard events (run.tensorboard).")
+    ] = False,
     root: Annotated[Path, typer.Option("--root", help="Folder of runs.")] = Path("runs"),
 ) -> None:
     """Train in one process: the cluster's actor 0, replay core and learner in turn."""
@@ -55,6 +61,7 @@ def train(
         "run.seed": seed,
         "run.device": device,
         "run.init_from": None if init_from is None else init_from.resolve(),
+        "run.tensorboard": True if tensorboard else None,
     }
     sets = [f"{k}={v}" for k, v in flags.items() if v is not None] + list(overrides or [])
     saved = root / run / "config.toml"
@@ -64,6 +71,7 @@ def train(
         cfg = resolve_config(None, saved, sets)
     else:
         cfg = resolve_config(preset, config_file, sets)
+    check_tensorboard_installed(cfg)
     run_dir = RunDir(run, root)  # only once the config is known to be good
     from common.hardware import competing_load, other_work, usable_cores
     from common.thread_plan import apply_openmp_defaults, single_process_threads
@@ -72,10 +80,10 @@ def train(
     threads = single_process_threads(cores, cfg.run.torch_threads, load)
     if warning := competing_load(cores, planned=cfg.run.torch_threads or cores, load=load):
         apply_openmp_defaults()
-        typer.echo(
-            f"gspl train: warning: {warning}; it takes {threads} torch thread(s), "
-            "and OpenMP threads sleep while they wait",
-            err=True,
+        log.warning(
+            "%s; it takes %d torch thread(s), and OpenMP threads sleep while they wait",
+            warning,
+            threads,
         )
     from services.cli.train_progress import run_training
     from services.local.trainer import LocalTrainer
@@ -89,19 +97,26 @@ def train(
 
 
 def evaluate(
-    checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A trainer .pt file.")],
+    checkpoint: Annotated[
+        Path | None, typer.Option("--checkpoint", help="A trainer .pt file (or --run).")
+    ] = None,
+    run_name: Annotated[
+        str | None,
+        typer.Option("--run", help="A run's latest checkpoint: runs/<name>/checkpoints/latest.pt."),
+    ] = None,
+    root: Annotated[Path, typer.Option("--root", help="Folder of runs (with --run).")] = Path(
+        "runs"
+    ),
     max_height: Annotated[
         int | None, typer.Option("--max-height", help="End goals of Λ_h.")
     ] = None,
-    goals: Annotated[
-        str | None, typer.Option("--goals", help="all | h<N> | end<N> | names split by ';'.")
-    ] = None,
+    goals: Annotated[str | None, typer.Option("--goals", help=GOAL_SET_HELP)] = None,
     trials: Annotated[int, typer.Option("--trials", min=1, help="Episodes per goal.")] = 10,
     envs: Annotated[int, typer.Option("--envs", min=1, help="Simulators stepped in turn.")] = 2,
     seed: Annotated[int, typer.Option("--seed", help="Simulator seed.")] = 1234,
     policy: Annotated[
         str | None,
-        typer.Option("--policy", help="greedy (argmax) | final (eps-0 training policy)."),
+        typer.Option("--policy", help=POLICY_HELP),
     ] = None,
     device: Annotated[str, typer.Option("--device", help="auto | cpu | cuda.")] = "auto",
     out: Annotated[
@@ -117,9 +132,14 @@ def evaluate(
         ),
     ] = "privileged",
 ) -> None:
-    """Evaluate a checkpoint over a goal set: per-goal success and progress."""
+    """Evaluate a checkpoint over a goal set: per-goal success and progress.
+
+    The checkpoint is --checkpoint's, or the latest of run --run."""
     if (max_height is None) == (goals is None):
         raise _fail("give exactly one of --max-height H or --goals SET")
+    checkpoint = _checkpoint(checkpoint, run_name, root)
+    if out is not None:
+        out_folder(out)
     from services.cli.abstraction_cmd import learned_evaluation
     from services.cli.train_progress import EvalRequest, run_evaluation
 
@@ -143,3 +163,20 @@ def evaluate(
     except (ValueError, FileNotFoundError) as exc:
         raise _fail(str(exc)) from None
     typer.echo(json.dumps(doc) if as_json else md)
+
+
+def _checkpoint(checkpoint: Path | None, run_name: str | None, root: Path) -> Path:
+    """The checkpoint `gspl eval` reads: ``--checkpoint``, or the latest of run ``--run``."""
+    from common.run_dir import RunDir
+
+    if (checkpoint is None) == (run_name is None):
+        raise _fail("give exactly one of --checkpoint CKPT or --run NAME")
+    if checkpoint is not None:
+        return checkpoint
+    try:
+        latest = RunDir(run_name, root, create=False).latest_checkpoint
+    except ValueError as exc:
+        raise _fail(str(exc)) from None
+    if not latest.exists():
+        raise _fail(f"run {run_name!r} has no checkpoint: {latest} does not exist")
+    return latest

@@ -17,6 +17,10 @@ or above it sets ``target_reached`` (its env steps); the runner then ends the ru
 the budget, and ``finish`` records why the run stopped: ``stop_reason`` ``target`` or
 ``budget`` (the final evaluation never changes it). A run resumed after stopping at a
 target it still has ends again at once, as a run resumed after its budget does.
+
+With ``run.tensorboard`` the metrics records and evaluations are also written as
+TensorBoard scalars in the run folder (``services.learner.tensorboard``), each number
+under its ``metrics.jsonl`` name at the record's env steps.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from common.run_dir import RunDir
 from common.schedule import epsilon_schedule
 from common.wire import RunStatus
 from services.learner.ddqn import DDQNLearner
+from services.learner.tensorboard import ScalarLog
 
 LOG_EVERY_STEPS = 250
 """Run env steps between metrics records."""
@@ -73,6 +78,7 @@ class RunRecorder:
         self._eval_thread: threading.Thread | None = None
         self.target_reached: int | None = self._previous_target() if resumed else None
         self._finishing = False
+        self.scalars = ScalarLog(run.path) if cfg.run.tensorboard else None
 
     def add_update(self, info: Mapping[str, float | int]) -> None:
         """Remember one update's TD losses (``DDQNLearner.update``'s figures) for the next
@@ -136,8 +142,14 @@ class RunRecorder:
         self.losses.clear()
         self.meta_losses.clear()
         self.last_log_steps = status.env_steps
-        self.run.log(record)
+        self._record(record)
         return record
+
+    def _record(self, record: dict[str, Any]) -> None:
+        """Append a metrics record or an evaluation, also as TensorBoard scalars if on."""
+        self.run.log(record)
+        if self.scalars is not None:
+            self.scalars.add(record)
 
     # -- evaluation ---------------------------------------------------------------------------
     def start_eval(self, model: nn.Module, env_steps: int) -> None:
@@ -170,7 +182,7 @@ class RunRecorder:
     def _evaluate(self, model: nn.Module, env_steps: int, final: bool = False) -> dict[str, Any]:
         assert self.evaluate is not None
         figures = self.evaluate(model, env_steps)
-        self.run.log({"event": "eval", "env_steps": env_steps, **figures})
+        self._record({"event": "eval", "env_steps": env_steps, **figures})
         target = self.cfg.run.stop_at_success
         reached = target > 0 and figures["eval/success"] >= target
         if reached and not final and not self._finishing and self.target_reached is None:
@@ -214,6 +226,8 @@ class RunRecorder:
         }
         self.run.log({"event": "finished", **summary})
         self.run.finished.write_text(json.dumps(summary, indent=2) + "\n")
+        if self.scalars is not None:
+            self.scalars.close()
         return summary
 
     def _stop_record(self, target_reached: int | None) -> dict[str, Any]:

@@ -21,10 +21,9 @@ the run totals every ``MAINTAIN_EVERY_S``.
 
 from __future__ import annotations
 
+import logging
 import queue
-import sys
 import threading
-import traceback
 from collections.abc import Callable
 from typing import Any
 
@@ -48,6 +47,8 @@ from common.wire import (
     episode_message_bytes,
 )
 from services.replay.core import Refused, ReplayCore
+
+log = logging.getLogger(__name__)
 
 MAX_SAMPLE_BATCH = 1024
 """Largest batch a SampleRequest may ask for."""
@@ -77,7 +78,7 @@ class ReplayService:
         }
         """Largest payload each queue takes: larger ones are refused before they queue."""
         if self.core.totals_note:
-            print(f"gspl replay: {self.core.totals_note}", file=sys.stderr, flush=True)
+            log.warning("%s", self.core.totals_note)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._queues: dict[str, queue.Queue[zenoh.Query | None]] = {}
@@ -148,8 +149,7 @@ class ReplayService:
                 self.metrics.restored_episodes.set(self.core.restored)
                 self._update_gauges()
         except Exception:  # an unreadable segment must not leave replay "restoring" for good
-            traceback.print_exc(file=sys.stderr)
-            print("gspl replay: restore stopped early; serving what was restored", file=sys.stderr)
+            log.exception("restore stopped early; serving what was restored")
             self.core.abandon_restore()
         self.metrics.restored_episodes.set(self.core.restored)
         self.metrics.restoring.set(0)
@@ -214,7 +214,7 @@ class ReplayService:
                 try:
                     handle(query)
                 except Exception as e:  # a failed write must not end the service
-                    traceback.print_exc(file=sys.stderr)
+                    log.exception("answering a query failed")
                     query.reply_err(encode(Refusal.of("internal", f"{type(e).__name__}: {e}")))
 
     def _payload(self, query: zenoh.Query) -> bytes:
