@@ -42,12 +42,15 @@ def report(
     if group_by not in GROUP_BY:
         typer.echo(f"error: --group-by must be one of {', '.join(GROUP_BY)}", err=True)
         raise typer.Exit(2)
+    if out is not None:
+        out_folder(out)
     try:
         runs = load_runs(inputs)
     except ReportError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
-    result = make_report(runs, out_folder(out or inputs[0] / "report"), group_by, structures)
+    folder = out if out is not None else out_folder(inputs[0] / "report")
+    result = make_report(runs, folder, group_by, structures)
     if as_json:
         typer.echo(json.dumps(result.summary()))
         return
