@@ -26,8 +26,8 @@ from services.abstraction.collect import CollectOptions, Frame, collect
 from services.abstraction.compare import Entrant, compare_classifiers
 from services.abstraction.dataset import IMAGE_MAX_M, MANIFEST, DataError, image_views, load_pairs
 from services.abstraction.evaluate import evaluate_classifier
-from services.abstraction.train import TrainOptions, checkpoint_meta, train_classifier
 from services.abstraction.learned_env import LearnedAbstractionEnv
+from services.abstraction.train import TrainOptions, checkpoint_meta, train_classifier
 from services.blocks import geometry as g
 from services.blocks.env import BlockEnv
 from services.blocks.heightmap import (
@@ -155,9 +155,9 @@ def test_a_two_view_classifier_records_its_views_and_reads_both_when_acting(
 ) -> None:
     _collect(tmp_path / "two", True, pairs=60)
     pairs, manifest, graph = load_pairs(tmp_path / "two")
-    options = TrainOptions(epochs=1, batch_size=16, width=4, held_out=0.2, depth_octaves=2)
+    options = TrainOptions(epochs=1, batch_size=16, width=4, held_out=0.2)
     model, history = train_classifier(pairs, graph, options, CPU)
-    assert model.views == 2 and model.trunk[0].in_channels == 2 * (1 + 2 * 2)
+    assert model.views == 2 and model.trunk[0].in_channels == 2
     save_classifier(tmp_path / "c.pt", model, checkpoint_meta(manifest, options, history))
     net, meta = load_classifier(tmp_path / "c.pt", CPU, len(graph))
     assert (net.views, meta["cross_view"]) == (2, True)
@@ -187,11 +187,7 @@ def test_a_two_view_classifier_records_its_views_and_reads_both_when_acting(
     assert torch.allclose(seen[0][0], as_input, atol=0.51 / 255)
 
 
-def test_mirroring_and_mismatched_checkpoints_are_refused(tmp_path: Path) -> None:
-    _collect(tmp_path / "two", True)
-    pairs, _, graph = load_pairs(tmp_path / "two")
-    with pytest.raises(ValueError, match="train data with the cross view without mirror"):
-        train_classifier(pairs, graph, TrainOptions(epochs=1, mirror=True), CPU)
+def test_mismatched_checkpoints_are_refused(tmp_path: Path) -> None:
     model = SideViewNet(len(GRAPH), width=4, views=2)
     save_classifier(tmp_path / "c.pt", model, {"cross_view": False})
     with pytest.raises(ValueError, match="c.pt: the net reads 2 view\\(s\\), its data had 1"):
@@ -254,8 +250,8 @@ def test_a_one_view_classifier_reads_the_side_view_of_cross_view_data(tmp_path: 
 
 def test_late_fusion_reads_each_view_through_the_same_convolutions(tmp_path: Path) -> None:
     torch.manual_seed(0)
-    net = SideViewNet(len(GRAPH), width=4, views=2, late_fusion=True, depth_octaves=1).eval()
-    assert net.trunk[0].in_channels == 3  # a view's depth, sine and cosine
+    net = SideViewNet(len(GRAPH), width=4, views=2, late_fusion=True).eval()
+    assert net.trunk[0].in_channels == 1  # a view's depth
     joined: list[torch.Tensor] = []  # the maps the hidden layer reads
     net.trunk[net._convs].register_forward_pre_hook(lambda _, inputs: joined.append(inputs[0]))
     images = torch.rand(3, 2, 72, 72)

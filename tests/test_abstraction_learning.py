@@ -16,7 +16,12 @@ from common.augment import augment, batch_augmenter, perlin_noise
 from common.batch import TensorBatch
 from common.episode import quantize
 from common.goal_graph import AbstractState, default_graph
-from services.abstraction.classifier import SideViewNet, load_classifier, save_classifier
+from services.abstraction.classifier import (
+    RETIRED,
+    SideViewNet,
+    load_classifier,
+    save_classifier,
+)
 from services.abstraction.collect import (
     CollectOptions,
     collect,
@@ -35,7 +40,6 @@ from services.abstraction.dataset import (
 from services.abstraction.evaluate import accuracy_report, margin_report, rule_report
 from services.abstraction.train import (
     TrainOptions,
-    epoch_order,
     held_out_mask,
     lr_schedule,
     scene_split,
@@ -150,26 +154,13 @@ def test_chunk_round_trip(tmp_path: Path) -> None:
         assert getattr(back, name).dtype == getattr(pairs, name).dtype
 
 
-def test_format_1_and_2_folders_load_with_unknown_margins_and_rules(tmp_path: Path) -> None:
+def test_folders_of_the_formats_before_rules_are_refused(tmp_path: Path) -> None:
     collect(tmp_path, GRAPH, 6, CollectOptions(max_height=1))
     manifest = json.loads((tmp_path / MANIFEST).read_text())
-    path = tmp_path / manifest["chunks"][0]["file"]
-    with np.load(path) as npz:
-        now = {n: npz[n] for n in npz.files}
-    for data_format, names in ((2, ("margins",)), (1, ())):
-        old = {n: now[n] for n in ("images", "structures", "flags", "scenes", *names)}
-        np.savez_compressed(path, **old)
-        (tmp_path / MANIFEST).write_text(json.dumps({**manifest, "format": data_format + 1}))
-        with pytest.raises(DataError, match="holds"):
-            load_pairs(tmp_path)  # the next format needs its next field
-        (tmp_path / MANIFEST).write_text(json.dumps({**manifest, "format": data_format}))
-        pairs, _, _ = load_pairs(tmp_path)
-        assert len(pairs) == 6 and (pairs.rules == -1).all()
-        assert np.array_equal(pairs.images, now["images"])
-        if data_format == 2:
-            assert np.array_equal(pairs.margins, now["margins"])
-        else:
-            assert np.isnan(pairs.margins).all()
+    for old in (1, 2):
+        (tmp_path / MANIFEST).write_text(json.dumps({**manifest, "format": old}))
+        with pytest.raises(DataError, match="not a gspl-abstraction-pairs manifest of format 3"):
+            load_pairs(tmp_path)
 
 
 @pytest.mark.parametrize(
@@ -207,7 +198,7 @@ def test_a_bad_manifest_is_refused(tmp_path: Path) -> None:
         "side-view rays": ({"side_supersample": 0}, "side_supersample must be an integer"),
         "side-view rays, too many": ({"side_supersample": 10**5}, "in 1..16, got 100000"),
         "side-view rays, not an integer": ({"side_supersample": "4"}, "got '4'"),
-        "format": ({"format": True}, "manifest of format 1 or 2 or 3"),
+        "format": ({"format": True}, "manifest of format 3"),
     }
     for edit, match in edits.values():
         (tmp_path / MANIFEST).write_text(json.dumps({**good, **edit}))
@@ -243,9 +234,7 @@ def test_accuracy_is_reported_by_distance_from_a_rule_boundary() -> None:
         "layer": {"pairs": 3, "accuracy": 1.0, "near": {"pairs": 1, "accuracy": 1.0}},
         "side": {"pairs": 2, "accuracy": 0.0, "near": {"pairs": 2, "accuracy": 0.0}},
     }
-    pairs.margins[:] = np.nan  # format-1 data
-    assert margin_report(right, pairs) == {"per_margin": {}, "margin_at_least": {}}
-    pairs.rules[:] = -1  # format-1 or 2 data
+    pairs.rules[:] = -1  # no test ran
     assert rule_report(right, pairs) == {}
 
 
@@ -260,8 +249,6 @@ def test_accuracy_is_reported_for_unflagged_and_flagged_states_apart() -> None:
     assert report["flagged"] == {"pairs": 2, "accuracy": 0.0}
     assert report["unflagged_margin_at_least"]["2 mm"] == {"pairs": 3, "accuracy": 1.0}
     assert report["margin_at_least"]["2 mm"] == {"pairs": 5, "accuracy": 0.6}
-    pairs.margins[:] = np.nan  # format-1 data
-    assert accuracy_report(GRAPH, pairs, structures, pairs.flags)["unflagged_margin_at_least"] == {}
 
 
 # --- augmentation ------------------------------------------------------------------------------
@@ -362,26 +349,21 @@ def test_classifier_learns_lambda1_side_views(tmp_path: Path) -> None:
         load_classifier(tmp_path / "other.pt", torch.device("cpu"))
 
 
-def test_a_batch_norm_classifier_round_trips_with_its_running_statistics(tmp_path: Path) -> None:
-    torch.manual_seed(0)
-    model = SideViewNet(len(GRAPH), width=4, batch_norm=True)
-    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules()) == 6
-    model.train()(torch.rand(8, 1, 72, 72))  # moves the running statistics off their start
-    back, payload = round_trip(model, tmp_path / "bn.pt")
-    assert back.batch_norm
-    plain = SideViewNet(len(GRAPH), width=4)
+def test_a_checkpoint_with_a_retired_net_option_on_is_refused(tmp_path: Path) -> None:
+    model = SideViewNet(len(GRAPH), width=4)
     convs = [f"trunk.{i}.{p}" for i in range(0, 12, 2) for p in ("weight", "bias")]
     heads = [
         f"{h}.{p}" for h in ("trunk.13", "structure_head", "flag_head") for p in ("weight", "bias")
     ]
-    assert list(plain.state_dict()) == convs + heads  # the keys of checkpoints before the option
-    old = {**payload, "weights": plain.state_dict()}
-    del old["batch_norm"]  # a checkpoint written before the option
-    torch.save(old, tmp_path / "old.pt")
-    assert not load_classifier(tmp_path / "old.pt", torch.device("cpu"))[0].batch_norm
-    torch.save({**payload, "batch_norm": "yes"}, tmp_path / "bad.pt")
-    with pytest.raises(ValueError, match="bad.pt: batch_norm must be a bool, got 'yes'"):
-        load_classifier(tmp_path / "bad.pt", torch.device("cpu"))
+    assert list(model.state_dict()) == convs + heads
+    _, payload = round_trip(model, tmp_path / "c.pt")
+    off = {**payload, **RETIRED}  # as written when the options existed, all off
+    torch.save(off, tmp_path / "off.pt")
+    assert load_classifier(tmp_path / "off.pt", torch.device("cpu"))[0].width == 4
+    for name, on in (("batch_norm", True), ("layer_head", [5, 5]), ("depth_octaves", 4)):
+        torch.save({**off, name: on}, tmp_path / "on.pt")
+        with pytest.raises(ValueError, match=f"on.pt: a net with {name} .*, an option retired"):
+            load_classifier(tmp_path / "on.pt", torch.device("cpu"))
 
 
 def test_a_train_fraction_trains_on_whole_scenes_of_the_rest_and_keeps_the_held_out_ones() -> None:
@@ -398,22 +380,6 @@ def test_a_train_fraction_trains_on_whole_scenes_of_the_rest_and_keeps_the_held_
     assert all(not (a & ~b).any() for a, b in zip(shares, shares[1:], strict=False))  # nested
     with pytest.raises(ValueError, match=r"train_fraction must be in \(0, 1\], got 0.0"):
         TrainOptions(train_fraction=0.0)
-
-
-def test_height_balance_draws_each_height_as_often_as_its_power_asks() -> None:
-    heights = np.array([1] * 900 + [5] * 100)
-
-    def rng() -> np.random.Generator:
-        return np.random.default_rng(3)
-
-    assert np.array_equal(epoch_order(heights, 0.0, rng()), rng().permutation(1000))
-    # Weights 900 ** -0.5 : 100 ** -0.5 give height 5 a quarter of the draws; power 1 half.
-    for power, share in ((0.5, 0.25), (1.0, 0.5)):
-        order = epoch_order(heights, power, rng())
-        assert len(order) == 1000 and order.min() >= 0 and order.max() < 1000
-        assert abs(float(np.mean(heights[order] == 5)) - share) < 0.04
-    with pytest.raises(ValueError, match="height_balance must be in"):
-        TrainOptions(height_balance=1.5)
 
 
 def test_the_cosine_schedule_falls_to_zero_over_the_run_and_constant_keeps_the_rate() -> None:
@@ -445,14 +411,23 @@ def test_cli_collect_train_eval(tmp_path: Path) -> None:
     args = ["abstraction", "train", "--data", str(data), "--out", str(ckpt), "--epochs", "1"]
     result = runner.invoke(
         app,
-        [*args, "--width", "4", "--held-out", "0.3", "--device", "cpu", "--mirror", "--batch-norm"]
-        + ["--height-balance", "0.5"],
+        [
+            *args,
+            "--width",
+            "4",
+            "--held-out",
+            "0.3",
+            "--device",
+            "cpu",
+            "--lr-schedule",
+            "constant",
+        ],
     )
     assert result.exit_code == 0, result.output
     model, meta = load_classifier(ckpt, torch.device("cpu"))
-    assert meta["options"]["mirror"] is True and meta["options"]["batch_norm"] is True
-    assert meta["options"]["height_balance"] == 0.5
-    assert model.batch_norm
+    assert meta["options"]["lr_schedule"] == "constant" and model.width == 4
+    for retired in ("--mirror", "--batch-norm", "--layer-head", "--height-balance"):
+        assert runner.invoke(app, [*args, retired]).exit_code == 2
     result = runner.invoke(app, [*args, "--train-fraction", "0", "--device", "cpu"])
     assert result.exit_code == 2 and "train_fraction must be in (0, 1], got 0.0" in result.output
     one = tmp_path / "one-scene"

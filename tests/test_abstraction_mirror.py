@@ -1,21 +1,14 @@
-"""Mirror symmetry of the side view and the abstraction, and the classifier training that
-uses it (``TrainOptions.mirror``): a pair flipped left to right is the pair of the mirrored
-scene, so a classifier learns a structure it only ever saw the mirror image of."""
+"""Mirror symmetry of the side view and the abstraction: a pair flipped left to right is
+the pair of the mirrored scene (``GoalGraph.mirror_table``)."""
 
 from __future__ import annotations
-
-from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from common.goal_graph import GoalGraph, default_graph, novel_graph
-from services.abstraction.classifier import predict
-from services.abstraction.collect import CollectOptions, collect, read_frame, scene_steps
-from services.abstraction.dataset import load_pairs
-from services.abstraction.train import TrainOptions, mirror_some, train_classifier
+from services.abstraction.collect import CollectOptions, read_frame, scene_steps
 from services.blocks import geometry as g
 from services.blocks.abstraction import read_structure
 from services.blocks.env import BlockEnv
@@ -72,36 +65,3 @@ def test_the_mirror_table_reads_every_layer_backwards() -> None:
     pairs += [("t__", "__t"), ("y_y,__y", "y_y,y__"), ("___", "___")]
     for name, image in pairs:
         assert graph.name(int(graph.mirror_table[graph.index(name)])) == image
-
-
-def test_mirror_some_flips_the_chosen_rows_and_maps_their_structures() -> None:
-    table = torch.from_numpy(default_graph().mirror_table)
-    c_left, c_right = default_graph().index("c__"), default_graph().index("__c")
-    images = torch.rand(3, 1, 72, 72)
-    structures = torch.tensor([c_left, c_left, c_right])
-    flip = torch.tensor([True, False, True])
-    out, labels = mirror_some(images, structures, flip, table)
-    assert torch.equal(out[0], images[0].flip(-1)) and torch.equal(out[1], images[1])
-    assert torch.equal(out[2, 0, :, 0], images[2, 0, :, -1])
-    assert labels.tolist() == [c_right, c_left, c_left]
-
-
-def test_with_mirror_a_classifier_reads_a_structure_it_only_saw_mirrored(tmp_path: Path) -> None:
-    graph = default_graph()
-    collect(tmp_path / "d", graph, 400, CollectOptions(max_height=1, wrong_place_prob=0.0, seed=5))
-    pairs, _, graph = load_pairs(tmp_path / "d")
-    right = pairs.structures == graph.index("__c")
-    assert 15 <= int(right.sum()) <= 150  # pairs are built right block first half the time
-    unseen, train = pairs.take(right), pairs.take(~right)  # no __c at all in training
-    options = TrainOptions(
-        epochs=10, batch_size=16, held_out=0.0, width=8, augment=False, lr_schedule="constant"
-    )
-
-    def read_right(mirror: bool) -> float:
-        trained = replace(options, mirror=mirror)
-        model, _ = train_classifier(train, graph, trained, torch.device("cpu"))
-        structures, flags = predict(model, torch.from_numpy(unseen.images))
-        return float(np.mean((structures == unseen.structures) & (flags == unseen.flags)))
-
-    assert read_right(mirror=False) == 0.0  # never a target
-    assert read_right(mirror=True) >= 0.9

@@ -16,10 +16,6 @@ arrays with one row per pair:
 - ``rules``: int8 (n,), the rule that margin comes from, an index into
   ``services.blocks.abstraction.RULES`` (``Reading.margin_rule``; -1 when no test ran)
 
-Format 1 folders, written before margins were recorded, have the first four; they load
-with every margin NaN (unknown). Format 1 and 2 folders, written before rules were
-recorded, load with every rule -1.
-
 The manifest records the counts, the graph (novel objects and number of structures), the
 image size, dtype, range and views, and the collection's settings (``depth_bits`` absent:
 8; ``cross_view`` absent: false). ``scene_end`` is one past the largest scene id, which
@@ -55,7 +51,6 @@ from services.blocks.abstraction import RULES, rule_index
 from services.blocks.heightmap import SIDE_FAR, SIDE_SIZE, checked_supersample
 
 FORMAT = 3
-READABLE_FORMATS = (1, 2, 3)
 KIND = "gspl-abstraction-pairs"
 MANIFEST = "manifest.json"
 IMAGE_SIZE = SIDE_SIZE
@@ -71,11 +66,6 @@ _FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "scenes": (np.dtype(np.int32), ()),
     "margins": (np.dtype(np.float32), ()),
     "rules": (np.dtype(np.int8), ()),
-}
-_FIELDS_OF_FORMAT = {
-    1: ("images", "structures", "flags", "scenes"),
-    2: ("images", "structures", "flags", "scenes", "margins"),
-    3: tuple(_FIELDS),
 }
 
 
@@ -213,18 +203,10 @@ def _check_member(
         raise DataError(f"{path}: {name} holds {info.file_size} bytes, not what its header says")
 
 
-def read_chunk(
-    path: Path,
-    rows: int,
-    num_structures: int,
-    data_format: int = FORMAT,
-    bits: int = 8,
-    views: int = 1,
-) -> Pairs:
+def read_chunk(path: Path, rows: int, num_structures: int, bits: int = 8, views: int = 1) -> Pairs:
     """One chunk of ``rows`` pairs over a graph of ``num_structures`` structures, its images
-    of ``views`` views and ``bits`` depth bits, checked (``data_format`` 1: no margins, read
-    as NaN; 1 and 2: no rules, read as -1)."""
-    fields = _FIELDS_OF_FORMAT[data_format]
+    of ``views`` views and ``bits`` depth bits, checked."""
+    fields = tuple(_FIELDS)
     try:
         with zipfile.ZipFile(path) as zf:
             members = sorted(zf.namelist())
@@ -236,15 +218,12 @@ def read_chunk(
     except (zipfile.BadZipFile, OSError) as exc:
         raise DataError(f"{path}: not a readable chunk ({exc})") from None
     with np.load(path, allow_pickle=False) as npz:
-        arrays = {name: npz[name] for name in fields}
-    arrays.setdefault("margins", np.full(rows, np.nan, np.float32))
-    arrays.setdefault("rules", np.full(rows, -1, np.int8))
-    pairs = Pairs(**arrays)
+        pairs = Pairs(**{name: npz[name] for name in fields})
     if rows and not (pairs.structures.min() >= 0 and pairs.structures.max() < num_structures):
         raise DataError(f"{path}: structures outside 0..{num_structures - 1}")
     if rows and pairs.scenes.min() < 0:
         raise DataError(f"{path}: negative scene ids")
-    if data_format >= 2 and rows and not (pairs.margins >= 0).all():
+    if rows and not (pairs.margins >= 0).all():
         raise DataError(f"{path}: margins must be >= 0")
     if rows and not (pairs.rules.min() >= -1 and pairs.rules.max() < len(RULES)):
         raise DataError(f"{path}: rules outside -1..{len(RULES) - 1}")
@@ -286,10 +265,8 @@ def read_manifest(folder: Path) -> tuple[dict[str, Any], GoalGraph]:
         m = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(f"{path}: not JSON ({exc})") from None
-    ours = isinstance(m, dict) and m.get("kind") == KIND
-    if not ours or type(m.get("format")) is not int or m["format"] not in READABLE_FORMATS:
-        formats = " or ".join(map(str, READABLE_FORMATS))
-        raise DataError(f"{path}: not a {KIND} manifest of format {formats}")
+    if not isinstance(m, dict) or m.get("kind") != KIND or m.get("format") != FORMAT:
+        raise DataError(f"{path}: not a {KIND} manifest of format {FORMAT}")
     try:
         want_image = image_record(depth_bits(m), image_views(m))
     except ValueError as exc:
@@ -334,7 +311,6 @@ def load_pairs(folder: Path) -> tuple[Pairs, dict[str, Any], GoalGraph]:
             folder / c["file"],
             c["pairs"],
             len(graph),
-            manifest["format"],
             depth_bits(manifest),
             image_views(manifest),
         )

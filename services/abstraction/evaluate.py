@@ -1,8 +1,6 @@
 """Accuracy of a side-view classifier: overall, per height, per structure, by the reading's
 distance from a rule's boundary and by the rule that distance comes from, and the
-confusions. For a classifier with a margin head, also how far its regressed margins are
-from the true ones (``margin_head_report``): how precisely the trunk measures the lengths
-the rules test.
+confusions.
 
 A pair is right when the predicted structure and flag are both the privileged ones.
 On the data a classifier was trained on (same manifest fingerprint) only the held-out
@@ -29,7 +27,7 @@ import torch
 
 from common.augment import augment
 from common.goal_graph import GoalGraph
-from services.abstraction.classifier import MARGIN_CLIP_M, SideViewNet, predict_all
+from services.abstraction.classifier import SideViewNet, predict
 from services.abstraction.dataset import (
     Pairs,
     depth_bits,
@@ -147,25 +145,21 @@ def margin_bins(mm: np.ndarray, edges: tuple[float, ...]) -> Iterator[tuple[str,
 
 def margin_report(right: np.ndarray, pairs: Pairs) -> dict[str, Any]:
     """Accuracy by the reading's distance from a rule's boundary (``Pairs.margins``), in
-    ``MARGIN_EDGES_MM`` bins and at or above each edge, over the pairs whose margin is known
-    (none in format-1 data: both parts empty)."""
-    known = ~np.isnan(pairs.margins)
-    mm, right, flagged = pairs.margins[known] * 1000.0, right[known], pairs.flags[known]
-    if not mm.size:
+    ``MARGIN_EDGES_MM`` bins and at or above each edge (both empty for no pairs)."""
+    if not len(pairs):
         return {"per_margin": {}, "margin_at_least": {}}
     bins = {
-        label: {**_rate(right[rows]), "flagged": int(flagged[rows].sum())}
-        for label, rows in margin_bins(mm, (0.0, *MARGIN_EDGES_MM, np.inf))
+        label: {**_rate(right[rows]), "flagged": int(pairs.flags[rows].sum())}
+        for label, rows in margin_bins(pairs.margins * 1000.0, (0.0, *MARGIN_EDGES_MM, np.inf))
     }
-    return {"per_margin": bins, "margin_at_least": margin_at_least(right, pairs.margins[known])}
+    return {"per_margin": bins, "margin_at_least": margin_at_least(right, pairs.margins)}
 
 
 def at_least_masks(margins_m: np.ndarray) -> dict[str, np.ndarray]:
     """Row masks of the pairs at or beyond each ``MARGIN_EDGES_MM`` edge from a rule's
-    boundary, labelled "E mm" (pairs of unknown margin in none); empty when no margin is
-    known."""
+    boundary, labelled "E mm"; empty for no pairs."""
     mm = margins_m * 1000.0
-    if np.isnan(mm).all():
+    if not mm.size:
         return {}
     return {f"{e:g} mm": mm >= e for e in MARGIN_EDGES_MM}
 
@@ -177,36 +171,13 @@ def margin_at_least(right: np.ndarray, margins_m: np.ndarray) -> dict[str, Any]:
 
 def rule_report(right: np.ndarray, pairs: Pairs) -> dict[str, Any]:
     """Accuracy by the rule whose boundary each reading is nearest (``Pairs.rules``), over
-    all its pairs and (``near``) those within ``NEAR_MM``; empty for data without rules."""
+    all its pairs and (``near``) those within ``NEAR_MM``; a rule no pair is nearest is left
+    out."""
     near = pairs.margins * 1000.0 < NEAR_MM
     return {
         rule: {**_rate(right[rows]), "near": _rate(right[rows & near])}
         for i, rule in enumerate(RULES)
         if (rows := pairs.rules == i).any()
-    }
-
-
-def margin_head_report(predicted_m: np.ndarray, pairs: Pairs) -> dict[str, Any]:
-    """Mean absolute error (mm) of a margin head's margins against the true ones clipped
-    at ``MARGIN_CLIP_M`` (the head's target), over the pairs whose true margin is below
-    the clip, per ``MARGIN_EDGES_MM`` bin up to it, and over the pairs at or beyond it;
-    pairs of unknown margin are left out."""
-    if len(predicted_m) != len(pairs):
-        raise ValueError(f"{len(predicted_m)} margins for {len(pairs)} pairs")
-    known = ~np.isnan(pairs.margins)
-    truth = np.minimum(pairs.margins[known], MARGIN_CLIP_M) * 1000.0
-    error = np.abs(predicted_m[known] * 1000.0 - truth)
-    clip = MARGIN_CLIP_M * 1000.0
-    edges = (0.0, *(e for e in MARGIN_EDGES_MM if e < clip), clip)
-
-    def mae(rows: np.ndarray) -> dict[str, Any]:
-        value = round(float(error[rows].mean()), 3) if rows.any() else None
-        return {"pairs": int(rows.sum()), "error_mm": value}
-
-    return {
-        "within_clip": mae(truth < clip),
-        "beyond_clip": mae(truth >= clip),
-        "per_margin": {label: mae(rows) for label, rows in margin_bins(truth, edges)},
     }
 
 
@@ -269,18 +240,14 @@ def evaluate_classifier(
             return augment(x, generator)
 
     images = classifier_views(torch.from_numpy(scored.images).to(device), model.views)
-    read = predict_all(model.to(device), images, transform)
-    report = accuracy_report(graph, scored, read.structures, read.flags)
-    report = {"split": split, "noise": noise, **report}
-    if read.margins is not None:
-        report["margin_head"] = margin_head_report(read.margins, scored)
-    return report
+    structures, flags = predict(model.to(device), images, transform)
+    return {"split": split, "noise": noise, **accuracy_report(graph, scored, structures, flags)}
 
 
 def _accuracy_bars(ax: Any, rates: dict[str, dict[str, Any]], color: str) -> None:
     """One bar per entry of ``rates`` (``_rate`` dicts), labelled with accuracy and count."""
     accs = [100 * (r["accuracy"] or 0.0) for r in rates.values()]
-    bars = ax.bar(list(rates), accs, color=color)
+    bars = ax.bar(range(len(rates)), accs, color=color, tick_label=list(rates))
     for bar, r, acc in zip(bars, rates.values(), accs, strict=True):
         ax.annotate(
             f"{acc:.1f}%\nn={r['pairs']}",
@@ -310,18 +277,12 @@ def write_report(report: dict[str, Any], json_path: Path, png_path: Path) -> Non
     left.set_xlabel("height of the true structure (layers)")
     left.set_ylabel("accuracy (structure and flag) %")
     left.set_title("per height")
-    if report["per_margin"]:
-        _accuracy_bars(middle, report["per_margin"], "tab:green")
-        middle.tick_params(axis="x", labelsize=8)
-    else:
-        middle.text(0.5, 0.5, "no margins in this data", ha="center", va="center")
+    _accuracy_bars(middle, report["per_margin"], "tab:green")
+    middle.tick_params(axis="x", labelsize=8)
     middle.set_xlabel("distance of the reading from a rule's boundary")
     middle.set_title("by margin")
-    if report["per_rule"]:
-        _accuracy_bars(rules, report["per_rule"], "tab:purple")
-        rules.tick_params(axis="x", labelsize=7, labelrotation=60)
-    else:
-        rules.text(0.5, 0.5, "no rules in this data", ha="center", va="center")
+    _accuracy_bars(rules, report["per_rule"], "tab:purple")
+    rules.tick_params(axis="x", labelsize=7, labelrotation=60)
     rules.set_title("by the rule of the nearest boundary")
     confusions = report["confusions"][::-1]
     if confusions:

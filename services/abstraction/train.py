@@ -8,18 +8,9 @@ scenes, so runs on growing shares of one data set are scored alike (a data-size 
 With ``augment`` a random ``augment_prob`` fraction of each training batch (all of it at 1,
 the default) gets ``common.augment`` (Perlin noise of peak 0.05 on the 0..1 input, then a
 Gaussian blur with sigma uniform in 0.5..1); below 1 the network also sees clean images,
-as it does at test time. With ``mirror`` a random half of each training batch is flipped
-left to right, its structures mapped by ``GoalGraph.mirror_table``: the side view and the
-abstraction are exactly symmetric about the platform's centre (y), so a flipped pair is
-the pair of the mirrored scene and every pair also teaches its mirror image (not with the
-cross view, which a mirrored scene shows from the platform's other end). Data with the
-cross view train a net that reads both views, as input channels of its first conv or, with
-``late_fusion`` (what `gspl abstraction train` picks for them unless told
-``--early-fusion``), each through the convolutions alone. With ``layer_head`` the
-network also learns each layer's type (``SideViewNet``'s auxiliary head); with
-``depth_octaves`` it also reads Fourier features of the depth, with ``coordinates`` each
-pixel's column and row; with ``margin_head`` it also regresses each reading's margin. With
-``height_balance`` an epoch draws the rare tall states more often (``epoch_order``). Held-out
+as it does at test time. Data with the cross view train a net that reads both views, as
+input channels of its first conv or, with ``late_fusion`` (what `gspl abstraction train`
+picks for them unless told ``--early-fusion``), each through the convolutions alone. Held-out
 accuracy is measured on clean images after every epoch. With the ``cosine`` schedule the
 learning rate falls from ``lr`` to 0 over the run's batches (half a cosine, stepped per
 batch); ``constant`` keeps it. With ``precision = "bf16"`` the training forward pass (and
@@ -45,7 +36,6 @@ from common.goal_graph import GoalGraph
 from common.precision import Precision, checked_precision, forward_precision
 from services.abstraction.classifier import (
     SideViewNet,
-    depth_periods,
     loss_fn,
     predict,
     to_input,
@@ -103,16 +93,9 @@ class TrainOptions:
     seed: int = 0
     width: int = 16
     lr_schedule: LrSchedule = "cosine"
-    mirror: bool = False  # flip half of each batch left to right, structures mirrored
-    batch_norm: bool = False  # batch normalisation after every conv of the trunk
     train_fraction: float = 1.0  # of the scenes outside the held-out ones
-    layer_head: bool = False  # an auxiliary head learns each layer's type
-    depth_octaves: int = 0  # Fourier features of the depth (``SideViewNet``), 0 for none
-    coordinates: bool = False  # each pixel's column and row as two more input channels
-    margin_head: bool = False  # an auxiliary head regresses each reading's margin
     late_fusion: bool = False  # cross-view data: each view through the convolutions alone
     precision: Precision = "fp32"  # of the training forward pass: fp32, or bf16 autocast
-    height_balance: float = 0.0  # ``epoch_order``'s power: 0 the data's mix of heights
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.width < 1 or not self.lr > 0:
@@ -128,9 +111,6 @@ class TrainOptions:
             raise ValueError(f"augment_prob must be in (0, 1], got {self.augment_prob}")
         if not 0.0 < self.train_fraction <= 1.0:
             raise ValueError(f"train_fraction must be in (0, 1], got {self.train_fraction}")
-        if not 0.0 <= self.height_balance <= 1.0:
-            raise ValueError(f"height_balance must be in [0, 1], got {self.height_balance}")
-        depth_periods(self.depth_octaves)  # ValueError naming the option when out of range
 
 
 @dataclass(frozen=True)
@@ -148,21 +128,12 @@ class EpochRecord:
 def augment_some(images: torch.Tensor, generator: torch.Generator, prob: float) -> torch.Tensor:
     """``common.augment`` on a random ``prob`` fraction of the (B, views, H, W) images
     (each view its own noise), the others unchanged; at ``prob`` 1 on all, drawing no
-    selection (as before the option)."""
+    selection."""
     out = augment_images(images, generator)
     if prob >= 1.0:
         return out
     chosen = torch.rand(images.shape[0], generator=generator, device=generator.device) < prob
     return torch.where(chosen.to(images.device).view(-1, 1, 1, 1), out, images)
-
-
-def mirror_some(
-    images: torch.Tensor, structures: torch.Tensor, flip: torch.Tensor, table: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B, 1, H, W) images and (B,) structures with the rows where ``flip`` is True flipped
-    left to right and mapped by ``table`` (``GoalGraph.mirror_table``); flags keep."""
-    flipped = torch.where(flip.view(-1, 1, 1, 1), images.flip(-1), images)
-    return flipped, torch.where(flip, table[structures], structures)
 
 
 def fingerprint(manifest: dict[str, Any]) -> dict[str, Any]:
@@ -226,32 +197,14 @@ def trainable_split(pairs: Pairs, options: TrainOptions) -> tuple[np.ndarray, np
     train_rows, test_rows = scene_split(pairs.scenes, options)
     if not train_rows.any():
         raise ValueError("no training pairs outside the held-out scenes")
-    if options.margin_head and np.isnan(pairs.margins).any():
-        raise ValueError("a margin head needs data with margins (format 2 or later)")
     if options.late_fusion and pairs.views == 1:
         raise ValueError("late fusion joins two views: it needs data with the cross view")
-    if options.mirror and pairs.views != 1:
-        raise ValueError(
-            "mirror flips the side view, and a mirrored scene's cross view is not a flip of"
-            " this one: train data with the cross view without mirror"
-        )
     if options.precision == "bf16" and pairs.images.dtype != np.uint8:
         raise ValueError(
             "bf16 keeps 8 significant bits of the input, so it would train on 16-bit side"
             " views at about 8-bit depth: train them at precision fp32"
         )
     return train_rows, test_rows
-
-
-def epoch_order(heights: np.ndarray, power: float, rng: np.random.Generator) -> np.ndarray:
-    """One epoch's training rows, given each row's structure height: a permutation of all
-    of them, or with ``power`` > 0 as many rows drawn with replacement, each with weight
-    (its height's share of the rows) ** -``power`` (1: every height equally often)."""
-    if power == 0:
-        return rng.permutation(len(heights))
-    _, inverse, counts = np.unique(heights, return_inverse=True, return_counts=True)
-    weights = counts[inverse].astype(np.float64) ** -power
-    return rng.choice(len(heights), size=len(heights), p=weights / weights.sum())
 
 
 def state_accuracy(pairs: Pairs, structures: np.ndarray, flags: np.ndarray) -> float:
@@ -274,51 +227,29 @@ def train_classifier(
     torch.manual_seed(options.seed)
     train_rows, test_rows = trainable_split(pairs, options)
     train, test = pairs.take(train_rows), pairs.take(test_rows)
-    layer_head = (graph.max_height, len(graph.layers) + 1) if options.layer_head else None
-    model = SideViewNet(
-        len(graph),
-        options.width,
-        options.batch_norm,
-        layer_head,
-        options.depth_octaves,
-        options.coordinates,
-        options.margin_head,
-        pairs.views,
-        options.late_fusion,
-    ).to(device)
-    layer_table = torch.from_numpy(graph.layer_table).to(device) if layer_head else None
+    model = SideViewNet(len(graph), options.width, pairs.views, options.late_fusion).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=options.lr)
     batches_per_epoch = -(-len(train) // options.batch_size)
     schedule = lr_schedule(optimizer, options.lr_schedule, options.epochs * batches_per_epoch)
     images = torch.from_numpy(train.images).to(device)
     structures = torch.from_numpy(train.structures.astype(np.int64)).to(device)
     flags = torch.from_numpy(train.flags.astype(np.int64)).to(device)
-    margins = torch.from_numpy(train.margins).to(device) if options.margin_head else None
     test_images = torch.from_numpy(test.images).to(device)
     order_rng = np.random.default_rng([options.seed, 3])
-    heights = graph.height_table[train.structures]
     noise = torch.Generator(device=device).manual_seed(options.seed)
-    mirror_rng = np.random.default_rng([options.seed, 4])
-    mirror_table = torch.from_numpy(graph.mirror_table).to(device)
     history: list[EpochRecord] = []
     for epoch in range(1, options.epochs + 1):
         start, total, batches, correct = time.perf_counter(), 0.0, 0, 0
         model.train()
-        order = torch.from_numpy(epoch_order(heights, options.height_balance, order_rng))
-        order = order.to(device)
+        order = torch.from_numpy(order_rng.permutation(len(train))).to(device)
         for first in range(0, len(train), options.batch_size):
             rows = order[first : first + options.batch_size]
             x, targets = to_input(images[rows]), structures[rows]
-            if options.mirror:
-                flip = torch.from_numpy(mirror_rng.random(len(rows)) < 0.5).to(device)
-                x, targets = mirror_some(x, targets, flip, mirror_table)
             if options.augment:
                 x = augment_some(x, noise, options.augment_prob)
             with forward_precision(options.precision, device):
                 logits = tuple(output.float() for output in model(x))
-            layers = None if layer_table is None else layer_table[targets]
-            margin = None if margins is None else margins[rows]
-            loss = loss_fn(logits, targets, flags[rows], layers, margin)
+            loss = loss_fn(logits, targets, flags[rows])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
