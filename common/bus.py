@@ -142,7 +142,7 @@ def network_exposure(cluster: ClusterConfig, roles: set[str] | frozenset[str]) -
     return (
         f"peer mode listens on {cluster.zenoh_listen}: any host that reaches it can insert "
         "episodes, answer queries and read the weights; use a router with --users "
-        "(README, Threat model)"
+        "(docs/security.md)"
     )
 
 
