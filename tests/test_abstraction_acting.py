@@ -13,16 +13,16 @@ import torch
 from typer.testing import CliRunner
 
 from common.goal_graph import AbstractState, default_graph
-from services.abstraction.classifier import SideViewNet, save_classifier
 from services.abstraction.acting_comparison import (
     compare_abstractions,
     comparison_json,
     comparison_markdown,
     paired_standard_error,
 )
+from services.abstraction.classifier import SideViewNet, save_classifier
+from services.abstraction.learned_env import LearnedAbstractionEnv, privileged_score
 from services.actor.episode_loop import PolicyInput
 from services.actor.evaluate import evaluate
-from services.abstraction.learned_env import LearnedAbstractionEnv, privileged_score
 from services.actor.oracle_policy import subgoal_policy
 from services.blocks import geometry as g
 from services.blocks.env import BlockEnv

@@ -16,13 +16,13 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from common.goal_graph import AbstractState, GoalGraph
-from services.actor.episode_loop import Env
-from services.actor.evaluate import GoalResult, Score, results_json, summary
 from services.abstraction.learned_env import (
     LearnedAbstractionEnv,
     StateClassifier,
     privileged_score,
 )
+from services.actor.episode_loop import Env
+from services.actor.evaluate import GoalResult, Score, results_json, summary
 from services.blocks.env import BlockEnv
 
 RunEvaluation = Callable[[Sequence[Env], Sequence[BlockEnv], Score | None], list[GoalResult]]

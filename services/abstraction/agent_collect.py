@@ -9,24 +9,28 @@ scene; its side view and privileged reading are recorded at reset and after ever
 
 Episodes run in rounds, one per goal of Λ_H in a seeded random order; the caller supplies
 the round (the agent and its policy), this module records and stores what the simulators
-show, and stops the round where the last pair is stored.
+show, and stops the round where the last pair is stored. ``collect_from_checkpoint`` makes
+the rounds from a checkpoint with `gspl eval`'s greedy evaluation.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from common.config import checked_eval_policy
-from common.episode import Observation
+from common.episode import Observation, check_heightmap_range
 from common.goal_graph import AbstractState, GoalGraph
+from common.run_graph import run_graph
 from services.abstraction.collect import Frame, read_frame
 from services.abstraction.dataset import ChunkWriter, checked_depth_bits
 from services.blocks.env import BlockEnv
 from services.blocks.heightmap import SIDE_SUPERSAMPLE, checked_supersample
+from services.evaluation.greedy import greedy_evaluation, policy_from_checkpoint
 
 MAX_ENVS = 64
 
@@ -177,3 +181,28 @@ def collect_from_agent(
             env.close()
     sink.writer.flush()
     return sink.writer.manifest
+
+
+def collect_from_checkpoint(
+    out: Path, pairs: int, chunk: int, options: AgentCollectOptions, device: torch.device
+) -> Callable[[Callable[[Frame, int], None]], dict]:
+    """The collection of ``options`` from its checkpoint's episodes, everything checked
+    before any work: a function of the progress hook that runs it and returns the manifest.
+    ValueError or FileNotFoundError for a checkpoint that cannot act on Λ_H."""
+    model, cfg = policy_from_checkpoint(Path(options.checkpoint), device)
+    check_heightmap_range(model.heightmap_max_m, options.max_height)
+    graph = run_graph(cfg)
+    acting_cfg = replace(cfg, eval=replace(cfg.eval, policy=options.policy))
+    rng = np.random.default_rng([options.seed, 2])
+
+    def make_env(i: int) -> BlockEnv:
+        seed = options.seed * 1000 + i
+        return BlockEnv(graph, seed=seed, config=cfg.env, reset_yaw_noise=options.yaw_noise_rad)
+
+    def run_round(recording: Sequence[RecordingEnv], goals: Sequence[int]) -> None:
+        greedy_evaluation(model, graph, acting_cfg, goals, 1, recording, device, rng=rng)
+
+    def run(on_pair: Callable[[Frame, int], None]) -> dict:
+        return collect_from_agent(out, graph, pairs, options, make_env, run_round, chunk, on_pair)
+
+    return run
