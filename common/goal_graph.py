@@ -285,24 +285,6 @@ class GoalGraph:
         """A state's structure name, with ``(flagged)`` when its flag is set."""
         return self.name(state.structure) + (" (flagged)" if state.flag else "")
 
-    @cached_property
-    def mirror_table(self) -> np.ndarray:
-        """int64 (N,): the index of each structure's mirror image left to right (y reflected
-        about the platform's centre), every layer read backwards (``c_c,c__`` <->
-        ``c_c,__c``; ``_b_`` and ``c_c`` are their own)."""
-        mirrored = (tuple(layer[::-1] for layer in s) for s in self.structures)
-        return np.array([self._index[s] for s in mirrored], dtype=np.int64)
-
-    @cached_property
-    def layer_table(self) -> np.ndarray:
-        """int64 (N, max_height): layer k of each structure as 1 + its index in the layer
-        alphabet, 0 above the structure's top (``c_c,_b_`` -> [3, 4, 0, 0, 0] in the base
-        alphabet ``c__, __c, c_c, _b_, _r_``)."""
-        table = np.zeros((len(self.structures), self.max_height), dtype=np.int64)
-        for i, s in enumerate(self.structures):
-            table[i, : len(s)] = [1 + self._order[name] for name in s]
-        return table
-
     def children(self, index: int) -> list[int]:
         """Structures reached by adding one block."""
         return list(self._children[index])

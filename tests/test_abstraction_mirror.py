@@ -1,5 +1,5 @@
 """Mirror symmetry of the side view and the abstraction: a pair flipped left to right is
-the pair of the mirrored scene (``GoalGraph.mirror_table``)."""
+the pair of the mirrored scene (``mirror_table``)."""
 
 from __future__ import annotations
 
@@ -15,6 +15,13 @@ from services.blocks.env import BlockEnv
 from services.blocks.heightmap import side_view, solid
 
 REFLECT_Y = np.diag([1.0, -1.0, 1.0])
+
+
+def mirror_table(graph: GoalGraph) -> np.ndarray:
+    """int64 (N,): the index of each structure's mirror image left to right (y reflected
+    about the platform's centre), every layer read backwards."""
+    mirrored = (tuple(layer[::-1] for layer in s) for s in graph.structures)
+    return np.array([graph.index(",".join(s)) for s in mirrored], dtype=np.int64)
 
 
 @pytest.fixture(autouse=True)
@@ -46,7 +53,7 @@ def test_a_mirrored_scene_shows_the_flipped_side_view_and_reads_the_mirrored_sta
                 image = view.render([solid(p.kind, p.position, p.rotation) for p in poses])
                 np.testing.assert_allclose(image, frame.image[:, ::-1], atol=1e-6)
                 reading = read_structure(graph, poses)
-                expected = graph.mirror_table[frame.state.structure]
+                expected = mirror_table(graph)[frame.state.structure]
                 assert (reading.state.structure, reading.state.flag) == (expected, frame.state.flag)
                 assert reading.margin_m == pytest.approx(frame.margin_m, abs=1e-9)
                 assert reading.margin_rule == frame.margin_rule
@@ -56,7 +63,7 @@ def test_a_mirrored_scene_shows_the_flipped_side_view_and_reads_the_mirrored_sta
 
 def test_the_mirror_table_reads_every_layer_backwards() -> None:
     for graph in (default_graph(), novel_graph("t,y")):
-        table = graph.mirror_table
+        table = mirror_table(graph)
         assert table.shape == (len(graph),)
         np.testing.assert_array_equal(table[table], np.arange(len(graph)))
         assert all(graph.height(int(table[i])) == graph.height(i) for i in range(len(graph)))
@@ -64,4 +71,4 @@ def test_the_mirror_table_reads_every_layer_backwards() -> None:
     pairs = [("c__", "__c"), ("c_c,c__", "c_c,__c"), ("_b_,c_c,_r_", "_b_,c_c,_r_")]
     pairs += [("t__", "__t"), ("y_y,__y", "y_y,y__"), ("___", "___")]
     for name, image in pairs:
-        assert graph.name(int(graph.mirror_table[graph.index(name)])) == image
+        assert graph.name(int(mirror_table(graph)[graph.index(name)])) == image
