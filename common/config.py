@@ -121,8 +121,6 @@ class ReplayConfig:
 
     capacity_episodes: int = 30_000
     samples_per_insert: float = 0.0  # 0 = derived: batch_size * updates_per_env_step
-    priority_exponent: float = 0.0  # alpha of prioritized replay; 0 = uniform (the paper)
-    importance_exponent: float = 0.4  # beta at the start, annealed to 1 over the run
     relabel_prob: float = 0.0  # 0 = the method's: her 0.4, neighbor 0.8 (others never relabel)
 
 
@@ -336,16 +334,6 @@ def _goal_set_problems(cfg: Config) -> list[str]:
             f"more than run.max_height ({cfg.run.max_height!r}), which sets episode lengths"
         ]
     return []
-
-
-def check_distributed(cfg: Config) -> None:
-    """Raise ConfigError for settings only the single-process trainer supports."""
-    if cfg.replay.priority_exponent > 0:
-        raise ConfigError(
-            "replay.priority_exponent: prioritized replay runs in `gspl train` only; "
-            f"the replay service samples uniformly (got {cfg.replay.priority_exponent!r}, "
-            "set it to 0)"
-        )
 
 
 # --- reading layers ------------------------------------------------------------------------------
@@ -606,8 +594,6 @@ _RULES: dict[str, Rule] = {
     "learner.heightmap_augment": lambda v: None,
     "learner.meta_gamma": _PROBABILITY,
     "replay.capacity_episodes": _positive,
-    "replay.priority_exponent": _PROBABILITY,
-    "replay.importance_exponent": _PROBABILITY,
     "replay.samples_per_insert": _at_least(0),
     "replay.relabel_prob": _PROBABILITY,
     "eval.trials": _positive,

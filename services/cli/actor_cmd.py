@@ -72,7 +72,7 @@ def actor(
         raise typer.Exit(2) from None
     setup_logging(f"actor-{ident}")
     cfg = resolve_config(
-        preset, config_file, [f"run.name={run}", *(overrides or [])], distributed=True
+        preset, config_file, [f"run.name={run}", *(overrides or [])]
     )
     key = load_run_key(cfg.run.name, root)
     from common.thread_plan import apply_openmp_defaults

@@ -134,7 +134,7 @@ def up(
         sets.append(f"run.init_from={init_from.resolve()}")
     if tensorboard:
         sets.append("run.tensorboard=true")
-    cfg = resolve_config(preset, config_file, sets, distributed=True)
+    cfg = resolve_config(preset, config_file, sets)
     check_tensorboard_installed(cfg)
     _check_weights_fit(cfg)
     count = cfg.cluster.actors if actors is None else actors

@@ -12,7 +12,6 @@ import typer
 from common.config import (
     Config,
     ConfigError,
-    check_distributed,
     config_to_dict,
     dump_toml,
     load_config,
@@ -37,15 +36,10 @@ def resolve_config(
     preset: str | None,
     config_file: Path | None,
     overrides: Sequence[str] | None,
-    distributed: bool = False,
 ) -> Config:
-    """load_config for a command: on a ConfigError print it to stderr and exit with code 2.
-    ``distributed`` also refuses settings the cluster services do not support."""
+    """load_config for a command: on a ConfigError print it to stderr and exit with code 2."""
     try:
-        cfg = load_config(preset, config_file, overrides or ())
-        if distributed:
-            check_distributed(cfg)
-        return cfg
+        return load_config(preset, config_file, overrides or ())
     except ConfigError as e:
         typer.echo(f"config error: {e}", err=True)
         raise typer.Exit(2) from None

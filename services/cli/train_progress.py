@@ -19,7 +19,7 @@ from common.run_graph import run_graph
 from common.wire import RunStatus
 from services.actor.evaluate import markdown_table, results_json, write_report
 from services.blocks.env import BlockEnv
-from services.local.evaluation import greedy_evaluation, policy_from_checkpoint
+from services.evaluation.greedy import greedy_evaluation, policy_from_checkpoint
 from services.local.trainer import LocalTrainer
 
 STDERR = Console(stderr=True)
@@ -50,7 +50,7 @@ def run_training(trainer: LocalTrainer) -> dict:
     is not a terminal (the run ends with its greedy evaluation); returns the run's summary
     (also in ``finished.json``). Closes the trainer."""
     STDERR.print(
-        f"gspl train {trainer.cfg.run.name}: precision {trainer.precision.describe()}, "
+        f"gspl train {trainer.cfg.run.name}: precision {trainer.agent.precision.describe()}, "
         f"{trainer.threads} torch thread(s)",
         highlight=False,
     )

@@ -38,7 +38,6 @@ from common.config import (
     Config,
     ConfigError,
     available_presets,
-    check_distributed,
     load_config,
 )
 
@@ -179,8 +178,6 @@ def parse_experiment(
             sets.append(f"cluster.actors={actors}")
         try:
             cfg = load_config(preset, None, [f"run.name={cell_name}", *sets])
-            if runner == "cluster":
-                check_distributed(cfg)
         except ConfigError as exc:
             problems.append(f"cell {cell_name!r}: {exc}")
             continue
