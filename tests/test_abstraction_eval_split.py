@@ -74,7 +74,7 @@ def test_eval_scores_only_the_scenes_beyond_the_training_data(tmp_path: Path) ->
             evaluation_pairs(pairs, manifest, forged)
 
 
-RECORDING_KEYS = {"side_supersample", "depth_bits", "distinct_frames", "cross_view"}
+RECORDING_KEYS = {"side_supersample", "distinct_frames", "cross_view"}
 """Collection settings of how frames are recorded, which keep the scenes."""
 
 

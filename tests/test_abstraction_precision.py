@@ -93,14 +93,6 @@ def test_held_out_accuracy_of_a_bf16_run_is_measured_without_autocast(
     assert calls == [False, False]
 
 
-def test_bf16_refuses_16_bit_data(tmp_path: Path) -> None:
-    options = CollectOptions(max_height=1, seed=5, side_supersample=1, depth_bits=16)
-    collect(tmp_path / "d16", GRAPH, 40, options)
-    pairs, _, graph = load_pairs(tmp_path / "d16")
-    with pytest.raises(ValueError, match="16-bit side views at about 8-bit depth"):
-        train_classifier(pairs, graph, TrainOptions(epochs=1, precision="bf16"), CPU)
-
-
 def test_a_bad_precision_is_refused_before_any_work(tmp_path: Path, lambda1: Path) -> None:
     with pytest.raises(ValueError, match="precision must be one of fp32, bf16, got 'fp16'"):
         TrainOptions(precision="fp16")  # type: ignore[arg-type]

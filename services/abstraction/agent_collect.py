@@ -27,7 +27,7 @@ from common.episode import Observation, check_heightmap_range
 from common.goal_graph import AbstractState, GoalGraph
 from common.run_graph import run_graph
 from services.abstraction.collect import Frame, read_frame
-from services.abstraction.dataset import ChunkWriter, checked_depth_bits
+from services.abstraction.dataset import ChunkWriter
 from services.blocks.env import BlockEnv
 from services.blocks.heightmap import SIDE_SUPERSAMPLE, checked_supersample
 from services.evaluation.greedy import greedy_evaluation, policy_from_checkpoint
@@ -46,7 +46,6 @@ class AgentCollectOptions:
     yaw_noise_rad: float = 0.05
     num_envs: int = 4
     side_supersample: int = SIDE_SUPERSAMPLE
-    depth_bits: int = 8  # of the stored side views: 8 or 16
     distinct_frames: bool = False  # skip a frame that repeats its scene's previous one
     cross_view: bool = False  # also record the side view turned a right angle
 
@@ -59,7 +58,6 @@ class AgentCollectOptions:
         if not 1 <= self.num_envs <= MAX_ENVS:
             raise ValueError(f"num_envs must be in 1..{MAX_ENVS}, got {self.num_envs}")
         checked_supersample(self.side_supersample)
-        checked_depth_bits(self.depth_bits)
 
 
 class _Full(Exception):

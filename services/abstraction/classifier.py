@@ -10,21 +10,20 @@ sum of the two cross-entropies; the prediction is the argmax of each.
 Trunk: three stages of (3x3 conv + ReLU, 3x3 stride-2 conv + ReLU) with ``width``,
 2x and 4x channels (72 -> 36 -> 18 -> 9), then a 128-unit hidden layer over the
 flattened 9x9 map (positions matter: a left cube is not a right cube). Input: the stored
-side view (uint8, or uint16 for 16-bit data) over 0..``IMAGE_MAX_M`` scaled to 0..1, so
-one network reads either. With ``views`` 2 the input is the side view and the cross view
-(``heightmap.cross_view``): the cross view reads across what the side view reads as
-depth, so a block's place along the side view's axis, which the side view sees only as a
-depth level, shows as an edge's position. By default (early fusion) the two are input
-channels of the first conv: their rows, at the same heights, align. With ``late_fusion``
-each view goes through the convolutions alone (the same weights) and the hidden layer
-reads both views' 9x9 maps, so it has twice the inputs.
+side view (uint8) over 0..``IMAGE_MAX_M`` scaled to 0..1. With ``views`` 2 the input is
+the side view and the cross view (``heightmap.cross_view``): the cross view reads across
+what the side view reads as depth, so a block's place along the side view's axis, which
+the side view sees only as a depth level, shows as an edge's position. By default (early
+fusion) the two are input channels of the first conv: their rows, at the same heights,
+align. With ``late_fusion`` each view goes through the convolutions alone (the same
+weights) and the hidden layer reads both views' 9x9 maps, so it has twice the inputs.
 
 The convolutions run channels-last (the layout oneDNN's CPU kernels are fastest in), as
 the Q-network's do; the layout changes no result beyond float rounding.
 
 Checkpoints are a plain dict of tensors and JSON values (``save_classifier``), loaded with
 ``torch.load(weights_only=True)``. A checkpoint whose net has one of the ``RETIRED``
-options on is refused.
+options on, or trained on 16-bit data (a retired collection option), is refused.
 """
 
 from __future__ import annotations
@@ -43,11 +42,9 @@ from common.episode import quantize
 from common.goal_graph import AbstractState, GoalGraph, novel_graph
 from common.torch_file import load_plain
 from services.abstraction.dataset import (
-    DEPTH_BITS,
     IMAGE_MAX_M,
     IMAGE_SIZE,
-    checked_depth_bits,
-    depth_bits,
+    check_depth_bits,
     image_shape,
     image_views,
     side_supersample,
@@ -113,20 +110,17 @@ class SideViewNet(nn.Module):
         return self.structure_head(h), self.flag_head(h)
 
 
-_LEVELS = {torch.uint8: 255.0, torch.uint16: 65535.0}
-
-
 def to_input(images: torch.Tensor) -> torch.Tensor:
-    """uint8 or uint16 stored images, (N, 72, 72) of one view or (N, 2, 72, 72) of two ->
-    float (N, views, 72, 72) in 0..1 (same device)."""
+    """uint8 stored images, (N, 72, 72) of one view or (N, 2, 72, 72) of two -> float
+    (N, views, 72, 72) in 0..1 (same device)."""
     shapes = (image_shape(1), image_shape(2))
-    if images.dtype not in _LEVELS or tuple(images.shape[1:]) not in shapes:
+    if images.dtype != torch.uint8 or tuple(images.shape[1:]) not in shapes:
         raise ValueError(
-            f"images must be uint8 or uint16 (N, {IMAGE_SIZE}, {IMAGE_SIZE}) or"
+            f"images must be uint8 (N, {IMAGE_SIZE}, {IMAGE_SIZE}) or"
             f" (N, 2, {IMAGE_SIZE}, {IMAGE_SIZE}), got {images.dtype} {tuple(images.shape)}"
         )
     stacked = images.unsqueeze(1) if images.dim() == 3 else images
-    return stacked.float().div_(_LEVELS[images.dtype])
+    return stacked.float().div_(255.0)
 
 
 def loss_fn(
@@ -161,21 +155,19 @@ def predict(
 class LearnedAbstraction:
     """A trained classifier as the abstraction function (``StateClassifier`` of
     ``services.abstraction.learned_env``): side views in metres (with the cross view when
-    the net reads two views), rendered with ``supersample`` rays per pixel side and stored
-    with ``bits`` depth bits as its training data were, -> abstract states."""
+    the net reads two views), rendered with ``supersample`` rays per pixel side as its
+    training data were, -> abstract states."""
 
-    def __init__(
-        self, model: SideViewNet, device: torch.device, supersample: int, bits: int = 8
-    ) -> None:
+    def __init__(self, model: SideViewNet, device: torch.device, supersample: int) -> None:
         checked_supersample(supersample)
         self.model, self.device = model.to(device).eval(), device
-        self.supersample, self.dtype = supersample, DEPTH_BITS[checked_depth_bits(bits)].type
+        self.supersample = supersample
         self.cross_view = model.views == 2
 
     def predict(self, images: np.ndarray) -> list[AbstractState]:
         """States for (N, 72, 72) float depths in metres, or (N, 2, 72, 72) with the cross
         view, quantised as the data were."""
-        stored = torch.from_numpy(quantize(images, IMAGE_MAX_M, self.dtype)).to(self.device)
+        stored = torch.from_numpy(quantize(images, IMAGE_MAX_M)).to(self.device)
         structures, flags = predict(self.model, stored)
         return [AbstractState(int(s), bool(f)) for s, f in zip(structures, flags, strict=True)]
 
@@ -228,7 +220,7 @@ def load_classifier(
         raise ValueError(f"{path}: meta is not a mapping")
     try:
         side_supersample(meta)
-        depth_bits(meta)
+        check_depth_bits(meta)
         trained_views = image_views(meta)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
@@ -253,5 +245,5 @@ def open_learned_abstraction(
             raise ValueError(
                 f"{path}: {net.num_structures} structures, its objects' graph has {len(graph)}"
             )
-    classifier = LearnedAbstraction(net, device, side_supersample(meta), depth_bits(meta))
+    classifier = LearnedAbstraction(net, device, side_supersample(meta))
     return classifier, graph

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from common.goal_graph import AbstractState, GoalGraph
-from services.abstraction.dataset import ChunkWriter, checked_depth_bits
+from services.abstraction.dataset import ChunkWriter
 from services.blocks.env import BlockEnv
 from services.blocks.heightmap import SIDE_SUPERSAMPLE, checked_supersample
 from services.blocks.oracle import Oracle, Target, build_plan, moved_pixel
@@ -60,7 +60,6 @@ class CollectOptions:
     yaw_noise_rad: float = 0.05
     max_steps: int = 25  # per scene: the episode limit (m + 1) * H of docs/reference.md
     side_supersample: int = SIDE_SUPERSAMPLE  # rays per side-view pixel side
-    depth_bits: int = 8  # of the stored side views: 8 or 16
     distinct_frames: bool = False  # skip a frame that repeats its scene's previous one
     cross_view: bool = False  # also record the side view turned a right angle
     tall_share: float = 0.0  # of the scenes, recorded only from height tall_from_height
@@ -84,7 +83,6 @@ class CollectOptions:
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         checked_supersample(self.side_supersample)
-        checked_depth_bits(self.depth_bits)
 
 
 @dataclass(frozen=True)

@@ -5,9 +5,8 @@ numpy archive (written with ``savez_compressed``, read with ``allow_pickle=False
 arrays with one row per pair:
 
 - ``images``: uint8 (n, 72, 72), the side view quantised over 0..``IMAGE_MAX_M`` metres
-  (uint16 when collected with ``depth_bits`` 16: 1.8 µm a level against 0.47 mm); with
-  ``cross_view`` (n, 2, 72, 72), the side view then the cross view (``heightmap.cross_view``,
-  the side view turned a right angle), both over the same range
+  (0.47 mm a level); with ``cross_view`` (n, 2, 72, 72), the side view then the cross view
+  (``heightmap.cross_view``, the side view turned a right angle), both over the same range
 - ``structures``: int16 (n,), the structure index of the privileged abstraction
 - ``flags``: bool (n,), its clutter flag
 - ``scenes``: int32 (n,), the scene (one scripted build or agent episode) the pair comes from
@@ -17,10 +16,10 @@ arrays with one row per pair:
   ``services.blocks.abstraction.RULES`` (``Reading.margin_rule``; -1 when no test ran)
 
 The manifest records the counts, the graph (novel objects and number of structures), the
-image size, dtype, range and views, and the collection's settings (``depth_bits`` absent:
-8; ``cross_view`` absent: false). ``scene_end`` is one past the largest scene id, which
-is ``scenes`` unless ids were skipped (a tall scene that recorded nothing; absent in
-folders from before it: ``scenes``).
+image size, dtype, range and views, and the collection's settings (``cross_view`` absent:
+false). ``scene_end`` is one past the largest scene id, which is ``scenes`` unless ids were
+skipped (a tall scene that recorded nothing; absent in folders from before it: ``scenes``).
+A manifest whose ``depth_bits`` is not 8 (16-bit depth, a retired option) is refused.
 Collected with ``distinct_frames``, a frame whose stored side view and state are those of
 its scene's previous stored frame is skipped (a pick off the platform leaves the side view
 as it was; the cross view, which also sees the supply, is not compared, so the frames kept
@@ -57,8 +56,6 @@ IMAGE_SIZE = SIDE_SIZE
 IMAGE_MAX_M = SIDE_FAR
 MAX_MANIFEST_BYTES = 1 << 20
 _CHUNK_NAME = re.compile(r"pairs-\d{5}\.npz")
-DEPTH_BITS = {8: np.dtype(np.uint8), 16: np.dtype(np.uint16)}
-"""Side-view depth bits a data set may store, and the image dtype of each."""
 _FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "images": (np.dtype(np.uint8), (IMAGE_SIZE, IMAGE_SIZE)),
     "structures": (np.dtype(np.int16), ()),
@@ -69,18 +66,12 @@ _FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
 }
 
 
-def checked_depth_bits(bits: object) -> int:
-    """``bits`` when a side-view depth a data set may store (8 or 16), else ValueError."""
-    if type(bits) is not int or bits not in DEPTH_BITS:
-        raise ValueError(f"depth_bits must be 8 or 16, got {bits!r}")
-    return bits
-
-
-def depth_bits(record: dict[str, Any]) -> int:
-    """Side-view depth bits that a manifest's images (or a classifier's training data, from
-    its checkpoint meta) were stored with: 8 when the record predates the setting;
-    ValueError unless 8 or 16."""
-    return checked_depth_bits(record.get("depth_bits", 8))
+def check_depth_bits(record: dict[str, Any]) -> None:
+    """ValueError unless a manifest's images (or a classifier's training data, from its
+    checkpoint meta) have 8-bit depth, the one format: ``depth_bits`` 8 or absent."""
+    bits = record.get("depth_bits", 8)
+    if type(bits) is not int or bits != 8:
+        raise ValueError(f"depth_bits {bits!r}: only 8-bit depth is read (16 bits is retired)")
 
 
 def has_cross_view(record: dict[str, Any]) -> bool:
@@ -106,17 +97,15 @@ def image_shape(views: int) -> tuple[int, ...]:
     return (IMAGE_SIZE, IMAGE_SIZE) if views == 1 else (views, IMAGE_SIZE, IMAGE_SIZE)
 
 
-def image_record(bits: int, views: int = 1) -> dict[str, Any]:
-    """The manifest's ``image`` entry for ``views`` views stored with ``bits`` depth bits."""
-    dtype = DEPTH_BITS[checked_depth_bits(bits)].name
-    record = {"size": IMAGE_SIZE, "dtype": dtype, "min_m": 0.0, "max_m": IMAGE_MAX_M}
+def image_record(views: int = 1) -> dict[str, Any]:
+    """The manifest's ``image`` entry for ``views`` views."""
+    record = {"size": IMAGE_SIZE, "dtype": "uint8", "min_m": 0.0, "max_m": IMAGE_MAX_M}
     return record if views == 1 else {**record, "views": views}
 
 
-def _fields(bits: int, views: int) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
-    """The chunk arrays' (dtype, trailing shape) for images of ``views`` views and ``bits``
-    depth bits."""
-    return {**_FIELDS, "images": (DEPTH_BITS[bits], image_shape(views))}
+def _fields(views: int) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
+    """The chunk arrays' (dtype, trailing shape) for images of ``views`` views."""
+    return {**_FIELDS, "images": (np.dtype(np.uint8), image_shape(views))}
 
 
 class DataError(ValueError):
@@ -160,11 +149,10 @@ def graph_name(graph: GoalGraph) -> str:
     return "paper" + (f"+{','.join(graph.objects)}" if graph.objects else "")
 
 
-def write_chunk(path: Path, pairs: Pairs, bits: int = 8, views: int = 1) -> None:
-    """Write ``pairs`` (images of ``views`` views and ``bits`` depth bits) as one chunk file
-    (atomically)."""
+def write_chunk(path: Path, pairs: Pairs, views: int = 1) -> None:
+    """Write ``pairs`` (images of ``views`` views) as one chunk file (atomically)."""
     arrays = {}
-    for name, (dtype, shape) in _fields(bits, views).items():
+    for name, (dtype, shape) in _fields(views).items():
         arr = np.ascontiguousarray(getattr(pairs, name))
         if arr.dtype != dtype or arr.shape != (len(pairs), *shape):
             raise ValueError(
@@ -174,13 +162,11 @@ def write_chunk(path: Path, pairs: Pairs, bits: int = 8, views: int = 1) -> None
     atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
 
-def _check_member(
-    zf: zipfile.ZipFile, path: Path, name: str, rows: int, bits: int, views: int
-) -> None:
+def _check_member(zf: zipfile.ZipFile, path: Path, name: str, rows: int, views: int) -> None:
     """Refuse a member whose header is not (dtype, shape) of ``rows`` pairs (images of
-    ``views`` views and ``bits`` depth bits), or whose size is not what that header implies,
-    before its data is read."""
-    dtype, trailing = _fields(bits, views)[name]
+    ``views`` views), or whose size is not what that header implies, before its data is
+    read."""
+    dtype, trailing = _fields(views)[name]
     want_shape = (rows, *trailing)
     info = zf.getinfo(f"{name}.npy")
     with zf.open(info) as f:
@@ -203,9 +189,9 @@ def _check_member(
         raise DataError(f"{path}: {name} holds {info.file_size} bytes, not what its header says")
 
 
-def read_chunk(path: Path, rows: int, num_structures: int, bits: int = 8, views: int = 1) -> Pairs:
+def read_chunk(path: Path, rows: int, num_structures: int, views: int = 1) -> Pairs:
     """One chunk of ``rows`` pairs over a graph of ``num_structures`` structures, its images
-    of ``views`` views and ``bits`` depth bits, checked."""
+    of ``views`` views, checked."""
     fields = tuple(_FIELDS)
     try:
         with zipfile.ZipFile(path) as zf:
@@ -214,7 +200,7 @@ def read_chunk(path: Path, rows: int, num_structures: int, bits: int = 8, views:
             if members != want:
                 raise DataError(f"{path}: holds {members}, expected {want}")
             for name in fields:
-                _check_member(zf, path, name, rows, bits, views)
+                _check_member(zf, path, name, rows, views)
     except (zipfile.BadZipFile, OSError) as exc:
         raise DataError(f"{path}: not a readable chunk ({exc})") from None
     with np.load(path, allow_pickle=False) as npz:
@@ -245,7 +231,7 @@ def new_manifest(graph: GoalGraph, settings: dict[str, Any]) -> dict[str, Any]:
         "graph": graph_name(graph),
         "objects": ",".join(graph.objects),
         "structures": len(graph),
-        "image": image_record(depth_bits(settings), image_views(settings)),
+        "image": image_record(image_views(settings)),
         **json.loads(json.dumps(settings)),
         "pairs": 0,
         "scenes": 0,
@@ -268,7 +254,8 @@ def read_manifest(folder: Path) -> tuple[dict[str, Any], GoalGraph]:
     if not isinstance(m, dict) or m.get("kind") != KIND or m.get("format") != FORMAT:
         raise DataError(f"{path}: not a {KIND} manifest of format {FORMAT}")
     try:
-        want_image = image_record(depth_bits(m), image_views(m))
+        check_depth_bits(m)
+        want_image = image_record(image_views(m))
     except ValueError as exc:
         raise DataError(f"{path}: {exc}") from None
     if m.get("image") != want_image:
@@ -307,13 +294,7 @@ def load_pairs(folder: Path) -> tuple[Pairs, dict[str, Any], GoalGraph]:
     folder = Path(folder)
     manifest, graph = read_manifest(folder)
     parts = [
-        read_chunk(
-            folder / c["file"],
-            c["pairs"],
-            len(graph),
-            depth_bits(manifest),
-            image_views(manifest),
-        )
+        read_chunk(folder / c["file"], c["pairs"], len(graph), image_views(manifest))
         for c in manifest["chunks"]
     ]
     pairs = Pairs.concat(parts)
@@ -360,7 +341,7 @@ class ChunkWriter:
             raise FileExistsError(f"{self.folder} already holds a data set ({MANIFEST})")
         self.folder.mkdir(parents=True, exist_ok=True)
         self.manifest = new_manifest(graph, settings)
-        self.bits, self.views = depth_bits(settings), image_views(settings)
+        self.views = image_views(settings)
         self.distinct = settings.get("distinct_frames", False) is True
         if self.distinct:
             self.manifest["repeats_skipped"] = 0
@@ -377,7 +358,7 @@ class ChunkWriter:
         margin_rule: str = "",
     ) -> bool:
         """One pair: a side view in metres (with the cross view, both stacked; quantised here
-        to the settings' depth bits), its state, scene id, the reading's margin from a rule
+        to 8 bits), its state, scene id, the reading's margin from a rule
         boundary in metres and that rule (one of ``RULES``, "" when no test ran). False,
         storing nothing, for a repeat of the scene's previous frame when collecting distinct
         frames."""
@@ -386,7 +367,7 @@ class ChunkWriter:
                 f"image must be {image_shape(self.views)} for {self.views} view(s), got"
                 f" {np.shape(image_m)}"
             )
-        image = quantize(image_m, IMAGE_MAX_M, DEPTH_BITS[self.bits].type)
+        image = quantize(image_m, IMAGE_MAX_M)
         if self.distinct:  # by the side view: the cross view also sees the supply
             side = image if self.views == 1 else image[0]
             seen = (hashlib.blake2b(side.tobytes(), digest_size=16).digest(), state)
@@ -416,7 +397,7 @@ class ChunkWriter:
         )
         m = self.manifest
         name = f"pairs-{len(m['chunks']):05d}.npz"
-        write_chunk(self.folder / name, pairs, self.bits, self.views)
+        write_chunk(self.folder / name, pairs, self.views)
         m["chunks"].append({"file": name, "pairs": n})
         m["pairs"] += n
         m["flagged"] += int(pairs.flags.sum())

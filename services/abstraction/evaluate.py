@@ -30,7 +30,6 @@ from common.goal_graph import GoalGraph
 from services.abstraction.classifier import SideViewNet, predict
 from services.abstraction.dataset import (
     Pairs,
-    depth_bits,
     image_views,
     scene_end,
     side_supersample,
@@ -97,16 +96,15 @@ def evaluation_pairs(
 
 
 def check_rendering(meta: dict[str, Any], manifest: dict[str, Any]) -> None:
-    """ValueError when the data's side views were rendered with another number of rays or
-    stored with another number of depth bits than the classifier's (checkpoint ``meta``),
-    or lack the cross view it reads (a one-view classifier reads the side view of two-view
-    data: ``classifier_views``)."""
-    for setting, unit in ((side_supersample, "rays per pixel side"), (depth_bits, "depth bits")):
-        trained, data = setting(meta), setting(manifest)
-        if trained != data:
-            raise ValueError(
-                f"the classifier was trained on side views of {trained} {unit}, the data has {data}"
-            )
+    """ValueError when the data's side views were rendered with another number of rays than
+    the classifier's (checkpoint ``meta``), or lack the cross view it reads (a one-view
+    classifier reads the side view of two-view data: ``classifier_views``)."""
+    trained, data = side_supersample(meta), side_supersample(manifest)
+    if trained != data:
+        raise ValueError(
+            f"the classifier was trained on side views of {trained} rays per pixel side, the"
+            f" data has {data}"
+        )
     if image_views(meta) > image_views(manifest):
         raise ValueError(
             "the classifier reads the side and cross views, the data has no cross view"

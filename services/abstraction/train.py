@@ -17,8 +17,7 @@ batch); ``constant`` keeps it. With ``precision = "bf16"`` the training forward 
 so the backward) runs under bfloat16 autocast, as the learner's does; the weights, Adam's
 state and the loss stay float32, and held-out accuracy (like every later use of the
 checkpoint) is measured in float32. An 8-bit input level survives the cast: bfloat16
-keeps 8 significant bits, so the 256 levels map to distinct values. A 16-bit level would
-not (the 65,536 collapse to about 1,300), so 16-bit data train at fp32 only.
+keeps 8 significant bits, so the 256 levels map to distinct values.
 """
 
 from __future__ import annotations
@@ -43,7 +42,6 @@ from services.abstraction.classifier import (
 from services.abstraction.dataset import (
     SCENE_END_KEY,
     Pairs,
-    depth_bits,
     has_cross_view,
     scene_end,
     side_supersample,
@@ -68,7 +66,7 @@ SETTING_KEYS = (
     "tall_from_height",
 )
 """... and the settings that shape its scenes, those the manifest records. How a scene's
-frames are recorded (rays per pixel, depth bits, repeated frames skipped, the cross view) is
+frames are recorded (rays per pixel, repeated frames skipped, the cross view) is
 not among them: it keeps the scenes, and ``evaluate.check_rendering`` refuses a rendering mismatch.
 A checkpoint written before settings were fingerprinted matches on the fields it has, and
 a manifest that predates a setting is not told apart on it (both err towards "the same
@@ -199,11 +197,6 @@ def trainable_split(pairs: Pairs, options: TrainOptions) -> tuple[np.ndarray, np
         raise ValueError("no training pairs outside the held-out scenes")
     if options.late_fusion and pairs.views == 1:
         raise ValueError("late fusion joins two views: it needs data with the cross view")
-    if options.precision == "bf16" and pairs.images.dtype != np.uint8:
-        raise ValueError(
-            "bf16 keeps 8 significant bits of the input, so it would train on 16-bit side"
-            " views at about 8-bit depth: train them at precision fp32"
-        )
     return train_rows, test_rows
 
 
@@ -288,7 +281,6 @@ def checkpoint_meta(
         "graph": manifest["graph"],
         "objects": manifest["objects"],
         "side_supersample": side_supersample(manifest),
-        "depth_bits": depth_bits(manifest),
         "cross_view": has_cross_view(manifest),
         "data": fingerprint(manifest),
         "options": asdict(options),

@@ -97,12 +97,6 @@ def collect(
             max=SIDE_SUPERSAMPLE_MAX,
         ),
     ] = SIDE_SUPERSAMPLE,
-    depth_bits: Annotated[
-        int,
-        _opt(
-            "--depth-bits", "Bits a stored side-view depth has: 8 (0.47 mm a level) or 16 (1.8 µm)."
-        ),
-    ] = 8,
     distinct_frames: Annotated[
         bool,
         _opt(
@@ -138,7 +132,7 @@ def collect(
     with --agent, from a trained agent's own episodes over the goals of Λ_H."""
     from services.abstraction import data_commands as d
 
-    recording = d.Recording(yaw_noise, side_supersample, depth_bits, distinct_frames, cross_view)
+    recording = d.Recording(yaw_noise, side_supersample, distinct_frames, cross_view)
     scripted = d.ScriptedSource(wrong_place_prob, tall_share, tall_from_height, objects)
     source = d.AgentSource(agent, agent_policy, envs, device, threads)
     summary = _run(d.collect, out, pairs, max_height, seed, chunk, recording, scripted, source)
