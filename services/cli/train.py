@@ -141,7 +141,8 @@ def evaluate(
     if out is not None:
         out_folder(out)
     from services.cli.abstraction_cmd import learned_evaluation
-    from services.cli.train_progress import EvalRequest, run_evaluation
+    from services.cli.train_progress import run_evaluation
+    from services.evaluation.request import EvalRequest
 
     run = (
         run_evaluation if abstraction == "privileged" else partial(learned_evaluation, abstraction)
