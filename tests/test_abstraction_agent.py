@@ -69,14 +69,9 @@ def _oracle_round(envs, goals) -> None:
 FRAMES = {"c__": 3, "c_c": 5, "_b_": 3, "_r_": 3}  # of an oracle episode: reset + actions
 
 
-def _collect(out: Path, pairs: int, num_envs: int, distinct_frames: bool = False):
+def _collect(out: Path, pairs: int, num_envs: int):
     options = AgentCollectOptions(
-        "oracle",
-        max_height=1,
-        seed=3,
-        num_envs=num_envs,
-        side_supersample=1,
-        distinct_frames=distinct_frames,
+        "oracle", max_height=1, seed=3, num_envs=num_envs, side_supersample=1
     )
     rounds: list[list[str]] = []
 
@@ -126,18 +121,6 @@ def test_scenes_of_envs_stepped_in_turn_stay_apart(tmp_path) -> None:
         ("___", "___", "c__", "c__", "c_c"),
     ]
     assert builds == sorted(whole * 2)
-
-
-def test_distinct_frames_skip_the_pick_frames_of_every_interleaved_scene(tmp_path) -> None:
-    manifest, _, pairs, rounds = _collect(tmp_path / "d", 18, num_envs=3, distinct_frames=True)
-    # a pick leaves the platform as it was: reset + one frame per place, two rounds whole
-    assert len(rounds) == 2 and manifest["scenes"] == 8 and len(pairs) == 18
-    builds = sorted(
-        tuple(GRAPH.name(int(s)) for s in pairs.structures[pairs.scenes == k]) for k in range(8)
-    )
-    whole = [("___", "_b_"), ("___", "_r_"), ("___", "c__"), ("___", "c__", "c_c")]
-    assert builds == sorted(whole * 2)
-    assert manifest["distinct_frames"] is True and manifest["repeats_skipped"] == 10
 
 
 def test_bad_agent_options_are_refused() -> None:

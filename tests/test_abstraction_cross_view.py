@@ -5,7 +5,6 @@ when the agent acts."""
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -122,20 +121,6 @@ def test_cross_view_data_hold_the_same_pairs_with_the_cross_view_beside(tmp_path
     (tmp_path / "two" / MANIFEST).write_text(json.dumps({**good, "cross_view": "yes"}))
     with pytest.raises(DataError, match="cross_view must be a bool, got 'yes'"):
         load_pairs(tmp_path / "two")
-
-
-def test_distinct_frames_with_the_cross_view_are_those_without_it(tmp_path: Path) -> None:
-    for cross in (True, False):
-        options = replace(OPTIONS, seed=4, distinct_frames=True, cross_view=cross)
-        collect(tmp_path / str(cross), GRAPH, 120, options)
-    one, m1, _ = load_pairs(tmp_path / "False")
-    two, m2, _ = load_pairs(tmp_path / "True")
-    # hashing both views kept frames whose cross view alone changed (a pick off the
-    # platform moves a supply block the cross view sees): 42 scenes against 40 here
-    assert m1["repeats_skipped"] == m2["repeats_skipped"] > 0
-    assert m1["scenes"] == m2["scenes"]
-    assert np.array_equal(two.images[:, 0], one.images)
-    assert np.array_equal(two.scenes, one.scenes)
 
 
 def test_augmentation_gives_each_view_its_own_noise_and_keeps_one_view_as_before() -> None:

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from common.goal_graph import default_graph
 from services.abstraction.agent_collect import AgentCollectOptions
 from services.abstraction.collect import CollectOptions, collect
-from services.abstraction.dataset import Pairs, load_pairs
+from services.abstraction.dataset import MANIFEST, Pairs, load_pairs
 from services.abstraction.evaluate import evaluation_pairs
 from services.abstraction.train import (
     FINGERPRINT_KEYS,
@@ -74,7 +74,7 @@ def test_eval_scores_only_the_scenes_beyond_the_training_data(tmp_path: Path) ->
             evaluation_pairs(pairs, manifest, forged)
 
 
-RECORDING_KEYS = {"side_supersample", "distinct_frames", "cross_view"}
+RECORDING_KEYS = {"side_supersample", "cross_view"}
 """Collection settings of how frames are recorded, which keep the scenes."""
 
 
@@ -88,13 +88,19 @@ def test_every_collection_setting_is_in_the_data_fingerprint_or_keeps_the_scenes
 def test_a_run_that_records_frames_otherwise_is_a_run_of_the_collection(tmp_path: Path) -> None:
     trained = collect(tmp_path / "short", GRAPH, 60, OPTIONS)
     meta = checkpoint_meta(trained, TrainOptions(held_out=0.3), [])
-    collect(tmp_path / "distinct", GRAPH, 150, replace(OPTIONS, distinct_frames=True))
-    pairs, manifest, _ = load_pairs(tmp_path / "distinct")
+    collect(tmp_path / "cross", GRAPH, 150, replace(OPTIONS, cross_view=True))
+    pairs, manifest, _ = load_pairs(tmp_path / "cross")
     unseen, split = evaluation_pairs(pairs, manifest, meta)
     assert split == "unseen scenes" and (unseen.scenes >= trained["scenes"]).all()
-    assert len(unseen) < len(pairs)  # the training scenes, with their repeats skipped, left out
+    assert len(unseen) < len(pairs)  # the training scenes left out
     older = {k: v for k, v in manifest.items() if k != "yaw_noise_rad"}  # predates the setting
     assert evaluation_pairs(pairs, older, meta)[1] == "unseen scenes"
+    # a folder of the retired distinct_frames (repeats skipped) reads as any other
+    distinct = {**manifest, "distinct_frames": True, "repeats_skipped": 9}
+    (tmp_path / "cross" / MANIFEST).write_text(json.dumps(distinct))
+    pairs, manifest, _ = load_pairs(tmp_path / "cross")
+    assert manifest["distinct_frames"] is True and len(pairs) == 150
+    assert evaluation_pairs(pairs, manifest, meta)[1] == "unseen scenes"
 
 
 def test_a_collection_with_other_settings_is_not_a_run_of_it(tmp_path: Path) -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -71,8 +70,6 @@ def test_bad_errors_are_refused() -> None:
     for sigma, yaw in ((-0.001, 0.0), (math.nan, 0.0), (0.0, math.inf)):
         with pytest.raises(ValueError, match="finite and >= 0"):
             PoseError(sigma, yaw)
-    with pytest.raises(ValueError, match="distinct_frames is for collect"):
-        pose_noise(GRAPH, 10, replace(OPTIONS, distinct_frames=True), [PoseError(0.0)])
     with pytest.raises(ValueError, match=r"need \(2, 4\) draws"):
         perturbed(
             [g.BlockPose("cube", np.zeros(3), np.eye(3))] * 2, PoseError(0.0), np.zeros((1, 4))

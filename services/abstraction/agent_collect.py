@@ -46,7 +46,6 @@ class AgentCollectOptions:
     yaw_noise_rad: float = 0.05
     num_envs: int = 4
     side_supersample: int = SIDE_SUPERSAMPLE
-    distinct_frames: bool = False  # skip a frame that repeats its scene's previous one
     cross_view: bool = False  # also record the side view turned a right angle
 
     def __post_init__(self) -> None:
@@ -87,11 +86,10 @@ class PairSink:
         return self.scenes - 1
 
     def add(self, frame: Frame, scene: int) -> None:
-        """Store one frame of ``scene`` (unless the writer skips it as a repeat)."""
+        """Store one frame of ``scene``."""
         if self.full:
             raise RuntimeError(f"all {self.pairs} pairs are stored")
-        if not self.writer.add(frame.image, frame.state, scene, frame.margin_m, frame.margin_rule):
-            return
+        self.writer.add(frame.image, frame.state, scene, frame.margin_m, frame.margin_rule)
         self.stored += 1
         if self.on_pair is not None:
             self.on_pair(frame, scene)

@@ -10,9 +10,7 @@ the side view sees an x shift as depth), each pair is built right block first wi
 probability 1/2, and every place pixel is moved by up to ``place_jitter_px`` in x and y.
 With probability ``wrong_place_prob`` a place is moved by up to ``wrong_place_px``
 instead, which gives misaligned, cluttered, fallen and over-the-edge (flagged) states.
-The upper layers follow the blocks actually below. With ``distinct_frames`` a frame that
-repeats its scene's previous one (after a pick, the platform is as it was) is not stored,
-so the pairs asked for are the all-frames sequence without those repeats. The build follows
+The upper layers follow the blocks actually below. The build follows
 the oracle's rules: it carries on from a state it reads on its path and ends the scene at a
 flagged state, a structure off its path, a block out of the workspace, the goal or the step
 limit, so every scene ends in the state that stopped it. With ``cross_view`` every frame
@@ -60,7 +58,6 @@ class CollectOptions:
     yaw_noise_rad: float = 0.05
     max_steps: int = 25  # per scene: the episode limit (m + 1) * H of docs/reference.md
     side_supersample: int = SIDE_SUPERSAMPLE  # rays per side-view pixel side
-    distinct_frames: bool = False  # skip a frame that repeats its scene's previous one
     cross_view: bool = False  # also record the side view turned a right angle
     tall_share: float = 0.0  # of the scenes, recorded only from height tall_from_height
     tall_from_height: int = TALL_FROM_HEIGHT  # fingerprinted: one value without a share
@@ -181,8 +178,8 @@ def tall_goals(graph: GoalGraph, options: CollectOptions) -> list[int]:
 
 def scripted_states(env: BlockEnv, options: CollectOptions) -> Iterator[int]:
     """The scripted builds of random goals that ``collect`` records, without end, in
-    ``scripted_env``'s simulator: yields the scene id at every state to record (all
-    frames), when ``env`` holds it. A tall scene yields from its first state of height
+    ``scripted_env``'s simulator: yields the scene id at every state to record, when
+    ``env`` holds it. A tall scene yields from its first state of height
     ``tall_from_height`` on."""
     graph = env.graph
     goals = graph.goals(options.max_height)
@@ -216,13 +213,10 @@ def collect(
     tall_goals(graph, options)  # refused before the folder is made
     settings = {**asdict(options), "source": "scripted", "goals": len(goals)}
     writer = ChunkWriter(out, graph, chunk, settings)
-    stored = 0
     with scripted_env(graph, options) as env:
-        for scene in scripted_states(env, options):
+        for stored, scene in enumerate(scripted_states(env, options), 1):
             frame = read_frame(env, options.side_supersample, options.cross_view)
-            if not writer.add(frame.image, frame.state, scene, frame.margin_m, frame.margin_rule):
-                continue
-            stored += 1
+            writer.add(frame.image, frame.state, scene, frame.margin_m, frame.margin_rule)
             if on_pair is not None:
                 on_pair(frame, scene)
             if stored == pairs:

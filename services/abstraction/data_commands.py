@@ -25,7 +25,6 @@ class Recording:
 
     yaw_noise_rad: float
     side_supersample: int
-    distinct_frames: bool
     cross_view: bool
 
 
@@ -124,7 +123,6 @@ def _scripted(
             else scripted.wrong_place_prob,
             yaw_noise_rad=recording.yaw_noise_rad,
             side_supersample=recording.side_supersample,
-            distinct_frames=recording.distinct_frames,
             cross_view=recording.cross_view,
             tall_share=scripted.tall_share or 0.0,
             tall_from_height=scripted.tall_from_height or CollectOptions.tall_from_height,
@@ -158,7 +156,6 @@ def _from_agent(
             yaw_noise_rad=recording.yaw_noise_rad,
             num_envs=agent.envs or AgentCollectOptions.num_envs,
             side_supersample=recording.side_supersample,
-            distinct_frames=recording.distinct_frames,
             cross_view=recording.cross_view,
         )
     except ValueError as exc:

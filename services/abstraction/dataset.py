@@ -19,12 +19,9 @@ The manifest records the counts, the graph (novel objects and number of structur
 image size, dtype, range and views, and the collection's settings (``cross_view`` absent:
 false). ``scene_end`` is one past the largest scene id, which is ``scenes`` unless ids were
 skipped (a tall scene that recorded nothing; absent in folders from before it: ``scenes``).
-A manifest whose ``depth_bits`` is not 8 (16-bit depth, a retired option) is refused.
-Collected with ``distinct_frames``, a frame whose stored side view and state are those of
-its scene's previous stored frame is skipped (a pick off the platform leaves the side view
-as it was; the cross view, which also sees the supply, is not compared, so the frames kept
-are those of the same collection without it), and the manifest counts the skipped frames as
-``repeats_skipped``.
+A manifest whose ``depth_bits`` is not 8 (16-bit depth, a retired option) is refused. One
+collected with the retired ``distinct_frames`` (a frame that repeated its scene's previous
+one skipped) reads as any other: its pairs are those frames, with their scene ids.
 Reading checks the manifest, then every chunk's member names and array headers (dtype,
 shape, size) before any array data is read, then the value ranges; anything else is
 refused with a message naming the file.
@@ -32,7 +29,6 @@ refused with a message naming the file.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 import zipfile
@@ -342,12 +338,8 @@ class ChunkWriter:
         self.folder.mkdir(parents=True, exist_ok=True)
         self.manifest = new_manifest(graph, settings)
         self.views = image_views(settings)
-        self.distinct = settings.get("distinct_frames", False) is True
-        if self.distinct:
-            self.manifest["repeats_skipped"] = 0
         self._rows: list[tuple[np.ndarray, AbstractState, int, float, int]] = []
         self._scenes: set[int] = set()
-        self._last: dict[int, tuple[bytes, AbstractState]] = {}  # per scene: digest, state
 
     def add(
         self,
@@ -356,31 +348,20 @@ class ChunkWriter:
         scene: int,
         margin_m: float,
         margin_rule: str = "",
-    ) -> bool:
+    ) -> None:
         """One pair: a side view in metres (with the cross view, both stacked; quantised here
-        to 8 bits), its state, scene id, the reading's margin from a rule
-        boundary in metres and that rule (one of ``RULES``, "" when no test ran). False,
-        storing nothing, for a repeat of the scene's previous frame when collecting distinct
-        frames."""
+        to 8 bits), its state, scene id, the reading's margin from a rule boundary in metres
+        and that rule (one of ``RULES``, "" when no test ran)."""
         if np.shape(image_m) != image_shape(self.views):
             raise ValueError(
                 f"image must be {image_shape(self.views)} for {self.views} view(s), got"
                 f" {np.shape(image_m)}"
             )
         image = quantize(image_m, IMAGE_MAX_M)
-        if self.distinct:  # by the side view: the cross view also sees the supply
-            side = image if self.views == 1 else image[0]
-            seen = (hashlib.blake2b(side.tobytes(), digest_size=16).digest(), state)
-            if self._last.get(scene) == seen:
-                self.manifest["repeats_skipped"] += 1
-                return False
-            self._last[scene] = seen
-        rule = rule_index(margin_rule)
-        self._rows.append((image, state, scene, margin_m, rule))
+        self._rows.append((image, state, scene, margin_m, rule_index(margin_rule)))
         self._scenes.add(scene)
         if len(self._rows) >= self.chunk:
             self.flush()
-        return True
 
     def flush(self) -> None:
         """Write the pending pairs as a chunk and update the manifest."""

@@ -4,8 +4,8 @@ poses with a Gaussian error.
 A reader that regresses every block's pose from the side view and applies the privileged
 abstraction's rules (``read_structure``) to its estimate is wrong exactly where its error
 moves a reading across a rule's boundary. ``pose_noise`` runs the scripted builds of
-``collect`` (the same scenes and states as ``collect`` with the same options and all
-frames; no side view is rendered) and reads every recorded state again with each block's
+``collect`` (the same scenes and states as ``collect`` with the same options; no side
+view is rendered) and reads every recorded state again with each block's
 centre moved by N(0, sigma) on x, y and z and its yaw turned by N(0, yaw_sigma). One
 seeded standard-normal draw per block and state is shared by every sigma, scaled by it, so
 a sigma reads the same wherever it sits in the list and a larger one moves every block
@@ -76,13 +76,11 @@ def pose_noise(
     on_state: Callable[[int], None] | None = None,
 ) -> list[dict[str, Any]]:
     """For each of ``errors``, ``accuracy_report`` of the rules on perturbed poses over the
-    first ``states`` states of ``options``' scripted collection (all frames), with the
+    first ``states`` states of ``options``' scripted collection, with the
     error's sigmas; the draws are seeded by ``seed``. ``on_state`` gets the count of states
     read so far."""
     if states < 1 or not errors:
         raise ValueError(f"need states >= 1 and at least one pose error, got {states}, {errors}")
-    if options.distinct_frames:
-        raise ValueError("pose_noise walks all frames; distinct_frames is for collect")
     rng = np.random.default_rng([seed, 7])  # 7: apart from collect's streams ([seed, 1])
     structures: list[int] = []
     flags: list[bool] = []

@@ -66,8 +66,8 @@ SETTING_KEYS = (
     "tall_from_height",
 )
 """... and the settings that shape its scenes, those the manifest records. How a scene's
-frames are recorded (rays per pixel, repeated frames skipped, the cross view) is
-not among them: it keeps the scenes, and ``evaluate.check_rendering`` refuses a rendering mismatch.
+frames are recorded (rays per pixel, the cross view) is not among them: it keeps the
+scenes, and ``evaluate.check_rendering`` refuses a rendering mismatch.
 A checkpoint written before settings were fingerprinted matches on the fields it has, and
 a manifest that predates a setting is not told apart on it (both err towards "the same
 collection", whose split scores a subset of what another data set's would)."""

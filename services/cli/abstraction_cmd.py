@@ -97,13 +97,6 @@ def collect(
             max=SIDE_SUPERSAMPLE_MAX,
         ),
     ] = SIDE_SUPERSAMPLE,
-    distinct_frames: Annotated[
-        bool,
-        _opt(
-            "--distinct-frames/--all-frames",
-            "Skip a frame that repeats its scene's previous one (after a pick).",
-        ),
-    ] = False,
     cross_view: Annotated[bool, _opt("--cross-view/--no-cross-view", CROSS_HELP)] = False,
     tall_share: Annotated[float | None, _opt("--tall-share", TALL_HELP, min=0.0, max=1.0)] = None,
     tall_from_height: Annotated[
@@ -132,7 +125,7 @@ def collect(
     with --agent, from a trained agent's own episodes over the goals of Λ_H."""
     from services.abstraction import data_commands as d
 
-    recording = d.Recording(yaw_noise, side_supersample, distinct_frames, cross_view)
+    recording = d.Recording(yaw_noise, side_supersample, cross_view)
     scripted = d.ScriptedSource(wrong_place_prob, tall_share, tall_from_height, objects)
     source = d.AgentSource(agent, agent_policy, envs, device, threads)
     summary = _run(d.collect, out, pairs, max_height, seed, chunk, recording, scripted, source)
@@ -250,7 +243,7 @@ def pose_noise(
     out: Annotated[Path | None, _opt("--out", "Write the full reports (JSON).")] = None,
 ) -> None:
     """The exact rules read on the true poses of the scripted states `collect` records with
-    the same seed and height (default placement noise, all frames), with a Gaussian error
+    the same seed and height (default placement noise), with a Gaussian error
     per block: the accuracy a pose-regressing reader of that precision would have. Prints
     one JSON summary."""
     from services.abstraction.data_commands import read_perturbed
