@@ -19,11 +19,18 @@ RUNNER = CliRunner()
 
 
 def _numbers(record: dict) -> dict[str, float]:
-    return {
-        k: float(v)
-        for k, v in record.items()
-        if k not in ("env_steps", "time") and isinstance(v, int | float) and not isinstance(v, bool)
-    }
+    """The record's numbers (not the time the run log adds), and its maps' as ``name/key``."""
+    found: dict[str, float] = {}
+    for k, v in record.items():
+        if isinstance(v, dict):
+            found.update({f"{k}/{sub}": float(x) for sub, x in v.items() if _number(x)})
+        elif k not in ("env_steps", "time") and _number(v):
+            found[k] = float(v)
+    return found
+
+
+def _number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def _expected(metrics: Path) -> dict[str, list[tuple[int, float]]]:
@@ -48,7 +55,7 @@ def test_train_writes_the_metrics_as_tensorboard_scalars(tmp_path, monkeypatch):
     events = EventAccumulator(str(run))
     events.Reload()
     expected = _expected(run / "metrics.jsonl")
-    assert {"charts/SPS", "losses/td_loss", "eval/success"} <= set(expected)
+    assert {"charts/SPS", "losses/td_loss", "eval/success", "eval/per_goal/c_c"} <= set(expected)
     assert set(events.Tags()["scalars"]) == set(expected)
     for tag, points in expected.items():
         got = [(e.step, e.value) for e in events.Scalars(tag)]

@@ -22,7 +22,8 @@ def check_tensorboard() -> None:
 
 class ScalarLog:
     """TensorBoard scalars of metrics records: each number of a record under its
-    ``metrics.jsonl`` name, at the record's ``env_steps``."""
+    ``metrics.jsonl`` name, at the record's ``env_steps``; a map of numbers (such as
+    ``eval/per_goal``) as one scalar per entry, ``<name>/<key>``."""
 
     def __init__(self, folder: Path) -> None:
         check_tensorboard()
@@ -33,14 +34,27 @@ class ScalarLog:
     def add(self, record: Mapping[str, Any]) -> None:
         """Write the record's numbers (not ``env_steps``, the step) and flush them."""
         step = int(record["env_steps"])
-        for key, value in record.items():
-            if key != "env_steps" and _is_number(value):
-                self._writer.add_scalar(key, value, step)
+        for tag, value in scalars(record).items():
+            self._writer.add_scalar(tag, value, step)
         self._writer.flush()
 
     def close(self) -> None:
         """Flush and close the event file."""
         self._writer.close()
+
+
+def scalars(record: Mapping[str, Any]) -> dict[str, float]:
+    """The tags and values a record is written as: its numbers but ``env_steps``, and the
+    numbers of its maps one level down."""
+    found: dict[str, float] = {}
+    for key, value in record.items():
+        if key == "env_steps":
+            continue
+        if _is_number(value):
+            found[key] = float(value)
+        elif isinstance(value, Mapping):
+            found.update({f"{key}/{k}": float(v) for k, v in value.items() if _is_number(v)})
+    return found
 
 
 def _is_number(value: Any) -> bool:
