@@ -22,6 +22,7 @@ abstraction_app = typer.Typer(
     no_args_is_help=True,
 )
 T = TypeVar("T")
+SHARE = {"min": 0.0, "max": 1.0}  # the limits of an option that is a share
 
 
 def _run(command: Callable[..., T], *args: Any, **kwargs: Any) -> T:
@@ -46,27 +47,32 @@ Json = Annotated[bool, _opt("--json", "Print the whole report.")]
 Objects = Annotated[str | None, _opt("--objects", OBJECTS_HELP)]
 MaxHeight = Annotated[int, _opt("--max-height", "Goals of Λ_H.", min=1, max=5)]
 Seed = Annotated[int, _opt("--seed", "Collection seed.", min=0)]
-TALL_HELP = (
-    "Share of tall scenes: a goal taller than --tall-from-height, its layers up to there"
-    " built without wrong places and not recorded [default: 0]."
+Checkpoint = Annotated[Path, _opt("--ckpt", "Classifier checkpoint from `train`.")]
+YawNoise = Annotated[float, _opt("--yaw-noise", "Max yaw of spawned blocks, rad.", min=0.0)]
+# help texts too long to stand in their option's line
+TALL_SHARE = (
+    "Share of tall scenes: a goal taller than --tall-from-height, built up to there without"
+    " wrong places and recorded from there [default: 0]."
 )
-CROSS_HELP = (
+CROSS_VIEW = (
     "Also record the side view turned a right angle (from the platform's near end), which"
     " sees across what the side view sees as depth."
 )
-AGENT_HELP = (
-    "Collect the episodes of this trained checkpoint (the paper's way; its graph) instead of"
-    " scripted builds."
-)
-FUSION_HELP = (
+WRONG = "Share of a scripted build's places misplaced [default: 0.2]."
+TALL_FROM = "Height from which a tall scene is recorded [default: 3]."
+AGENT = "Collect a trained checkpoint's own episodes (the paper's way; its graph)."
+POLICY = "greedy | final (training's end noise) [default: final]."
+ENVS = "Simulators the agent acts in (1..64) [default: 4]."
+FUSION = (
     "Cross-view data: each view through the convolutions alone, joined at the hidden layer"
-    " (early: the views are input channels of the first conv).  [default: late for"
-    " cross-view data]"
+    " (early: input channels of the first conv).  [default: late for cross-view data]"
 )
-EVAL_DATA_HELP = (
+EVAL_DATA = (
     "Data folder: the held-out scenes if trained on, the scenes beyond the training data's"
     " in a longer run of its collection, else all."
 )
+PRECISION = "Training forward pass: fp32 | bf16 (autocast; weights, Adam, loss stay fp32)."
+SIGMAS = "Comma-separated position errors, mm on x, y and z."
 
 
 @abstraction_app.command("collect")
@@ -76,47 +82,18 @@ def collect(
     max_height: MaxHeight = 2,
     seed: Seed = 0,
     chunk: Annotated[int, _opt("--chunk", "Pairs per chunk file.", min=1)] = 5000,
-    wrong_place_prob: Annotated[
-        float | None,
-        _opt(
-            "--wrong-place-prob",
-            "Misplaced fraction of a scripted build's places [default: 0.2].",
-            min=0.0,
-            max=1.0,
-        ),
-    ] = None,
-    yaw_noise: Annotated[
-        float, _opt("--yaw-noise", "Max yaw of spawned blocks, rad.", min=0.0)
-    ] = 0.05,
+    wrong_place_prob: Annotated[float | None, _opt("--wrong-place-prob", WRONG, **SHARE)] = None,
+    yaw_noise: YawNoise = 0.05,
     side_supersample: Annotated[
-        int,
-        _opt(
-            "--side-supersample",
-            "Rays per side-view pixel side (1: one ray).",
-            min=1,
-            max=SIDE_SUPERSAMPLE_MAX,
-        ),
+        int, _opt("--side-supersample", "Rays per pixel side.", min=1, max=SIDE_SUPERSAMPLE_MAX)
     ] = SIDE_SUPERSAMPLE,
-    cross_view: Annotated[bool, _opt("--cross-view/--no-cross-view", CROSS_HELP)] = False,
-    tall_share: Annotated[float | None, _opt("--tall-share", TALL_HELP, min=0.0, max=1.0)] = None,
-    tall_from_height: Annotated[
-        int | None,
-        _opt(
-            "--tall-from-height", "Height from which a tall scene is recorded [default: 3].", min=1
-        ),
-    ] = None,
+    cross_view: Annotated[bool, _opt("--cross-view/--no-cross-view", CROSS_VIEW)] = False,
+    tall_share: Annotated[float | None, _opt("--tall-share", TALL_SHARE, **SHARE)] = None,
+    tall_from_height: Annotated[int | None, _opt("--tall-from-height", TALL_FROM, min=1)] = None,
     objects: Objects = None,
-    agent: Annotated[
-        Path | None,
-        _opt("--agent", AGENT_HELP),
-    ] = None,
-    agent_policy: Annotated[
-        str | None,
-        _opt("--agent-policy", "greedy | final (training's end noise) [default: final]."),
-    ] = None,
-    envs: Annotated[
-        int | None, _opt("--envs", "Simulators the agent acts in (1..64) [default: 4].", min=1)
-    ] = None,
+    agent: Annotated[Path | None, _opt("--agent", AGENT)] = None,
+    agent_policy: Annotated[str | None, _opt("--agent-policy", POLICY)] = None,
+    envs: Annotated[int | None, _opt("--envs", ENVS, min=1)] = None,
     device: Device = "auto",
     threads: Threads = 0,
 ) -> None:
@@ -137,41 +114,25 @@ def train(
     data: Annotated[Path, _opt("--data", "Data folder from `collect`.")],
     out: Annotated[Path, _opt("--out", "Checkpoint file to write (.pt).")],
     epochs: Annotated[int, _opt("--epochs", "Passes over the data.", min=1)] = 5,
-    augment: Annotated[
-        bool, _opt("--augment/--no-augment", "Perlin noise + blur on batches.")
-    ] = True,
+    augment: Annotated[bool, _opt("--augment/--no-augment", "Perlin noise + blur.")] = True,
     augment_prob: Annotated[
-        float, _opt("--augment-prob", "Fraction of each batch augmented.", min=0.0, max=1.0)
+        float, _opt("--augment-prob", "Share of each batch augmented.", **SHARE)
     ] = 1.0,
     batch_size: Annotated[int, _opt("--batch-size", min=1)] = 64,
     lr: Annotated[float, _opt("--lr", "Adam learning rate.", min=0.0)] = 1e-3,
-    lr_schedule: Annotated[
-        str, _opt("--lr-schedule", "cosine (to 0 over the run) | constant.")
-    ] = "cosine",
+    lr_schedule: Annotated[str, _opt("--lr-schedule", "cosine (to 0) | constant.")] = "cosine",
     width: Annotated[int, _opt("--width", "Channels of the first stage.", min=1)] = 16,
     late_fusion: Annotated[
-        bool | None, _opt("--late-fusion/--early-fusion", FUSION_HELP, show_default=False)
+        bool | None, _opt("--late-fusion/--early-fusion", FUSION, show_default=False)
     ] = None,
     held_out: Annotated[
-        float, _opt("--held-out", "Fraction of scenes held out.", min=0.0, max=0.9)
+        float, _opt("--held-out", "Share of scenes held out.", min=0.0, max=0.9)
     ] = 0.1,
     train_fraction: Annotated[
-        float,
-        _opt(
-            "--train-fraction",
-            "Seeded fraction of the other scenes to train on (same held-out scenes).",
-            min=0.0,
-            max=1.0,
-        ),
+        float, _opt("--train-fraction", "Seeded share of the other scenes to train on.", **SHARE)
     ] = 1.0,
     seed: Annotated[int, _opt("--seed", "Split, init and noise seed.", min=0)] = 0,
-    precision: Annotated[
-        str,
-        _opt(
-            "--precision",
-            "Training forward pass: fp32 | bf16 (autocast; weights, Adam, loss stay fp32).",
-        ),
-    ] = "fp32",
+    precision: Annotated[str, _opt("--precision", PRECISION)] = "fp32",
     device: Device = "auto",
     threads: Threads = 0,
 ) -> None:
@@ -189,8 +150,7 @@ def train(
 def compare(
     data: Annotated[Path, _opt("--data", "Data folder to score them on.")],
     ckpts: Annotated[
-        list[Path],
-        _opt("--ckpt", "Classifier checkpoint; two or more, the first is the reference."),
+        list[Path], _opt("--ckpt", "Two or more classifiers; the first is the reference.")
     ],
     out: Report = None,
     device: Device = "auto",
@@ -208,11 +168,9 @@ def compare(
 
 @abstraction_app.command("eval")
 def evaluate(
-    data: Annotated[Path, _opt("--data", EVAL_DATA_HELP)],
-    ckpt: Annotated[Path, _opt("--ckpt", "Classifier checkpoint from `train`.")],
-    noise: Annotated[
-        bool, _opt("--noise", "Apply the training augmentation to the images.")
-    ] = False,
+    data: Annotated[Path, _opt("--data", EVAL_DATA)],
+    ckpt: Checkpoint,
+    noise: Annotated[bool, _opt("--noise", "Apply the training augmentation.")] = False,
     out: Annotated[Path | None, _opt("--out", "Report path stem (default: beside CKPT).")] = None,
     seed: Annotated[int, _opt("--seed", "Noise seed.", min=0)] = 0,
     device: Device = "auto",
@@ -230,12 +188,8 @@ def evaluate(
 @abstraction_app.command("pose-noise")
 def pose_noise(
     pairs: Annotated[int, _opt("--pairs", "States to read, as `collect`.", min=1)],
-    sigma_mm: Annotated[
-        str, _opt("--sigma-mm", "Comma-separated position errors (mm, on x, y and z).")
-    ] = "0,0.1,0.2,0.5,1,2",
-    yaw_sigma: Annotated[
-        float, _opt("--yaw-sigma", "Yaw error of every block, rad.", min=0.0)
-    ] = 0.0,
+    sigma_mm: Annotated[str, _opt("--sigma-mm", SIGMAS)] = "0,0.1,0.2,0.5,1,2",
+    yaw_sigma: Annotated[float, _opt("--yaw-sigma", "Yaw error per block, rad.", min=0.0)] = 0.0,
     max_height: MaxHeight = 2,
     seed: Seed = 0,
     noise_seed: Annotated[int, _opt("--noise-seed", "Pose-error seed.", min=0)] = 0,
@@ -243,9 +197,9 @@ def pose_noise(
     out: Annotated[Path | None, _opt("--out", "Write the full reports (JSON).")] = None,
 ) -> None:
     """The exact rules read on the true poses of the scripted states `collect` records with
-    the same seed and height (default placement noise), with a Gaussian error
-    per block: the accuracy a pose-regressing reader of that precision would have. Prints
-    one JSON summary."""
+    the same seed and height (default placement noise), with a Gaussian error per block:
+    the accuracy a pose-regressing reader of that precision would have. Prints one JSON
+    summary."""
     from services.abstraction.data_commands import read_perturbed
 
     args = (pairs, sigma_mm, yaw_sigma, max_height, seed, noise_seed, objects, out)
@@ -254,21 +208,17 @@ def pose_noise(
 
 @abstraction_app.command("act")
 def act(
-    ckpt: Annotated[Path, _opt("--ckpt", "Classifier checkpoint.")],
+    ckpt: Checkpoint,
     max_height: Annotated[
         int | None, _opt("--max-height", "End goals of Λ_h.", min=1, max=5)
     ] = None,
-    goals: Annotated[
-        str | None, _opt("--goals", "all | h<N> | end<N> | names split by ';'.")
-    ] = None,
+    goals: Annotated[str | None, _opt("--goals", "all | h<N> | end<N> | names split by ;")] = None,
     trials: Annotated[int, _opt("--trials", "Episodes per goal.", min=1)] = 5,
     seed: Annotated[int, _opt("--seed", "Simulator seed.")] = 1234,
     place_jitter_px: Annotated[
         int, _opt("--place-jitter-px", "Move every place by up to N pixels in x and y.", min=0)
     ] = 0,
-    yaw_noise: Annotated[
-        float, _opt("--yaw-noise", "Turn spawned blocks by up to this (rad).", min=0.0)
-    ] = 0.0,
+    yaw_noise: YawNoise = 0.0,
     out: Report = None,
     device: Device = "auto",
     threads: Threads = 0,
