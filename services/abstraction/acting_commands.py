@@ -8,15 +8,10 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, NamedTuple, Protocol
+from typing import Any
 
-import torch
-
-from common.config import Config
 from common.episode import reference_heightmap_max_m
-from common.goal_graph import GoalGraph
 from common.goal_sets import parse_goal_set
-from common.model import QNetwork
 from services.abstraction.acting_comparison import (
     AbstractionComparison,
     compare_abstractions,
@@ -32,6 +27,7 @@ from services.actor.evaluate import evaluate as run_trials
 from services.actor.oracle_policy import subgoal_policy
 from services.blocks.env import BlockEnv
 from services.evaluation.greedy import greedy_evaluation
+from services.evaluation.request import EvalRequest, evaluation_setup
 from services.methods import acting_rule
 
 Episodes = Callable[
@@ -140,36 +136,9 @@ def act(
     return doc
 
 
-class EvalAsk(Protocol):
-    """What `gspl eval` was asked (``services.cli.train_progress.EvalRequest``)."""
-
-    checkpoint: Path
-    trials: int
-    num_envs: int
-    seed: int
-    out: Path | None
-    quiet: bool
-
-    def meta(self, cfg: Config) -> dict[str, Any]: ...
-
-
-class Evaluated(NamedTuple):
-    """A checkpoint set up for evaluation (``train_progress.EvaluationSetup``): its network
-    and config, graph, goals, device."""
-
-    model: QNetwork
-    cfg: Config
-    graph: GoalGraph
-    goals: list[int]
-    device: torch.device
-
-
-def learned_evaluation(
-    abstraction: str,
-    request: EvalAsk,
-    setup: Callable[[EvalAsk], Evaluated],
-) -> tuple[dict[str, Any], str]:
-    """The greedy policy of the checkpoint ``setup`` loads over its goals twice on the same
+def learned_evaluation(abstraction: str, request: EvalRequest) -> tuple[dict[str, Any], str]:
+    """`gspl eval --abstraction learned:CKPT`: the greedy policy of the request's checkpoint
+    over its goals twice on the same
     simulator seeds, with the privileged abstraction and acting with the classifier of
     ``abstraction`` (learned:CKPT; scored by the privileged one); writes privileged/ and
     learned/ reports and comparison.json, returns (comparison, markdown). ValueError for
@@ -177,7 +146,7 @@ def learned_evaluation(
     kind, _, path = abstraction.partition(":")
     if kind != "learned" or not path:
         raise ValueError(f"--abstraction must be privileged or learned:CKPT, got {abstraction!r}")
-    model, cfg, graph, goals, device = setup(request)
+    model, cfg, graph, goals, device = evaluation_setup(request)
     classifier = open_learned_abstraction(Path(path), device, graph)[0]
 
     def run(

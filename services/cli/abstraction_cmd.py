@@ -1,21 +1,18 @@
 """`gspl abstraction ...`: the options of the learned abstraction's commands (collect pairs,
 train and score the side-view classifier, act with it), each run by one function of
-``services.abstraction``; and the entry of `gspl eval --abstraction learned:CKPT`."""
+``services.abstraction``."""
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import typer
 
 from services.blocks.heightmap import SIDE_SUPERSAMPLE, SIDE_SUPERSAMPLE_MAX
 from services.cli.graph import OBJECTS_HELP
-
-if TYPE_CHECKING:
-    from services.cli.train_progress import EvalRequest
 
 abstraction_app = typer.Typer(
     help="The learned abstraction: a side-view classifier of the abstract state.",
@@ -237,12 +234,3 @@ def act(
     typer.echo(json.dumps(doc) if as_json else comparison_markdown(doc))
     if out is not None and not as_json:
         typer.echo(f"wrote {out}")
-
-
-def learned_evaluation(abstraction: str, request: EvalRequest) -> tuple[dict[str, Any], str]:
-    """`gspl eval --abstraction learned:CKPT` (``acting_commands.learned_evaluation``) on the
-    checkpoint `gspl eval` sets up."""
-    from services.abstraction.acting_commands import learned_evaluation as run_learned
-    from services.cli.train_progress import evaluation_setup
-
-    return run_learned(abstraction, request, evaluation_setup)

@@ -140,7 +140,7 @@ def evaluate(
     checkpoint = _checkpoint(checkpoint, run_name, root)
     if out is not None:
         out_folder(out)
-    from services.cli.abstraction_cmd import learned_evaluation
+    from services.abstraction.acting_commands import learned_evaluation
     from services.cli.train_progress import run_evaluation
     from services.evaluation.request import EvalRequest
 
