@@ -21,9 +21,10 @@ from services.cli.config_cmd import (
     ConfigFileOption,
     OverridesOption,
     PresetOption,
+    RootOption,
     resolve_config,
 )
-from services.cli.services_cmd import RootOption, load_run_key
+from services.cli.services_cmd import load_run_key
 from services.cli.signals import stop_on_signals
 
 ACTOR_ID_ENV = "GSPL_ACTOR_ID"
@@ -71,9 +72,7 @@ def actor(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     setup_logging(f"actor-{ident}")
-    cfg = resolve_config(
-        preset, config_file, [f"run.name={run}", *(overrides or [])]
-    )
+    cfg = resolve_config(preset, config_file, [f"run.name={run}", *(overrides or [])])
     key = load_run_key(cfg.run.name, root)
     from common.thread_plan import apply_openmp_defaults
 

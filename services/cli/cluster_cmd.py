@@ -26,13 +26,13 @@ from services.cli.config_cmd import (
     ConfigFileOption,
     OverridesOption,
     PresetOption,
+    RootOption,
+    RunOption,
     check_tensorboard_installed,
     resolve_config,
 )
 
 log = logging.getLogger(__name__)
-RunOption = Annotated[str, typer.Option("--run", help="Run name: keys gspl/<name>/, runs/<name>/.")]
-RootOption = Annotated[Path, typer.Option("--root", help="Folder of runs.")]
 DOWN_WAIT_S = 60.0
 SCALE_WAIT_S = 10.0
 

@@ -21,6 +21,8 @@ from services.cli.choices import DEFAULT_PRESET, PRESET_HELP
 config_app = typer.Typer(help="Inspect the run configuration.", no_args_is_help=True)
 
 # The config flags, shared by every command that takes a config (`gspl train`, `gspl actor`, ...).
+RunOption = Annotated[str, typer.Option("--run", help="Run name: keys gspl/<name>/, runs/<name>/.")]
+RootOption = Annotated[Path, typer.Option("--root", help="Folder of runs.")]
 PresetOption = Annotated[str, typer.Option("--preset", "-p", help=PRESET_HELP)]
 ConfigFileOption = Annotated[
     Path | None,

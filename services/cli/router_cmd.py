@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 
 from common.config import ClusterConfig
-from services.cli.services_cmd import RunOption
+from services.cli.config_cmd import RunOption
 from services.cli.signals import stop_on_signals
 
 log = logging.getLogger(__name__)

@@ -22,18 +22,18 @@ from services.cli.config_cmd import (
     ConfigFileOption,
     OverridesOption,
     PresetOption,
+    RootOption,
+    RunOption,
     resolve_config,
 )
 from services.cli.signals import stop_on_signals
 
 log = logging.getLogger(__name__)
 
-RunOption = Annotated[str, typer.Option("--run", help="Run name: keys gspl/<name>/, runs/<name>/.")]
 MetricsPortOption = Annotated[
     int | None,
     typer.Option("--metrics-port", help="First /metrics port tried (default cluster's)."),
 ]
-RootOption = Annotated[Path, typer.Option("--root", help="Folder of runs.")]
 
 
 def load_run_key(run: str, root: Path) -> RunKey:
