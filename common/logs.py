@@ -17,6 +17,10 @@ LEVELS = ("debug", "info", "warning", "error", "critical")
 """The accepted levels, in any case."""
 FORMAT = "%(asctime)s %(levelname)s {role}: %(message)s"
 DATE_FORMAT = "%Y-%m-%d %H:%M:%S"
+OUR_PACKAGES = ("common", "services")
+"""The loggers the level applies to; the root logger stays at WARNING."""
+_ANNOUNCE = logging.getLogger("gspl.announce")
+_ANNOUNCE.setLevel(logging.INFO)
 
 
 class _StderrHandler(logging.StreamHandler):
@@ -38,9 +42,10 @@ def parse_level(text: str) -> int:
 
 
 def setup_logging(role: str, level: str | None = None) -> None:
-    """Send every logger's records to stderr as ``time LEVEL role: message`` at ``level``,
-    else ``GSPL_LOG_LEVEL``, else INFO. Idempotent: a later call sets the role and level
-    of the same handler. Raises ValueError naming a bad level."""
+    """Send log records to stderr as ``time LEVEL role: message``: gspl's at ``level``,
+    else ``GSPL_LOG_LEVEL``, else INFO; other libraries' at WARNING. Idempotent: a later
+    call sets the role and level of the same handler. Raises ValueError naming a bad
+    level."""
     number = parse_level(level if level is not None else os.environ.get(LEVEL_ENV) or "info")
     root = logging.getLogger()
     handler = next((h for h in root.handlers if isinstance(h, _StderrHandler)), None)
@@ -50,4 +55,12 @@ def setup_logging(role: str, level: str | None = None) -> None:
     handler.setFormatter(
         logging.Formatter(FORMAT.format(role=role.replace("%", "%%")), DATE_FORMAT)
     )
-    root.setLevel(number)
+    root.setLevel(logging.WARNING)  # other libraries' chatter stays out
+    for package in OUR_PACKAGES:
+        logging.getLogger(package).setLevel(number)
+
+
+def announce(message: str, *args: object) -> None:
+    """Log a lifecycle line (ready, finished, stopped) that ``gspl up`` and the tests read:
+    at INFO, shown whatever the level."""
+    _ANNOUNCE.info(message, *args)

@@ -31,6 +31,7 @@ from prometheus_client import CollectorRegistry
 
 from common.bus import Keys, open_session
 from common.config import Config
+from common.logs import announce
 from common.metrics import ActorMetrics, start_metrics_server
 from common.run_secret import RunKey
 from common.wire import (
@@ -110,10 +111,10 @@ class ActorService:
             keys.weights, lambda sample: inbox.offer(sample.payload.to_bytes())
         )
         endpoint = cluster.zenoh_router or cluster.zenoh_listen
-        log.info(
-            f"gspl actor ready: role=actor id={self.actor_id} pid={os.getpid()} "
-            f"metrics={url} zenoh={endpoint}"
-        )
+        announce(
+            "gspl actor ready: role=actor id=%d pid=%d metrics=%s zenoh=%s",
+            self.actor_id, os.getpid(), url, endpoint,
+        )  # fmt: skip
         sender = InsertSender(
             self.outbox, lambda p: self._insert(session, p), lambda r: self._on_insert(loop, r)
         )

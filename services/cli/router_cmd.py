@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 
 from common.config import ClusterConfig
+from common.logs import announce
 from services.cli.config_cmd import RunOption
 from services.cli.signals import stop_on_signals
 
@@ -69,7 +70,7 @@ def router(
         typer.echo(f"error: cannot start the router: {exc}", err=True)
         raise typer.Exit(2) from None
     access = "credentials and access control" if users else "open (no credentials)"
-    log.info("gspl router ready: run=%s listen=%s %s", run, ",".join(settings.listen), access)
+    announce("gspl router ready: run=%s listen=%s %s", run, ",".join(settings.listen), access)
     try:
         stop.wait()
     finally:

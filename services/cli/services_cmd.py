@@ -15,7 +15,6 @@ from typing import Annotated
 
 import typer
 
-from common.logs import setup_logging
 from common.run_secret import RunKey, SecretError
 from services.cli.choices import DEFAULT_PRESET
 from services.cli.config_cmd import (
@@ -61,7 +60,6 @@ def serve_command(
     """Resolve the config and the key, then run ``roles`` until SIGINT/SIGTERM."""
     from common.thread_plan import apply_openmp_defaults
 
-    setup_logging(command)
     apply_openmp_defaults()  # before torch loads: a service shares its cores by design
     cfg = resolve_config(preset, config_file, [f"run.name={run}", *(overrides or [])])
     key = load_run_key(cfg.run.name, root) if "learner" in roles else None
@@ -119,7 +117,6 @@ def serve(
     try:
         names = parse_roles(roles)
     except ValueError as e:
-        setup_logging("serve")
         log.error("%s", e)
         raise typer.Exit(2) from None
     serve_command("serve", names, run, preset, config_file, overrides, metrics_port, root)

@@ -14,6 +14,7 @@ import threading
 from pathlib import Path
 
 from common.config import Config
+from common.logs import announce
 from common.run_secret import RunKey
 
 ROLES = ("replay", "learner", "planner")
@@ -111,14 +112,14 @@ def serve_roles(
     try:
         for service in started:
             service.start(session)
-        log.info(
+        announce(
             "gspl %s ready: role=%s pid=%d metrics=%s zenoh=%s",
             command, ",".join(roles), os.getpid(), url, endpoint,
         )  # fmt: skip
         if warning := network_exposure(cfg.cluster, set(roles)):
             log.warning("gspl %s: %s", command, warning)
         if learner is not None and learner.run(stop):
-            log.info("gspl %s finished: the run's summary is in %s", command, run_dir.finished)
+            announce("gspl %s finished: the run's summary is in %s", command, run_dir.finished)
         elif learner is None:
             while not stop.wait(0.5):
                 pass
@@ -126,4 +127,4 @@ def serve_roles(
         for service in reversed(started):
             service.close()
         session.close()
-    log.info("gspl %s stopped: role=%s pid=%d", command, ",".join(roles), os.getpid())
+    announce("gspl %s stopped: role=%s pid=%d", command, ",".join(roles), os.getpid())
