@@ -364,6 +364,25 @@ def _parse_toml(text: str, source: str) -> dict[str, Any]:
         raise ConfigError(f"{source}: invalid TOML: {e}") from None
 
 
+RETIRED_KEYS: dict[str, float | None] = {
+    "replay.priority_exponent": 0.0,
+    "replay.importance_exponent": None,
+}
+"""Keys of retired features (prioritized replay) that configs saved before still hold:
+dropped when they hold the value that kept the feature off (None: any value), refused
+otherwise."""
+
+
+def _retired(dotted: str, value: Any) -> bool:
+    """True for a retired key holding its off value; ConfigError for any other value."""
+    if dotted not in RETIRED_KEYS:
+        return False
+    off = RETIRED_KEYS[dotted]
+    if off is not None and value != off:
+        raise ConfigError(f"{dotted}: prioritized replay is retired; only {off!r} is read")
+    return True
+
+
 def _apply_layer(values: dict[str, dict[str, Any]], layer: Mapping[str, Any], source: str) -> None:
     """Check `layer` against the schema and write its values into `values`."""
     try:
@@ -380,8 +399,10 @@ def _apply_layer(values: dict[str, dict[str, Any]], layer: Mapping[str, Any], so
                 hint = f" (did you mean {matches[0]!r}?)" if matches else ""
                 raise ConfigError(f"unknown section {section!r}{hint}")
             for key, value in table.items():
-                _check_key(section, key)
                 dotted = f"{section}.{key}"
+                if _retired(dotted, value):
+                    continue
+                _check_key(section, key)
                 values[section][key] = _coerce(value, dotted)
     except ConfigError as e:
         raise ConfigError(f"{source}: {e}") from None

@@ -428,3 +428,21 @@ def test_heightmap_range_is_derived_from_max_height_and_never_too_small() -> Non
         match=r"model.heightmap_max_m: .*0..0.05 m, but goals of height 2 need 0..0.07 m",
     ):
         load_config("smoke", overrides=["run.max_height=2", "model.heightmap_max_m=0.05"])
+
+
+def test_configs_saved_with_prioritized_replay_off_still_load(tmp_path):
+    """Runs and checkpoints saved before prioritized replay was retired hold its keys."""
+    saved = config_to_dict(load_config("smoke"))
+    saved["replay"].update(priority_exponent=0.0, importance_exponent=0.4)
+    assert config_from_dict(saved).replay == load_config("smoke").replay
+    path = tmp_path / "config.toml"
+    text = dump_toml(load_config("smoke")).replace(
+        "[replay]\n", "[replay]\npriority_exponent = 0.0\n"
+    )
+    path.write_text(text)
+    assert load_config(None, path).replay == load_config("smoke").replay
+    saved["replay"]["priority_exponent"] = 0.6
+    with pytest.raises(
+        ConfigError, match=r"replay\.priority_exponent: prioritized replay is retired"
+    ):
+        config_from_dict(saved)

@@ -1,9 +1,10 @@
 """The learner side of one run, built the same way for both runners.
 
 ``build_agent`` makes, in this order: the network after ``torch.manual_seed(run.seed)``,
-the resolved precision (``learner.precision = "auto"`` measured here), the double-DQN
-learner, the heightmap augmenter and the run recorder; then it resumes from the run's
-``latest.pt`` or initialises from ``run.init_from``. ``gspl train`` (``LocalTrainer``)
+the resolved precision (``learner.precision = "auto"`` measured here), the network's
+weights from ``run.init_from`` on a fresh run (before the learner copies it into its
+target), the double-DQN learner, the heightmap augmenter and the run recorder; then it
+resumes from the run's ``latest.pt`` when asked. ``gspl train`` (``LocalTrainer``)
 and the learner service (``LearnerService``) only supply what differs between them: where
 batches come from, where published weights go, and which generators a checkpoint keeps.
 
@@ -17,7 +18,6 @@ from the last version it published and actors, which take only newer versions, a
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -26,6 +26,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from common.atomic_file import atomic_write
 from common.augment import batch_augmenter
 from common.batch import TensorBatch
 from common.config import Config, config_to_dict
@@ -98,7 +99,8 @@ class Agent:
         message = WeightsMessage.from_state_dict(
             self.learner.online.state_dict(), self.version, self.learner.updates
         )
-        _write_atomic(self.run.path / VERSION_FILE, str(self.version))
+        text = str(self.version).encode("ascii")
+        atomic_write(self.run.path / VERSION_FILE, lambda f: f.write(text))
         self.sink(message)
         if self.metrics is not None:
             self.metrics.weights_version.set(self.version)
@@ -115,12 +117,13 @@ class Agent:
         if self.metrics is not None:
             self.metrics.checkpoints.inc()
 
-    def finish(self, status: RunStatus) -> dict[str, Any]:
-        """Publish the final weights, checkpoint, and write the run's summary
-        (``finished.json``, after the final evaluation); returns the summary."""
+    def finish(self, status: Callable[[], RunStatus]) -> dict[str, Any]:
+        """Publish the final weights and checkpoint, then write the run's summary
+        (``finished.json``, after the final evaluation) with the run totals ``status``
+        gives then; returns the summary."""
         self.publish()
         self.checkpoint()
-        return self.recorder.finish(status, self.learner)
+        return self.recorder.finish(status(), self.learner)
 
 
 class CheckpointClock:
@@ -241,10 +244,3 @@ def _last_published(run: RunDir) -> int:
         return int((run.path / VERSION_FILE).read_text(encoding="ascii"))
     except (FileNotFoundError, ValueError):
         return -1
-
-
-def _write_atomic(path: os.PathLike[str], text: str) -> None:
-    tmp = f"{os.fspath(path)}.tmp"
-    with open(tmp, "w", encoding="ascii") as f:
-        f.write(text)
-    os.replace(tmp, path)

@@ -226,9 +226,14 @@ class RunRecorder:
         }
         self.run.log({"event": "finished", **summary})
         self.run.finished.write_text(json.dumps(summary, indent=2) + "\n")
+        self.close()
+        return summary
+
+    def close(self) -> None:
+        """Close the TensorBoard event file, if one is open (also after an interrupt)."""
         if self.scalars is not None:
             self.scalars.close()
-        return summary
+            self.scalars = None
 
     def _stop_record(self, target_reached: int | None) -> dict[str, Any]:
         if target_reached is None:

@@ -305,12 +305,16 @@ class LearnerService:
                 self.checkpoint()
         if finished:
             # at a target, replay's latest status (actors go on until gspl up stops them)
-            status = self._final_status() if self.recorder.target_reached is None else self.status
-            assert status is not None  # the target is checked only once a status has come
-            self.agent.finish(status)
+            at_target = self.recorder.target_reached is not None
+            self.agent.finish(self._latest_status if at_target else self._final_status)
         else:
             self.checkpoint()
         return finished
+
+    def _latest_status(self) -> RunStatus:
+        """The poller's latest status (a target is checked only once one has come)."""
+        assert self.status is not None
+        return self.status
 
     def _final_status(self) -> RunStatus:
         """A status read after the run finished (the poller's figures may lag by a period)."""
@@ -327,6 +331,7 @@ class LearnerService:
     def close(self) -> None:
         """Stop the fetchers and undeclare everything (the caller closes the session)."""
         self._stop.set()
+        self.recorder.close()
         for entity in reversed(self._declared):
             entity.undeclare()
         self._declared.clear()

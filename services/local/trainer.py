@@ -20,6 +20,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Callable
+from contextlib import ExitStack
 from typing import Any
 
 import numpy as np
@@ -54,26 +55,31 @@ class LocalTrainer:
         self.cfg, self.run = cfg, run
         self.device = torch_device(cfg.run.device)
         self.graph: GoalGraph = run_graph(cfg)
-        self.replay = ReplayCore(cfg, self.graph, run.replay)
-        self.actor = ActorLoop(cfg, 0, self.graph)
-        self.evaluator = RunEvaluator(cfg, self.graph, run, self.device)
-        self.agent = build_agent(
-            cfg,
-            run,
-            self.graph,
-            self.device,
-            self.actor.load,
-            threads=self.threads,
-            evaluate=self.evaluator,
-            resume=resume,
-            background=False,
-            generators={
-                "goals": self.actor.goal_rng,
-                "policy": self.actor.policy_rng,
-                "replay": self.replay.store.rng,
-            },
-            goal_sampler=self.actor.goals,
-        )
+        with ExitStack() as undo:  # a refused config or checkpoint leaves nothing open
+            self.replay = ReplayCore(cfg, self.graph, run.replay)
+            undo.callback(self.replay.close)
+            self.actor = ActorLoop(cfg, 0, self.graph)
+            undo.callback(self.actor.close)
+            self.evaluator = RunEvaluator(cfg, self.graph, run, self.device)
+            undo.callback(self.evaluator.close)
+            self.agent = build_agent(
+                cfg,
+                run,
+                self.graph,
+                self.device,
+                self.actor.load,
+                threads=self.threads,
+                evaluate=self.evaluator,
+                resume=resume,
+                background=False,
+                generators={
+                    "goals": self.actor.goal_rng,
+                    "policy": self.actor.policy_rng,
+                    "replay": self.replay.store.rng,
+                },
+                goal_sampler=self.actor.goals,
+            )
+            undo.pop_all()
         self.learner, self.recorder = self.agent.learner, self.agent.recorder
         self._pending: deque[EpisodeMessage] = deque()
         if resume:
@@ -138,7 +144,7 @@ class LocalTrainer:
             if clock.due():
                 self.checkpoint()
         self.replay.sync()
-        summary = self.agent.finish(self.status())
+        summary = self.agent.finish(self.status)
         if on_log is not None:
             on_log({**summary, "final": True})
         return summary
@@ -163,6 +169,7 @@ class LocalTrainer:
         try:
             self.checkpoint()
         finally:
+            self.recorder.close()
             self.replay.close()
             self.actor.close()
             self.evaluator.close()
