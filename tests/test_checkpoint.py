@@ -13,7 +13,7 @@ from common.batch import batch_to_tensors
 from common.config import LearnerConfig
 from common.goal_graph import default_graph
 from common.model import QNetwork
-from services.learner.checkpoint import load_checkpoint, save_checkpoint
+from services.learner.checkpoint import read_checkpoint, restore_checkpoint, save_checkpoint
 from services.learner.ddqn import DDQNLearner
 from services.replay.store import ReplayStore
 from services.replay.synthetic import synthetic_episode
@@ -53,7 +53,7 @@ def test_resume_gives_a_bit_identical_next_update(tmp_path: Path) -> None:
     targets = [p.detach().clone() for p in learner.target.parameters()]
 
     resumed, resumed_store = learner_of(99), store_of(42)
-    extra = load_checkpoint(path, resumed, {"replay": resumed_store.rng})
+    extra = restore_checkpoint(path, read_checkpoint(path), resumed, {"replay": resumed_store.rng})
     assert extra == {"env_steps": 1234, "run": "t"}
     assert (resumed.updates, resumed.target_syncs) == (3, 1)
     assert random.random() == draws[0]
@@ -85,10 +85,18 @@ def test_bad_extra_and_bad_files_are_named(tmp_path: Path) -> None:
     with pytest.raises(TypeError, match=r"generators\.mt\.state\.key"):
         save_checkpoint(tmp_path / "x.pt", learner, generators={"mt": mt})
     assert not list(tmp_path.iterdir())
-    path = tmp_path / "c.pt"
-    save_checkpoint(path, learner)
-    with pytest.raises(ValueError, match="'replay'"):
-        load_checkpoint(path, learner, {"replay": np.random.default_rng(0)})
     torch.save({"format": 99}, tmp_path / "old.pt")
     with pytest.raises(ValueError, match="not a gspl checkpoint of format 1 .99."):
-        load_checkpoint(tmp_path / "old.pt", learner)
+        read_checkpoint(tmp_path / "old.pt")
+
+
+def test_a_generator_the_checkpoint_lacks_keeps_its_state(tmp_path: Path) -> None:
+    """The other runner's checkpoint: what it holds is restored, the rest starts afresh."""
+    learner, path = learner_of(0), tmp_path / "c.pt"
+    save_checkpoint(path, learner, generators={"replay": np.random.default_rng(5)})
+    replay, goals = np.random.default_rng(0), np.random.default_rng(7)
+    restore_checkpoint(
+        path, read_checkpoint(path), learner_of(1), {"replay": replay, "goals": goals}
+    )
+    assert replay.random() == np.random.default_rng(5).random()
+    assert goals.random() == np.random.default_rng(7).random()

@@ -121,20 +121,6 @@ def check_same_model(
             )
 
 
-def load_checkpoint(
-    path: str | Path,
-    learner: DDQNLearner,
-    generators: Mapping[str, np.random.Generator] | None = None,
-) -> dict[str, Any]:
-    """Restore a checkpoint into ``learner``, the global RNGs and ``generators`` (in place);
-    returns ``extra``. Raises ValueError naming a wrong format or a missing generator."""
-    payload = read_checkpoint(path)
-    for name in generators or {}:
-        if name not in payload["generators"]:
-            raise ValueError(f"{path}: checkpoint holds no state for generator {name!r}")
-    return restore_checkpoint(path, payload, learner, generators)
-
-
 def restore_checkpoint(
     path: str | Path,
     payload: Mapping[str, Any],
