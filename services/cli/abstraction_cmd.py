@@ -11,8 +11,9 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
+from common.config import EVAL_POLICIES
 from services.blocks.heightmap import SIDE_SUPERSAMPLE, SIDE_SUPERSAMPLE_MAX
-from services.cli.graph import OBJECTS_HELP
+from services.cli.choices import GOAL_SET_HELP, OBJECTS_HELP, one_of
 
 abstraction_app = typer.Typer(
     help="The learned abstraction: a side-view classifier of the abstract state.",
@@ -49,20 +50,20 @@ YawNoise = Annotated[float, _opt("--yaw-noise", "Max yaw of spawned blocks, rad.
 # help texts too long to stand in their option's line
 TALL_SHARE = (
     "Share of tall scenes: a goal taller than --tall-from-height, built up to there without"
-    " wrong places and recorded from there [default: 0]."
+    " wrong places and recorded from there (default: 0)."
 )
 CROSS_VIEW = (
     "Also record the side view turned a right angle (from the platform's near end), which"
     " sees across what the side view sees as depth."
 )
-WRONG = "Share of a scripted build's places misplaced [default: 0.2]."
-TALL_FROM = "Height from which a tall scene is recorded [default: 3]."
+WRONG = "Share of a scripted build's places misplaced (default: 0.2)."
+TALL_FROM = "Height from which a tall scene is recorded (default: 3)."
 AGENT = "Collect a trained checkpoint's own episodes (the paper's way; its graph)."
-POLICY = "greedy | final (training's end noise) [default: final]."
-ENVS = "Simulators the agent acts in (1..64) [default: 4]."
+POLICY = f"The agent's policy: {one_of(EVAL_POLICIES)} (final: training's end noise; the default)."
+ENVS = "Simulators the agent acts in (1..64) (default: 4)."
 FUSION = (
     "Cross-view data: each view through the convolutions alone, joined at the hidden layer"
-    " (early: input channels of the first conv).  [default: late for cross-view data]"
+    " (early: input channels of the first conv) (default: late for cross-view data)."
 )
 EVAL_DATA = (
     "Data folder: the held-out scenes if trained on, the scenes beyond the training data's"
@@ -209,7 +210,7 @@ def act(
     max_height: Annotated[
         int | None, _opt("--max-height", "End goals of Λ_h.", min=1, max=5)
     ] = None,
-    goals: Annotated[str | None, _opt("--goals", "all | h<N> | end<N> | names split by ;")] = None,
+    goals: Annotated[str | None, _opt("--goals", GOAL_SET_HELP)] = None,
     trials: Annotated[int, _opt("--trials", "Episodes per goal.", min=1)] = 5,
     seed: Annotated[int, _opt("--seed", "Simulator seed.")] = 1234,
     place_jitter_px: Annotated[
@@ -229,8 +230,8 @@ def act(
     from services.abstraction.acting_commands import act as run_act
     from services.abstraction.acting_comparison import comparison_markdown
 
-    noise = (place_jitter_px, yaw_noise, out, device, threads, as_json)
-    doc = _run(run_act, ckpt, max_height, goals, trials, seed, *noise)
+    rest = (place_jitter_px, yaw_noise, out, device, threads, as_json)
+    doc = _run(run_act, ckpt, max_height, goals, trials, seed, *rest)
     typer.echo(json.dumps(doc) if as_json else comparison_markdown(doc))
     if out is not None and not as_json:
         typer.echo(f"wrote {out}")
