@@ -135,6 +135,10 @@ def test_snapshot_makes_the_folder_of_its_out_file(tmp_path):
         ["eval", "--checkpoint", "{file}", "--max-height", "1", "--out", "{file}/eval"],
         ["report", "{tmp}", "--out", "{file}/report"],
         ["experiment", "{tmp}/grid.toml", "--dry-run", "--save-rates", "{file}/rates.json"],
+        ["abstraction", "train", "--data", "{tmp}/none", "--out", "{file}/c.pt"],
+        ["abstraction", "eval", "--data", "{tmp}/none", "--ckpt", "{file}", "--out", "{file}/r"],
+        ["abstraction", "pose-noise", "--pairs", "5", "--out", "{file}/p.json"],
+        ["abstraction", "act", "--ckpt", "{file}", "--max-height", "1", "--out", "{file}/a.json"],
     ],
 )
 def test_an_out_path_that_cannot_be_made_is_one_line_before_any_work(tmp_path, args):

@@ -14,6 +14,7 @@ import typer
 from common.config import EVAL_POLICIES
 from services.blocks.heightmap import SIDE_SUPERSAMPLE, SIDE_SUPERSAMPLE_MAX
 from services.cli.choices import GOAL_SET_HELP, OBJECTS_HELP, one_of
+from services.cli.out_paths import out_file
 
 abstraction_app = typer.Typer(
     help="The learned abstraction: a side-view classifier of the abstract state.",
@@ -32,6 +33,11 @@ def _run(command: Callable[..., T], *args: Any, **kwargs: Any) -> T:
     except CommandError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+
+
+def _out(path: Path | None) -> Path | None:
+    """An ``--out`` file made ready before any work (``out_paths.out_file``)."""
+    return None if path is None else out_file(path)
 
 
 def _opt(name: str, help: str | None = None, **limits: Any) -> Any:
@@ -141,7 +147,9 @@ def train(
     settings = {"epochs": epochs, "batch_size": batch_size, "lr": lr, "augment": augment}
     settings.update(augment_prob=augment_prob, held_out=held_out, seed=seed, width=width)
     settings.update(lr_schedule=lr_schedule, train_fraction=train_fraction, precision=precision)
-    typer.echo(json.dumps(_run(run_train, data, out, late_fusion, device, threads, **settings)))
+    typer.echo(
+        json.dumps(_run(run_train, data, _out(out), late_fusion, device, threads, **settings))
+    )
 
 
 @abstraction_app.command("compare")
@@ -160,7 +168,7 @@ def compare(
     first pair by pair."""
     from services.abstraction.classifier_commands import compare as run_compare
 
-    report, lines = _run(run_compare, data, ckpts, out, device, threads)
+    report, lines = _run(run_compare, data, ckpts, _out(out), device, threads)
     typer.echo(json.dumps(report) if as_json else "\n".join(lines))
 
 
@@ -179,7 +187,7 @@ def evaluate(
     writes STEM.json and STEM.png."""
     from services.abstraction.classifier_commands import evaluate as run_eval
 
-    report, lines = _run(run_eval, data, ckpt, noise, out, seed, device, threads)
+    report, lines = _run(run_eval, data, ckpt, noise, _out(out), seed, device, threads)
     typer.echo(json.dumps(report) if as_json else "\n".join(lines))
 
 
@@ -200,7 +208,7 @@ def pose_noise(
     summary."""
     from services.abstraction.data_commands import read_perturbed
 
-    args = (pairs, sigma_mm, yaw_sigma, max_height, seed, noise_seed, objects, out)
+    args = (pairs, sigma_mm, yaw_sigma, max_height, seed, noise_seed, objects, _out(out))
     typer.echo(json.dumps(_run(read_perturbed, *args)))
 
 
@@ -230,7 +238,7 @@ def act(
     from services.abstraction.acting_commands import act as run_act
     from services.abstraction.acting_comparison import comparison_markdown
 
-    rest = (place_jitter_px, yaw_noise, out, device, threads, as_json)
+    rest = (place_jitter_px, yaw_noise, _out(out), device, threads, as_json)
     doc = _run(run_act, ckpt, max_height, goals, trials, seed, *rest)
     typer.echo(json.dumps(doc) if as_json else comparison_markdown(doc))
     if out is not None and not as_json:
