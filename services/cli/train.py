@@ -15,6 +15,7 @@ from services.cli.config_cmd import (
     ConfigFileOption,
     OverridesOption,
     PresetOption,
+    RootOption,
     check_tensorboard_installed,
     resolve_config,
 )
@@ -46,7 +47,7 @@ def train(
     tensorboard: Annotated[
         bool, typer.Option("--tensorboard", help="Also write TensorBoard events (run.tensorboard).")
     ] = False,
-    root: Annotated[Path, typer.Option("--root", help="Folder of runs.")] = Path("runs"),
+    root: RootOption = Path("runs"),
 ) -> None:
     """Train in one process: the cluster's actor 0, replay core and learner in turn."""
     from common.run_dir import RunDir
@@ -137,7 +138,7 @@ def evaluate(
     The checkpoint is --checkpoint's, or the latest of run --run."""
     if (max_height is None) == (goals is None):
         raise _fail("give exactly one of --max-height H or --goals SET")
-    checkpoint = _checkpoint(checkpoint, run_name, root)
+    checkpoint = _checkpoint_to_evaluate(checkpoint, run_name, root)
     if out is not None:
         out_folder(out)
     from services.abstraction.acting_commands import learned_evaluation
@@ -166,7 +167,7 @@ def evaluate(
     typer.echo(json.dumps(doc) if as_json else md)
 
 
-def _checkpoint(checkpoint: Path | None, run_name: str | None, root: Path) -> Path:
+def _checkpoint_to_evaluate(checkpoint: Path | None, run_name: str | None, root: Path) -> Path:
     """The checkpoint `gspl eval` reads: ``--checkpoint``, or the latest of run ``--run``."""
     from common.run_dir import RunDir
 
