@@ -92,5 +92,5 @@ def test_the_command_prints_one_summary_per_error_and_writes_the_reports(tmp_pat
     for sigmas in ("-1", "inf", "nan"):
         bad = CliRunner().invoke(app, [*args, "--sigma-mm", sigmas])
         assert bad.exit_code == 2 and "finite and >= 0" in bad.output, sigmas
-    lost = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "no" / "r")])
-    assert lost.exit_code == 2 and "no folder" in lost.output
+    made = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "new" / "r")])
+    assert made.exit_code == 0 and (tmp_path / "new" / "r").exists()  # --out makes its folder

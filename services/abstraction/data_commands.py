@@ -199,8 +199,6 @@ def read_perturbed(
         errors = [PoseError(s / 1000.0, yaw_sigma) for s in sigmas]
     except ValueError as exc:
         raise CommandError(f"--sigma-mm / --yaw-sigma: {exc}") from None
-    if out is not None and not out.parent.is_dir():
-        raise CommandError(f"--out {out}: no folder {out.parent}")
     options = CollectOptions(max_height, seed)
     graph = graph_of(objects)
     start = time.perf_counter()
