@@ -188,7 +188,7 @@ def read_perturbed(
 ) -> dict[str, Any]:
     """`pose-noise`: the rules read on the scripted states with each comma-separated
     ``sigma_mm`` of position error, under a progress bar; writes the full reports to
-    ``out`` and returns the summary. CommandError for bad sigmas or no folder for ``out``."""
+    ``out`` and returns the summary. CommandError for bad sigmas."""
     try:
         sigmas = [float(v) for v in sigma_mm.split(",")]
     except ValueError:
