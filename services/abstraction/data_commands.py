@@ -20,6 +20,18 @@ from services.abstraction.torch_setup import command_device
 
 
 @dataclass(frozen=True)
+class Collection:
+    """What to collect and where: pairs over the goals of Λ_max_height, seeded, into a new
+    data folder in chunk files of ``chunk`` pairs."""
+
+    out: Path
+    pairs: int
+    max_height: int
+    seed: int
+    chunk: int
+
+
+@dataclass(frozen=True)
 class Recording:
     """How every frame is recorded, from scripted builds or an agent's episodes."""
 
@@ -55,27 +67,17 @@ class AgentSource:
 
 
 def collect(
-    out: Path,
-    pairs: int,
-    max_height: int,
-    seed: int,
-    chunk: int,
-    recording: Recording,
-    scripted: ScriptedSource,
-    agent: AgentSource,
+    c: Collection, recording: Recording, scripted: ScriptedSource, agent: AgentSource
 ) -> dict[str, Any]:
     """Collect from scripted builds, or from the agent when it has a checkpoint, under a
     progress bar; the manifest's summary with the wall time. CommandError for options of
     the other source, bad settings or an existing data folder."""
-    run = (
-        _scripted(out, pairs, max_height, seed, chunk, recording, scripted, agent)
-        if agent.checkpoint is None
-        else _from_agent(out, pairs, max_height, seed, chunk, recording, scripted, agent)
-    )
+    source = _scripted if agent.checkpoint is None else _from_agent
+    run = source(c, recording, scripted, agent)
     counts, scenes = {"flagged": 0}, set[int]()
     start = time.perf_counter()
     with bar("collect") as progress:
-        task = progress.add_task("collect", total=pairs, info="")
+        task = progress.add_task("collect", total=c.pairs, info="")
 
         def on_pair(frame: Frame, scene: int) -> None:
             scenes.add(scene)  # ids skip the tall scenes that recorded nothing
@@ -100,14 +102,7 @@ Run = Callable[[Callable[[Frame, int], None]], dict]
 
 
 def _scripted(
-    out: Path,
-    pairs: int,
-    max_height: int,
-    seed: int,
-    chunk: int,
-    recording: Recording,
-    scripted: ScriptedSource,
-    agent: AgentSource,
+    c: Collection, recording: Recording, scripted: ScriptedSource, agent: AgentSource
 ) -> Run:
     if agent.policy is not None or agent.envs is not None:
         raise CommandError("--agent-policy and --envs are for collecting from an --agent")
@@ -116,8 +111,8 @@ def _scripted(
     graph = graph_of(scripted.objects)
     try:
         options = CollectOptions(
-            max_height,
-            seed,
+            c.max_height,
+            c.seed,
             CollectOptions.wrong_place_prob
             if scripted.wrong_place_prob is None
             else scripted.wrong_place_prob,
@@ -129,18 +124,11 @@ def _scripted(
         )
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    return lambda on_pair: collect_scripted(out, graph, pairs, options, chunk, on_pair)
+    return lambda on_pair: collect_scripted(c.out, graph, c.pairs, options, c.chunk, on_pair)
 
 
 def _from_agent(
-    out: Path,
-    pairs: int,
-    max_height: int,
-    seed: int,
-    chunk: int,
-    recording: Recording,
-    scripted: ScriptedSource,
-    agent: AgentSource,
+    c: Collection, recording: Recording, scripted: ScriptedSource, agent: AgentSource
 ) -> Run:
     if scripted.given():
         raise CommandError(
@@ -150,8 +138,8 @@ def _from_agent(
     try:
         options = AgentCollectOptions(
             str(agent.checkpoint),
-            max_height,
-            seed,
+            c.max_height,
+            c.seed,
             agent.policy or AgentCollectOptions.policy,
             yaw_noise_rad=recording.yaw_noise_rad,
             num_envs=agent.envs or AgentCollectOptions.num_envs,
@@ -162,7 +150,7 @@ def _from_agent(
         raise CommandError(str(exc)) from None
     device = command_device(agent.device, agent.threads)
     try:
-        return collect_from_checkpoint(out, pairs, chunk, options, device)
+        return collect_from_checkpoint(c.out, c.pairs, c.chunk, options, device)
     except (ValueError, FileNotFoundError) as exc:
         raise CommandError(str(exc)) from None
 

@@ -109,7 +109,8 @@ def collect(
     recording = d.Recording(yaw_noise, side_supersample, cross_view)
     scripted = d.ScriptedSource(wrong_place_prob, tall_share, tall_from_height, objects)
     source = d.AgentSource(agent, agent_policy, envs, device, threads)
-    summary = _run(d.collect, out, pairs, max_height, seed, chunk, recording, scripted, source)
+    collection = d.Collection(out, pairs, max_height, seed, chunk)
+    summary = _run(d.collect, collection, recording, scripted, source)
     typer.echo(json.dumps(summary))
 
 
