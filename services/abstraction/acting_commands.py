@@ -12,6 +12,7 @@ from typing import Any
 
 from common.episode import reference_heightmap_max_m
 from common.goal_sets import parse_goal_set
+from common.progress_bar import progress_bar
 from services.abstraction.acting_comparison import (
     AbstractionComparison,
     compare_abstractions,
@@ -19,7 +20,7 @@ from services.abstraction.acting_comparison import (
     comparison_markdown,
 )
 from services.abstraction.classifier import LearnedAbstraction, open_learned_abstraction
-from services.abstraction.console import CommandError, bar
+from services.abstraction.command_error import CommandError
 from services.abstraction.torch_setup import command_device
 from services.actor.episode_loop import Env
 from services.actor.evaluate import GoalResult, Score, markdown_table, write_report
@@ -48,7 +49,7 @@ def compare_with_bar(
 ) -> AbstractionComparison:
     """``compare_abstractions`` of ``run_episodes``, ``episodes`` a run, under one progress
     bar over both runs."""
-    with bar(name, quiet) as progress:
+    with progress_bar(name, quiet) as progress:
         task = progress.add_task(name, total=2 * episodes, info="privileged")
 
         def run(

@@ -10,9 +10,10 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
+from common.progress_bar import STDERR, progress_bar
 from services.abstraction.classifier import load_classifier, save_classifier
+from services.abstraction.command_error import CommandError
 from services.abstraction.compare import Entrant, compare_classifiers
-from services.abstraction.console import STDERR, CommandError, bar
 from services.abstraction.dataset import DataError, load_pairs
 from services.abstraction.evaluate import NEAR_MM, evaluate_classifier, write_report
 from services.abstraction.torch_setup import command_device
@@ -51,7 +52,7 @@ def train(
         raise CommandError(f"{data}: {exc}") from None
     epochs, batches = options.epochs, -(-train_pairs // options.batch_size)
     start = time.perf_counter()
-    with bar("train") as progress:
+    with progress_bar("train") as progress:
         task = progress.add_task("train", total=epochs * batches, info="")
         last: dict[str, str] = {"epoch": ""}
 

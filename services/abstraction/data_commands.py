@@ -11,10 +11,11 @@ from pathlib import Path
 from typing import Any
 
 from common.goal_graph import GoalGraph, novel_graph
+from common.progress_bar import progress_bar
 from services.abstraction.agent_collect import AgentCollectOptions, collect_from_checkpoint
 from services.abstraction.collect import CollectOptions, Frame
 from services.abstraction.collect import collect as collect_scripted
-from services.abstraction.console import CommandError, bar
+from services.abstraction.command_error import CommandError
 from services.abstraction.pose_noise import PoseError, pose_noise
 from services.abstraction.torch_setup import command_device
 
@@ -76,7 +77,7 @@ def collect(
     run = source(c, recording, scripted, agent)
     counts, scenes = {"flagged": 0}, set[int]()
     start = time.perf_counter()
-    with bar("collect") as progress:
+    with progress_bar("collect") as progress:
         task = progress.add_task("collect", total=c.pairs, info="")
 
         def on_pair(frame: Frame, scene: int) -> None:
@@ -190,7 +191,7 @@ def read_perturbed(
     options = CollectOptions(max_height, seed)
     graph = graph_of(objects)
     start = time.perf_counter()
-    with bar("read") as progress:
+    with progress_bar("read") as progress:
         task = progress.add_task("read", total=pairs, info="")
         reports = pose_noise(
             graph, pairs, options, errors, noise_seed, lambda n: progress.update(task, completed=n)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from common.model import torch_device
-from services.abstraction.console import CommandError
+from services.abstraction.command_error import CommandError
 
 
 def command_device(name: str, threads: int) -> torch.device:

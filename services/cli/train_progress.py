@@ -5,29 +5,13 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
+from common.progress_bar import STDERR, progress_bar
 from common.wire import RunStatus
 from services.actor.evaluate import markdown_table, results_json, write_report
 from services.blocks.env import BlockEnv
 from services.evaluation.greedy import greedy_evaluation
 from services.evaluation.request import EvalRequest, evaluation_setup
 from services.local.trainer import LocalTrainer
-
-STDERR = Console(stderr=True)
-
-
-def _bar(description: str, quiet: bool = False) -> Progress:
-    return Progress(
-        TextColumn(f"[bold]{description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("{task.fields[info]}"),
-        console=STDERR,
-        disable=quiet,
-    )
 
 
 def _fmt(value: Any, pattern: str) -> str:
@@ -48,7 +32,7 @@ def run_training(trainer: LocalTrainer) -> dict:
         highlight=False,
     )
     try:
-        summary = _train_with_bar(trainer) if STDERR.is_terminal else _train_plain(trainer)
+        summary = _train_withprogress_bar(trainer) if STDERR.is_terminal else _train_plain(trainer)
         report = trainer.run.path / "eval" / "eval.md"
         if report.exists():
             print(report.read_text())
@@ -57,9 +41,9 @@ def run_training(trainer: LocalTrainer) -> dict:
         trainer.close()
 
 
-def _train_with_bar(trainer: LocalTrainer) -> dict:
+def _train_withprogress_bar(trainer: LocalTrainer) -> dict:
     cfg = trainer.cfg
-    with _bar(f"train {cfg.run.name}") as bar:
+    with progress_bar(f"train {cfg.run.name}") as bar:
         task = bar.add_task(
             "train", total=cfg.run.env_steps, completed=trainer.status().env_steps, info=""
         )
@@ -105,7 +89,7 @@ def run_evaluation(request: EvalRequest) -> tuple[dict[str, Any], str]:
     seed, trials = request.seed, request.trials
     envs = [BlockEnv(graph, seed=seed + i, config=cfg.env) for i in range(request.num_envs)]
     try:
-        with _bar("eval", request.quiet) as bar:
+        with progress_bar("eval", request.quiet) as bar:
             task = bar.add_task("eval", total=len(goals) * trials, info="")
             results = greedy_evaluation(
                 model, graph, cfg, goals, trials, envs, device, lambda _: bar.advance(task)

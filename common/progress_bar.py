@@ -1,5 +1,5 @@
-"""What the `gspl abstraction` commands show: progress bars on stderr, and the error a
-command refuses its options or inputs with."""
+"""The progress bar every long gspl command shows on stderr (rich), with a free-text
+``info`` field for the figures of the moment."""
 
 from __future__ import annotations
 
@@ -17,12 +17,9 @@ from rich.progress import (
 STDERR = Console(stderr=True)
 
 
-class CommandError(Exception):
-    """A command's options or inputs refused, with the message to show."""
-
-
-def bar(description: str, quiet: bool = False) -> Progress:
-    """A progress bar on stderr with a free-text ``info`` field (hidden when ``quiet``)."""
+def progress_bar(description: str, quiet: bool = False) -> Progress:
+    """A bar named ``description``: done of total, percent, elapsed, eta and ``info``
+    (hidden when ``quiet``)."""
     return Progress(
         TextColumn(f"[bold]{description}"),
         BarColumn(),
