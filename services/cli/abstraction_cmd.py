@@ -26,7 +26,7 @@ SHARE = {"min": 0.0, "max": 1.0}  # the limits of an option that is a share
 
 def _run(command: Callable[..., T], *args: Any, **kwargs: Any) -> T:
     """``command(*args, **kwargs)``, its refusal printed as an error with exit status 2."""
-    from services.abstraction.console import CommandError
+    from services.abstraction.command_error import CommandError
 
     try:
         return command(*args, **kwargs)
