@@ -60,6 +60,7 @@ class RunConfig:
     init_from: str = ""  # a checkpoint whose online weights a fresh run starts from
     stop_at_success: float = 0.0  # end at the first greedy evaluation at or above it; 0 = off
     tensorboard: bool = False  # also write TensorBoard event files beside metrics.jsonl
+    keep_checkpoints: int = 3  # checkpoints/ckpt-<updates>.pt kept, newest first (>= 1)
 
 
 @dataclass
@@ -143,6 +144,8 @@ class ClusterConfig:
     zenoh_tls_ca: str = ""  # CA certificate (PEM) a tls/ router endpoint is checked against
     metrics_port: int = 9100  # first port; each process takes the next free one
     max_message_bytes: int = 64 * 1024 * 1024
+    max_restarts: int = 5  # `gspl up` restarts a process at most this often per window...
+    restart_window_s: float = 60.0  # ...of this many seconds; the next exit stops the run
 
 
 @dataclass
@@ -585,6 +588,7 @@ _RULES: dict[str, Rule] = {
     "run.init_from": lambda v: None,  # read when a fresh run starts
     "run.stop_at_success": _PROBABILITY,
     "run.tensorboard": lambda v: None,  # a bool, checked by its type
+    "run.keep_checkpoints": _positive,
     "env.sim_hz": _positive,
     "env.settle_steps": _positive,
     "env.max_settle_steps": _positive,
@@ -626,4 +630,6 @@ _RULES: dict[str, Rule] = {
     "cluster.zenoh_tls_ca": lambda v: None,
     "cluster.metrics_port": _between(1, 65535),
     "cluster.max_message_bytes": _positive,
+    "cluster.max_restarts": _at_least(0),
+    "cluster.restart_window_s": _positive,
 }

@@ -20,8 +20,11 @@ from services.cli.config_cmd import (
     resolve_config,
 )
 from services.cli.out_paths import out_folder
+from services.cli.run_claim import OVERWRITE_HELP, RESUME_HELP
 
 log = logging.getLogger(__name__)
+WHICH = ("latest", "best")
+"""The checkpoints of a run `gspl eval --run` reads."""
 
 
 def _fail(message: str) -> typer.Exit:
@@ -39,7 +42,8 @@ def train(
     method: Annotated[str | None, typer.Option("--method", help=METHOD_HELP)] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Run seed.")] = None,
     device: Annotated[str | None, typer.Option("--device", help="auto | cpu | cuda.")] = None,
-    resume: Annotated[bool, typer.Option("--resume", help="Continue runs/<name>/.")] = False,
+    resume: Annotated[bool, typer.Option("--resume", help=RESUME_HELP)] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help=OVERWRITE_HELP)] = False,
     init_from: Annotated[
         Path | None,
         typer.Option("--init-from", help="Start from this checkpoint's network (run.init_from)."),
@@ -49,11 +53,22 @@ def train(
     ] = False,
     root: RootOption = Path("runs"),
 ) -> None:
-    """Train in one process: the cluster's actor 0, replay core and learner in turn."""
+    """Train in one process: the cluster's actor 0, replay core and learner in turn.
+
+    A run folder that holds a run is refused unless --resume or --overwrite is given."""
     from common.run_dir import RunDir
+    from services.cli.run_claim import clear, finished, resumes
 
     if resume and init_from is not None:
         raise _fail("--init-from starts a fresh run; a resumed run goes on from its own checkpoint")
+    try:
+        run_dir = RunDir(run, root, create=False)
+        resumed = resumes(run_dir, resume, overwrite)
+    except ValueError as exc:  # a bad run name, or a run folder it may not use
+        raise _fail(str(exc)) from None
+    if resume and not resumed:
+        log.info("%s holds no run to resume: starting it", run_dir.path)
+    resume = resumed
     flags = {
         "run.name": run,
         "run.max_height": max_height,
@@ -73,6 +88,11 @@ def train(
     else:
         cfg = resolve_config(preset, config_file, sets)
     check_tensorboard_installed(cfg)
+    if resume and (line := finished(run_dir, cfg)):
+        typer.echo(line, err=True)
+        return
+    if aside := clear(run_dir, overwrite):
+        log.info("moved the old run folder aside to %s", aside)
     run_dir = RunDir(run, root)  # only once the config is known to be good
     from common.hardware import competing_load, other_work, usable_cores
     from common.thread_plan import apply_openmp_defaults, single_process_threads
@@ -103,8 +123,15 @@ def evaluate(
     ] = None,
     run_name: Annotated[
         str | None,
-        typer.Option("--run", help="A run's latest checkpoint: runs/<name>/checkpoints/latest.pt."),
+        typer.Option("--run", help="A run's checkpoint: runs/<name>/checkpoints/<which>.pt."),
     ] = None,
+    which: Annotated[
+        str,
+        typer.Option(
+            "--which",
+            help="With --run: latest (the newest checkpoint) | best (the best evaluation's).",
+        ),
+    ] = "latest",
     root: Annotated[Path, typer.Option("--root", help="Folder of runs (with --run).")] = Path(
         "runs"
     ),
@@ -135,10 +162,10 @@ def evaluate(
 ) -> None:
     """Evaluate a checkpoint over a goal set: per-goal success and progress.
 
-    The checkpoint is --checkpoint's, or the latest of run --run."""
+    The checkpoint is --checkpoint's, or run --run's latest.pt or best.pt (--which)."""
     if (max_height is None) == (goals is None):
         raise _fail("give exactly one of --max-height H or --goals SET")
-    checkpoint = _checkpoint_to_evaluate(checkpoint, run_name, root)
+    checkpoint = _checkpoint_to_evaluate(checkpoint, run_name, root, which)
     if out is not None:
         out_folder(out)
     from services.abstraction.acting_commands import learned_evaluation
@@ -167,18 +194,30 @@ def evaluate(
     typer.echo(json.dumps(doc) if as_json else md)
 
 
-def _checkpoint_to_evaluate(checkpoint: Path | None, run_name: str | None, root: Path) -> Path:
-    """The checkpoint `gspl eval` reads: ``--checkpoint``, or the latest of run ``--run``."""
+def _checkpoint_to_evaluate(
+    checkpoint: Path | None, run_name: str | None, root: Path, which: str
+) -> Path:
+    """The checkpoint `gspl eval` reads: ``--checkpoint``, or ``which`` of run ``--run``."""
     from common.run_dir import RunDir
 
+    if which not in WHICH:
+        raise _fail(f"--which must be one of {', '.join(WHICH)}, got {which!r}")
     if (checkpoint is None) == (run_name is None):
         raise _fail("give exactly one of --checkpoint CKPT or --run NAME")
     if checkpoint is not None:
+        if which != "latest":
+            raise _fail("--which picks a checkpoint of --run NAME, not of --checkpoint")
         return checkpoint
     try:
-        latest = RunDir(run_name, root, create=False).latest_checkpoint
+        run_dir = RunDir(run_name, root, create=False)
     except ValueError as exc:
         raise _fail(str(exc)) from None
+    if which == "best":
+        best = run_dir.best_checkpoint
+        if not best.exists():
+            raise _fail(f"run {run_name!r} has no best checkpoint yet: {best} does not exist")
+        return best
+    latest = run_dir.latest_checkpoint
     if not latest.exists():
         raise _fail(f"run {run_name!r} has no checkpoint: {latest} does not exist")
     return latest

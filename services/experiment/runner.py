@@ -1,14 +1,17 @@
 """Running a grid cell by cell, each cell the run of its name under ``<root>/<experiment>/``.
 
 A cell is done when its run folder holds ``finished.json`` for at least its budget, or one
-that stopped at its ``run.stop_at_success``; it is then skipped. Any other cell is started
-as its runner starts a run of that name, and both runners resume what the folder holds:
-``LocalTrainer(resume=True)`` (``gspl train --resume``) from ``checkpoints/latest.pt`` and
-the replay segments, the cluster's learner
-from the same checkpoint and its replay from its segments (``gspl up`` again). Before any
+that stopped at its ``run.stop_at_success`` (``RunDir.done``, the rule of ``gspl train
+--resume`` and ``gspl up --resume``); it is then skipped. Any other cell is started as its
+runner starts a run of that name, and both runners resume what the folder holds (an
+experiment resumes its own cells by design, so it takes no ``--resume`` or
+``--overwrite``): ``LocalTrainer(resume=True)`` (``gspl train --resume``) from
+``checkpoints/latest.pt`` and the replay segments, the cluster's learner from the same
+checkpoint and its replay from its segments (``gspl up --resume``). Before any
 work, ``plan`` refuses a folder that cannot be resumed: one made with other settings (only
-``RESUMABLE_CHANGES`` may differ), one whose cluster is up, and, in process, one with
-replay data but no checkpoint (a run killed before its first checkpoint).
+``RESUMABLE_CHANGES`` may differ), one holding a run (a checkpoint or ``finished.json``)
+but no ``config.toml`` (not a run the grid started), one whose cluster is up, and, in
+process, one with replay data but no checkpoint (a run killed before its first checkpoint).
 """
 
 from __future__ import annotations
@@ -33,10 +36,11 @@ RESUMABLE_CHANGES = frozenset(
         "run.device",
         "run.torch_threads",
         "cluster.actors",
+        "run.keep_checkpoints",
     }
 )
-"""Settings a run may resume with changed: its budget (and the anneal it sets) and where
-it runs."""
+"""Settings a run may resume with changed: its budget (and the anneal it sets), where it
+runs and how many checkpoints it keeps."""
 
 
 class Stopped(Exception):
@@ -90,12 +94,17 @@ def plan(experiment: Experiment, root: Path) -> dict[str, CellState]:
 
 
 def _state(cell: Cell, path: Path, runner: str) -> CellState:
-    if not (path / "config.toml").exists():
+    run = RunDir(cell.name, path.parent, create=False)
+    if not run.config.exists():
+        if (held := run.held()) is not None:
+            raise ExperimentError(
+                f"cell {cell.name!r}: {path} holds a run ({held.relative_to(path)}) but no "
+                "config.toml, so not one this grid started; move it away to run the cell"
+            )
         return CellState("new", 0)
-    _check_same_config(cell, path / "config.toml")  # a finished cell too: its result must fit
+    _check_same_config(cell, run.config)  # a finished cell too: its result must fit
     finished = read_finished(path)
-    reached = finished is not None and finished.get("stop_reason") == "target"
-    if finished is not None and (reached or int(finished.get("env_steps", 0)) >= cell.env_steps):
+    if finished is not None and run.done(cell.env_steps, cell.cfg.run.stop_at_success):
         return CellState("done", int(finished["env_steps"]))
     if runner == "cluster":
         pid = _cluster_up(path)

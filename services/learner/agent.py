@@ -8,12 +8,15 @@ resumes from the run's ``latest.pt`` when asked. ``gspl train`` (``LocalTrainer`
 and the learner service (``LearnerService``) only supply what differs between them: where
 batches come from, where published weights go, and which generators a checkpoint keeps.
 
-One checkpoint layout (``latest.pt``) for both runners: the learner's state, the global
-RNGs, the runner's generators by name, and ``extra`` with the weights version, the config,
-the state size and the goal sampler's state (``None`` where the runner has none here: the
-cluster's actors keep their own). The last published weights version is also kept in the
-run folder (``weights_version``), so a learner stopped after its last checkpoint goes on
-from the last version it published and actors, which take only newer versions, accept it.
+One checkpoint layout for both runners: the learner's state, the global RNGs, the
+runner's generators by name, and ``extra`` with the weights version, the config, the state
+size and the goal sampler's state (``None`` where the runner has none here: the cluster's
+actors keep their own). Each checkpoint is ``checkpoints/ckpt-<updates>.pt``, and
+``latest.pt`` is then made the same file; the newest ``run.keep_checkpoints`` of them are
+kept. ``best.pt`` is the recorder's (``services.learner.best``). The last published
+weights version is also kept in the run folder (``weights_version``), so a learner stopped
+after its last checkpoint goes on from the last version it published and actors, which
+take only newer versions, accept it.
 """
 
 from __future__ import annotations
@@ -35,8 +38,10 @@ from common.metrics import LearnerMetrics
 from common.network import build_network
 from common.run_dir import RunDir
 from common.wire import RunStatus, WeightsMessage
+from services.learner.best import BestCheckpoint
 from services.learner.checkpoint import (
     check_same_model,
+    link_checkpoint,
     read_checkpoint,
     restore_checkpoint,
     save_checkpoint,
@@ -106,14 +111,19 @@ class Agent:
             self.metrics.weights_version.set(self.version)
 
     def checkpoint(self) -> None:
-        """Write ``latest.pt`` in the one layout of both runners."""
+        """Write ``ckpt-<updates>.pt`` in the one layout of both runners, make ``latest.pt``
+        that file and remove all but the newest ``run.keep_checkpoints``."""
         extra = {
             "weights_version": self.version,
             "config": config_to_dict(self.cfg),
             "state_size": self.graph.state_size,
             "goal_sampler": None if self.goal_sampler is None else self.goal_sampler.state(),
         }
-        save_checkpoint(self.run.latest_checkpoint, self.learner, extra, self.generators)
+        path = self.run.checkpoint_at(self.learner.updates)
+        save_checkpoint(path, self.learner, extra, self.generators)
+        link_checkpoint(path, self.run.latest_checkpoint)
+        for old in self.run.rotated_checkpoints()[: -self.cfg.run.keep_checkpoints]:
+            old.unlink(missing_ok=True)
         if self.metrics is not None:
             self.metrics.checkpoints.inc()
 
@@ -182,6 +192,7 @@ def build_agent(
             background=background,
             setup=precision.setup(threads),
             resumed=resume,
+            best=BestCheckpoint(run, cfg, graph.state_size),
         ),
         precision=precision,
         sink=sink,

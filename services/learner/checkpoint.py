@@ -6,17 +6,25 @@ counters), the RNG states of Python's ``random``, numpy's global generator and t
 (e.g. the replay sampler's), and a caller's ``extra`` dict. Everything is tensors or
 plain Python values, so it loads with ``torch.load(..., weights_only=True)``; the file
 is written to a temporary name beside the target and renamed into place.
+
+A network checkpoint (``save_network``, the run's ``best.pt``) has the same layout with
+only the online weights as the learner's state and no RNG or Generator states: it loads in
+``gspl eval`` and as ``run.init_from``, not as a resume.
 """
 
 from __future__ import annotations
 
+import os
 import random
+import shutil
+import threading
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from common.atomic_file import atomic_write
 from common.config import ModelConfig
@@ -84,6 +92,35 @@ def save_checkpoint(
         "extra": extra,
     }
     atomic_write(path, lambda f: torch.save(payload, f))
+
+
+def save_network(path: str | Path, network: nn.Module, extra: dict[str, Any]) -> None:
+    """Write ``network``'s weights as a checkpoint's online network, with ``extra``
+    (plain values), atomically."""
+    _check_plain(extra, "extra")
+    payload = {
+        "format": FORMAT_VERSION,
+        "learner": {"online": network.state_dict()},
+        "rng": {},
+        "generators": {},
+        "extra": extra,
+    }
+    atomic_write(path, lambda f: torch.save(payload, f))
+
+
+def link_checkpoint(source: str | Path, target: str | Path) -> None:
+    """Make ``target`` the file ``source`` is (a hard link; a copy where the file system
+    has none), replacing what ``target`` was atomically."""
+    target = Path(target)
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.{threading.get_ident()}.link")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(source, tmp)
+    except OSError:
+        with open(source, "rb") as src:
+            atomic_write(target, lambda f: shutil.copyfileobj(src, f))
+        return
+    os.replace(tmp, target)
 
 
 PARTS = ("format", "learner", "rng", "generators", "extra")

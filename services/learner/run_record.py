@@ -18,6 +18,10 @@ the budget, and ``finish`` records why the run stopped: ``stop_reason`` ``target
 ``budget`` (the final evaluation never changes it). A run resumed after stopping at a
 target it still has ends again at once, as a run resumed after its budget does.
 
+Every evaluation (periodic or final) is offered to the run's ``best.pt``
+(``services.learner.best``), which keeps the evaluated snapshot when its ``eval/success``
+beats the best so far.
+
 With ``run.tensorboard`` the metrics records and evaluations are also written as
 TensorBoard scalars in the run folder (``services.learner.tensorboard``), each number
 under its ``metrics.jsonl`` name at the record's env steps.
@@ -39,6 +43,7 @@ from common.metrics import LearnerMetrics
 from common.run_dir import RunDir
 from common.schedule import epsilon_schedule
 from common.wire import RunStatus
+from services.learner.best import BestCheckpoint
 from services.learner.ddqn import DDQNLearner
 from services.learner.tensorboard import ScalarLog
 
@@ -63,8 +68,9 @@ class RunRecorder:
         background: bool = False,
         setup: Mapping[str, Any] | None = None,
         resumed: bool = False,
+        best: BestCheckpoint | None = None,
     ) -> None:
-        self.cfg, self.run, self.evaluate = cfg, run, evaluate
+        self.cfg, self.run, self.evaluate, self.best = cfg, run, evaluate, best
         self.setup = dict(setup or {})  # what the learner resolved: precision, threads
         self.epsilon = epsilon_schedule(cfg)
         self.metrics, self.background = metrics, background
@@ -183,6 +189,8 @@ class RunRecorder:
         assert self.evaluate is not None
         figures = self.evaluate(model, env_steps)
         self._record({"event": "eval", "env_steps": env_steps, **figures})
+        if self.best is not None:
+            self.best.offer(model, env_steps, figures["eval/success"])
         target = self.cfg.run.stop_at_success
         reached = target > 0 and figures["eval/success"] >= target
         if reached and not final and not self._finishing and self.target_reached is None:
