@@ -1,54 +1,48 @@
-"""The run's secret, and the signatures that let only the run's learner set the actors' weights.
+"""The run's key pairs: the learner's signs weights, replay's signs its replies.
 
-The secret is 32 random bytes in ``runs/<name>/secret.key`` (mode 0600), made by ``gspl up``
-(or ``gspl secret``) before any process starts, with ``O_CREAT | O_EXCL`` so that an existing
-file is never overwritten. A file that group or others may access is refused, as is one that
-does not hold exactly 32 bytes. ``GSPL_RUN_SECRET_FILE`` names a file to use instead (a Docker
-or Kubernetes secret, typically mounted read-only by the orchestrator): it must be a regular
-file of at least 32 bytes, used as it is; its mode is the orchestrator's, so it is not checked.
-
-A signed payload is ``SIGNED_MAGIC || mac || body``, where ``body`` is the exact wire
-encoding of the message and ``mac`` is HMAC-SHA256 under the secret of
-``MAC_LABEL || len(run) (2 bytes, big-endian) || run (UTF-8) || body``: the run name and the
-label keep a signature from being replayed into another run or another purpose. ``verify``
-checks the signature with ``hmac.compare_digest`` before anything parses the body.
+Each of the roles in ``KEY_ROLES`` has an Ed25519 key pair in the run folder:
+``runs/<name>/<role>.key`` (PEM PKCS8, mode 0600) and ``runs/<name>/<role>.pub`` (PEM
+public key), made by ``gspl up`` (or ``gspl secret``) before any process starts, the
+private key with ``O_CREAT | O_EXCL`` so that an existing one is never overwritten. A
+private key that group or others may access is refused. Only the role itself loads its
+private key; every other process loads public keys only, so no actor host can sign
+weights or replay replies. ``GSPL_<ROLE>_KEY_FILE`` and ``GSPL_<ROLE>_PUB_FILE`` name files
+to use instead (Docker or Kubernetes secrets, mounted by the orchestrator, whose mode is
+not checked). Every file is at most 4 KiB, read without following a symbolic link.
 """
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import os
-import secrets
 import stat
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Collection, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
-SECRET_BYTES = 32
-SECRET_FILE = "secret.key"
-SECRET_ENV = "GSPL_RUN_SECRET_FILE"
-"""Environment variable naming a secret file that replaces ``runs/<name>/secret.key``."""
-SIGNED_MAGIC = b"GSPLMAC1"
-"""Prefix of a signed payload (a wire message starts with a msgpack map byte, never 'G')."""
-MAC_LABEL = b"gspl weights v1\x00"
-MAC_BYTES = hashlib.sha256().digest_size
-SIGNATURE_OVERHEAD = len(SIGNED_MAGIC) + MAC_BYTES
-"""Bytes a signature adds to a payload."""
-_MAX_SECRET_FILE = 4096
+from common.signing import Signer, Verifier
+
+KEY_ROLES = ("learner", "replay")
+"""The roles that sign: the learner its weights, replay its replies."""
+_MAX_KEY_FILE = 4096
 
 
 class SecretError(Exception):
-    """The run's secret is missing or unusable; the text names the file and what to do."""
+    """A key file is missing or unusable; the text names the file and what to do."""
 
 
-class Unauthenticated(ValueError):
-    """A payload without a valid signature of this run; the text says what is wrong."""
+def key_path(run_path: Path | str, role: str) -> Path:
+    """Where the private key of ``role`` of the run in folder ``run_path`` lives."""
+    return Path(run_path) / f"{role}.key"
 
 
-def secret_path(run_path: Path | str) -> Path:
-    """Where the secret of the run in folder ``run_path`` lives."""
-    return Path(run_path) / SECRET_FILE
+def public_path(run_path: Path | str, role: str) -> Path:
+    """Where the public key of ``role`` of the run in folder ``run_path`` lives."""
+    return Path(run_path) / f"{role}.pub"
+
+
+def key_env(role: str, private: bool) -> str:
+    """The environment variable naming the file of a role's private or public key."""
+    return f"GSPL_{role.upper()}_{'KEY' if private else 'PUB'}_FILE"
 
 
 def _read(path: Path, check_mode: bool) -> bytes:
@@ -57,125 +51,151 @@ def _read(path: Path, check_mode: bool) -> bytes:
     except FileNotFoundError:
         raise SecretError(f"{path}: no such file") from None
     except OSError as exc:
-        raise SecretError(f"{path}: cannot open the run secret: {exc.strerror or exc}") from None
+        raise SecretError(f"{path}: cannot open the key: {exc.strerror or exc}") from None
     try:
         info = os.fstat(fd)
         if not stat.S_ISREG(info.st_mode):
-            raise SecretError(f"{path}: the run secret must be a regular file")
+            raise SecretError(f"{path}: a key must be a regular file")
         if check_mode and info.st_mode & 0o077:
             raise SecretError(
-                f"{path}: the run secret is accessible by group or others "
+                f"{path}: the private key is accessible by group or others "
                 f"(mode {stat.S_IMODE(info.st_mode):04o}); run `chmod 600 {path}`"
             )
-        data = os.read(fd, _MAX_SECRET_FILE + 1)
+        data = os.read(fd, _MAX_KEY_FILE + 1)
     finally:
         os.close(fd)
-    if check_mode and len(data) != SECRET_BYTES:
-        raise SecretError(
-            f"{path}: the run secret holds {len(data)} bytes, expected {SECRET_BYTES} "
-            "(remove it and start the run again to make a new one)"
-        )
-    if not SECRET_BYTES <= len(data) <= _MAX_SECRET_FILE:
-        raise SecretError(
-            f"{path}: the run secret holds {len(data)} bytes, expected {SECRET_BYTES} "
-            f"to {_MAX_SECRET_FILE}"
-        )
+    if len(data) > _MAX_KEY_FILE:
+        raise SecretError(f"{path}: a key file holds at most {_MAX_KEY_FILE} bytes")
     return data
 
 
-def create_secret(run_path: Path | str) -> Path:
-    """Make ``run_path/secret.key`` with 32 random bytes, mode 0600, unless it exists; check
-    an existing one as ``load_secret`` does. The file's path; raises SecretError."""
-    path = secret_path(run_path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+def _write(path: Path, data: bytes, mode: int) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, mode)
     try:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
-    except FileExistsError:
-        _read(path, check_mode=True)
-        return path
-    except OSError as exc:
-        raise SecretError(f"{path}: cannot create the run secret: {exc.strerror or exc}") from None
-    try:
-        data = secrets.token_bytes(SECRET_BYTES)
         while data:
             data = data[os.write(fd, data) :]
         os.fsync(fd)
     finally:
         os.close(fd)
-    return path
 
 
-def load_secret(run_path: Path | str, environ: Mapping[str, str] | None = None) -> bytes:
-    """The secret of the run in folder ``run_path``: from the file ``GSPL_RUN_SECRET_FILE``
-    names when set, else ``run_path/secret.key``; raises SecretError naming the file."""
-    env = os.environ if environ is None else environ
-    override = env.get(SECRET_ENV, "")
-    if override:
-        try:
-            return _read(Path(override), check_mode=False)
-        except SecretError as exc:
-            raise SecretError(f"{exc} ({SECRET_ENV})") from None
-    path = secret_path(run_path)
+def _file(run_path: Path, role: str, private: bool, env: Mapping[str, str]) -> tuple[Path, bool]:
+    """The file of a key and whether its mode is checked (not for a named one)."""
+    if named := env.get(key_env(role, private), ""):
+        return Path(named), False
+    return (key_path if private else public_path)(run_path, role), private
+
+
+def load_signer(
+    run: str, run_path: Path | str, role: str, environ: Mapping[str, str] | None = None
+) -> Signer:
+    """The private key of ``role``; raises SecretError naming the file."""
+    path, check = _file(Path(run_path), role, True, os.environ if environ is None else environ)
     try:
-        return _read(path, check_mode=True)
+        return Signer.from_pem(run, _read(path, check))
+    except ValueError as exc:
+        raise SecretError(f"{path}: not an Ed25519 private key in PEM: {exc}") from None
     except SecretError as exc:
-        if path.exists() or path.is_symlink():
-            raise
-        raise SecretError(
-            f"{path}: the run has no secret; `gspl up` makes one, as does "
-            f"`gspl secret --run {Path(run_path).name} --root {Path(run_path).parent}`, "
-            f"or set {SECRET_ENV} to a secret file"
-        ) from exc
+        raise SecretError(f"{exc} ({_advice(run_path, role, True)})") from None
 
 
-def ensure_secret(run_path: Path | str, environ: Mapping[str, str] | None = None) -> bytes:
-    """What a launcher calls before starting the run's processes: the secret they will load
-    (the ``GSPL_RUN_SECRET_FILE`` one when set, else ``run_path/secret.key``, made if absent)."""
+def load_verifier(
+    run: str, run_path: Path | str, role: str, environ: Mapping[str, str] | None = None
+) -> Verifier:
+    """The public key of ``role``; raises SecretError naming the file."""
+    path, _ = _file(Path(run_path), role, False, os.environ if environ is None else environ)
+    try:
+        return Verifier.from_pem(run, _read(path, False))
+    except ValueError as exc:
+        raise SecretError(f"{path}: not an Ed25519 public key in PEM: {exc}") from None
+    except SecretError as exc:
+        raise SecretError(f"{exc} ({_advice(run_path, role, False)})") from None
+
+
+def _advice(run_path: Path | str, role: str, private: bool) -> str:
+    run = Path(run_path)
+    return (
+        f"`gspl up` makes the run's keys, as does `gspl secret --run {run.name} --root "
+        f"{run.parent}`, or set {key_env(role, private)} to a key file"
+    )
+
+
+def create_secret(run_path: Path | str) -> list[Path]:
+    """Make every role's key pair in ``run_path`` unless it exists (a missing public key is
+    written from its private key); check an existing private key's mode and that the pair
+    matches. The files' paths; raises SecretError."""
+    run_path = Path(run_path)
+    run_path.mkdir(parents=True, exist_ok=True)
+    made: list[Path] = []
+    for role in KEY_ROLES:
+        path, pub = key_path(run_path, role), public_path(run_path, role)
+        try:
+            signer = Signer.generate(run_path.name)
+            _write(path, signer.to_pem(), 0o600)
+        except FileExistsError:
+            signer = load_signer(run_path.name, run_path, role, environ={})
+        except OSError as exc:
+            raise SecretError(f"{path}: cannot create the key: {exc.strerror or exc}") from None
+        try:
+            _write(pub, signer.verifier.to_pem(), 0o644)
+        except FileExistsError:
+            known = load_verifier(run_path.name, run_path, role, {}).to_pem()
+            if known != signer.verifier.to_pem():
+                raise SecretError(f"{pub}: not the public key of {path}") from None
+        except OSError as exc:
+            raise SecretError(f"{pub}: cannot create the key: {exc.strerror or exc}") from None
+        made += [path, pub]
+    return made
+
+
+def ensure_secret(run_path: Path | str, environ: Mapping[str, str] | None = None) -> None:
+    """What a launcher calls before starting the run's processes: make the key pairs in
+    ``run_path`` unless an environment variable names a key file, then check that every key
+    loads."""
     env = os.environ if environ is None else environ
-    if not env.get(SECRET_ENV, ""):
+    if not any(env.get(key_env(role, p), "") for role in KEY_ROLES for p in (True, False)):
         create_secret(run_path)
-    return load_secret(run_path, env)
+    RunKeys.load(Path(run_path).name, Path(run_path).parent, KEY_ROLES, env)
 
 
 @dataclass(frozen=True)
-class RunKey:
-    """The run's name and secret: signs payloads and checks their signatures."""
+class RunKeys:
+    """The keys one process of a run holds: every role's public key, and the private keys
+    of its own roles only."""
 
     run: str
-    secret: bytes = field(repr=False)
-
-    def __post_init__(self) -> None:
-        if len(self.secret) < SECRET_BYTES:
-            raise ValueError(f"a run secret needs at least {SECRET_BYTES} bytes")
-        if len(self.run.encode()) > 0xFFFF:
-            raise ValueError("run name too long")
+    learner_public: Verifier
+    replay_public: Verifier
+    learner: Signer | None = None
+    replay: Signer | None = None
 
     @classmethod
-    def load(cls, run: str, root: Path | str, environ: Mapping[str, str] | None = None) -> RunKey:
-        """The key of run ``run`` under the runs folder ``root``; raises SecretError."""
-        return cls(run, load_secret(Path(root) / run, environ))
+    def generate(cls, run: str) -> RunKeys:
+        """New keys for both roles, held in memory (one process plays every role)."""
+        learner, replay = Signer.generate(run), Signer.generate(run)
+        return cls(run, learner.verifier, replay.verifier, learner, replay)
 
-    def mac(self, body: bytes | bytearray | memoryview) -> bytes:
-        """HMAC-SHA256 of the label, the run name and ``body``."""
-        name = self.run.encode()
-        h = hmac.new(self.secret, MAC_LABEL, hashlib.sha256)
-        h.update(len(name).to_bytes(2, "big"))
-        h.update(name)
-        h.update(body)
-        return h.digest()
+    @classmethod
+    def load(
+        cls,
+        run: str,
+        root: Path | str,
+        private: Collection[str] = (),
+        environ: Mapping[str, str] | None = None,
+    ) -> RunKeys:
+        """The keys of run ``run`` under the runs folder ``root``: the private keys of the
+        roles in ``private``, the public keys of the others; raises SecretError."""
+        run_path = Path(root) / run
+        signers = {r: load_signer(run, run_path, r, environ) for r in KEY_ROLES if r in private}
+        publics = {
+            r: signers[r].verifier if r in signers else load_verifier(run, run_path, r, environ)
+            for r in KEY_ROLES
+        }
+        return cls(run, publics["learner"], publics["replay"], **signers)
 
-    def sign(self, body: bytes) -> bytes:
-        """``body`` (an encoded message) with its signature in front."""
-        return SIGNED_MAGIC + self.mac(body) + body
-
-    def verify(self, payload: bytes | bytearray | memoryview) -> memoryview:
-        """The body of a payload signed with this key (a view, not a copy); raises
-        Unauthenticated for an unsigned payload or a signature that does not match."""
-        view = memoryview(payload).cast("B")
-        head = len(SIGNED_MAGIC)
-        if len(view) < SIGNATURE_OVERHEAD or view[:head] != SIGNED_MAGIC:
-            raise Unauthenticated("payload is not signed")
-        mac, body = bytes(view[head:SIGNATURE_OVERHEAD]), view[SIGNATURE_OVERHEAD:]
-        if not hmac.compare_digest(mac, self.mac(body)):
-            raise Unauthenticated(f"signature does not match the key of run {self.run!r}")
-        return body
+    def signer(self, role: str) -> Signer:
+        """The private key of ``role``; raises ValueError when this process lacks it."""
+        signer = self.learner if role == "learner" else self.replay if role == "replay" else None
+        if signer is None:
+            raise ValueError(f"the {role} role needs the run's {role} private key")
+        return signer

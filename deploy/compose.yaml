@@ -16,11 +16,13 @@
 #
 # Security: run `sh deploy/make-secrets.sh` once first. It writes deploy/secrets/ (ignored
 # by git): a CA and the router's TLS certificate, one Zenoh password per role and the
-# run's signing secret; compose hands them to the services as Docker secrets. The router
+# Ed25519 key pairs of the learner and replay; compose hands them to the services as Docker
+# secrets, each private key only to its own role. The router
 # (`gspl router`) accepts only TLS connections from those users and applies the run's
 # access control: only replay serves the episode and sample queries, only the learner
 # puts weights, actors may only insert episodes, read weights and report stats. The
-# learner signs its weights with the run secret and actors apply only signed weights.
+# learner signs its weights with its private key and actors, holding only the public key,
+# apply only signed weights; replay signs its replies, which the learner and actors check.
 # Secret files are bind-mounted as they are: make them readable by uid 1000 (the image's
 # user), e.g. run make-secrets.sh as that user.
 
@@ -62,8 +64,10 @@ services:
       - --set=cluster.zenoh_router=tls/zenohd:7447
       - --set=cluster.zenoh_tls_ca=/run/secrets/zenoh_ca
     environment:
+      GSPL_REPLAY_KEY_FILE: /run/secrets/replay_key
+      GSPL_LEARNER_PUB_FILE: /run/secrets/learner_pub
       GSPL_ZENOH_CREDENTIALS_FILE: /run/secrets/zenoh_replay
-    secrets: [zenoh_ca, zenoh_replay]  # replay verifies nothing signed: no run secret
+    secrets: [replay_key, learner_pub, zenoh_ca, zenoh_replay]
 
   learner:
     <<: *gspl
@@ -77,9 +81,10 @@ services:
       - --set=cluster.zenoh_router=tls/zenohd:7447
       - --set=cluster.zenoh_tls_ca=/run/secrets/zenoh_ca
     environment:
-      GSPL_RUN_SECRET_FILE: /run/secrets/run_secret
+      GSPL_LEARNER_KEY_FILE: /run/secrets/learner_key
+      GSPL_REPLAY_PUB_FILE: /run/secrets/replay_pub
       GSPL_ZENOH_CREDENTIALS_FILE: /run/secrets/zenoh_learner
-    secrets: [run_secret, zenoh_ca, zenoh_learner]
+    secrets: [learner_key, replay_pub, zenoh_ca, zenoh_learner]
 
   actor:
     <<: *gspl
@@ -93,9 +98,10 @@ services:
       - --set=cluster.zenoh_router=tls/zenohd:7447
       - --set=cluster.zenoh_tls_ca=/run/secrets/zenoh_ca
     environment:
-      GSPL_RUN_SECRET_FILE: /run/secrets/run_secret
+      GSPL_LEARNER_PUB_FILE: /run/secrets/learner_pub
+      GSPL_REPLAY_PUB_FILE: /run/secrets/replay_pub
       GSPL_ZENOH_CREDENTIALS_FILE: /run/secrets/zenoh_actor
-    secrets: [run_secret, zenoh_ca, zenoh_actor]
+    secrets: [learner_pub, replay_pub, zenoh_ca, zenoh_actor]
     deploy:
       replicas: 2
 
@@ -126,8 +132,14 @@ volumes:
   runs:
 
 secrets:  # made by deploy/make-secrets.sh; never committed
-  run_secret:
-    file: ./secrets/secret.key
+  learner_key:
+    file: ./secrets/learner.key
+  learner_pub:
+    file: ./secrets/learner.pub
+  replay_key:
+    file: ./secrets/replay.key
+  replay_pub:
+    file: ./secrets/replay.pub
   zenoh_ca:
     file: ./secrets/ca.pem
   zenoh_router_cert:

@@ -1,7 +1,9 @@
 #!/bin/sh
 # Make the secrets of a deployed run: the router's TLS certificate and the CA that signs
 # it, one Zenoh password per role (the router's users.txt and each service's <role>.cred),
-# and the run's signing secret (secret.key). Nothing here is committed: the default
+# and the Ed25519 key pairs of the two signing roles: learner.key/learner.pub (weights)
+# and replay.key/replay.pub (replay's replies). Compose hands each private key only to its
+# role and the public keys to the others. Nothing here is committed: the default
 # folder, deploy/secrets/, is ignored by git, and every file is mode 0600. The CA's key
 # is deleted once the certificate is signed; run the script again for new secrets. The
 # certificates expire after 365 days.
@@ -41,7 +43,10 @@ for role in replay learner actor planner; do
     printf '%s:%s\n' "$role" "$password" >> "$tmp/users.txt"
     printf '%s:%s\n' "$role" "$password" > "$tmp/$role.cred"
 done
-openssl rand 32 > "$tmp/secret.key"
+for role in learner replay; do
+    openssl genpkey -algorithm ed25519 -out "$tmp/$role.key" 2>/dev/null
+    openssl pkey -in "$tmp/$role.key" -pubout -out "$tmp/$role.pub"
+done
 mv "$tmp" "$out"
 trap - EXIT
-echo "secrets in $out: ca.pem, router.pem/.key, users.txt, <role>.cred, secret.key" >&2
+echo "secrets in $out: ca.pem, router.pem/.key, users.txt, <role>.cred, learner.key, learner.pub, replay.key, replay.pub" >&2

@@ -13,7 +13,7 @@ from common.config import load_config
 from common.goal_graph import default_graph
 from common.metrics import LearnerMetrics
 from common.run_dir import RunDir
-from common.run_secret import RunKey
+from common.run_secret import RunKeys
 from services.cli.main import app
 from services.learner.checkpoint import read_checkpoint
 from services.learner.service import LearnerService
@@ -65,7 +65,7 @@ def test_a_learner_restart_refuses_it(not_a_checkpoint, tmp_path):
             default_graph(),
             LearnerMetrics(CollectorRegistry()),
             torch.device("cpu"),
-            key=RunKey("bad", bytes(32)),
+            key=RunKeys.generate("bad"),
         )
 
 

@@ -19,7 +19,9 @@ import zenoh
 
 from common.bus import Keys, open_session
 from common.config import ClusterConfig
-from common.run_secret import RunKey
+from common.run_secret import RunKeys
+from common.signed_weights import BROADCAST, Stamp, open_weights, seal_weights
+from common.signing import Signer, Verifier, digest
 from common.wire import StatsMessage, WeightsMessage, decode, encode
 from services.cluster.cluster_file import ClusterState, ProcessRecord, read_cluster
 
@@ -120,10 +122,13 @@ def _kill_actor(c: Cluster) -> None:
 FORGED_VERSION = 1_000_027
 
 
-def _latest_weights(session: zenoh.Session, keys: Keys, key: RunKey) -> WeightsMessage | None:
-    for reply in session.get(keys.weights_latest, timeout=5.0):
+def _latest_weights(
+    session: zenoh.Session, keys: Keys, key: Verifier
+) -> tuple[Stamp, WeightsMessage] | None:
+    for reply in session.get(keys.weights_latest, attachment=os.urandom(16), timeout=5.0):
         if reply.ok is not None:
-            return decode(key.verify(reply.ok.payload.to_bytes()), expect=WeightsMessage)
+            stamp, body = open_weights(key, reply.ok.payload.to_bytes())
+            return stamp, decode(body, expect=WeightsMessage)
     return None
 
 
@@ -134,20 +139,30 @@ def _hostile_weights(c: Cluster) -> None:
     steps = ct.metric(url, "gspl_actor_env_steps_total")
     assert steps is not None
     keys = Keys(RUN)
-    key = RunKey.load(RUN, c.root, environ={})  # made by `gspl up`
+    key = RunKeys.load(RUN, c.root, ["learner"], environ={})  # made by `gspl up`
+    learner = key.signer("learner")  # a compromised learner host: signs what it likes
     session = open_session(ClusterConfig(zenoh_listen=c.zenoh), {"test"})
+
+    def sealed(body: bytes, version: int, signer: Signer = learner, **stamp: bytes) -> bytes:
+        fields = {"incarnation": current.incarnation, "nonce": BROADCAST, **stamp}
+        return seal_weights(signer, Stamp(version=version, **fields), digest(body), body)
+
     try:
-        genuine = c.wait("the latest weights", lambda: _latest_weights(session, keys, key))
+        current, genuine = c.wait(
+            "the latest weights", lambda: _latest_weights(session, keys, key.learner_public)
+        )
         poisoned = {name: np.full_like(arr, np.nan) for name, arr in genuine.tensors.items()}
         forged = encode(WeightsMessage(FORGED_VERSION, 0, poisoned))
         expected = {  # payload -> the reason it is rejected for
             b"\x93not weights": "unauthenticated",  # junk
             encode(StatsMessage(0, 0, 0, 0, 0.0, 0.0, {}, {})): "unauthenticated",  # unsigned
             forged: "unauthenticated",  # unsigned NaN weights
-            RunKey(RUN, bytes(32)).sign(forged): "unauthenticated",  # another key
-            key.sign(forged): "non_finite",
-            key.sign(encode(WeightsMessage(0, 0, genuine.tensors))): "stale_version",
-            key.sign(b"\x93not weights"): "malformed",
+            sealed(forged, FORGED_VERSION, Signer.generate(RUN)): "unauthenticated",  # another key
+            b"GSPLMAC1" + bytes(32) + forged: "unauthenticated",  # the HMAC format of old
+            sealed(forged, FORGED_VERSION): "non_finite",
+            sealed(encode(WeightsMessage(0, 0, genuine.tensors)), 0): "stale_version",
+            sealed(b"\x93not weights", FORGED_VERSION): "malformed",
+            sealed(forged, FORGED_VERSION, nonce=b"n" * 16): "unknown_nonce",  # a replayed reply
         }
         wanted = {reason: list(expected.values()).count(reason) for reason in expected.values()}
 

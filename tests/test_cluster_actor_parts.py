@@ -11,7 +11,8 @@ import pytest
 from common.config import load_config
 from common.goal_graph import default_graph
 from common.model import QNetwork
-from common.run_secret import RunKey
+from common.signed_weights import Stamp, seal_weights
+from common.signing import Signer, digest
 from common.wire import InsertReply, Refusal, StatsMessage, WeightsMessage, encode
 from services.actor.actor_loop import ActorLoop, actor_seeds
 from services.actor.outbox import (
@@ -141,21 +142,28 @@ def test_sender_retries_until_stored_in_order() -> None:
     assert seen == ["unanswered", "refused", "stored", "bad_reply", "rejected", "stored"]
 
 
-KEY = RunKey("parts", bytes(range(32)))
+KEY = Signer.generate("parts")
+INCARNATION = bytes(16)
 
 
-def _weights(version: int, width: float = 0.125) -> bytes:
+def _sealed(body: bytes, version: int, nonce: bytes | None = None) -> bytes:
+    stamp = Stamp(INCARNATION, version) if nonce is None else Stamp(INCARNATION, version, nonce)
+    return seal_weights(KEY, stamp, digest(body), body)
+
+
+def _weights(version: int, width: float = 0.125, nonce: bytes | None = None) -> bytes:
     net = QNetwork(default_graph().state_size, width, 0.04)
-    return KEY.sign(encode(WeightsMessage.from_state_dict(net.state_dict(), version, version * 10)))
+    message = WeightsMessage.from_state_dict(net.state_dict(), version, version * 10)
+    return _sealed(encode(message), version, nonce)
 
 
 def test_weights_inbox_keeps_only_newer_valid_weights() -> None:
     net = QNetwork(default_graph().state_size, 0.125, 0.04)
     shapes = {k: tuple(v.shape) for k, v in net.state_dict().items()}
     problems: list[tuple[str, str]] = []
-    inbox = WeightsInbox(shapes, 64 * 1024 * 1024, KEY, lambda *p: problems.append(p))
+    inbox = WeightsInbox(shapes, 64 * 1024 * 1024, KEY.verifier, lambda *p: problems.append(p))
     assert inbox.take() is None and inbox.newest_version == -1
-    assert inbox.offer(_weights(3)) and inbox.newest_version == 3
+    assert inbox.offer(_weights(3, nonce=inbox.ask())) and inbox.newest_version == 3
     assert not inbox.offer(_weights(3)) and not problems  # the same again: dropped, not counted
     assert not inbox.offer(_weights(2)) and problems.pop()[0] == "stale_version"
     assert inbox.offer(_weights(5))
@@ -164,7 +172,7 @@ def test_weights_inbox_keeps_only_newer_valid_weights() -> None:
     assert inbox.take() is None
     assert not inbox.offer(b"\x00\x01junk")
     assert not inbox.offer(encode(StatsMessage(0, 0, 0, 0, 0.0, 0.0, {}, {})))
-    assert not inbox.offer(KEY.sign(encode(StatsMessage(0, 0, 0, 0, 0.0, 0.0, {}, {}))))
+    assert not inbox.offer(_sealed(encode(StatsMessage(0, 0, 0, 0, 0.0, 0.0, {}, {})), 6))
     assert not inbox.offer(_weights(9, width=0.25))
     assert [reason for reason, _ in problems] == [
         "unauthenticated",
@@ -174,7 +182,7 @@ def test_weights_inbox_keeps_only_newer_valid_weights() -> None:
     ]
     assert "expected kind 'weights'" in problems[2][1]
     assert "the network needs" in problems[3][1] and inbox.newest_version == 5
-    small = WeightsInbox(shapes, 1000, KEY, lambda *p: problems.append(p))
+    small = WeightsInbox(shapes, 1000, KEY.verifier, lambda *p: problems.append(p))
     assert not small.offer(_weights(1)) and problems[4][0] == "malformed"
     assert "exceeds 1000" in problems[4][1]
 

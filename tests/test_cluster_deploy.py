@@ -76,7 +76,8 @@ def test_compose_router_uses_tls_credentials_and_per_role_secrets() -> None:
         assert f"GSPL_ZENOH_CREDENTIALS_FILE: /run/secrets/zenoh_{role}" in compose
         assert f"file: ./secrets/{role}.cred" in compose
     script = (DEPLOY / "make-secrets.sh").read_text()
-    for made in ("ca.pem", "router.pem", "router.key", "users.txt", "secret.key"):
+    made_files = ("ca.pem", "router.pem", "router.key", "users.txt")
+    for made in (*made_files, "learner.key", "learner.pub", "replay.key", "replay.pub"):
         assert made in script and f"./secrets/{made}" in compose
     ignored = (DEPLOY.parent / ".gitignore").read_text().split()
     assert "deploy/secrets/" in ignored

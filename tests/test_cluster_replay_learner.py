@@ -26,7 +26,8 @@ from common.bus import Keys, open_session
 from common.config import ClusterConfig, load_config
 from common.goal_graph import AbstractState, default_graph
 from common.metrics import scrape
-from common.run_secret import RunKey, create_secret, load_secret
+from common.run_secret import RunKeys, create_secret
+from common.signed_weights import open_weights
 from common.wire import (
     EpisodeMessage,
     InsertReply,
@@ -46,6 +47,8 @@ pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
 
 REPO = Path(__file__).resolve().parents[1]
 GRAPH = default_graph()
+NONCE = bytes(range(1, 17))
+"""The nonce this test attaches to its latest-weights queries."""
 START_S = 90.0  # a process start (torch and zenoh imports) on 2 busy cores
 # A tiny, fast learner: 0.03 width and batches of 2 make an update well under a second.
 FAST_LEARNER = [
@@ -137,7 +140,7 @@ class Cluster:
         self._session: zenoh.Session | None = None
 
     def start(self, command: list[str], run: str, sets: list[str] = ()) -> Service:
-        create_secret(self.root / run)  # as `gspl up` does; the learner signs with it
+        create_secret(self.root / run)  # as `gspl up` does; the learner and replay sign
         args = [
             *command,
             "--run",
@@ -161,9 +164,10 @@ class Cluster:
         return service
 
     def weights(self, run: str, body: bytes) -> WeightsMessage:
-        """A weights payload of run ``run``'s learner, its signature checked."""
-        key = RunKey(run, load_secret(self.root / run, environ={}))
-        return decode(key.verify(body), expect=WeightsMessage)
+        """A weights reply of run ``run``'s learner to NONCE, its signature checked."""
+        stamp, message = open_weights(RunKeys.load(run, self.root).learner_public, body)
+        assert stamp.nonce == NONCE
+        return decode(message, expect=WeightsMessage)
 
     @property
     def session(self) -> zenoh.Session:
@@ -172,20 +176,29 @@ class Cluster:
         return self._session
 
     def query(
-        self, key: str, payload: bytes | str | None = None, timeout: float = 10.0
+        self,
+        key: str,
+        payload: bytes | str | None = None,
+        timeout: float = 10.0,
+        attachment: bytes | None = None,
     ) -> list[tuple[bool, bytes]]:
         """(ok, payload) of every reply."""
         out = []
-        for reply in self.session.get(key, payload=payload, timeout=timeout):
+        replies = self.session.get(key, payload=payload, attachment=attachment, timeout=timeout)
+        for reply in replies:
             if reply.ok is not None:
                 out.append((True, reply.ok.payload.to_bytes()))
             else:
                 out.append((False, reply.err.payload.to_bytes()))
         return out
 
-    def query_one(self, key: str, payload: bytes | str | None = None) -> tuple[bool, bytes]:
+    def query_one(
+        self, key: str, payload: bytes | str | None = None, attachment: bytes | None = None
+    ) -> tuple[bool, bytes]:
         """The single reply to a query, retried while nobody answers (a peer reconnecting)."""
-        replies = wait_until(lambda: self.query(key, payload), 30.0, f"an answer on {key}")
+        replies = wait_until(
+            lambda: self.query(key, payload, attachment=attachment), 30.0, f"an answer on {key}"
+        )
         assert len(replies) == 1, replies
         return replies[0]
 
@@ -298,7 +311,7 @@ def test_learner_resumes_from_its_checkpoint_with_updates_and_version(cluster: C
     # its state is exactly the checkpoint's.
     replay = cluster.start(["replay"], "resume", [*FAST_LEARNER, "learner.learning_starts=399"])
     learner = cluster.start(["learner"], "resume", FAST_LEARNER)
-    ok, body = cluster.query_one(keys.weights_latest)
+    ok, body = cluster.query_one(keys.weights_latest, attachment=NONCE)
     assert ok, body
     message = cluster.weights("resume", body)
     assert (message.version, message.updates) == (version + 1, updates)
@@ -316,7 +329,7 @@ def test_learner_resumes_from_its_checkpoint_with_updates_and_version(cluster: C
 
     def published_after_the_resume() -> bool:
         # the update counter moves before the update's weights are published
-        ok, body = cluster.query_one(keys.weights_latest)
+        ok, body = cluster.query_one(keys.weights_latest, attachment=NONCE)
         return ok and cluster.weights("resume", body).version > version + 1
 
     wait_until(published_after_the_resume, 60.0, "weights of a resumed update")
@@ -418,9 +431,12 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
     finally:
         queryable.undeclare()
     for payload in noise:
-        ok, body = cluster.query_one(fake.weights_latest, payload)
+        ok, body = cluster.query_one(fake.weights_latest, payload, attachment=NONCE)
         assert not ok and decode(body, expect=Refusal).detail.startswith("malformed weights query")
-    ok, body = cluster.query_one(fake.weights_latest)
+    for attachment in (None, b"short"):  # no nonce to sign into the reply
+        ok, body = cluster.query_one(fake.weights_latest, attachment=attachment)
+        assert not ok and "nonce" in decode(body, expect=Refusal).detail
+    ok, body = cluster.query_one(fake.weights_latest, attachment=NONCE)
     assert ok and cluster.weights("fake", body).version == 0
     assert learner.metric("gspl_learner_updates_total") == 0
     assert serve.alive() and learner.alive()

@@ -11,7 +11,7 @@ from common.config import load_config
 from common.goal_graph import default_graph
 from common.metrics import LearnerMetrics
 from common.run_dir import RunDir
-from common.run_secret import RunKey
+from common.run_secret import RunKeys
 from services.actor.service import ActorService
 from services.learner.service import LearnerService
 from services.local.trainer import LocalTrainer
@@ -19,8 +19,8 @@ from services.local.trainer import LocalTrainer
 SETS = ["run.seed=11", "run.name=agree", "model.width=0.125"]
 
 
-def _key() -> RunKey:
-    return RunKey("agree", bytes(range(32)))
+def _key() -> RunKeys:
+    return RunKeys.generate("agree")
 
 
 def test_the_learner_service_starts_from_the_trainers_network(tmp_path):

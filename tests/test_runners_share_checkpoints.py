@@ -12,7 +12,7 @@ from common.config import load_config
 from common.metrics import LearnerMetrics
 from common.run_dir import RunDir
 from common.run_graph import run_graph
-from common.run_secret import RunKey
+from common.run_secret import RunKeys
 from services.cli.main import app
 from services.evaluation.greedy import policy_from_checkpoint
 from services.learner.checkpoint import read_checkpoint
@@ -41,7 +41,7 @@ def _service(cfg, run: RunDir) -> LearnerService:
         run_graph(cfg),
         LearnerMetrics(CollectorRegistry()),
         torch.device("cpu"),
-        key=RunKey("share", bytes(range(32))),
+        key=RunKeys.generate("share"),
     )
 
 

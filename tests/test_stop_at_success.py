@@ -18,7 +18,7 @@ from common.goal_graph import default_graph
 from common.hardware import cpu_identity
 from common.metrics import LearnerMetrics
 from common.run_dir import RunDir
-from common.run_secret import RunKey
+from common.run_secret import RunKeys
 from common.wire import RunStatus
 from services.learner.service import LearnerService
 from services.local.trainer import LocalTrainer
@@ -147,7 +147,7 @@ def test_the_learner_service_finishes_the_run_at_the_target(tmp_path) -> None:
         LearnerMetrics(registry),
         torch.device("cpu"),
         scripted([0.9, 0.95], calls),
-        key=RunKey("c", b"k" * 32),
+        key=RunKeys.generate("c"),
     )
     stop = threading.Event()
     timer = threading.Timer(60.0, stop.set)  # a failing test ends, not hangs

@@ -25,7 +25,7 @@ from common.metrics import LearnerMetrics
 from common.model import QNetwork
 from common.run_dir import RunDir
 from common.run_graph import evaluation_goals, run_graph
-from common.run_secret import RunKey
+from common.run_secret import RunKeys
 from services.actor.actor_loop import ActorLoop
 from services.actor.episode_loop import PolicyInput
 from services.actor.policy import Policy, novelty_exploration
@@ -217,7 +217,7 @@ def test_the_learner_service_starts_where_the_trainer_starts(base_run, tmp_path)
         NOVEL,
         LearnerMetrics(CollectorRegistry()),
         torch.device("cpu"),
-        key=RunKey("svc", bytes(range(32))),
+        key=RunKeys.generate("svc"),
     )
     trainer = LocalTrainer(cfg, RunDir("svc", tmp_path / "local"))
     try:

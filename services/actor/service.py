@@ -4,8 +4,13 @@ Start-up: metrics server, Zenoh session (opened here, in the process that uses i
 fork), liveliness token ``keys.alive("actor", id)``, the simulators, a subscriber on
 ``keys.weights``; then it queries ``keys.weights_latest`` until the learner answers and acts
 only once it has weights. Weights from either source pass the same checks
-(``weights_inbox``: signed with the run's key, newer than any accepted, fitting the network,
-finite); each rejection counts in gspl_actor_weights_rejected_total by reason. Acting:
+(``weights_inbox``: sealed with the learner's private key, of the learner incarnation a
+fresh reply confirmed, newer than any accepted, fitting the network, finite); each rejection
+counts in gspl_actor_weights_rejected_total by reason. Every ``weights_latest`` query
+carries a new nonce as its attachment, which the learner signs into its reply: the first
+reply, and the one after a broadcast of an unconfirmed incarnation (a learner restart),
+tell the actor which incarnation is current, so a recorded broadcast of an earlier one is
+refused. Acting:
 ``ActorLoop`` (the same loop ``gspl bench cluster`` runs without transport) with one torch
 thread; newer weights are swapped in between actions; each finished episode goes through the
 insert protocol (``outbox``), at most one per simulator unconfirmed, the loop waiting while
@@ -33,7 +38,7 @@ from common.bus import Keys, open_session
 from common.config import Config
 from common.logs import announce
 from common.metrics import ActorMetrics, start_metrics_server
-from common.run_secret import RunKey
+from common.run_secret import RunKeys
 from common.wire import (
     RunStatus,
     StatsMessage,
@@ -69,8 +74,9 @@ class ActorService:
     """One actor of a run; ``run`` blocks until ``stop`` is set."""
 
     def __init__(
-        self, cfg: Config, actor_id: int, key: RunKey, metrics_port: int | None = None
+        self, cfg: Config, actor_id: int, key: RunKeys, metrics_port: int | None = None
     ) -> None:
+        """``key``: the run's public keys (an actor holds no private key)."""
         if actor_id < 0:
             raise ValueError(f"actor id must be >= 0, got {actor_id}")
         if key.run != cfg.run.name:
@@ -106,7 +112,7 @@ class ActorService:
         token = session.liveliness().declare_token(keys.alive("actor", self.actor_id))
         shapes = {name: tuple(t.shape) for name, t in loop.model.state_dict().items()}
         max_bytes = min(cluster.max_message_bytes, weights_message_bytes(shapes))
-        inbox = WeightsInbox(shapes, max_bytes, self.key, self._rejected)
+        inbox = WeightsInbox(shapes, max_bytes, self.key.learner_public, self._rejected)
         subscriber = session.declare_subscriber(
             keys.weights, lambda sample: inbox.offer(sample.payload.to_bytes())
         )
@@ -143,17 +149,33 @@ class ActorService:
     ) -> bool:
         """Query the latest weights until some arrive (or ``stop``); True once applied."""
         while not stop.is_set():
-            for reply in session.get(self.keys.weights_latest, timeout=WEIGHTS_QUERY_TIMEOUT_S):
-                if reply.ok is not None:
-                    inbox.offer(reply.ok.payload.to_bytes())
-                else:
-                    self._malformed(
-                        f"weights query refused: {reply.err.payload.to_bytes()[:200]!r}"
-                    )
+            replies = session.get(
+                self.keys.weights_latest,
+                attachment=inbox.ask(),
+                timeout=WEIGHTS_QUERY_TIMEOUT_S,
+            )
+            for reply in replies:
+                self._on_weights_reply(inbox, reply)
             if self._apply(inbox, loop):
                 return True
             stop.wait(WEIGHTS_RETRY_S)
         return False
+
+    def _on_weights_reply(self, inbox: WeightsInbox, reply: zenoh.Reply) -> None:
+        if reply.ok is not None:
+            inbox.offer(reply.ok.payload.to_bytes())
+        else:
+            self._malformed(f"weights query refused: {reply.err.payload.to_bytes()[:200]!r}")
+
+    def _confirm_incarnation(self, session: zenoh.Session, inbox: WeightsInbox) -> None:
+        """Ask for the latest weights without waiting: the reply, in a Zenoh thread, tells
+        the inbox the learner's current incarnation."""
+        session.get(
+            self.keys.weights_latest,
+            lambda reply: self._on_weights_reply(inbox, reply),
+            attachment=inbox.ask(),
+            timeout=WEIGHTS_QUERY_TIMEOUT_S,
+        )
 
     def _await_run_steps(
         self, session: zenoh.Session, loop: ActorLoop, stop: threading.Event
@@ -207,11 +229,15 @@ class ActorService:
         budget_spent: threading.Event,
     ) -> None:
         last_stats, last_steps = time.monotonic(), loop.env_steps
+        last_ask = 0.0
         while not stop.is_set():
             if budget_spent.is_set():
                 log.info("the run's env-step budget is spent; idle")
                 stop.wait()
                 break
+            if inbox.wants_confirmation and time.monotonic() - last_ask >= WEIGHTS_RETRY_S:
+                self._confirm_incarnation(session, inbox)
+                last_ask = time.monotonic()
             self._apply(inbox, loop)
             steps, finished = loop.step()
             self.metrics.env_steps.inc(steps)

@@ -1,8 +1,9 @@
 """`gspl actor --id N`: one actor process of a distributed run.
 
-It loads the run's secret first (``runs/<name>/secret.key`` under ``--root``, or the file
-``GSPL_RUN_SECRET_FILE`` names) and applies only weights the learner signed with it; without
-a secret it exits with status 2 before any work.
+It loads the run's public keys first (``runs/<name>/learner.pub`` and ``replay.pub`` under
+``--root``, or the files ``GSPL_LEARNER_PUB_FILE`` and ``GSPL_REPLAY_PUB_FILE`` name) and
+applies only weights the learner signed, and replay replies replay signed; without them it
+exits with status 2 before any work.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from services.cli.config_cmd import (
     RootOption,
     resolve_config,
 )
-from services.cli.services_cmd import load_run_key
+from services.cli.services_cmd import load_run_keys
 from services.cli.signals import stop_on_signals
 
 ACTOR_ID_ENV = "GSPL_ACTOR_ID"
@@ -73,7 +74,7 @@ def actor(
         raise typer.Exit(2) from None
     setup_logging(f"actor-{ident}")
     cfg = resolve_config(preset, config_file, [f"run.name={run}", *(overrides or [])])
-    key = load_run_key(cfg.run.name, root)
+    key = load_run_keys(cfg.run.name, root, [])
     from common.thread_plan import apply_openmp_defaults
 
     apply_openmp_defaults()  # before torch loads: an actor shares its cores by design

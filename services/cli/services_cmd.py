@@ -1,8 +1,10 @@
 """`gspl replay`, `gspl learner`, `gspl planner` and `gspl serve --roles ...`: service processes.
 
-A process with the learner role first loads the run's secret (``runs/<name>/secret.key``
-under ``--root``, or the file ``GSPL_RUN_SECRET_FILE`` names; see ``common.run_secret``) to
-sign the weights it publishes, and exits with status 2 before any work when there is none.
+A process with the learner or the replay role first loads the run's keys (see
+``common.run_secret``): its roles' private keys (``runs/<name>/<role>.key`` under
+``--root``, or the file ``GSPL_<ROLE>_KEY_FILE`` names), to sign the learner's weights and
+replay's replies, and the other roles' public keys; it exits with status 2 before any work
+when one is missing.
 The roles run in ``services.cluster.serve`` until SIGINT/SIGTERM.
 """
 
@@ -15,7 +17,7 @@ from typing import Annotated
 
 import typer
 
-from common.run_secret import RunKey, SecretError
+from common.run_secret import KEY_ROLES, RunKeys, SecretError
 from services.cli.choices import DEFAULT_PRESET
 from services.cli.config_cmd import (
     ConfigFileOption,
@@ -35,13 +37,14 @@ MetricsPortOption = Annotated[
 ]
 
 
-def load_run_key(run: str, root: Path) -> RunKey:
-    """The run's signing key; a missing or unusable secret ends the command (status 2)."""
+def load_run_keys(run: str, root: Path, roles: list[str]) -> RunKeys:
+    """The run's keys, the private keys of ``roles`` among them; a missing or unusable key
+    ends the command (status 2)."""
     from common.run_dir import RunDir
 
     try:
         RunDir.check_name(run)
-        return RunKey.load(run, root)
+        return RunKeys.load(run, root, [r for r in roles if r in KEY_ROLES])
     except (SecretError, ValueError) as e:
         log.error("%s", e)
         raise typer.Exit(2) from None
@@ -62,7 +65,8 @@ def serve_command(
 
     apply_openmp_defaults()  # before torch loads: a service shares its cores by design
     cfg = resolve_config(preset, config_file, [f"run.name={run}", *(overrides or [])])
-    key = load_run_key(cfg.run.name, root) if "learner" in roles else None
+    signs = any(r in KEY_ROLES for r in roles)
+    key = load_run_keys(cfg.run.name, root, roles) if signs else None
     from services.cluster.serve import ServeError, serve_roles
 
     try:

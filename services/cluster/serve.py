@@ -15,7 +15,7 @@ from pathlib import Path
 
 from common.config import Config
 from common.logs import announce
-from common.run_secret import RunKey
+from common.run_secret import RunKeys
 
 ROLES = ("replay", "learner", "planner")
 
@@ -39,13 +39,14 @@ def serve_roles(
     command: str,
     roles: list[str],
     cfg: Config,
-    key: RunKey | None,
+    key: RunKeys | None,
     metrics_port: int | None,
     root: Path,
     stop: threading.Event,
 ) -> None:
     """Run ``roles`` of ``cfg``'s run until ``stop`` is set (or the learner finishes the
-    run). ``key`` signs the learner's weights (required with the learner role)."""
+    run). ``key``: the run's keys, with the private keys of the learner and replay roles
+    among ``roles`` (required with either)."""
     import torch
     import zenoh
     from prometheus_client import CollectorRegistry
@@ -64,8 +65,8 @@ def serve_roles(
     from services.planner.service import PlannerService
     from services.replay.service import ReplayService
 
-    if "learner" in roles and key is None:
-        raise ServeError("the learner role needs the run's key")
+    if ("learner" in roles or "replay" in roles) and key is None:
+        raise ServeError("the learner and replay roles need the run's keys")
     try:
         threads = service_threads(usable_cores(), cfg.run.torch_threads, "learner" in roles)
     except ValueError as e:

@@ -11,8 +11,12 @@
   ``publish_every_updates`` updates puts the weights as a WeightsMessage on
   ``keys.weights``; the latest encoded message is served on ``keys.weights_latest``.
   Version 0 is the initial network, published at start; each publish adds one. Every
-  payload is the encoded message signed with the run's key (``run_secret``): actors apply
-  only weights that carry this signature.
+  payload is the encoded message sealed with the learner's Ed25519 private key
+  (``signed_weights``), stamped with the version and this process's incarnation (16 random
+  bytes drawn at start); a ``weights_latest`` reply's stamp also carries the nonce the
+  asker attached, so the actor knows the reply, and the incarnation it names, are fresh.
+  The body is signed through its SHA-256 digest, computed once per publish, so each reply
+  costs one small Ed25519 signature. Actors hold only the public key.
 - The learner, its checkpoints (``runs/<run>/checkpoints/latest.pt``, every
   ``checkpoint_every_s`` and when the loop stops), the update-and-publish step and the run
   record are the agent's (``services.learner.agent``), as in ``gspl train``. A restart
@@ -33,6 +37,7 @@
 from __future__ import annotations
 
 import itertools
+import logging
 import queue
 import threading
 import time
@@ -49,7 +54,9 @@ from common.metrics import LearnerMetrics
 from common.network import build_network
 from common.run_dir import RunDir
 from common.run_graph import run_graph
-from common.run_secret import SIGNATURE_OVERHEAD, RunKey
+from common.run_secret import RunKeys
+from common.signed_weights import OVERHEAD, Stamp, new_incarnation, seal_weights
+from common.signing import NONCE_BYTES, digest
 from common.wire import (
     Refusal,
     RunStatus,
@@ -63,6 +70,8 @@ from common.wire import (
 )
 from services.learner.agent import CheckpointClock, build_agent
 from services.learner.run_record import Evaluate
+
+log = logging.getLogger(__name__)
 
 STATUS_EVERY_S = 1.0
 """Period of the replay status query behind the run record."""
@@ -83,7 +92,7 @@ def check_weights_fit(network: torch.nn.Module, max_message_bytes: int) -> None:
     """Raise ValueError if the network's signed weights may not fit in one message: Zenoh
     would drop every broadcast, and actors would never act with a learned policy."""
     shapes = {name: tuple(t.shape) for name, t in network.state_dict().items()}
-    needed = weights_message_bytes(shapes) + SIGNATURE_OVERHEAD
+    needed = weights_message_bytes(shapes) + OVERHEAD
     if needed > max_message_bytes:
         raise ValueError(
             f"the network's signed weights take up to {needed} bytes, above "
@@ -111,15 +120,18 @@ class LearnerService:
         device: torch.device,
         evaluate: Evaluate | None = None,
         *,
-        key: RunKey,
+        key: RunKeys,
     ) -> None:
         if key.run != run.name:
             raise ValueError(f"the key is run {key.run!r}'s, not {run.name!r}'s")
         self.key = key
+        self.signer = key.signer("learner")
+        self.incarnation = new_incarnation()
         self.keys = Keys(run.name)
         self.state_size = graph.state_size
         self.cfg, self.run_dir, self.metrics, self.device = cfg, run, metrics, device
-        self._latest: bytes = b""
+        self._latest: tuple[Stamp, bytes, bytes] | None = None
+        """The last publish's stamp, encoded message and its digest."""
         self._latest_lock = threading.Lock()
         self._publisher: zenoh.Publisher | None = None
         self.agent = build_agent(
@@ -161,9 +173,11 @@ class LearnerService:
 
     def _send_weights(self, message: WeightsMessage) -> None:
         """The agent's weights sink: sign, keep as the latest, broadcast."""
-        data = self.key.sign(encode(message))
+        body = encode(message)
+        stamp, body_digest = Stamp(self.incarnation, message.version), digest(body)
+        data = seal_weights(self.signer, stamp, body_digest, body)
         with self._latest_lock:
-            self._latest = data
+            self._latest = stamp, body, body_digest
         if self._publisher is not None:
             self._publisher.put(data)
 
@@ -174,9 +188,20 @@ class LearnerService:
                 detail = "malformed weights query: weights_latest takes no payload"
                 query.reply_err(encode(Refusal.of("malformed", detail)))
                 return
+            nonce = b"" if query.attachment is None else query.attachment.to_bytes()
+            if len(nonce) != NONCE_BYTES:
+                self.metrics.malformed.inc()
+                detail = f"malformed weights query: no {NONCE_BYTES}-byte nonce attached"
+                query.reply_err(encode(Refusal.of("malformed", detail)))
+                return
             with self._latest_lock:
-                data = self._latest
-            query.reply(self.keys.weights_latest, data)
+                latest = self._latest
+            assert latest is not None  # published before the queryable is declared
+            stamp, body, body_digest = latest
+            reply = Stamp(stamp.incarnation, stamp.version, nonce)
+            query.reply(
+                self.keys.weights_latest, seal_weights(self.signer, reply, body_digest, body)
+            )
 
     # -- sampling ------------------------------------------------------------------------------
     def _fetch_one(self, session: zenoh.Session) -> TensorBatch | str:
@@ -256,6 +281,7 @@ class LearnerService:
     def start(self, session: zenoh.Session) -> None:
         """Publish the current weights, then declare the latest-weights queryable and the
         token (so every answer carries weights), and start the fetchers."""
+        log.info("learner incarnation %s", self.incarnation.hex())
         self._publisher = session.declare_publisher(self.keys.weights)
         self.publish()
         self._declared.append(
