@@ -56,6 +56,17 @@ class ReplayMetrics:
             "Resent episodes recognised and not stored twice",
             registry=r,
         )
+        self.status_queries = Counter(
+            "gspl_replay_status_queries",
+            "Status queries by outcome: answered, or refused busy (queue full)",
+            ["outcome"],
+            registry=r,
+        )
+        self.status_snapshots = Counter(
+            "gspl_replay_status_snapshots",
+            "Run statuses taken under the core's lock to answer queued status queries",
+            registry=r,
+        )
         self.restored_episodes = Gauge(
             "gspl_replay_restored_episodes", "Episodes restored from segments", registry=r
         )

@@ -2,6 +2,7 @@
 
 The children are a small shell script in place of the Python interpreter: it prints a
 ready line like a service and waits; on SIGTERM it appends its role to a file and exits.
+The role named in ``FAIL_ROLE`` instead prints a refusal and exits 1 at once.
 """
 
 from __future__ import annotations
@@ -12,15 +13,21 @@ import signal
 import stat
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import cluster_testing as ct
 import pytest
 from rich.console import Console
+from typer.testing import CliRunner
 
+from services.cli import cluster_cmd
+from services.cli.main import app
+from services.cluster import processes
 from services.cluster.cluster_file import (
     ClusterState,
     ProcessRecord,
@@ -37,6 +44,10 @@ FAKE = """#!/bin/bash
 # argv: -m services.cli.main ROLE --run NAME ... --metrics-port PORT
 role="$3"
 port="${@: -1}"
+if [ "$role" = "$FAIL_ROLE" ]; then
+    echo "gspl $role: refusing the config: bad value"
+    exit 1
+fi
 trap 'echo "$role" >> "$ORDER_FILE"; exit 0' TERM
 echo "gspl $role ready: role=$role pid=$$ metrics=http://127.0.0.1:$port/metrics zenoh=x"
 sleep 60 &
@@ -55,15 +66,25 @@ def _until(what: str, check: Callable[[], bool], sup: Supervisor, timeout: float
 
 
 @pytest.fixture
-def supervisor(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+def fake_python(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     script = tmp_path / "fake-python"
     script.write_text(FAKE)
     script.chmod(script.stat().st_mode | stat.S_IXUSR)
     monkeypatch.setenv("ORDER_FILE", str(tmp_path / "order"))
+    return script
+
+
+def _supervisor(script: Path, tmp_path: Path, **limits: float) -> Supervisor:
     spec = LaunchSpec(run="t", preset="smoke", overrides=("cluster.actors=2",), python=str(script))
     run_path = tmp_path / "runs" / "t"
     run_path.mkdir(parents=True)
-    sup = Supervisor(spec, run_path, 2, next_free_port(20000, set()), "tcp/127.0.0.1:1", tmp_path)
+    port = next_free_port(20000, set())
+    return Supervisor(spec, run_path, 2, port, "tcp/127.0.0.1:1", tmp_path, **limits)
+
+
+@pytest.fixture
+def supervisor(fake_python: Path, tmp_path: Path):
+    sup = _supervisor(fake_python, tmp_path)
     yield sup
     for child in sup.children + sup.retiring:
         child.signal(signal.SIGKILL)
@@ -122,6 +143,63 @@ def test_launch_restart_scale_and_ordered_stop(supervisor: Supervisor, tmp_path:
     for pid in pids:
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
+
+
+def test_up_stops_the_run_when_a_process_keeps_exiting(
+    fake_python: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A learner that always exits 1 is restarted cluster.max_restarts times, then `gspl up`
+    names it, shows its exit code and last log lines, stops the others as on Ctrl-C and
+    exits 3."""
+    monkeypatch.setenv("FAIL_ROLE", "learner")
+    monkeypatch.setattr(processes, "LaunchSpec", partial(LaunchSpec, python=str(fake_python)))
+    monkeypatch.setattr(cluster_cmd, "_supervisor_stop_event", threading.Event)
+    root = tmp_path / "runs"
+    args = ["up", "--run", "t", "--actors", "2", "--preset", "smoke", "--no-tui"]
+    args += ["--root", str(root), "--set", f"cluster.metrics_port={next_free_port(20000, set())}"]
+    limits = ["cluster.max_restarts=2", "cluster.restart_window_s=60"]
+    result = CliRunner().invoke(app, [*args, *(a for kv in limits for a in ("--set", kv))])
+    assert result.exit_code == cluster_cmd.GAVE_UP_EXIT == 3, result.output
+    assert "learner-0 exited 3 times within 60 s (last exit code 1)" in result.stderr
+    assert f"last lines of {root / 't' / 'logs' / 'learner-0.log'}:" in result.stderr
+    assert "  gspl learner: refusing the config: bad value" in result.stderr
+    assert (tmp_path / "order").read_text().split() == ["actor", "actor", "replay"]
+    assert not (root / "t" / "cluster.json").exists()
+
+
+def test_a_process_exiting_less_often_than_the_limit_is_restarted(
+    fake_python: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Exits at least 1 s apart (the backoff) never make 2 within a 0.5 s window, so a
+    limit of 1 restart per 0.5 s never stops an actor restarted twice."""
+    monkeypatch.setenv("FAIL_ROLE", "actor")
+    sup = _supervisor(fake_python, tmp_path, max_restarts=1, restart_window_s=0.5)
+    try:
+        sup.start()
+        _until(
+            "two restarts of each actor", lambda: min(c.restarts for c in sup.actors()) >= 2, sup
+        )
+        assert sup.gave_up is None
+    finally:
+        sup.stop()
+
+
+def test_a_process_exiting_too_often_is_given_up_on(
+    fake_python: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("FAIL_ROLE", "actor")
+    sup = _supervisor(fake_python, tmp_path, max_restarts=0)
+    try:
+        sup.start()
+        _until("giving up", lambda: sup.gave_up is not None, sup)
+        assert sup.gave_up is not None and sup.gave_up.name in ("actor-0", "actor-1")
+        assert (sup.gave_up.exit_code, sup.gave_up.exits) == (1, 1)
+        assert sup.gave_up.log_tail == ("gspl actor: refusing the config: bad value",)
+        assert sup.restarts == 0
+    finally:
+        sup.stop()
+    with pytest.raises(ValueError, match="max_restarts >= 0"):
+        _supervisor(fake_python, tmp_path / "bad", max_restarts=-1)
 
 
 def _safe(check: Callable[[], bool]) -> bool:

@@ -178,6 +178,18 @@ def wire(
     typer.echo(json.dumps(run_wire_bench(episodes, steps_per_episode, seed)))
 
 
+@bench_app.command("signatures")
+def signatures(
+    width: float = typer.Option(1.0, "--width", min=0.01, help="Network width of the message."),
+    repeats: int = typer.Option(5, "--repeats", min=1, help="Timings per figure (median)."),
+) -> None:
+    """Sign and verify ms of one weights message: Ed25519 (over its digest, and whole) and
+    HMAC-SHA256."""
+    from services.bench.signatures import run_signatures_bench
+
+    _emit(lambda: run_signatures_bench(width, repeats))
+
+
 @bench_app.command("sim")
 def sim(
     episodes: int = typer.Option(2000, "--episodes", min=1, help="Oracle episodes (RSS run)."),
@@ -227,6 +239,34 @@ def cluster(
     try:
         result = run_cluster_bench(cfg, spec, actors, seconds, log.info)
     except (ValueError, TimeoutError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(json.dumps(result))
+
+
+@bench_app.command("status-flood")
+def status_flood(
+    seconds: float = typer.Option(10.0, "--seconds", min=0.5, help="Measured window per phase."),
+    queries: int = typer.Option(20_000, "--queries", min=1, help="Status queries in the flood."),
+    preset: PresetOption = "smoke",
+    overrides: OverridesOption = None,
+) -> None:
+    """Replay's insert and sample rates without and with a flood of status queries from
+    another local peer (spread over the window), their ratios and the flood's replies."""
+    from services.bench.status_flood import WIDE_OPEN, run_status_flood_bench
+    from services.cli.config_cmd import resolve_config
+    from services.cluster.processes import next_free_port
+
+    sets = [
+        "run.name=bench",
+        f"cluster.zenoh_listen=tcp/127.0.0.1:{next_free_port(17447, set())}",
+        *WIDE_OPEN,
+        *(overrides or []),
+    ]
+    cfg = resolve_config(preset, None, sets)
+    try:
+        result = run_status_flood_bench(cfg, preset, sets, seconds, queries)
+    except (ValueError, TimeoutError, RuntimeError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     typer.echo(json.dumps(result))

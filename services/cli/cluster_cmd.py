@@ -35,6 +35,8 @@ from services.cli.config_cmd import (
 log = logging.getLogger(__name__)
 DOWN_WAIT_S = 60.0
 SCALE_WAIT_S = 10.0
+GAVE_UP_EXIT = 3
+"""`gspl up`'s exit status when it stopped the run because a process kept exiting."""
 
 
 def _fail(message: str) -> typer.Exit:
@@ -111,9 +113,10 @@ def up(
     """Launch replay, learner and N actors; supervise them until the run ends.
 
     The run stops by itself after its final evaluation, at run.stop_at_success or at
-    run.env_steps (or --steps), or earlier on Ctrl-C; crashed actors are restarted. With
-    --init-from a fresh run's learner starts from that checkpoint's network, widened to
-    the run's goal graph."""
+    run.env_steps (or --steps), or earlier on Ctrl-C; crashed processes are restarted, but
+    one that exits more than cluster.max_restarts times within cluster.restart_window_s
+    stops the run (exit 3, with its last log lines). With --init-from a fresh run's learner
+    starts from that checkpoint's network, widened to the run's goal graph."""
     from rich.console import Console
 
     from common.hardware import competing_load, other_work, usable_cores
@@ -182,6 +185,8 @@ def up(
         first_port=cfg.cluster.metrics_port,
         zenoh=cfg.cluster.zenoh_router or cfg.cluster.zenoh_listen,
         log=say,
+        max_restarts=cfg.cluster.max_restarts,
+        restart_window_s=cfg.cluster.restart_window_s,
     )
     stop = _supervisor_stop_event()
     say(f"run {run!r}: {count} actors, preset {preset}, cluster file {run_dir.path}/cluster.json")
@@ -195,6 +200,9 @@ def up(
         summary = json.loads(run_dir.finished.read_text(encoding="utf-8"))
         _say(json.dumps(summary), sys.stdout)
     say("stopped")
+    if sup.gave_up is not None:
+        _say(f"error: {sup.gave_up.describe()}", sys.stderr)
+        raise typer.Exit(GAVE_UP_EXIT)
 
 
 def _check_weights_fit(cfg: Config) -> None:

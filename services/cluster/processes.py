@@ -21,6 +21,7 @@ import signal
 import socket
 import subprocess
 import sys
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +30,8 @@ from services.cluster.cluster_file import ProcessRecord
 
 ROLES = ("replay", "learner", "actor")
 READY_URL = re.compile(r"metrics=(http://\S+)")
+TAIL_BYTES = 64 * 1024
+"""Most of a log that ``Child.log_tail`` reads."""
 
 
 @dataclass(frozen=True)
@@ -100,6 +103,7 @@ class Child:
         self.started_at = 0.0
         self.restart_at: float | None = None
         self.stopping_since: float | None = None
+        self.exits: deque[float] = deque()  # when it exited unasked (monotonic), recent ones
         self.metrics_url = ""
         self._log_offset = 0
 
@@ -173,13 +177,24 @@ class Child:
             log=str(self.log_path),
         )
 
-    def _read_ready_line(self) -> None:
+    def log_tail(self, lines: int) -> list[str]:
+        """The last ``lines`` lines the current (or last) process wrote to its log (from
+        its last ``TAIL_BYTES`` at most)."""
+        return self._own_output(TAIL_BYTES).splitlines()[-lines:]
+
+    def _own_output(self, at_most: int | None = None) -> str:
+        """What the current (or last) process wrote to its log, or its last ``at_most``
+        bytes."""
         try:
             with self.log_path.open("rb") as log:
-                log.seek(self._log_offset)
-                text = log.read().decode(errors="replace")
+                end = log.seek(0, os.SEEK_END)
+                start = self._log_offset if at_most is None else end - at_most
+                log.seek(max(self._log_offset, start))
+                return log.read().decode(errors="replace")
         except FileNotFoundError:
-            return
-        match = READY_URL.search(text)
+            return ""
+
+    def _read_ready_line(self) -> None:
+        match = READY_URL.search(self._own_output())
         if match:
             self.metrics_url = match.group(1)

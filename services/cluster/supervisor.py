@@ -3,16 +3,20 @@ ones with backoff, follows scale requests and keeps ``cluster.json`` current.
 
 Restart rule: a process that exits without being asked to is started again after
 ``restart_delay(streak)`` seconds, 1 s doubling per consecutive crash up to 30 s; the
-streak resets once a process has run ``STABLE_S`` seconds. Scaling: ``scale.json`` (see
+streak resets once a process has run ``STABLE_S`` seconds. Giving up: a process is
+restarted at most ``max_restarts`` times within any ``restart_window_s`` seconds
+(``cluster.max_restarts``, ``cluster.restart_window_s``); the exit after that sets
+``gave_up`` (which process, its exit code, its last log lines), restarts nothing and
+tells ``gspl up`` to stop the run. Scaling: ``scale.json`` (see
 ``cluster_file``) is checked every tick; new actors take the lowest free ids, removed
 ones are the highest ids, stopped with SIGTERM and not restarted. Stopping: actors first
 (so they can flush their episodes), then the learner (it checkpoints), then replay, each
 group SIGTERMed and given ``STOP_TIMEOUT_S`` before SIGKILL. The end: once the learner
 exits 0 having written ``finished.json`` (the run reached ``run.stop_at_success`` or spent
 its env-step budget, and was evaluated), ``finished`` is set and nothing is restarted.
-Before the first process starts, the run's secret is made if absent
-(``run_secret.ensure_secret``): the learner signs its weights with it and the actors check
-them.
+Before the first process starts, the run's key pairs are made if absent
+(``run_secret.ensure_secret``): the learner signs its weights and replay its replies, and
+the others check them.
 """
 
 from __future__ import annotations
@@ -22,8 +26,10 @@ import signal
 import subprocess
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
+from common.config import ClusterConfig
 from common.run_secret import ensure_secret
 from services.cluster.cluster_file import (
     ClusterState,
@@ -39,6 +45,8 @@ STABLE_S = 60.0
 STOP_TIMEOUT_S = 15.0
 STOP_ORDER = ("actor", "learner", "replay")
 FINISHED_FILE = "finished.json"
+TAIL_LINES = 20
+"""Log lines of a process given up on that ``GaveUp`` keeps."""
 
 
 def restart_delay(streak: int) -> float:
@@ -46,6 +54,28 @@ def restart_delay(streak: int) -> float:
     if streak < 1:
         raise ValueError(f"crash streak must be >= 1, got {streak}")
     return min(BACKOFF_MAX_S, BACKOFF_MIN_S * 2.0 ** (streak - 1))
+
+
+@dataclass(frozen=True)
+class GaveUp:
+    """A process that exited more than ``max_restarts`` times within ``window_s``."""
+
+    name: str
+    exit_code: int
+    exits: int
+    window_s: float
+    log: Path
+    log_tail: tuple[str, ...]
+
+    def describe(self) -> str:
+        """What happened and the process's last log lines, for the terminal."""
+        lines = [
+            f"{self.name} exited {self.exits} times within {self.window_s:g} s (last exit code "
+            f"{self.exit_code}); not restarting it, stopping the run",
+            f"last lines of {self.log}:",
+            *(f"  {line}" for line in self.log_tail),
+        ]
+        return "\n".join(lines)
 
 
 class Supervisor:
@@ -60,9 +90,17 @@ class Supervisor:
         zenoh: str,
         cwd: Path | None = None,
         log: Callable[[str], None] = lambda _: None,
+        max_restarts: int = ClusterConfig.max_restarts,
+        restart_window_s: float = ClusterConfig.restart_window_s,
     ) -> None:
         if actors < 0:
             raise ValueError(f"actor count must be >= 0, got {actors}")
+        if max_restarts < 0 or restart_window_s <= 0:
+            raise ValueError(
+                f"need max_restarts >= 0 and restart_window_s > 0, "
+                f"got {max_restarts} and {restart_window_s}"
+            )
+        self.max_restarts, self.restart_window_s = max_restarts, restart_window_s
         self.spec, self.run_path, self.zenoh = spec, run_path, zenoh
         self.cwd = cwd or Path.cwd()
         self.log = log
@@ -72,12 +110,13 @@ class Supervisor:
         self.retiring: list[Child] = []
         self.started = time.time()
         self.finished = False
+        self.gave_up: GaveUp | None = None
         self._dirty = True
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
-        """Make the run's secret if absent, then start replay, the learner and the actors
-        (dropping files a killed run left); raises SecretError for an unusable secret."""
+        """Make the run's keys if absent, then start replay, the learner and the actors
+        (dropping files a killed run left); raises SecretError for an unusable key."""
         ensure_secret(self.run_path)
         remove_cluster(self.run_path)
         self.started = time.time()
@@ -183,12 +222,33 @@ class Supervisor:
             self.log(f"{child.name} finished the run: {self.run_path / FINISHED_FILE}")
             return
         ran = now - child.started_at
+        if self._exhausted(child, now):
+            self.gave_up = GaveUp(
+                child.name,
+                code,
+                len(child.exits),
+                self.restart_window_s,
+                child.log_path,
+                tuple(child.log_tail(TAIL_LINES)),
+            )
+            child.proc = None
+            self._dirty = True
+            self.log(f"{child.name} exited ({code}) after {ran:.1f} s; giving up on it")
+            return
         child.crash_streak = 1 if ran >= STABLE_S else child.crash_streak + 1
         delay = restart_delay(child.crash_streak)
         child.restart_at = now + delay
         child.proc = None
         self._dirty = True
         self.log(f"{child.name} exited ({code}) after {ran:.1f} s; restart in {delay:.0f} s")
+
+    def _exhausted(self, child: Child, now: float) -> bool:
+        """Count an exit of ``child``; True once it has exited more than ``max_restarts``
+        times within the last ``restart_window_s``."""
+        child.exits.append(now)
+        while child.exits[0] < now - self.restart_window_s:
+            child.exits.popleft()
+        return len(child.exits) > self.max_restarts
 
     def _finished_since_start(self) -> bool:
         """True when this cluster's learner wrote ``finished.json`` (an older one, from a

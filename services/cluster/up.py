@@ -45,8 +45,8 @@ def run_cluster(
     console: Console,
     echo: Callable[[str], None],
 ) -> None:
-    """Start the cluster, supervise it until ``stop`` is set or the run has finished,
-    then stop every process."""
+    """Start the cluster, supervise it until ``stop`` is set, the run has finished or the
+    supervisor has given up on a process, then stop every process."""
     began = time.monotonic()
     sup.start()
     try:
@@ -74,7 +74,7 @@ def _since(began: float) -> float:
 
 def _loop(sup: Supervisor, stop: threading.Event, every_s: float, show: Callable[[], None]) -> None:
     last_show = float("-inf")
-    while not stop.is_set() and not sup.finished:
+    while not stop.is_set() and not sup.finished and sup.gave_up is None:
         sup.tick()
         now = time.monotonic()
         if now - last_show >= every_s:

@@ -9,14 +9,17 @@ Bindings (all under ``gspl/<run>/replay/``; ``Batch`` is ``common.batch.Batch``)
 - ``sample`` (queryable): an encoded SampleRequest in, an encoded SampleBatch out (its
   arrays are the fields of ``Batch``), or an error reply holding a Refusal:
   ``not_ready``, ``rate_limited``, ``finished``, ``busy``, ``malformed``, ``bad_request``.
-- ``status`` (queryable): an encoded RunStatus (run totals, fill, finished or not).
+- ``status`` (queryable): an encoded RunStatus (run totals, fill, finished or not), or an
+  error reply holding a Refusal ``busy`` when its queue is full.
 
-Inserts and samples are handed from Zenoh's callback threads to one worker per queue, so
-disk writes never stall the Zenoh runtime (a status query takes the core's lock only
-briefly, but waits out a segment fsync in progress). On start the episodes in
-``runs/<run>/replay/`` are restored in chunks by a background thread (inserts are
-answered ``busy`` meanwhile, sampling goes on); a maintenance thread syncs segments and
-the run totals every ``MAINTAIN_EVERY_S``.
+Inserts, samples and status queries are handed from Zenoh's callback threads to one
+worker per queue, so neither disk writes nor the core's lock ever stall the Zenoh runtime.
+The status worker answers every query waiting with one RunStatus, taken under the core's
+lock after they arrived, then pauses ``STATUS_REFRESH_S``: a flood of status queries
+takes that lock at most once per pause (``gspl_replay_status_snapshots_total``). On start
+the episodes in ``runs/<run>/replay/`` are restored in chunks by a background thread
+(inserts are answered ``busy`` meanwhile, sampling goes on); a maintenance thread syncs
+segments and the run totals every ``MAINTAIN_EVERY_S``.
 """
 
 from __future__ import annotations
@@ -61,6 +64,8 @@ RESTORE_CHUNK = 32
 MAINTAIN_EVERY_S = 2.0
 """Period of the segment and totals sync."""
 BUSY_RETRY_S = 0.5
+STATUS_REFRESH_S = 0.01
+"""Least time between two status snapshots (what queues meanwhile shares the next one)."""
 
 
 class ReplayService:
@@ -174,6 +179,8 @@ class ReplayService:
             self._spawn(lambda q=q, h=handler: self._work(q, h), f"replay-{name}")
             enqueue = self._enqueuer(q, key, what, self.payload_bytes[name])
             self._declared.append(session.declare_queryable(key, enqueue))
+        self._queues["status"] = queue.Queue(QUEUE_SIZE)
+        self._spawn(self._answer_status, "replay-status")
         self._declared.append(session.declare_queryable(self.keys.replay_status, self._on_status))
         self._declared.append(session.liveliness().declare_token(self.keys.alive("replay", 0)))
 
@@ -249,8 +256,32 @@ class ReplayService:
         query.reply(self.keys.sample, encode(batch))
 
     def _on_status(self, query: zenoh.Query) -> None:
-        with query:
-            query.reply(self.keys.replay_status, encode(self.core.status()))
+        try:
+            self._queues["status"].put_nowait(query)
+        except queue.Full:
+            self.metrics.status_queries.labels(outcome="busy").inc()
+            with query:
+                query.reply_err(encode(Refusal.of("busy")))
+
+    def _answer_status(self) -> None:
+        q, key = self._queues["status"], zenoh.KeyExpr(self.keys.replay_status)
+        while (first := q.get()) is not None:
+            waiting = [first]
+            while waiting[-1] is not None and not q.empty():
+                waiting.append(q.get_nowait())
+            queries = [w for w in waiting if w is not None]
+            try:
+                payload = zenoh.ZBytes(encode(self.core.status()))
+                self.metrics.status_snapshots.inc()
+                for query in queries:
+                    with query:
+                        query.reply(key, payload)
+                self.metrics.status_queries.labels(outcome="answered").inc(len(queries))
+            except Exception:  # a failed reply must not end status answers
+                log.exception("answering status queries failed")
+            if waiting[-1] is None:
+                return
+            self._stop.wait(STATUS_REFRESH_S)
 
     def close(self) -> None:
         """Undeclare everything, stop the threads and close the open segment."""

@@ -1,0 +1,34 @@
+"""`gspl bench status-flood` briefly on loopback with a real replay process: a flood of
+status queries from another peer (at the bench's 2,000 a second) lowers neither the insert
+nor the sample rate by more than 20%, and every query of the flood was sent and answered
+or refused."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import cluster_testing as ct
+import pytest
+
+pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]
+REPO = Path(__file__).resolve().parents[1]
+SECONDS, QUERIES = 3, 6000
+
+
+def test_a_status_flood_leaves_inserts_and_samples_their_pace() -> None:
+    argv = ct.gspl(
+        *("bench", "status-flood", "--seconds", str(SECONDS), "--queries", str(QUERIES)),
+        *("--set", f"cluster.metrics_port={ct.free_port()}"),
+    )
+    done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=150)
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["inserts_per_s"] > 0 and result["samples_per_s"] > 0, result
+    assert result["insert_ratio"] >= 0.8 and result["sample_ratio"] >= 0.8, result
+    assert result["status_sent"] == QUERIES, result
+    assert result["status_send_seconds"] <= 1.5 * SECONDS, result
+    assert result["status_answered"] + result["status_refused"] == QUERIES, result
+    assert result["replay_status_answered"] == result["status_answered"], result
+    assert 0 < result["replay_status_snapshots"] < result["status_answered"], result
