@@ -248,7 +248,7 @@ def cluster(
 def status_flood(
     seconds: float = typer.Option(10.0, "--seconds", min=0.5, help="Measured window per phase."),
     queries: int = typer.Option(20_000, "--queries", min=1, help="Status queries in the flood."),
-    preset: PresetOption = "smoke",
+    preset: PresetOption = DEFAULT_PRESET,
     overrides: OverridesOption = None,
 ) -> None:
     """Replay's insert and sample rates without and with a flood of status queries from
