@@ -33,8 +33,10 @@ smoke: install
 # The whole distributed run on this machine (embedded Zenoh peers, no router or Docker):
 # it stops by itself at run.stop_at_success or the env-step budget, after a final evaluation; Ctrl-C or
 # `make down` stops it earlier. UP_FLAGS=--no-tui prints a line every few seconds instead.
+# --resume: the first `make up` starts runs/$(RUN)/, `make up` again carries it on (a
+# finished run says so and changes nothing); `gspl up --overwrite` starts it again.
 up: install
-	$(GSPL) up --run $(RUN) --actors $(ACTORS) --preset $(PRESET) --seed $(SEED) $(UP_FLAGS)
+	$(GSPL) up --run $(RUN) --actors $(ACTORS) --preset $(PRESET) --seed $(SEED) --resume $(UP_FLAGS)
 
 down: install
 	$(GSPL) down --run $(RUN)

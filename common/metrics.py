@@ -19,7 +19,15 @@ PORT_TRIES = 100
 
 GOAL_KINDS = ("subgoal", "end_goal")
 """Values of the ``kind`` label of the per-goal actor counters."""
-WEIGHTS_REJECT_REASONS = ("malformed", "unauthenticated", "stale_version", "shape", "non_finite")
+WEIGHTS_REJECT_REASONS = (
+    "malformed",
+    "unauthenticated",
+    "unknown_nonce",
+    "stale_incarnation",
+    "stale_version",
+    "shape",
+    "non_finite",
+)
 """Values of the ``reason`` label of gspl_actor_weights_rejected (``weights_inbox``)."""
 
 

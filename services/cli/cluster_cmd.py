@@ -1,9 +1,9 @@
 """`gspl up`, `gspl down`, `gspl scale`: a whole distributed run on this machine; `gspl secret`:
-the run's secret for services started one by one.
+the run's key pairs for services started one by one.
 
-`gspl up` makes the run's secret (``runs/<name>/secret.key``, see ``common.run_secret``)
-before it starts any process, and passes ``--root`` to every child, so the learner and the
-actors load the same one."""
+`gspl up` makes the run's key pairs (``runs/<name>/learner.key|pub`` and ``replay.key|pub``,
+see ``common.run_secret``) before it starts any process, and passes ``--root`` to every
+child, so every process loads the same ones."""
 
 from __future__ import annotations
 
@@ -30,6 +30,14 @@ from services.cli.config_cmd import (
     RunOption,
     check_tensorboard_installed,
     resolve_config,
+)
+from services.cli.run_claim import (
+    OVERWRITE_HELP,
+    RESUME_HELP,
+    RunFolderError,
+    clear,
+    finished,
+    resumes,
 )
 
 log = logging.getLogger(__name__)
@@ -108,9 +116,13 @@ def up(
     tensorboard: Annotated[
         bool, typer.Option("--tensorboard", help="Also write TensorBoard events (run.tensorboard).")
     ] = False,
+    resume: Annotated[bool, typer.Option("--resume", help=RESUME_HELP)] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help=OVERWRITE_HELP)] = False,
     root: RootOption = Path("runs"),
 ) -> None:
     """Launch replay, learner and N actors; supervise them until the run ends.
+
+    A run folder that holds a run is refused unless --resume or --overwrite is given.
 
     The run stops by itself after its final evaluation, at run.stop_at_success or at
     run.env_steps (or --steps), or earlier on Ctrl-C; crashed processes are restarted, but
@@ -143,7 +155,7 @@ def up(
     count = cfg.cluster.actors if actors is None else actors
     sets.append(f"cluster.actors={max(count, 1)}")
     try:
-        run_dir = RunDir(run, root)
+        run_dir = RunDir(run, root, create=False)
     except ValueError as exc:
         raise _fail(str(exc)) from None
     try:
@@ -152,8 +164,18 @@ def up(
         current = None
     if current is not None and _is_gspl_process(current.supervisor_pid):
         raise _fail(f"run {run!r} is already up (supervisor pid {current.supervisor_pid})")
-    if cfg.run.init_from and not run_dir.latest_checkpoint.exists():
+    try:
+        resumed = resumes(run_dir, resume, overwrite)
+    except RunFolderError as exc:
+        raise _fail(str(exc)) from None
+    if resumed and (line := finished(run_dir, cfg)):
+        typer.echo(line, err=True)
+        return
+    if cfg.run.init_from and not resumed:
         _check_init_from(cfg)
+    if aside := clear(run_dir, overwrite):
+        log.info("moved the old run folder aside to %s", aside)
+    run_dir = RunDir(run, root)
     try:
         ensure_secret(run_dir.path)
     except SecretError as exc:
@@ -286,14 +308,16 @@ def secret(
     run: RunOption = "local",
     root: RootOption = Path("runs"),
 ) -> None:
-    """Make the run's secret (runs/<name>/secret.key, mode 0600) if absent; print its path.
+    """Make the run's key pairs (runs/<name>/<role>.key, mode 0600, and <role>.pub for the
+    learner and replay) if absent; print their paths.
 
-    `gspl learner`, `gspl serve` and `gspl actor` need it; `gspl up` makes it itself."""
+    `gspl learner`, `gspl replay`, `gspl serve` and `gspl actor` need them; `gspl up` makes
+    them itself."""
     from common.run_dir import RunDir
     from common.run_secret import SecretError, create_secret
 
     try:
-        path = create_secret(RunDir(run, root).path)
+        paths = create_secret(RunDir(run, root).path)
     except (SecretError, ValueError, OSError) as exc:
         raise _fail(str(exc)) from None
-    typer.echo(str(path))
+    typer.echo("\n".join(map(str, paths)))
