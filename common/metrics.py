@@ -29,6 +29,24 @@ WEIGHTS_REJECT_REASONS = (
     "non_finite",
 )
 """Values of the ``reason`` label of gspl_actor_weights_rejected (``weights_inbox``)."""
+REPLY_REJECT_REASONS = ("too_large", "unsigned", "bad_signature", "wrong_nonce")
+"""Values of the ``reason`` label of the replies-rejected counters (``signed_replies``)."""
+
+
+def _replies_rejected(role: str, kinds: tuple[str, ...], registry: CollectorRegistry) -> Counter:
+    """The counter of replay replies a role refused, by query kind and reason, every series
+    at 0 from the start."""
+    counter = Counter(
+        f"gspl_{role}_replies_rejected",
+        f"Replay replies refused unread, by query kind {'|'.join(kinds)} and reason "
+        + "|".join(REPLY_REJECT_REASONS),
+        ["kind", "reason"],
+        registry=registry,
+    )
+    for kind in kinds:
+        for reason in REPLY_REJECT_REASONS:
+            counter.labels(kind=kind, reason=reason)
+    return counter
 
 
 class ReplayMetrics:
@@ -147,6 +165,7 @@ class LearnerMetrics:
         self.malformed = Counter(
             "gspl_learner_malformed_messages", "Messages that failed to decode", registry=r
         )
+        self.replies_rejected = _replies_rejected("learner", ("sample", "status"), r)
         self.eval_success = Gauge(
             "gspl_eval_success",
             "Greedy success of the latest evaluation, by end goal (all: the mean)",
@@ -231,6 +250,7 @@ class ActorMetrics:
         self.malformed = Counter(
             "gspl_actor_malformed_messages", "Messages that failed to decode", registry=r
         )
+        self.replies_rejected = _replies_rejected("actor", ("insert", "status"), r)
         self.weights_rejected = Counter(
             "gspl_actor_weights_rejected",
             "Weights payloads dropped, by reason: " + "|".join(WEIGHTS_REJECT_REASONS),

@@ -37,6 +37,10 @@ class Unauthenticated(ValueError):
     """A payload without a valid signature of the expected key; the text says what is wrong."""
 
 
+class Unsigned(Unauthenticated):
+    """A payload that is not an envelope at all (too short, or without ``MAGIC``)."""
+
+
 def digest(body: Buffer) -> bytes:
     """The SHA-256 digest through which a body is signed."""
     return hashlib.sha256(body).digest()
@@ -74,12 +78,12 @@ class Verifier:
 
     def open(self, label: bytes, header_bytes: int, payload: Buffer) -> tuple[bytes, memoryview]:
         """``(header, body)`` of a payload this key's holder sealed for ``label`` (the body a
-        view, not a copy); raises Unauthenticated for an unsigned payload or a signature
-        that does not match."""
+        view, not a copy); raises Unsigned for an unsigned payload, Unauthenticated for a
+        signature that does not match."""
         view = memoryview(payload).cast("B")
         start = SEAL_OVERHEAD + header_bytes
         if len(view) < start or view[: len(MAGIC)] != MAGIC:
-            raise Unauthenticated("payload is not signed")
+            raise Unsigned("payload is not signed")
         signature = bytes(view[len(MAGIC) : SEAL_OVERHEAD])
         header, body = bytes(view[SEAL_OVERHEAD:start]), view[start:]
         try:

@@ -31,6 +31,7 @@ from common.bus import Credentials, Keys, zenoh_config
 from common.config import ClusterConfig
 from common.metrics import scrape
 from common.run_secret import create_secret
+from common.signed_replies import new_nonce
 
 pytestmark = [
     pytest.mark.slow,
@@ -135,7 +136,8 @@ def test_training_survives_latency_a_partition_and_a_router_restart(tmp_path: Pa
             times = []
             for _ in range(9):
                 t0 = time.monotonic()
-                assert any(r.ok is not None for r in probe.get(Keys(RUN).replay_status, timeout=5))
+                replies = probe.get(Keys(RUN).replay_status, attachment=new_nonce(), timeout=5)
+                assert any(r.ok is not None for r in replies)
                 times.append(1000 * (time.monotonic() - t0))
             return statistics.median(times)
 

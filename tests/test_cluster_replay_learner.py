@@ -1,6 +1,6 @@
 """Replay, learner and planner as real processes on loopback: the insert protocol and its
 rate limit, restore after a restart, learner resume with carried-on versions, malformed
-input on every served key, planner answers."""
+input on every served key, planner answers, replay's replies signed for each query's nonce."""
 
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ from common.config import ClusterConfig, load_config
 from common.goal_graph import AbstractState, default_graph
 from common.metrics import scrape
 from common.run_secret import RunKeys, create_secret
+from common.signed_replies import ReplyKind, new_nonce, open_reply
 from common.signed_weights import open_weights
 from common.wire import (
     EpisodeMessage,
@@ -202,6 +203,16 @@ class Cluster:
         assert len(replies) == 1, replies
         return replies[0]
 
+    def ask_replay(
+        self, keys: Keys, key: str, kind: ReplyKind, payload: bytes | None = None
+    ) -> tuple[bool, bytes]:
+        """The single reply of run ``keys.run``'s replay to a query with a fresh nonce, its
+        signature checked: ``kind`` if ok, else a Refusal."""
+        nonce = new_nonce()
+        ok, sealed = self.query_one(key, payload, attachment=nonce)
+        verifier = RunKeys.load(keys.run, self.root).replay_public
+        return ok, bytes(open_reply(verifier, nonce, kind if ok else Refusal, sealed, 1 << 26))
+
     def close(self) -> None:
         if self._session is not None:
             self._session.close()
@@ -226,13 +237,13 @@ def episode_message(rng: np.random.Generator, index: int, steps: int = 8) -> Epi
 
 
 def insert(cluster: Cluster, keys: Keys, message: EpisodeMessage) -> InsertReply:
-    ok, body = cluster.query_one(keys.episodes, encode(message))
+    ok, body = cluster.ask_replay(keys, keys.episodes, InsertReply, encode(message))
     assert ok, body
     return decode(body, expect=InsertReply)
 
 
 def status(cluster: Cluster, keys: Keys) -> RunStatus:
-    ok, body = cluster.query_one(keys.replay_status)
+    ok, body = cluster.ask_replay(keys, keys.replay_status, RunStatus)
     assert ok
     return decode(body, expect=RunStatus)
 
@@ -359,7 +370,7 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
         rng.bytes(200_000),  # beyond the longest episode's bound, within max_message_bytes
     ]
     for payload in episodes:
-        ok, body = cluster.query_one(keys.episodes, payload)
+        ok, body = cluster.ask_replay(keys, keys.episodes, InsertReply, payload)
         assert not ok, body
         refusal = decode(body, expect=Refusal)
         assert refusal.reason == "malformed" and refusal.detail.startswith("malformed episode")
@@ -373,13 +384,17 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
             decode(body, expect=Refusal)
     samples = [*noise, encode(episode_message(rng, 0)), encode(SampleRequest(3, 5000))]
     for payload in samples:
-        ok, body = cluster.query_one(keys.sample, payload)
+        ok, body = cluster.ask_replay(keys, keys.sample, SampleBatch, payload)
         assert not ok, body
         assert decode(body, expect=Refusal).reason in ("malformed", "bad_request"), body
+    # A query without a nonce has nothing to bind a signature to: refused, unsigned.
+    unbound = (keys.episodes, keys.sample, keys.replay_status)
+    for key in unbound:
+        ok, body = cluster.query_one(key, encode(SampleRequest(4, 2)))
+        assert not ok and "nonce" in decode(body, expect=Refusal).detail, body
+    malformed = len(episodes) + len(samples) + len(unbound)
     wait_until(
-        lambda: (
-            serve.metric("gspl_replay_malformed_messages_total") == len(episodes) + len(samples)
-        ),
+        lambda: serve.metric("gspl_replay_malformed_messages_total") == malformed,
         10.0,
         "the replay malformed count",
     )
@@ -407,7 +422,8 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
     assert serve.metric('gspl_planner_queries_total{outcome="plan"}') == 1
     assert serve.metric('gspl_planner_queries_total{outcome="error"}') == 2
 
-    # A learner whose "replay" answers garbage: a fake sample queryable run by the test.
+    # A learner whose "replay" answers garbage, unsigned: a fake sample queryable run by the
+    # test. The learner refuses every reply before parsing it.
     bad_batches = [
         rng.bytes(64),
         encode(SampleBatch(0, {"heightmap": np.zeros((2, 90, 90), np.uint8)})),
@@ -424,9 +440,14 @@ def test_malformed_input_is_counted_and_every_service_stays_up(cluster: Cluster)
     try:
         learner = cluster.start(["learner"], "fake", sets)
         wait_until(
-            lambda: learner.metric("gspl_learner_malformed_messages_total") >= 6,
+            lambda: (
+                learner.metric(
+                    'gspl_learner_replies_rejected_total{kind="sample",reason="unsigned"}'
+                )
+                >= 6
+            ),
             30.0,
-            "the learner to count malformed batches",
+            "the learner to count unsigned batches",
         )
     finally:
         queryable.undeclare()
@@ -462,7 +483,8 @@ def test_sampled_rewards_equal_the_rewards_of_the_stored_episodes(cluster: Clust
             index[key] = (e, t)
     positives = rows = 0
     for request_id in range(5):  # 3.2 samples per step x 16 steps beyond the start, + 8
-        ok, body = cluster.query_one(keys.sample, encode(SampleRequest(request_id, 8)))
+        payload = encode(SampleRequest(request_id, 8))
+        ok, body = cluster.ask_replay(keys, keys.sample, SampleBatch, payload)
         assert ok, body
         batch = batch_from_arrays(decode(body, expect=SampleBatch).arrays, GRAPH.state_size)
         for i in range(batch.reward.shape[0]):

@@ -2,7 +2,9 @@
 that sends them to replay until each one is confirmed.
 
 Protocol (see ``services.replay.core``): the actor sends one encoded EpisodeMessage as
-the payload of a query on ``keys.episodes``; replay answers with an encoded InsertReply.
+the payload of a query on ``keys.episodes``, with a fresh nonce as its attachment; replay
+answers with an encoded InsertReply sealed for that nonce (``signed_replies``: the actor
+opens it before these functions parse it, and takes any other reply for no answer).
 ``stored`` and ``duplicate`` (a resend of a stored episode) confirm it; ``rate_limited``
 and ``busy`` ask for the same episode again after ``retry_after_s``; ``finished`` means
 the run's env-step budget is spent, so the episode is dropped and the actor stops. An
@@ -50,7 +52,7 @@ class InsertResult:
     run_env_steps: int = -1
 
 
-def parse_insert_reply(payload: bytes) -> InsertResult:
+def parse_insert_reply(payload: bytes | memoryview) -> InsertResult:
     """Interpret replay's InsertReply; anything off-protocol is a ``bad_reply`` naming why."""
     try:
         reply = decode(payload, MAX_REPLY_BYTES, expect=InsertReply)
@@ -67,7 +69,7 @@ def parse_insert_reply(payload: bytes) -> InsertResult:
     return InsertResult("refused", wait, reply.status, run_env_steps=steps)
 
 
-def parse_insert_error(payload: bytes) -> InsertResult:
+def parse_insert_error(payload: bytes | memoryview) -> InsertResult:
     """Interpret an error reply (a Refusal): ``malformed`` rejects the episode for good;
     anything else (an internal error, a full queue) asks for a resend, as does an error
     reply that is not a Refusal."""

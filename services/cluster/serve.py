@@ -81,7 +81,7 @@ def serve_roles(
     learner: LearnerService | None = None
     try:
         if "replay" in roles:
-            replay = ReplayService(cfg, run_dir, graph, ReplayMetrics(registry))
+            replay = ReplayService(cfg, run_dir, graph, ReplayMetrics(registry), key=key)
         if key is not None and "learner" in roles:
             device = torch_device(cfg.run.device)
             evaluate = RunEvaluator(cfg, graph, run_dir, torch.device("cpu"))

@@ -6,7 +6,9 @@
   queue: the update never waits on replay or on a host copy while batches arrive. A
   refusal ("not_ready", "rate_limited", "busy") or no answer at all makes that fetcher
   back off (doubling, up to ``MAX_BACKOFF_S``) and retry; a malformed answer is counted
-  and dropped.
+  and dropped. Every sample and status query carries a fresh nonce, and only replies
+  sealed with replay's key for it (``signed_replies``) are read: any other is counted in
+  gspl_learner_replies_rejected_total by kind and reason and taken for no reply.
 - The update loop (the caller's thread, ``run``) applies ``DDQNLearner.update`` and every
   ``publish_every_updates`` updates puts the weights as a WeightsMessage on
   ``keys.weights``; the latest encoded message is served on ``keys.weights_latest``.
@@ -55,6 +57,7 @@ from common.network import build_network
 from common.run_dir import RunDir
 from common.run_graph import run_graph
 from common.run_secret import RunKeys
+from common.signed_replies import ReplyKind, ReplyRejected, new_nonce, open_reply
 from common.signed_weights import OVERHEAD, Stamp, new_incarnation, seal_weights
 from common.signing import NONCE_BYTES, digest
 from common.wire import (
@@ -86,6 +89,7 @@ RATE_WINDOW_S = 2.0
 REFUSALS = frozenset({"not_ready", "rate_limited", "busy", "finished"})
 """Refusals after which a fetcher asks again later (any other counts as an error)."""
 MAX_REFUSAL_BYTES = 4096
+MAX_STATUS_BYTES = 1 << 20
 
 
 def check_weights_fit(network: torch.nn.Module, max_message_bytes: int) -> None:
@@ -126,6 +130,7 @@ class LearnerService:
             raise ValueError(f"the key is run {key.run!r}'s, not {run.name!r}'s")
         self.key = key
         self.signer = key.signer("learner")
+        self.replay_key = key.replay_public
         self.incarnation = new_incarnation()
         self.keys = Keys(run.name)
         self.state_size = graph.state_size
@@ -207,26 +212,32 @@ class LearnerService:
     def _fetch_one(self, session: zenoh.Session) -> TensorBatch | str:
         """One sample request: the batch, already on the learner's device (from pinned host
         memory on CUDA), or why there is none."""
-        request_id = next(self._ids)
+        request_id, nonce = next(self._ids), new_nonce()
         request = encode(SampleRequest(request_id, self.cfg.learner.batch_size))
         started = time.perf_counter()
         outcome: TensorBatch | str = "no_reply"
-        for reply in session.get(self.keys.sample, payload=request, timeout=SAMPLE_TIMEOUT_S):
+        max_bytes = self.cfg.cluster.max_message_bytes
+        replies = session.get(
+            self.keys.sample, payload=request, attachment=nonce, timeout=SAMPLE_TIMEOUT_S
+        )
+        for reply in replies:
             if reply.err is not None:
+                body = self._open("sample", nonce, Refusal, reply.err.payload, MAX_REFUSAL_BYTES)
+                if body is None:
+                    continue
                 try:
-                    refusal = decode(reply.err.payload.to_bytes(), MAX_REFUSAL_BYTES, Refusal)
+                    refusal = decode(body, MAX_REFUSAL_BYTES, Refusal)
                 except WireError:
                     self.metrics.malformed.inc()
                     outcome = "malformed"
                     continue
                 outcome = refusal.reason if refusal.reason in REFUSALS else "error"
                 continue
+            body = self._open("sample", nonce, SampleBatch, reply.ok.payload, max_bytes)
+            if body is None:
+                continue
             try:
-                message = decode(
-                    reply.ok.payload.to_bytes(),
-                    self.cfg.cluster.max_message_bytes,
-                    expect=SampleBatch,
-                )
+                message = decode(body, max_bytes, expect=SampleBatch)
                 if message.request_id != request_id:
                     raise ValueError(f"reply to request {message.request_id}, not {request_id}")
                 batch = batch_from_arrays(message.arrays, self.state_size, self.meta_actions)
@@ -237,6 +248,16 @@ class LearnerService:
             self.metrics.sample_latency.observe(time.perf_counter() - started)
             outcome = batch_to_tensors(batch, self.device, self.cfg.model.heightmap_max_m)
         return outcome
+
+    def _open(
+        self, kind: str, nonce: bytes, reply_kind: ReplyKind, payload: zenoh.ZBytes, max_bytes: int
+    ) -> memoryview | None:
+        """The body of a reply replay sealed for ``nonce``; None, counted, for any other."""
+        try:
+            return open_reply(self.replay_key, nonce, reply_kind, payload.to_bytes(), max_bytes)
+        except ReplyRejected as e:
+            self.metrics.replies_rejected.labels(kind=kind, reason=e.reason).inc()
+            return None
 
     def _fetch_loop(self, session: zenoh.Session) -> None:
         backoff = MIN_BACKOFF_S
@@ -264,12 +285,22 @@ class LearnerService:
 
     def _poll_status(self, session: zenoh.Session) -> None:
         while not self._stop.is_set():
+            nonce = new_nonce()
             try:
-                for reply in session.get(self.keys.replay_status, timeout=SAMPLE_TIMEOUT_S):
-                    if reply.ok is None:
+                replies = session.get(
+                    self.keys.replay_status, attachment=nonce, timeout=SAMPLE_TIMEOUT_S
+                )
+                for reply in replies:
+                    if reply.ok is None:  # a refusal (busy): counted if forged, else skipped
+                        self._open("status", nonce, Refusal, reply.err.payload, MAX_REFUSAL_BYTES)
+                        continue
+                    body = self._open(
+                        "status", nonce, RunStatus, reply.ok.payload, MAX_STATUS_BYTES
+                    )
+                    if body is None:
                         continue
                     try:
-                        self.status = decode(reply.ok.payload.to_bytes(), 1 << 20, RunStatus)
+                        self.status = decode(body, MAX_STATUS_BYTES, RunStatus)
                     except WireError:
                         self.metrics.malformed.inc()
             except zenoh.ZError:

@@ -12,6 +12,11 @@ Bindings (all under ``gspl/<run>/replay/``; ``Batch`` is ``common.batch.Batch``)
 - ``status`` (queryable): an encoded RunStatus (run totals, fill, finished or not), or an
   error reply holding a Refusal ``busy`` when its queue is full.
 
+Every query carries the asker's 16-byte nonce as its attachment, and every reply, error
+replies included, is sealed with replay's private key for that nonce
+(``common.signed_replies``); a query without a nonce is refused ``malformed`` unsigned
+(counted, not queued).
+
 Inserts, samples and status queries are handed from Zenoh's callback threads to one
 worker per queue, so neither disk writes nor the core's lock ever stall the Zenoh runtime.
 The status worker answers every query waiting with one RunStatus, taken under the core's
@@ -38,10 +43,14 @@ from common.config import Config
 from common.goal_graph import GoalGraph
 from common.metrics import ReplayMetrics
 from common.run_dir import RunDir
+from common.run_secret import RunKeys
+from common.signed_replies import ReplyKind, seal_reply
+from common.signing import NONCE_BYTES
 from common.wire import (
     EpisodeMessage,
     InsertReply,
     Refusal,
+    RunStatus,
     SampleBatch,
     SampleRequest,
     WireError,
@@ -68,10 +77,21 @@ STATUS_REFRESH_S = 0.01
 """Least time between two status snapshots (what queues meanwhile shares the next one)."""
 
 
+def _nonce(query: zenoh.Query) -> bytes | None:
+    """The nonce a query carries, or None without one of ``NONCE_BYTES``."""
+    nonce = b"" if query.attachment is None else query.attachment.to_bytes()
+    return nonce if len(nonce) == NONCE_BYTES else None
+
+
 class ReplayService:
     """A replay core with its Zenoh queryables and worker threads."""
 
-    def __init__(self, cfg: Config, run: RunDir, graph: GoalGraph, metrics: ReplayMetrics) -> None:
+    def __init__(
+        self, cfg: Config, run: RunDir, graph: GoalGraph, metrics: ReplayMetrics, *, key: RunKeys
+    ) -> None:
+        if key.run != run.name:
+            raise ValueError(f"the key is run {key.run!r}'s, not {run.name!r}'s")
+        self.signer = key.signer("replay")
         self.cfg, self.run_dir, self.metrics = cfg, run, metrics
         self.keys = Keys(run.name)
         self.core = ReplayCore(cfg, graph, run.replay)
@@ -193,12 +213,14 @@ class ReplayService:
         self, q: queue.Queue[zenoh.Query | None], key: str, what: str, max_bytes: int
     ) -> Callable:
         def on_query(query: zenoh.Query) -> None:
+            if not self._has_nonce(query, what):
+                return
             size = 0 if query.payload is None else len(query.payload)
             if size > max_bytes:  # refused before it queues: the queue holds no large payload
                 self.metrics.malformed.inc()
                 with query:
                     detail = f"malformed {what}: {size} bytes exceed {max_bytes}"
-                    query.reply_err(encode(Refusal.of("malformed", detail)))
+                    self._refuse(query, Refusal.of("malformed", detail))
                 return
             try:
                 q.put_nowait(query)
@@ -207,9 +229,9 @@ class ReplayService:
                     if key == self.keys.episodes:
                         totals = self.core.totals
                         busy = InsertReply("busy", totals.env_steps, totals.episodes, BUSY_RETRY_S)
-                        query.reply(key, encode(busy))
+                        self._answer(query, key, busy)
                     else:
-                        query.reply_err(encode(Refusal.of("busy")))
+                        self._refuse(query, Refusal.of("busy"))
 
         return on_query
 
@@ -222,7 +244,31 @@ class ReplayService:
                     handle(query)
                 except Exception as e:  # a failed write must not end the service
                     log.exception("answering a query failed")
-                    query.reply_err(encode(Refusal.of("internal", f"{type(e).__name__}: {e}")))
+                    self._refuse(query, Refusal.of("internal", f"{type(e).__name__}: {e}"))
+
+    def _has_nonce(self, query: zenoh.Query, what: str) -> bool:
+        """True for a query with a nonce; one without is refused (unsigned) and counted."""
+        if _nonce(query) is not None:
+            return True
+        self.metrics.malformed.inc()
+        with query:
+            detail = f"malformed {what}: no {NONCE_BYTES}-byte nonce attached"
+            query.reply_err(encode(Refusal.of("malformed", detail)))
+        return False
+
+    def _sealed(self, query: zenoh.Query, kind: ReplyKind, body: bytes) -> bytes:
+        """``body``, an encoded ``kind``, sealed for the query's nonce."""
+        nonce = _nonce(query)
+        assert nonce is not None  # checked before the query queued
+        return seal_reply(self.signer, nonce, kind, body)
+
+    def _answer(self, query: zenoh.Query, key: str, message: InsertReply | SampleBatch) -> None:
+        """Reply ``message``, sealed for the query's nonce."""
+        query.reply(key, self._sealed(query, type(message), encode(message)))
+
+    def _refuse(self, query: zenoh.Query, refusal: Refusal) -> None:
+        """Error-reply ``refusal``, sealed for the query's nonce."""
+        query.reply_err(self._sealed(query, Refusal, encode(refusal)))
 
     def _payload(self, query: zenoh.Query) -> bytes:
         payload = query.payload
@@ -235,9 +281,9 @@ class ReplayService:
             reply = self.insert(message)
         except (WireError, ValueError) as e:
             self.metrics.malformed.inc()
-            query.reply_err(encode(Refusal.of("malformed", f"malformed episode: {e}")))
+            self._refuse(query, Refusal.of("malformed", f"malformed episode: {e}"))
             return
-        query.reply(self.keys.episodes, encode(reply))
+        self._answer(query, self.keys.episodes, reply)
 
     def _handle_sample(self, query: zenoh.Query) -> None:
         try:
@@ -246,36 +292,38 @@ class ReplayService:
             batch = self.sample(request)
         except WireError as e:
             self.metrics.malformed.inc()
-            query.reply_err(encode(Refusal.of("malformed", f"malformed sample request: {e}")))
+            self._refuse(query, Refusal.of("malformed", f"malformed sample request: {e}"))
             return
         except Refused as e:
             if e.malformed:
                 self.metrics.malformed.inc()
-            query.reply_err(encode(Refusal.of(e.reason, e.detail)))
+            self._refuse(query, Refusal.of(e.reason, e.detail))
             return
-        query.reply(self.keys.sample, encode(batch))
+        self._answer(query, self.keys.sample, batch)
 
     def _on_status(self, query: zenoh.Query) -> None:
+        if not self._has_nonce(query, "status query"):
+            return
         try:
             self._queues["status"].put_nowait(query)
         except queue.Full:
             self.metrics.status_queries.labels(outcome="busy").inc()
             with query:
-                query.reply_err(encode(Refusal.of("busy")))
+                self._refuse(query, Refusal.of("busy"))
 
     def _answer_status(self) -> None:
-        q, key = self._queues["status"], zenoh.KeyExpr(self.keys.replay_status)
+        q, key = self._queues["status"], self.keys.replay_status
         while (first := q.get()) is not None:
             waiting = [first]
             while waiting[-1] is not None and not q.empty():
                 waiting.append(q.get_nowait())
             queries = [w for w in waiting if w is not None]
             try:
-                payload = zenoh.ZBytes(encode(self.core.status()))
+                body = encode(self.core.status())
                 self.metrics.status_snapshots.inc()
                 for query in queries:
                     with query:
-                        query.reply(key, payload)
+                        query.reply(key, self._sealed(query, RunStatus, body))
                 self.metrics.status_queries.labels(outcome="answered").inc(len(queries))
             except Exception:  # a failed reply must not end status answers
                 log.exception("answering status queries failed")
