@@ -186,3 +186,8 @@ def test_the_signatures_bench_times_every_scheme() -> None:
     for row in ("hmac_sha256", "ed25519_digest", "ed25519_whole"):
         assert result[row]["sign_ms"] >= 0 and result[row]["verify_ms"] >= 0
     assert result["ed25519_reply"]["sign_ms"] >= 0
+    replies = result["replies"]
+    assert set(replies) == {"sample_batch_32", "sample_batch_128", "insert_ack"}
+    for row in replies.values():
+        assert row["bytes"] > 0 and row["sign_ms"] >= 0 and row["verify_ms"] >= 0
+    assert replies["sample_batch_128"]["bytes"] > replies["sample_batch_32"]["bytes"]

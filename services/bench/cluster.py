@@ -7,7 +7,8 @@ run's real samples-per-insert ratio, and the cost of transport alone.
 2. Cluster: replay, learner and N actors under the ``gspl up`` supervisor in a temporary
    runs folder, on free ports. Once every actor is stepping and the learner updating,
    counters are scraped, then again ``seconds`` later: env steps/s (replay's run count),
-   updates per env step, insert rate, sample latency.
+   updates per env step, insert rate, sample latency, and the replay replies the learner
+   and the actors refused over the whole run (their signatures checked: 0 expected).
 3. Actors only: N processes each run ``ActorLoop`` (no Zenoh, no learner) for
    ``seconds``; every finished episode is still encoded, which gives the bytes per
    transition on the wire. Cluster over actors-only is the cost of transport and
@@ -154,6 +155,18 @@ def _total(pages: Sequence[Mapping[str, float]], name: str) -> float:
     return sum(page.get(name, 0.0) for page in pages)
 
 
+def _rejected_replies(pages: Mapping[str, Sequence[Mapping[str, float]]]) -> float:
+    """Replay replies the learner and the actors refused (every kind and reason): 0 when
+    replay alone answers, with signatures that check."""
+    return sum(
+        value
+        for role in ("learner", "actor")
+        for page in pages[role]
+        for sample, value in page.items()
+        if sample.startswith(f"gspl_{role}_replies_rejected_total")
+    )
+
+
 def _cluster_pages(sup: Supervisor) -> dict[str, list[dict[str, float]]]:
     urls: dict[str, list[str]] = {"replay": [], "learner": [], "actor": []}
     for child in sup.children:
@@ -214,6 +227,7 @@ def run_cluster(
         "sample_latency_p50_s": histogram_quantile(0.5, window),
         "sample_latency_p99_s": histogram_quantile(0.99, window),
         "sample_latency_count": max((count for _, count in window), default=0.0),
+        "replies_rejected": _rejected_replies(after),
     }
 
 

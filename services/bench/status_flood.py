@@ -10,7 +10,9 @@ Their rates are counted over ``seconds`` without a flood and ``seconds`` with on
 both alike. While the flood is on, a spawned process (one Zenoh peer) sends status queries
 at ``queries / seconds`` a second, without waiting for answers; once all ``queries`` are
 sent it counts RunStatus replies (answered), ``busy`` refusals (refused), other
-refusals, and the queries with no reply within ``REPLY_TIMEOUT_S`` (unanswered).
+refusals, and the queries with no reply within ``REPLY_TIMEOUT_S`` (unanswered). Every
+query carries a fresh nonce, and every reply counts only once its signature by replay's
+key for that nonce is checked (``signed_replies``; one that fails counts as other).
 """
 
 from __future__ import annotations
@@ -35,9 +37,21 @@ from common.bus import Keys, open_session
 from common.config import ClusterConfig, Config
 from common.goal_graph import default_graph
 from common.metrics import scrape
-from common.run_secret import create_secret
+from common.run_secret import RunKeys, create_secret
+from common.signed_replies import ReplyKind, ReplyRejected, new_nonce, open_reply
+from common.signing import Verifier
 from common.thread_plan import apply_openmp_defaults
-from common.wire import EpisodeMessage, InsertReply, Refusal, SampleRequest, decode, encode
+from common.wire import (
+    DEFAULT_MAX_BYTES,
+    EpisodeMessage,
+    InsertReply,
+    Refusal,
+    RunStatus,
+    SampleBatch,
+    SampleRequest,
+    decode,
+    encode,
+)
 from services.cluster.processes import READY_URL, next_free_port
 from services.replay.synthetic import synthetic_episode
 
@@ -73,8 +87,26 @@ class Counts:
     refused: int = 0
 
 
+def _opened(verifier: Verifier, nonce: bytes, reply: zenoh.Reply, kind: ReplyKind) -> Any:
+    """The message of a reply replay sealed for ``nonce`` (``kind`` if ok, else a Refusal),
+    or None for any other reply."""
+    ok = reply.ok is not None
+    kind = kind if ok else Refusal
+    payload = (reply.ok if ok else reply.err).payload.to_bytes()
+    try:
+        body = open_reply(verifier, nonce, kind, payload, DEFAULT_MAX_BYTES)
+    except ReplyRejected:
+        return None
+    return decode(body, expect=kind)
+
+
 def _insert_loop(
-    session: zenoh.Session, keys: Keys, heightmap_max_m: float, counts: Counts, stop: Any
+    session: zenoh.Session,
+    keys: Keys,
+    verifier: Verifier,
+    heightmap_max_m: float,
+    counts: Counts,
+    stop: Any,
 ) -> None:
     rng = np.random.default_rng(0)
     pool = [synthetic_episode(rng, default_graph(), EPISODE_STEPS) for _ in range(EPISODE_POOL)]
@@ -83,9 +115,12 @@ def _insert_loop(
         episode = pool[index % EPISODE_POOL]
         steps = EPISODE_STEPS * (index + 1)
         message = EpisodeMessage(episode, 0, 0, 0, steps, index, 0.0, heightmap_max_m)
-        for reply in session.get(keys.episodes, payload=encode(message), timeout=REPLY_TIMEOUT_S):
-            ok = reply.ok is not None
-            if ok and decode(reply.ok.payload.to_bytes(), expect=InsertReply).status == "stored":
+        nonce, payload = new_nonce(), encode(message)
+        for reply in session.get(
+            keys.episodes, payload=payload, attachment=nonce, timeout=REPLY_TIMEOUT_S
+        ):
+            answer = _opened(verifier, nonce, reply, InsertReply)
+            if isinstance(answer, InsertReply) and answer.status == "stored":
                 counts.inserted += 1
             else:
                 counts.refused += 1
@@ -93,12 +128,21 @@ def _insert_loop(
         index += 1
 
 
-def _sample_loop(session: zenoh.Session, keys: Keys, batch_size: int, counts: Counts, stop: Any):
+def _sample_loop(
+    session: zenoh.Session,
+    keys: Keys,
+    verifier: Verifier,
+    batch_size: int,
+    counts: Counts,
+    stop: Any,
+) -> None:
     request_id = 0
     while not stop.is_set():
-        payload = encode(SampleRequest(request_id, batch_size))
-        for reply in session.get(keys.sample, payload=payload, timeout=REPLY_TIMEOUT_S):
-            if reply.ok is not None:
+        nonce, payload = new_nonce(), encode(SampleRequest(request_id, batch_size))
+        for reply in session.get(
+            keys.sample, payload=payload, attachment=nonce, timeout=REPLY_TIMEOUT_S
+        ):
+            if isinstance(_opened(verifier, nonce, reply, SampleBatch), SampleBatch):
                 counts.sampled += 1
             else:
                 counts.refused += 1
@@ -106,15 +150,19 @@ def _sample_loop(session: zenoh.Session, keys: Keys, batch_size: int, counts: Co
         request_id += 1
 
 
-def _flood(endpoint: str, run: str, queries: int, seconds: float, go: Any, results: Any) -> None:
+def _flood(
+    endpoint: str, run: str, pem: bytes, queries: int, seconds: float, go: Any, results: Any
+) -> None:
     """The flooding peer (in a spawned process): while ``go`` is set, a burst every
     ``BURST_S`` keeps the queries sent at ``queries / seconds`` per second of flood time;
-    their replies wait in Zenoh's channels until the last is sent, then are counted onto
-    ``results`` with the flood time the sending took."""
+    their replies wait in Zenoh's channels until the last is sent, then are checked with
+    replay's public key ``pem`` and counted onto ``results`` with the flood time the
+    sending took."""
+    verifier = Verifier.from_pem(run, pem)
     session = open_session(ClusterConfig(zenoh_listen=endpoint), {"bench"})
     querier = session.declare_querier(Keys(run).replay_status, timeout=REPLY_TIMEOUT_S)
     results.put("ready")
-    pending: list[Any] = []
+    pending: list[tuple[bytes, Any]] = []
     sent_s, last = 0.0, None
     while len(pending) < queries:
         if not go.is_set():
@@ -125,14 +173,16 @@ def _flood(endpoint: str, run: str, queries: int, seconds: float, go: Any, resul
         sent_s += 0.0 if last is None else now - last
         last = now
         due = min(queries, int(sent_s / seconds * queries) + 1)
-        pending += [querier.get() for _ in range(due - len(pending))]
+        nonces = [new_nonce() for _ in range(due - len(pending))]
+        pending += [(nonce, querier.get(attachment=nonce)) for nonce in nonces]
         time.sleep(BURST_S)
     got = {"answered": 0, "refused": 0, "other": 0}
-    for replies in pending:
+    for nonce, replies in pending:
         for reply in replies:
-            if reply.ok is not None:
+            answer = _opened(verifier, nonce, reply, RunStatus)
+            if isinstance(answer, RunStatus):
                 got["answered"] += 1
-            elif decode(reply.err.payload.to_bytes(), expect=Refusal).reason == "busy":
+            elif isinstance(answer, Refusal) and answer.reason == "busy":
                 got["refused"] += 1
             else:
                 got["other"] += 1
@@ -236,18 +286,22 @@ def run_status_flood_bench(
     stop, counts = threading.Event(), Counts()
     with tempfile.TemporaryDirectory(prefix="gspl-bench-") as tmp:
         replay = Replay(cfg, Path(tmp), sets, preset)
-        flood = ctx.Process(target=_flood, args=(endpoint, run, queries, seconds, go, results))
+        verifier = RunKeys.load(run, tmp, environ={}).replay_public
+        flood = ctx.Process(
+            target=_flood,
+            args=(endpoint, run, verifier.to_pem(), queries, seconds, go, results),
+        )
         session = open_session(ClusterConfig(zenoh_listen=endpoint), {"bench"})
         keys = Keys(run)
         drivers = [
             threading.Thread(
                 target=_insert_loop,
-                args=(session, keys, cfg.model.heightmap_max_m, counts, stop),
+                args=(session, keys, verifier, cfg.model.heightmap_max_m, counts, stop),
                 daemon=True,
             ),
             threading.Thread(
                 target=_sample_loop,
-                args=(session, keys, cfg.learner.batch_size, counts, stop),
+                args=(session, keys, verifier, cfg.learner.batch_size, counts, stop),
                 daemon=True,
             ),
         ]
