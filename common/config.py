@@ -146,6 +146,7 @@ class ClusterConfig:
     max_message_bytes: int = 64 * 1024 * 1024
     max_restarts: int = 5  # `gspl up` restarts a process at most this often per window...
     restart_window_s: float = 60.0  # ...of this many seconds; the next exit stops the run
+    ack_log: bool = False  # each actor logs every acknowledged episode's digest (runs/<run>/acks/)
 
 
 @dataclass
@@ -632,4 +633,5 @@ _RULES: dict[str, Rule] = {
     "cluster.max_message_bytes": _positive,
     "cluster.max_restarts": _at_least(0),
     "cluster.restart_window_s": _positive,
+    "cluster.ack_log": lambda v: None,  # a bool, checked by its type
 }
