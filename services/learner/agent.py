@@ -229,6 +229,8 @@ def _record_setup(agent: Agent) -> None:
 
 
 def _resume(agent: Agent) -> None:
+    """Restore ``latest.pt`` and log a ``learner_resume`` event with the restored update
+    count and weights version."""
     path = agent.run.latest_checkpoint
     if not path.exists():
         raise FileNotFoundError(f"cannot resume: no checkpoint at {path}")
@@ -236,6 +238,13 @@ def _resume(agent: Agent) -> None:
     check_same_model(path, payload["extra"], agent.graph.state_size, agent.cfg.model)
     extra = restore_checkpoint(path, payload, agent.learner, agent.generators)
     agent.version = int(extra.get("weights_version", -1))
+    agent.run.log(
+        {
+            "event": "learner_resume",
+            "updates": agent.learner.updates,
+            "weights_version": agent.version,
+        }
+    )
     if agent.goal_sampler is not None and extra.get("goal_sampler"):
         agent.goal_sampler.restore(extra["goal_sampler"])
     fresh = sorted(set(agent.generators) - set(payload["generators"]))
