@@ -270,3 +270,49 @@ def status_flood(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     typer.echo(json.dumps(result))
+
+
+@bench_app.command("chaos")
+def chaos(
+    minutes: float = typer.Option(10.0, "--minutes", min=1.0, help="Time limit of the soak."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Run seed; also draws the kills."),
+    kill_every: str = typer.Option(
+        "", "--kill-every", help="Seconds between kills, LO-HI (default 30-90, less under 10 min)."
+    ),
+    steps: int = typer.Option(0, "--steps", min=0, help="Env-step budget; 0 = sized to fit."),
+    preset: str = typer.Option("smoke", "--preset", "-p", help="Preset: smoke | cpu."),
+    overrides: OverridesOption = None,
+) -> None:
+    """A run of replay, the learner and 4 actors while a process is SIGKILLed every
+    30-90 s: kills and recovery times, then whether every acknowledged episode is stored
+    once, the learner never restored backwards, the run finished and kept its update
+    ratio. Exits 1 when a check fails."""
+    import tempfile
+    from pathlib import Path
+
+    from services.bench.chaos import (
+        check_preset,
+        default_kill_every,
+        parse_kill_every,
+        run_chaos_bench,
+        sized_budget,
+        soak_overrides,
+    )
+    from services.cli.config_cmd import resolve_config
+    from services.cluster.processes import LaunchSpec
+
+    try:
+        every = parse_kill_every(kill_every) if kill_every else default_kill_every(minutes)
+        budget = steps or sized_budget(preset, minutes)
+        base = resolve_config(check_preset(preset), None, overrides or [])
+        sets = [*soak_overrides(base, budget, seed), *(overrides or [])]
+        cfg = resolve_config(preset, None, sets)
+        with tempfile.TemporaryDirectory(prefix="gspl-chaos-") as tmp:
+            spec = LaunchSpec("chaos", preset, None, tuple(sets), Path(tmp))
+            result = run_chaos_bench(cfg, spec, Path(tmp), minutes, every, log.info)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(json.dumps(result))
+    if not result["passed"]:
+        raise typer.Exit(1)
