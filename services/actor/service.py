@@ -15,8 +15,11 @@ refused. Acting:
 thread; newer weights are swapped in between actions; each finished episode goes through the
 insert protocol (``outbox``), at most one per simulator unconfirmed, the loop waiting while
 the buffer is full; every insert reply carries the run's env steps, which set the actor's
-epsilon. Once replay answers ``finished`` (the run's budget is spent) the actor stops acting
-and idles until told to stop. A StatsMessage goes on ``keys.stats(id)`` every
+epsilon. Insert and status queries carry a fresh nonce, and only replies sealed with
+replay's key for it (``signed_replies``) are read: any other is counted in
+gspl_actor_replies_rejected_total by kind and reason and taken for no reply. Once replay
+answers ``finished`` (the run's budget is spent) the actor stops acting and idles until
+told to stop. A StatsMessage goes on ``keys.stats(id)`` every
 ``STATS_EVERY_S``. Stopping (the stop event, set by SIGTERM/SIGINT in the CLI) gives the
 sender ``DRAIN_S`` to empty the buffer, then closes the session and the simulators. Seeds
 and the epsilon rule: ``actor_loop``.
@@ -39,7 +42,10 @@ from common.config import Config
 from common.logs import announce
 from common.metrics import ActorMetrics, start_metrics_server
 from common.run_secret import RunKeys
+from common.signed_replies import ReplyKind, ReplyRejected, new_nonce, open_reply
 from common.wire import (
+    InsertReply,
+    Refusal,
     RunStatus,
     StatsMessage,
     WireError,
@@ -47,8 +53,10 @@ from common.wire import (
     encode,
     weights_message_bytes,
 )
+from services.actor.ack_log import AckLog, with_ack_log
 from services.actor.actor_loop import ActorLoop, Finished
 from services.actor.outbox import (
+    MAX_REPLY_BYTES,
     InsertResult,
     InsertSender,
     Outbox,
@@ -74,14 +82,20 @@ class ActorService:
     """One actor of a run; ``run`` blocks until ``stop`` is set."""
 
     def __init__(
-        self, cfg: Config, actor_id: int, key: RunKeys, metrics_port: int | None = None
+        self,
+        cfg: Config,
+        actor_id: int,
+        key: RunKeys,
+        metrics_port: int | None = None,
+        acks: AckLog | None = None,
     ) -> None:
-        """``key``: the run's public keys (an actor holds no private key)."""
+        """``key``: the run's public keys (an actor holds no private key); ``acks``: where
+        acknowledged episodes are logged (``cluster.ack_log``)."""
         if actor_id < 0:
             raise ValueError(f"actor id must be >= 0, got {actor_id}")
         if key.run != cfg.run.name:
             raise ValueError(f"the key is run {key.run!r}'s, not {cfg.run.name!r}'s")
-        self.cfg, self.actor_id, self.key = cfg, actor_id, key
+        self.cfg, self.actor_id, self.key, self.acks = cfg, actor_id, key, acks
         self.metrics_port = cfg.cluster.metrics_port if metrics_port is None else metrics_port
         self.keys = Keys(cfg.run.name)
         self.registry = CollectorRegistry()
@@ -91,6 +105,7 @@ class ActorService:
         self.goal_successes: Counter[str] = Counter()
         self.malformed_count = 0
         self.rejected_count = 0
+        self.replies_rejected_count = 0
         self.metrics.policy_version.set(-1)  # no weights yet
 
     def run(self, stop: threading.Event) -> None:
@@ -121,9 +136,8 @@ class ActorService:
             "gspl actor ready: role=actor id=%d pid=%d metrics=%s zenoh=%s",
             self.actor_id, os.getpid(), url, endpoint,
         )  # fmt: skip
-        sender = InsertSender(
-            self.outbox, lambda p: self._insert(session, p), lambda r: self._on_insert(loop, r)
-        )
+        send = with_ack_log(self.acks, lambda p: self._insert(session, p))
+        sender = InsertSender(self.outbox, send, lambda r: self._on_insert(loop, r))
         try:
             if self._await_weights(session, inbox, loop, stop):
                 self._await_run_steps(session, loop, stop)
@@ -183,11 +197,19 @@ class ActorService:
         """Take the run's env steps from replay's status before the first action, so a
         late or restarted actor starts at the run's epsilon (inserts keep it current)."""
         while not stop.is_set():
-            for reply in session.get(self.keys.replay_status, timeout=WEIGHTS_QUERY_TIMEOUT_S):
-                if reply.ok is None:
+            nonce = new_nonce()
+            replies = session.get(
+                self.keys.replay_status, attachment=nonce, timeout=WEIGHTS_QUERY_TIMEOUT_S
+            )
+            for reply in replies:
+                if reply.ok is None:  # a refusal (busy): counted if forged, else skipped
+                    self._open("status", nonce, Refusal, reply.err.payload.to_bytes())
+                    continue
+                body = self._open("status", nonce, RunStatus, reply.ok.payload.to_bytes())
+                if body is None:
                     continue
                 try:
-                    status = decode(reply.ok.payload.to_bytes(), MAX_STATUS_BYTES, RunStatus)
+                    status = decode(body, MAX_STATUS_BYTES, RunStatus)
                 except WireError as exc:
                     self._malformed(str(exc))
                     continue
@@ -202,6 +224,21 @@ class ActorService:
             self.metrics.policy_version.set(loop.version)
         self.metrics.policy_lag.set(max(inbox.newest_version - loop.version, 0))
         return msg is not None
+
+    def _open(
+        self, kind: str, nonce: bytes, reply_kind: ReplyKind, payload: bytes
+    ) -> memoryview | None:
+        """The body of a reply replay sealed for ``nonce``; None, counted, for any other."""
+        max_bytes = MAX_STATUS_BYTES if reply_kind is RunStatus else MAX_REPLY_BYTES
+        try:
+            return open_reply(self.key.replay_public, nonce, reply_kind, payload, max_bytes)
+        except ReplyRejected as e:
+            self.metrics.replies_rejected.labels(kind=kind, reason=e.reason).inc()
+            self.replies_rejected_count += 1
+            n = self.replies_rejected_count
+            if n <= MALFORMED_LOGGED or n % 100 == 0:
+                log.warning("rejected replay reply #%d (%s): %s", n, e.reason, e)
+            return None
 
     def _malformed(self, reason: str) -> None:
         self.metrics.malformed.inc()
@@ -278,11 +315,18 @@ class ActorService:
 
     # -- inserting ----------------------------------------------------------------------------
     def _insert(self, session: zenoh.Session, payload: bytes) -> InsertResult:
-        replies = session.get(self.keys.episodes, payload=payload, timeout=INSERT_TIMEOUT_S)
+        nonce = new_nonce()
+        replies = session.get(
+            self.keys.episodes, payload=payload, attachment=nonce, timeout=INSERT_TIMEOUT_S
+        )
         for reply in replies:
-            if reply.ok is not None:
-                return parse_insert_reply(reply.ok.payload.to_bytes())
-            return parse_insert_error(reply.err.payload.to_bytes())
+            ok = reply.ok is not None
+            sample = reply.ok if ok else reply.err
+            body = self._open(
+                "insert", nonce, InsertReply if ok else Refusal, sample.payload.to_bytes()
+            )
+            if body is not None:
+                return parse_insert_reply(body) if ok else parse_insert_error(body)
         return InsertResult("unanswered")
 
     def _on_insert(self, loop: ActorLoop, result: InsertResult) -> None:

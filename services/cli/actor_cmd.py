@@ -81,6 +81,7 @@ def actor(
     import zenoh
 
     from common.bus import CredentialsError, credentials_from_env
+    from services.actor.ack_log import open_ack_log
     from services.actor.service import ActorService
 
     try:
@@ -90,7 +91,8 @@ def actor(
         raise typer.Exit(2) from None
     stop = stop_on_signals()
     try:
-        ActorService(cfg, ident, key, metrics_port).run(stop)
+        with open_ack_log(cfg, root / cfg.run.name, ident) as acks:
+            ActorService(cfg, ident, key, metrics_port, acks).run(stop)
     except zenoh.ZError as exc:  # refused credentials, an unreachable router
         typer.echo(f"error: cannot join the run over Zenoh: {exc}", err=True)
         raise typer.Exit(2) from None
