@@ -276,18 +276,26 @@ class StatsMessage:
 
 @dataclass(frozen=True)
 class SampleRequest:
-    """The learner asks replay for one batch."""
+    """The learner asks replay for one batch, saying how far it has trained: its update count
+    and its incarnation (hex; "" when it has none), so replay's rate limiter can follow a
+    learner restored from an older checkpoint."""
 
     KIND: ClassVar[str] = "sample_request"
 
     request_id: int
     batch_size: int
+    learner_updates: int = 0
+    learner_incarnation: str = ""
 
     def validate(self) -> None:
         """Raise ValueError naming the first inconsistent field."""
         _check_non_negative(self, "request_id")
+        _check_non_negative(self, "learner_updates")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        inc = self.learner_incarnation
+        if inc and (len(inc) != 32 or any(c not in "0123456789abcdef" for c in inc)):
+            raise ValueError(f"learner_incarnation must be 32 lowercase hex digits, got {inc!r}")
 
 
 @dataclass(frozen=True, eq=False)

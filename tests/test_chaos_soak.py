@@ -86,13 +86,6 @@ def test_a_short_soak_passes_every_check() -> None:
     done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=300)
     result = json.loads(done.stdout.strip().splitlines()[-1])
     failed = [name for name, ok in result["checks"].items() if not ok]
-    others = [name for name in failed if name != "update_ratio"]
-    assert not others, f"failed checks {failed}: {json.dumps(result)}\n{done.stderr[-3000:]}"
+    assert not failed, f"failed checks {failed}: {json.dumps(result)}\n{done.stderr[-3000:]}"
     assert result["episodes_acknowledged"] > 0 and result["duplicates"] == 0
-    if failed:
-        pytest.xfail(
-            "known (issue #37): a killed learner loses its updates since its last checkpoint "
-            "and a killed replay its limiter's credit, so the ratio ends low: "
-            f"{result['updates_per_env_step']} for {result['configured_updates_per_env_step']}"
-        )
     assert done.returncode == 0

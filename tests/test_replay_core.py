@@ -14,7 +14,7 @@ from common.goal_graph import default_graph
 from common.run_totals import RunTotals, subgoal_results
 from common.wire import EpisodeMessage, InsertReply
 from services.actor.actor_loop import ActorLoop
-from services.replay.core import Refused, ReplayCore
+from services.replay.core import LearnerProgress, Refused, ReplayCore
 from services.replay.segments import SegmentWriter
 from services.replay.synthetic import synthetic_episode
 
@@ -186,3 +186,50 @@ def test_an_episode_stored_over_another_heightmap_range_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"0\.\.0\.16 m; this run.s range is 0\.\.0\.07 m"):
         core.insert(msg)
     assert len(core.store) == 0 and core.totals.env_steps == 0
+
+
+def _draw_all(core: ReplayCore, learner: LearnerProgress) -> int:
+    """Batches of 4 the limiter lets ``learner`` draw now."""
+    drawn = 0
+    while True:
+        try:
+            core.sample(4, learner)
+        except Refused:
+            return drawn
+        drawn += 1
+
+
+def test_a_restarted_replay_takes_the_runs_counts_back_from_the_learner(tmp_path):
+    """Restored steps and the learner's updates set the limiter again: the backlog the
+    learner had not yet drawn is still there after the restart."""
+    cfg = config(**{"run.env_steps": 10_000})
+    core, rng = ReplayCore(cfg, GRAPH, tmp_path), np.random.default_rng(4)
+    for i in range(6):
+        assert core.insert(message(rng, i)).status == "stored"  # 48 steps, 32 beyond 16
+    learner = LearnerProgress("a" * 32, 0)
+    drawn = _draw_all(core, learner)
+    assert drawn > 0
+    learner = LearnerProgress("a" * 32, drawn - 3)  # it trained on all but 3 batches
+    core.close()
+    again = ReplayCore(cfg, GRAPH, tmp_path)
+    while again.restore_step(100):
+        pass
+    assert again.limiter.sampled == 0
+    assert _draw_all(again, learner) == 3  # the 3 untrained batches' credit, no more
+    assert again.limiter.sampled == drawn * 4
+    assert again.limiter.inserted == 48
+
+
+def test_a_learner_restored_from_an_older_checkpoint_draws_its_lost_updates_again(tmp_path):
+    core, rng = (
+        ReplayCore(config(**{"run.env_steps": 10_000}), GRAPH, tmp_path),
+        np.random.default_rng(5),
+    )
+    for i in range(6):
+        assert core.insert(message(rng, i)).status == "stored"
+    drawn = _draw_all(core, LearnerProgress("a" * 32, 0))
+    with pytest.raises(Refused, match="rate_limited"):
+        core.sample(4, LearnerProgress("a" * 32, drawn))  # the same learner, all trained
+    restarted = LearnerProgress("b" * 32, drawn - 5)  # its checkpoint lacks 5 updates
+    assert _draw_all(core, restarted) == 5
+    assert core.limiter.sampled == drawn * 4

@@ -5,10 +5,11 @@ in this process (as ``gspl bench cluster``), on loopback, with ``cluster.ack_log
 periodic evaluations off and ``run.stop_at_success`` 0 (the run ends at its budget, which
 is sized to end well within the soak's minutes). Once every process has printed its ready
 line, a seeded driver SIGKILLs one process group every ``kill_every`` seconds (drawn
-uniformly): the role from a shuffled round of replay, learner and actor (so every role is
-hit once in each three kills), the actor at random; a process still restarting is waited
-for. The supervisor restarts what died; a kill's recovery time runs from the kill to the
-restarted process's ready line. The soak ends when the learner finished the run (exit 0
+uniformly) of a healthy cluster: each interval starts once every process serves again
+after the last kill. The role comes from a shuffled round of replay, learner and actor
+(so every role is hit once in each three kills), the actor at random. The supervisor
+restarts what died; a kill's recovery time runs from the kill to the restarted process's
+ready line. The soak ends when the learner finished the run (exit 0
 with ``finished.json``), when the supervisor gives up on a process, or at the time
 limit; the last two fail.
 
@@ -131,7 +132,8 @@ class Kill:
 
 
 class ChaosDriver:
-    """Kills a seeded random process of ``sup`` every ``kill_every`` seconds."""
+    """Kills a seeded random process of ``sup`` every ``kill_every`` seconds of a cluster
+    whose every process serves: each interval starts once the last kill has recovered."""
 
     def __init__(self, sup: Supervisor, kill_every: tuple[float, float], seed: int) -> None:
         self.sup, self.kill_every = sup, kill_every
@@ -165,7 +167,7 @@ class ChaosDriver:
         self.kills.append(Kill(child.name, pid, now, time.time(), updates))
         self.sup.log(f"chaos: SIGKILL {child.name} (pid {pid})")
         self._target = None
-        self.next_at = now + self.rng.uniform(*self.kill_every)
+        self.next_at = None  # the next interval starts once every process serves again
 
     def _draw(self) -> str:
         if not self._round:

@@ -213,7 +213,14 @@ class LearnerService:
         """One sample request: the batch, already on the learner's device (from pinned host
         memory on CUDA), or why there is none."""
         request_id, nonce = next(self._ids), new_nonce()
-        request = encode(SampleRequest(request_id, self.cfg.learner.batch_size))
+        request = encode(
+            SampleRequest(
+                request_id,
+                self.cfg.learner.batch_size,
+                self.learner.updates,
+                self.incarnation.hex(),
+            )
+        )
         started = time.perf_counter()
         outcome: TensorBatch | str = "no_reply"
         max_bytes = self.cfg.cluster.max_message_bytes

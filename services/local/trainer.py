@@ -33,12 +33,13 @@ from common.hardware import usable_cores
 from common.model import torch_device
 from common.run_dir import RunDir
 from common.run_graph import run_graph
+from common.signed_weights import new_incarnation
 from common.thread_plan import single_process_threads
 from common.wire import EpisodeMessage, RunStatus
 from services.actor.actor_loop import ActorLoop
 from services.evaluation.greedy import RunEvaluator
 from services.learner.agent import CheckpointClock, build_agent
-from services.replay.core import Refused, ReplayCore
+from services.replay.core import LearnerProgress, Refused, ReplayCore
 
 RESTORE_CHUNK = 256
 
@@ -82,6 +83,7 @@ class LocalTrainer:
             undo.pop_all()
         self.learner, self.recorder = self.agent.learner, self.agent.recorder
         self._pending: deque[EpisodeMessage] = deque()
+        self.incarnation = new_incarnation().hex()  # this process's learner, for replay's limiter
         if resume:
             self._restore_replay()
         run.config.write_text(dump_toml(cfg))  # a resume may have changed the budget
@@ -114,7 +116,8 @@ class LocalTrainer:
         size = self.cfg.learner.batch_size
         while True:
             try:
-                batch = self.replay.sample(size)
+                progress = LearnerProgress(self.incarnation, self.learner.updates)
+                batch = self.replay.sample(size, progress)
             except Refused as refused:
                 return refused.reason == "finished"
             self.agent.learn(batch_to_tensors(batch, self.device, self.cfg.model.heightmap_max_m))

@@ -19,8 +19,11 @@ The run totals come back from ``totals.json``, rewritten after every stored epis
 (fsynced with the segments on ``sync``); a crash between the segment write and the
 totals write leaves that one episode uncounted. Without a readable ``totals.json`` the
 totals are recounted from the restored episodes, a lower bound once old segments have
-been pruned (``totals_note`` says so). Restored steps fill the limiter's minimum size
-but grant no sampling credit (see ``rate_limiter``).
+been pruned (``totals_note`` says so). Restored steps fill the limiter's minimum size;
+the learner's first sample request then gives the limiter the run's counts back (its env
+steps, and the learner's updates), and a learner restored from an older checkpoint gets
+the samples of its lost updates back (``_follow_learner``), so the update ratio holds
+across restarts of either.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import json
 import math
 import os
 import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 from common.batch import Batch
@@ -50,6 +54,14 @@ RETRY_AFTER_S = 0.1
 """What a rate-limited actor is told to wait before sending again."""
 RESTORING_RETRY_S = 0.5
 """What an actor is told to wait while segments are being restored."""
+
+
+@dataclass(frozen=True)
+class LearnerProgress:
+    """How far a learner has trained: its incarnation and update count."""
+
+    incarnation: str
+    updates: int
 
 
 class Refused(Exception):
@@ -90,6 +102,7 @@ class ReplayCore:
         self.recent = RecentEpisodes(DEDUP_WINDOW)
         self.restore_stats = ReadStats()
         self.restored = 0
+        self._learner: LearnerProgress | None = None  # the last asking learner's progress
         self.longest = max_episode_steps(cfg.policy.subgoal_max_steps, cfg.run.max_height)
         folder.mkdir(parents=True, exist_ok=True)
         self.totals_note = ""
@@ -155,15 +168,37 @@ class ReplayCore:
             raise Refused("finished")
         raise Refused("rate_limited" if ready else "not_ready")
 
-    def sample(self, n: int) -> Batch:
+    def sample(self, n: int, learner: LearnerProgress | None = None) -> Batch:
         """A uniformly sampled batch of ``n`` transitions; raises Refused with the reason:
         ``not_ready`` (fewer than learning_starts steps), ``rate_limited`` (the learner is
-        ahead of the ratio) or ``finished`` (the budget is spent and its updates drawn)."""
+        ahead of the ratio) or ``finished`` (the budget is spent and its updates drawn).
+        ``learner`` is how far the asking learner has trained (``follow_learner``)."""
         with self.lock:
+            if learner is not None:
+                self._follow_learner(learner, n)
             self._check_sample(n)
             batch = self.store.sample(n)
             self.limiter.sample(n)
             return batch
+
+    def _follow_learner(self, learner: LearnerProgress, n: int) -> None:
+        """Keep the limiter's sampled count on what the learner has trained, so the update
+        ratio holds across restarts: the first request after a restore takes the run's
+        counts up again (its env steps, the learner's updates x ``n``); a request of a new
+        learner incarnation that has fewer updates than the last one (restored from an
+        older checkpoint) gives the lost updates' samples back."""
+        last = self._learner
+        if last is None:
+            if self.restored:
+                self.limiter.rebase(self.totals.env_steps, learner.updates * n)
+        elif learner.incarnation != last.incarnation:
+            self.limiter.rollback(max(0, last.updates - learner.updates) * n)
+        if (
+            last is None
+            or learner.incarnation != last.incarnation
+            or learner.updates > last.updates
+        ):
+            self._learner = learner
 
     # -- status -------------------------------------------------------------------------------
     def status(self) -> RunStatus:

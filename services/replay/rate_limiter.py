@@ -104,6 +104,20 @@ class SampleToInsertRatio:
             raise ValueError(f"restored steps must be >= 0, got {steps}")
         self.inserted = max(self.inserted, min(self.inserted + steps, self.min_size))
 
+    def rebase(self, inserted: int, sampled: int) -> None:
+        """Take up a run's counts again (a replay restarted within a run): the steps the
+        run inserted and the transitions its learner trained on."""
+        if inserted < 0 or sampled < 0:
+            raise ValueError(f"counts must be >= 0, got {inserted}, {sampled}")
+        self.inserted, self.sampled = max(self.inserted, inserted), sampled
+
+    def rollback(self, transitions: int) -> None:
+        """Uncount sampled transitions the learner lost (restored from an older checkpoint),
+        so it may draw them again."""
+        if transitions < 0:
+            raise ValueError(f"rolled back transitions must be >= 0, got {transitions}")
+        self.sampled = max(0, self.sampled - transitions)
+
     def samples_per_insert(self) -> float:
         """Observed S / I (0 before any step beyond the minimum size)."""
         return self.sampled / self.beyond_min if self.beyond_min else 0.0

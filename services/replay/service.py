@@ -58,7 +58,7 @@ from common.wire import (
     encode,
     episode_message_bytes,
 )
-from services.replay.core import Refused, ReplayCore
+from services.replay.core import LearnerProgress, Refused, ReplayCore
 
 log = logging.getLogger(__name__)
 
@@ -134,7 +134,12 @@ class ReplayService:
             detail = f"batch_size {n} exceeds {MAX_SAMPLE_BATCH}"
             raise Refused("bad_request", detail, malformed=True)
         try:
-            batch = self.core.sample(n)
+            learner = (
+                LearnerProgress(request.learner_incarnation, request.learner_updates)
+                if request.learner_incarnation
+                else None
+            )
+            batch = self.core.sample(n, learner)
         except Refused as e:
             if e.reason == "rate_limited":
                 self.metrics.rate_limited.labels(side="sample").inc()
