@@ -86,30 +86,38 @@ def _file(run_path: Path, role: str, private: bool, env: Mapping[str, str]) -> t
     return (key_path if private else public_path)(run_path, role), private
 
 
+def _load_pem(
+    run_path: Path | str, role: str, private: bool, environ: Mapping[str, str] | None
+) -> tuple[Path, bytes]:
+    """The path and PEM bytes of ``role``'s private or public key file."""
+    env = os.environ if environ is None else environ
+    path, check = _file(Path(run_path), role, private, env)
+    try:
+        return path, _read(path, check)
+    except SecretError as exc:
+        raise SecretError(f"{exc} ({_advice(run_path, role, private)})") from None
+
+
 def load_signer(
     run: str, run_path: Path | str, role: str, environ: Mapping[str, str] | None = None
 ) -> Signer:
     """The private key of ``role``; raises SecretError naming the file."""
-    path, check = _file(Path(run_path), role, True, os.environ if environ is None else environ)
+    path, pem = _load_pem(run_path, role, True, environ)
     try:
-        return Signer.from_pem(run, _read(path, check))
+        return Signer.from_pem(run, pem)
     except ValueError as exc:
         raise SecretError(f"{path}: not an Ed25519 private key in PEM: {exc}") from None
-    except SecretError as exc:
-        raise SecretError(f"{exc} ({_advice(run_path, role, True)})") from None
 
 
 def load_verifier(
     run: str, run_path: Path | str, role: str, environ: Mapping[str, str] | None = None
 ) -> Verifier:
     """The public key of ``role``; raises SecretError naming the file."""
-    path, _ = _file(Path(run_path), role, False, os.environ if environ is None else environ)
+    path, pem = _load_pem(run_path, role, False, environ)
     try:
-        return Verifier.from_pem(run, _read(path, False))
+        return Verifier.from_pem(run, pem)
     except ValueError as exc:
         raise SecretError(f"{path}: not an Ed25519 public key in PEM: {exc}") from None
-    except SecretError as exc:
-        raise SecretError(f"{exc} ({_advice(run_path, role, False)})") from None
 
 
 def _advice(run_path: Path | str, role: str, private: bool) -> str:

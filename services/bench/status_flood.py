@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from common import wire
 from common.bus import Keys, open_session
 from common.config import ClusterConfig, Config
 from common.goal_graph import default_graph
@@ -41,17 +42,6 @@ from common.run_secret import RunKeys, create_secret
 from common.signed_replies import ReplyKind, ReplyRejected, new_nonce, open_reply
 from common.signing import Verifier
 from common.thread_plan import apply_openmp_defaults
-from common.wire import (
-    DEFAULT_MAX_BYTES,
-    EpisodeMessage,
-    InsertReply,
-    Refusal,
-    RunStatus,
-    SampleBatch,
-    SampleRequest,
-    decode,
-    encode,
-)
 from services.cluster.processes import READY_URL, next_free_port
 from services.replay.synthetic import synthetic_episode
 
@@ -91,13 +81,13 @@ def _opened(verifier: Verifier, nonce: bytes, reply: zenoh.Reply, kind: ReplyKin
     """The message of a reply replay sealed for ``nonce`` (``kind`` if ok, else a Refusal),
     or None for any other reply."""
     ok = reply.ok is not None
-    kind = kind if ok else Refusal
+    kind = kind if ok else wire.Refusal
     payload = (reply.ok if ok else reply.err).payload.to_bytes()
     try:
-        body = open_reply(verifier, nonce, kind, payload, DEFAULT_MAX_BYTES)
+        body = open_reply(verifier, nonce, kind, payload, wire.DEFAULT_MAX_BYTES)
     except ReplyRejected:
         return None
-    return decode(body, expect=kind)
+    return wire.decode(body, expect=kind)
 
 
 def _insert_loop(
@@ -114,13 +104,13 @@ def _insert_loop(
     while not stop.is_set():
         episode = pool[index % EPISODE_POOL]
         steps = EPISODE_STEPS * (index + 1)
-        message = EpisodeMessage(episode, 0, 0, 0, steps, index, 0.0, heightmap_max_m)
-        nonce, payload = new_nonce(), encode(message)
+        message = wire.EpisodeMessage(episode, 0, 0, 0, steps, index, 0.0, heightmap_max_m)
+        nonce, payload = new_nonce(), wire.encode(message)
         for reply in session.get(
             keys.episodes, payload=payload, attachment=nonce, timeout=REPLY_TIMEOUT_S
         ):
-            answer = _opened(verifier, nonce, reply, InsertReply)
-            if isinstance(answer, InsertReply) and answer.status == "stored":
+            answer = _opened(verifier, nonce, reply, wire.InsertReply)
+            if isinstance(answer, wire.InsertReply) and answer.status == "stored":
                 counts.inserted += 1
             else:
                 counts.refused += 1
@@ -138,11 +128,11 @@ def _sample_loop(
 ) -> None:
     request_id = 0
     while not stop.is_set():
-        nonce, payload = new_nonce(), encode(SampleRequest(request_id, batch_size))
+        nonce, payload = new_nonce(), wire.encode(wire.SampleRequest(request_id, batch_size))
         for reply in session.get(
             keys.sample, payload=payload, attachment=nonce, timeout=REPLY_TIMEOUT_S
         ):
-            if isinstance(_opened(verifier, nonce, reply, SampleBatch), SampleBatch):
+            if isinstance(_opened(verifier, nonce, reply, wire.SampleBatch), wire.SampleBatch):
                 counts.sampled += 1
             else:
                 counts.refused += 1
@@ -179,10 +169,10 @@ def _flood(
     got = {"answered": 0, "refused": 0, "other": 0}
     for nonce, replies in pending:
         for reply in replies:
-            answer = _opened(verifier, nonce, reply, RunStatus)
-            if isinstance(answer, RunStatus):
+            answer = _opened(verifier, nonce, reply, wire.RunStatus)
+            if isinstance(answer, wire.RunStatus):
                 got["answered"] += 1
-            elif isinstance(answer, Refusal) and answer.reason == "busy":
+            elif isinstance(answer, wire.Refusal) and answer.reason == "busy":
                 got["refused"] += 1
             else:
                 got["other"] += 1
