@@ -82,7 +82,8 @@ def test_every_round_of_three_kills_hits_every_role() -> None:
 @pytest.mark.timeout(330)
 def test_a_short_soak_passes_every_check() -> None:
     argv = [sys.executable, "-m", "services.cli.main", "bench", "chaos"]
-    argv += ["--minutes", "4", "--steps", "1500", "--kill-every", "6-12", "--seed", "0"]
+    argv += ["--preset", "smoke", "--minutes", "4", "--steps", "1500", "--kill-every", "6-12"]
+    argv += ["--seed", "0"]
     done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=300)
     result = json.loads(done.stdout.strip().splitlines()[-1])
     failed = [name for name, ok in result["checks"].items() if not ok]

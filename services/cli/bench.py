@@ -280,7 +280,7 @@ def chaos(
         "", "--kill-every", help="Seconds between kills, LO-HI (default 30-90, less under 10 min)."
     ),
     steps: int = typer.Option(0, "--steps", min=0, help="Env-step budget; 0 = sized to fit."),
-    preset: str = typer.Option("smoke", "--preset", "-p", help="Preset: smoke | cpu."),
+    preset: PresetOption = DEFAULT_PRESET,
     overrides: OverridesOption = None,
 ) -> None:
     """A run of replay, the learner and 4 actors while a process is SIGKILLed every
