@@ -9,9 +9,13 @@ from pathlib import Path
 from typing import BinaryIO
 
 
-def atomic_write(path: str | Path, write: Callable[[BinaryIO], object]) -> None:
+def atomic_write(
+    path: str | Path, write: Callable[[BinaryIO], object], durable: bool = True
+) -> None:
     """Call ``write`` on a temporary file beside ``path`` (its folder made if missing),
-    flush it to disk and rename it over ``path``; on any error the temporary file goes."""
+    flush it to disk (``durable``; without it readers still never see a part, but a power
+    loss may lose the write) and rename it over ``path``; on any error the temporary file
+    goes."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
@@ -19,7 +23,8 @@ def atomic_write(path: str | Path, write: Callable[[BinaryIO], object]) -> None:
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
-            os.fsync(f.fileno())
+            if durable:
+                os.fsync(f.fileno())
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

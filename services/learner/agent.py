@@ -105,7 +105,9 @@ class Agent:
             self.learner.online.state_dict(), self.version, self.learner.updates
         )
         text = str(self.version).encode("ascii")
-        atomic_write(self.run.path / VERSION_FILE, lambda f: f.write(text))
+        # on the update thread at every publish: atomic, not fsynced (a machine that loses
+        # power loses its actors too, so no later version can be outstanding)
+        atomic_write(self.run.path / VERSION_FILE, lambda f: f.write(text), durable=False)
         self.sink(message)
         if self.metrics is not None:
             self.metrics.weights_version.set(self.version)
