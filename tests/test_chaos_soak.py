@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from common.config import load_config
+from common.episode_digest import payload_digest
 from common.goal_graph import default_graph
 from common.wire import EpisodeMessage, decode, encode
 from services.actor.ack_log import ack_log_path, open_ack_log, read_acks, with_ack_log
@@ -23,7 +24,6 @@ from services.bench.chaos import (
     parse_kill_every,
     sized_budget,
 )
-from services.replay.dedup import payload_digest
 from services.replay.synthetic import synthetic_episode
 
 REPO = Path(__file__).resolve().parents[1]

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common.episode_digest import episode_digest
 from common.goal_graph import default_graph
 from common.wire import EpisodeMessage, decode, encode
-from services.replay.dedup import RecentEpisodes, episode_digest
+from services.replay.dedup import RecentEpisodes
 from services.replay.synthetic import synthetic_episode
 
 GRAPH = default_graph()

@@ -1,7 +1,7 @@
 """The actor's audit of acknowledged episodes, kept when ``cluster.ack_log`` is on.
 
 One line per episode replay confirmed (``stored`` or ``duplicate``): the hex digest replay
-keys it by, ``services.replay.dedup.payload_digest`` of the bytes sent, which are the
+keys it by, ``common.episode_digest.payload_digest`` of the bytes sent, which are the
 episode's canonical ``common.wire.encode``. Lines go to ``runs/<run>/acks/actor-<id>.log``,
 flushed one by one, so a SIGKILL loses at most the line being written (an ack never
 logged is simply not claimed). ``gspl bench chaos`` checks every logged digest against
@@ -10,25 +10,18 @@ replay's segments.
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TextIO
 
 from common.config import Config
+from common.episode_digest import DIGEST_BYTES, payload_digest
 from services.actor.outbox import InsertResult
 
-DIGEST_BYTES = 16
-"""As ``services.replay.dedup.DIGEST_BYTES`` (a layer the actor may not import)."""
 FOLDER = "acks"
 
 Send = Callable[[bytes], InsertResult]
-
-
-def ack_digest(payload: bytes) -> str:
-    """The hex digest replay keys an episode's encoding by (blake2b, 16 bytes)."""
-    return hashlib.blake2b(payload, digest_size=DIGEST_BYTES).hexdigest()
 
 
 def ack_log_path(run_path: Path, actor_id: int) -> Path:
@@ -48,7 +41,7 @@ class AckLog:
         def send_and_log(payload: bytes) -> InsertResult:
             result = send(payload)
             if result.status == "stored":
-                self._file.write(ack_digest(payload) + "\n")
+                self._file.write(payload_digest(payload).hex() + "\n")
                 self._file.flush()
             return result
 

@@ -46,12 +46,12 @@ from pathlib import Path
 from typing import Any
 
 from common.config import Config
+from common.episode_digest import episode_digest
 from common.metrics import scrape
 from common.run_dir import RunDir
 from services.actor.ack_log import read_acks
 from services.cluster.processes import Child, LaunchSpec, next_free_port
 from services.cluster.supervisor import Supervisor
-from services.replay.dedup import episode_digest
 from services.replay.segments import ReadStats, read_segments
 
 ACTORS = 4

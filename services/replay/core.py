@@ -38,11 +38,12 @@ from pathlib import Path
 from common.batch import Batch
 from common.config import Config
 from common.episode import max_episode_steps
+from common.episode_digest import episode_digest, payload_digest
 from common.goal_graph import GoalGraph
 from common.run_totals import RunTotals
 from common.wire import EpisodeMessage, InsertReply, RunStatus, encode
 from services.methods import build_method
-from services.replay.dedup import RecentEpisodes, episode_digest, payload_digest
+from services.replay.dedup import RecentEpisodes
 from services.replay.rate_limiter import SampleToInsertRatio
 from services.replay.segments import ReadStats, SegmentWriter, read_segments
 from services.replay.store import ReplayStore

@@ -9,22 +9,7 @@ repeat ``duplicate`` (a confirmation) without storing it twice.
 
 from __future__ import annotations
 
-import hashlib
 from collections import OrderedDict
-
-from common.wire import EpisodeMessage, encode
-
-DIGEST_BYTES = 16
-
-
-def payload_digest(payload: bytes) -> bytes:
-    """A digest of an episode's canonical wire encoding (``common.wire.encode``)."""
-    return hashlib.blake2b(payload, digest_size=DIGEST_BYTES).digest()
-
-
-def episode_digest(message: EpisodeMessage) -> bytes:
-    """``payload_digest`` of the message's encoding."""
-    return payload_digest(encode(message))
 
 
 class RecentEpisodes:
