@@ -21,11 +21,20 @@ T = TypeVar("T")
 POLL_S = 0.25
 
 
+_GIVEN: set[int] = set()
+"""Ports ``free_port`` handed out in this process: the kernel may offer a just-closed port
+again at once, so two calls for two listeners of one test could otherwise collide."""
+
+
 def free_port() -> int:
-    """A TCP port nobody listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+    """A TCP port nobody listens on right now, and not handed out before by this process."""
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        if port not in _GIVEN:
+            _GIVEN.add(port)
+            return port
 
 
 def gspl(*args: str) -> list[str]:

@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -43,6 +42,7 @@ from common.wire import (
 )
 from services.replay.core import insert_slack_steps
 from services.replay.synthetic import synthetic_episode
+from tests.cluster_testing import free_port
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
 
@@ -58,12 +58,6 @@ FAST_LEARNER = [
     "learner.publish_every_updates=1",
     "run.torch_threads=1",
 ]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_until(condition: Callable[[], object], timeout: float, what: str) -> object:
