@@ -9,7 +9,7 @@ Prometheus' ``_total`` suffix when exposed.
 from __future__ import annotations
 
 import urllib.request
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
 from prometheus_client.parser import text_string_to_metric_families
@@ -309,6 +309,16 @@ class PlannerMetrics:
         )
         for outcome in ("plan", "error"):
             self.queries.labels(outcome=outcome)
+
+
+class RouterMetrics:
+    """Metrics of the run's Zenoh router, read from its session at each scrape."""
+
+    def __init__(self, registry: CollectorRegistry, clients: Callable[[], int]) -> None:
+        self.clients = Gauge(
+            "gspl_router_clients", "Client sessions connected to the router", registry=registry
+        )
+        self.clients.set_function(clients)
 
 
 def start_metrics_server(

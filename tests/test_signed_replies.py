@@ -238,7 +238,7 @@ def test_a_rogue_peers_replies_are_refused_and_counted(
         # samples: a forged batch, and a forged "finished" that would end the run
         for refuse in (False, True):
             rogue.refuse = refuse
-            assert service._fetch_one(client) == "no_reply"
+            assert service.fetcher.fetch_one(client) == "no_reply"
         assert rejected(registry, "learner", "sample", reason) == before["sample"] + 2
         # the learner's status poller: a false "finished" is never taken
         service.status = None
@@ -263,14 +263,14 @@ def test_a_genuine_replays_replies_are_accepted(
     replay.start(server)
     try:
         wait_served(client, Keys(RUN).replay_status)
-        assert service._fetch_one(client) == "not_ready"  # a signed refusal
+        assert service.fetcher.fetch_one(client) == "not_ready"  # a signed refusal
         for i in range(7):  # 56 steps, beyond learning_starts
             result = actor._insert(client, episode_payload(i))
             assert (result.status, result.run_env_steps) == ("stored", 8 * (i + 1)), result
         steps, stop = Steps(), threading.Event()
         actor._await_run_steps(client, steps, stop)
         assert steps.seen == [56]
-        batch = service._fetch_one(client)
+        batch = service.fetcher.fetch_one(client)
         assert not isinstance(batch, str), batch
         assert batch.reward.shape[0] == CFG.learner.batch_size
         service.status = None

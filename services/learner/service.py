@@ -1,13 +1,11 @@
 """The learner service: double DQN on batches pulled from replay, versioned weights out.
 
-- Several sample requests are kept in flight by ``IN_FLIGHT`` fetcher threads, each
-  doing a blocking ``session.get(keys.sample)`` and handing the decoded, validated batch,
-  already dequantized and on the learner's device, to the update loop through a small
-  queue: the update never waits on replay or on a host copy while batches arrive. A
-  refusal ("not_ready", "rate_limited", "busy") or no answer at all makes that fetcher
-  back off (doubling, up to ``MAX_BACKOFF_S``) and retry; a malformed answer is counted
-  and dropped. Every sample and status query carries a fresh nonce, and only replies
-  sealed with replay's key for it (``signed_replies``) are read: any other is counted in
+- Batches come from the input pipeline (``services.learner.fetch``): ``IN_FLIGHT`` sample
+  requests in flight, each reply checked (sealed by replay's key for its nonce), decoded,
+  validated, dequantized and on the learner's device before it reaches the bounded queue
+  the update loop reads: the update never waits on replay or on a host copy while
+  batches arrive. Status queries carry a fresh nonce too, and only replies sealed with
+  replay's key for it are read: any other is counted in
   gspl_learner_replies_rejected_total by kind and reason and taken for no reply.
 - The update loop (the caller's thread, ``run``) applies ``DDQNLearner.update`` and every
   ``publish_every_updates`` updates puts the weights as a WeightsMessage on
@@ -38,9 +36,7 @@
 
 from __future__ import annotations
 
-import itertools
 import logging
-import queue
 import threading
 import time
 from typing import Any
@@ -48,7 +44,6 @@ from typing import Any
 import torch
 import zenoh
 
-from common.batch import TensorBatch, batch_from_arrays, batch_to_tensors
 from common.bus import Keys
 from common.config import Config
 from common.goal_graph import GoalGraph
@@ -57,14 +52,12 @@ from common.network import build_network
 from common.run_dir import RunDir
 from common.run_graph import run_graph
 from common.run_secret import RunKeys
-from common.signed_replies import ReplyKind, ReplyRejected, new_nonce, open_reply
+from common.signed_replies import new_nonce
 from common.signed_weights import OVERHEAD, Stamp, new_incarnation, seal_weights
 from common.signing import NONCE_BYTES, digest
 from common.wire import (
     Refusal,
     RunStatus,
-    SampleBatch,
-    SampleRequest,
     WeightsMessage,
     WireError,
     decode,
@@ -72,23 +65,15 @@ from common.wire import (
     weights_message_bytes,
 )
 from services.learner.agent import CheckpointClock, build_agent
+from services.learner.fetch import MAX_REFUSAL_BYTES, SAMPLE_TIMEOUT_S, SampleFetcher
 from services.learner.run_record import Evaluate
 
 log = logging.getLogger(__name__)
 
 STATUS_EVERY_S = 1.0
 """Period of the replay status query behind the run record."""
-IN_FLIGHT = 3
-"""Sample requests kept in flight (one fetcher thread each)."""
-SAMPLE_TIMEOUT_S = 2.0
-"""How long one sample request waits for replay."""
-MIN_BACKOFF_S, MAX_BACKOFF_S = 0.02, 1.0
-"""Retry delays of a fetcher after a refusal or no answer."""
 RATE_WINDOW_S = 2.0
 """Window of the updates/s gauge."""
-REFUSALS = frozenset({"not_ready", "rate_limited", "busy", "finished"})
-"""Refusals after which a fetcher asks again later (any other counts as an error)."""
-MAX_REFUSAL_BYTES = 4096
 MAX_STATUS_BYTES = 1 << 20
 
 
@@ -153,12 +138,20 @@ class LearnerService:
             check_network=lambda net: check_weights_fit(net, cfg.cluster.max_message_bytes),
         )
         self.learner, self.recorder = self.agent.learner, self.agent.recorder
-        self.meta_actions = self.learner.online.meta_actions
+        self.fetcher = SampleFetcher(
+            self.keys,
+            self.replay_key,
+            metrics,
+            batch_size=cfg.learner.batch_size,
+            state_size=graph.state_size,
+            meta_actions=self.learner.online.meta_actions,
+            heightmap_max_m=cfg.model.heightmap_max_m,
+            max_message_bytes=cfg.cluster.max_message_bytes,
+            device=device,
+            progress=lambda: (self.learner.updates, self.incarnation.hex()),
+        )
         self.status: RunStatus | None = None
-        self._finished = threading.Event()
-        self._batches: queue.Queue[TensorBatch] = queue.Queue(IN_FLIGHT)
         self._stop = threading.Event()
-        self._ids = itertools.count()
         self._threads: list[threading.Thread] = []
         self._declared: list[Any] = []
 
@@ -208,88 +201,7 @@ class LearnerService:
                 self.keys.weights_latest, seal_weights(self.signer, reply, body_digest, body)
             )
 
-    # -- sampling ------------------------------------------------------------------------------
-    def _fetch_one(self, session: zenoh.Session) -> TensorBatch | str:
-        """One sample request: the batch, already on the learner's device (from pinned host
-        memory on CUDA), or why there is none."""
-        request_id, nonce = next(self._ids), new_nonce()
-        request = encode(
-            SampleRequest(
-                request_id,
-                self.cfg.learner.batch_size,
-                self.learner.updates,
-                self.incarnation.hex(),
-            )
-        )
-        started = time.perf_counter()
-        outcome: TensorBatch | str = "no_reply"
-        max_bytes = self.cfg.cluster.max_message_bytes
-        replies = session.get(
-            self.keys.sample, payload=request, attachment=nonce, timeout=SAMPLE_TIMEOUT_S
-        )
-        for reply in replies:
-            if reply.err is not None:
-                body = self._open("sample", nonce, Refusal, reply.err.payload, MAX_REFUSAL_BYTES)
-                if body is None:
-                    continue
-                try:
-                    refusal = decode(body, MAX_REFUSAL_BYTES, Refusal)
-                except WireError:
-                    self.metrics.malformed.inc()
-                    outcome = "malformed"
-                    continue
-                outcome = refusal.reason if refusal.reason in REFUSALS else "error"
-                continue
-            body = self._open("sample", nonce, SampleBatch, reply.ok.payload, max_bytes)
-            if body is None:
-                continue
-            try:
-                message = decode(body, max_bytes, expect=SampleBatch)
-                if message.request_id != request_id:
-                    raise ValueError(f"reply to request {message.request_id}, not {request_id}")
-                batch = batch_from_arrays(message.arrays, self.state_size, self.meta_actions)
-            except (WireError, ValueError):
-                self.metrics.malformed.inc()
-                outcome = "malformed"
-                continue
-            self.metrics.sample_latency.observe(time.perf_counter() - started)
-            outcome = batch_to_tensors(batch, self.device, self.cfg.model.heightmap_max_m)
-        return outcome
-
-    def _open(
-        self, kind: str, nonce: bytes, reply_kind: ReplyKind, payload: zenoh.ZBytes, max_bytes: int
-    ) -> memoryview | None:
-        """The body of a reply replay sealed for ``nonce``; None, counted, for any other."""
-        try:
-            return open_reply(self.replay_key, nonce, reply_kind, payload.to_bytes(), max_bytes)
-        except ReplyRejected as e:
-            self.metrics.replies_rejected.labels(kind=kind, reason=e.reason).inc()
-            return None
-
-    def _fetch_loop(self, session: zenoh.Session) -> None:
-        backoff = MIN_BACKOFF_S
-        while not self._stop.is_set():
-            try:
-                outcome = self._fetch_one(session)
-            except zenoh.ZError:
-                if self._stop.is_set():
-                    return
-                outcome = "error"
-            if isinstance(outcome, str):
-                self.metrics.sample_refused.labels(reason=outcome).inc()
-                if outcome == "finished":
-                    self._finished.set()
-                self._stop.wait(backoff)
-                backoff = min(2 * backoff, MAX_BACKOFF_S)
-                continue
-            backoff = MIN_BACKOFF_S
-            while not self._stop.is_set():
-                try:
-                    self._batches.put(outcome, timeout=0.2)
-                    break
-                except queue.Full:
-                    continue
-
+    # -- status ------------------------------------------------------------------------------
     def _poll_status(self, session: zenoh.Session) -> None:
         while not self._stop.is_set():
             nonce = new_nonce()
@@ -299,9 +211,11 @@ class LearnerService:
                 )
                 for reply in replies:
                     if reply.ok is None:  # a refusal (busy): counted if forged, else skipped
-                        self._open("status", nonce, Refusal, reply.err.payload, MAX_REFUSAL_BYTES)
+                        self.fetcher.open(
+                            "status", nonce, Refusal, reply.err.payload, MAX_REFUSAL_BYTES
+                        )
                         continue
-                    body = self._open(
+                    body = self.fetcher.open(
                         "status", nonce, RunStatus, reply.ok.payload, MAX_STATUS_BYTES
                     )
                     if body is None:
@@ -331,12 +245,7 @@ class LearnerService:
         )
         poller.start()
         self._threads.append(poller)
-        for i in range(IN_FLIGHT):
-            thread = threading.Thread(
-                target=self._fetch_loop, args=(session,), name=f"learner-fetch-{i}", daemon=True
-            )
-            thread.start()
-            self._threads.append(thread)
+        self.fetcher.start(session)
 
     def run(self, stop: threading.Event) -> bool:
         """Update until ``stop`` is set or the run is finished, then checkpoint; True when
@@ -345,13 +254,10 @@ class LearnerService:
         window_start, window_updates = time.monotonic(), self.learner.updates
         finished = False
         while not stop.is_set():
-            try:
-                batch = self._batches.get(timeout=0.2)
-            except queue.Empty:
-                batch = None
+            batch = self.fetcher.get(timeout=0.2)
             if batch is not None:
                 self.agent.learn(batch)
-            elif self._finished.is_set() and self._batches.empty():
+            elif self.fetcher.drained():
                 finished = True
                 break
             status = self.status
@@ -395,6 +301,7 @@ class LearnerService:
     def close(self) -> None:
         """Stop the fetchers and undeclare everything (the caller closes the session)."""
         self._stop.set()
+        self.fetcher.stop()
         self.recorder.close()
         for entity in reversed(self._declared):
             entity.undeclare()
