@@ -1,9 +1,11 @@
 """`gspl bench chaos`: the actors' ack log digests what replay digests, the driver's draws,
-and a short soak (a kill every 6-12 s) whose every check passes."""
+the router topology's launch lines and credentials, and a short soak (a kill every 6-12 s)
+in each topology whose every check passes."""
 
 from __future__ import annotations
 
 import json
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.bus import CREDENTIALS_ENV, read_credentials
 from common.config import load_config
 from common.episode_digest import payload_digest
 from common.goal_graph import default_graph
@@ -20,11 +23,14 @@ from services.actor.outbox import InsertResult
 from services.bench.chaos import (
     ROLES,
     ChaosDriver,
+    check_topology,
     default_kill_every,
     parse_kill_every,
     sized_budget,
+    soak_spec,
 )
 from services.replay.synthetic import synthetic_episode
+from services.router.service import check_users_file
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -78,10 +84,42 @@ def test_every_round_of_three_kills_hits_every_role() -> None:
     assert [again._draw() for _ in range(9)] == draws
 
 
+def test_the_router_is_killed_once_in_the_first_round() -> None:
+    driver = ChaosDriver(None, (1.0, 2.0), seed=3, router=True)  # type: ignore[arg-type]
+    draws = [driver._draw().partition("-")[0] for _ in range(10)]
+    assert sorted(draws[:4]) == sorted([*ROLES, "router"])
+    assert draws.count("router") == 1
+    assert driver.roles == (*ROLES, "router")
+    with pytest.raises(ValueError, match="--topology"):
+        check_topology("mesh")
+
+
+def test_the_router_topology_launches_clients_with_their_own_credentials(tmp_path: Path) -> None:
+    cfg = load_config("smoke", overrides=["cluster.zenoh_listen=tcp/127.0.0.1:17999"])
+    spec = soak_spec(cfg, "smoke", [], tmp_path, "router")
+    assert spec.router is not None
+    spec.router.ensure_credentials()
+    router = spec.argv("router", 0, 9100)
+    assert router[router.index("--listen") + 1] == "tcp/127.0.0.1:17999"
+    users = Path(router[router.index("--users") + 1])
+    assert sorted(check_users_file(users)) == sorted(ROLES)
+    for role in ROLES:
+        assert "cluster.zenoh_router=tcp/127.0.0.1:17999" in spec.argv(role, 0, 9101)
+        cred = Path(spec.environment(role)[CREDENTIALS_ENV])
+        assert read_credentials(cred).user == role
+        assert stat.S_IMODE(cred.stat().st_mode) == 0o600
+        assert f"{role}:{read_credentials(cred).password}" in users.read_text()
+    before = users.read_bytes()
+    spec.router.ensure_credentials()  # a folder that holds them all is kept
+    assert users.read_bytes() == before
+    assert CREDENTIALS_ENV not in soak_spec(cfg, "smoke", [], tmp_path, "peer").environment("actor")
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(330)
-def test_a_short_soak_passes_every_check() -> None:
-    argv = [sys.executable, "-m", "services.cli.main", "bench", "chaos"]
+@pytest.mark.parametrize("topology", ["peer", "router"])
+def test_a_short_soak_passes_every_check(topology: str) -> None:
+    argv = [sys.executable, "-m", "services.cli.main", "bench", "chaos", "--topology", topology]
     argv += ["--preset", "smoke", "--minutes", "4", "--steps", "1500", "--kill-every", "6-12"]
     argv += ["--seed", "0"]
     done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=300)
@@ -89,4 +127,7 @@ def test_a_short_soak_passes_every_check() -> None:
     failed = [name for name, ok in result["checks"].items() if not ok]
     assert not failed, f"failed checks {failed}: {json.dumps(result)}\n{done.stderr[-3000:]}"
     assert result["episodes_acknowledged"] > 0 and result["duplicates"] == 0
+    assert result["topology"] == topology
+    if topology == "router":
+        assert result["kills"]["router"] == 1 and result["checks"]["clients_reconnected"]
     assert done.returncode == 0

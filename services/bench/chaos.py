@@ -1,21 +1,28 @@
 """``gspl bench chaos``: a whole run under repeated SIGKILLs, then what survived it.
 
 The cluster: replay, the learner and ``ACTORS`` actors under the ``gspl up`` supervisor,
-in this process (as ``gspl bench cluster``), on loopback, with ``cluster.ack_log`` on,
-periodic evaluations off and ``run.stop_at_success`` 0 (the run ends at its budget, which
-is sized to end well within the soak's minutes). Once every process has printed its ready
-line, a seeded driver SIGKILLs one process group every ``kill_every`` seconds (drawn
-uniformly) of a healthy cluster: each interval starts once every process serves again
-after the last kill. The role comes from a shuffled round of replay, learner and actor
-(so every role is hit once in each three kills), the actor at random. The supervisor
-restarts what died; a kill's recovery time runs from the kill to the restarted process's
-ready line. The soak ends when the learner finished the run (exit 0
-with ``finished.json``), when the supervisor gives up on a process, or at the time
-limit; the last two fail.
+in this process (as ``gspl bench cluster``), on loopback, in peer mode or (topology
+``router``) as clients of a ``gspl router`` with credentials that the supervisor runs
+too; ``cluster.ack_log`` on, periodic evaluations off and ``run.stop_at_success`` 0 (the
+run ends at its budget, which is sized to end well within the soak's minutes).
+Once every process has printed its ready line, a seeded driver SIGKILLs one process
+group every ``kill_every`` seconds (drawn uniformly) of a healthy cluster: each interval
+starts once every process serves again after the last kill. The role comes from a
+shuffled round of replay, learner and actor (so every role is hit once in each three
+kills), the actor at random; in the router topology the first round also holds the
+router, which is killed that once. The supervisor restarts what died; a kill's recovery
+time runs from the kill to the restarted process's ready line, and for the router on to
+when every other process's session has connected to it again (its
+``gspl_router_clients``). The soak ends when the learner finished the run (exit 0 with
+``finished.json``), when the supervisor gives up on a process, or at the time limit; the
+last two fail.
 
 Checks, on the run folder afterwards:
 
-- ``every_role_killed``: replay, the learner and an actor were each killed at least once;
+- ``every_role_killed``: replay, the learner and an actor (and the router) were each killed
+  at least once;
+- ``clients_reconnected`` (router topology): after the router's kill, every client
+  connected to the restarted router;
 - ``acked_stored``: every digest an actor logged as acknowledged is the digest of an
   episode in replay's segment files (read back with ``segments.read_segments``);
 - ``no_duplicates``: no digest occurs twice in the segments;
@@ -50,12 +57,14 @@ from common.episode_digest import episode_digest
 from common.metrics import scrape
 from common.run_dir import RunDir
 from services.actor.ack_log import read_acks
+from services.cluster.local_router import LocalRouter
 from services.cluster.processes import Child, LaunchSpec, next_free_port
 from services.cluster.supervisor import Supervisor
 from services.replay.segments import ReadStats, read_segments
 
 ACTORS = 4
 ROLES = ("replay", "learner", "actor")
+TOPOLOGIES = ("peer", "router")
 RUN = "chaos"
 KILL_EVERY_S = (30.0, 90.0)
 FULL_KILL_RATE_MINUTES = 10.0
@@ -119,6 +128,16 @@ def soak_overrides(cfg: Config, budget: int, seed: int) -> list[str]:
     ]
 
 
+def soak_spec(cfg: Config, preset: str, sets: list[str], root: Path, topology: str) -> LaunchSpec:
+    """The launch spec of a soak in the runs folder ``root``: ``cfg``'s flags and, in the
+    router topology, a router on ``cfg``'s listen endpoint with the run's credentials."""
+    router = None
+    if check_topology(topology) == "router":
+        folder = RunDir(RUN, root, create=False).path / "router"
+        router = LocalRouter(cfg.cluster.zenoh_listen, folder, cfg.cluster.max_message_bytes)
+    return LaunchSpec(RUN, preset, None, tuple(sets), root, router=router)
+
+
 @dataclass
 class Kill:
     """One SIGKILL and, once the process serves again, how long that took."""
@@ -131,27 +150,40 @@ class Kill:
     recovered_s: float | None = None
 
 
+def check_topology(topology: str) -> str:
+    """``topology`` if the soak runs it; else ValueError."""
+    if topology not in TOPOLOGIES:
+        raise ValueError(f"--topology: expected {' or '.join(TOPOLOGIES)}, got {topology!r}")
+    return topology
+
+
 class ChaosDriver:
     """Kills a seeded random process of ``sup`` every ``kill_every`` seconds of a cluster
-    whose every process serves: each interval starts once the last kill has recovered."""
+    whose every process serves: each interval starts once the last kill has recovered.
+    With ``router``, the first round of kills also holds the router's one kill."""
 
-    def __init__(self, sup: Supervisor, kill_every: tuple[float, float], seed: int) -> None:
+    def __init__(
+        self, sup: Supervisor, kill_every: tuple[float, float], seed: int, router: bool = False
+    ) -> None:
         self.sup, self.kill_every = sup, kill_every
         self.began = time.monotonic()
         self.rng = random.Random(seed)
         self.kills: list[Kill] = []
         self.next_at: float | None = None
         self._round: list[str] = []
+        self.roles = (*ROLES, "router") if router else ROLES
+        """The roles this driver kills."""
+        self._router_kill_due = router
         self._target: str | None = None
 
     def tick(self, now: float) -> None:
         """Note recoveries; once everything serves, schedule kills and make the due one."""
         for kill in self.kills:
             child = self._child(kill.process)
-            if kill.recovered_s is None and child is not None and _serving(child, kill.pid):
+            if kill.recovered_s is None and child is not None and self._recovered(child, kill.pid):
                 kill.recovered_s = now - kill.at
         if self.next_at is None:
-            if all(_serving(c) for c in self.sup.children):
+            if all(self._recovered(c) for c in self.sup.children):
                 self.next_at = now + self.rng.uniform(*self.kill_every)
             return
         if now < self.next_at:
@@ -171,11 +203,18 @@ class ChaosDriver:
 
     def _draw(self) -> str:
         if not self._round:
-            self._round = list(ROLES)
+            self._round = list(ROLES) + (["router"] if self._router_kill_due else [])
+            self._router_kill_due = False
             self.rng.shuffle(self._round)
         role = self._round.pop()
         ident = self.rng.randrange(ACTORS) if role == "actor" else 0
         return f"{role}-{ident}"
+
+    def _recovered(self, child: Child, killed_pid: int = 0) -> bool:
+        """``child`` serves again; a router also has every other process's session back."""
+        if not _serving(child, killed_pid):
+            return False
+        return child.role != "router" or _router_clients(child) >= len(self.sup.children) - 1
 
     def _child(self, name: str) -> Child | None:
         return next((c for c in self.sup.children if c.name == name), None)
@@ -187,6 +226,14 @@ def _learner_updates(child: Child) -> int | None:
         return int(scrape(child.metrics_url, timeout=1.0)["gspl_learner_updates_total"])
     except (OSError, KeyError, ValueError):
         return None
+
+
+def _router_clients(child: Child) -> int:
+    """The client sessions the router counts (0 when it does not answer)."""
+    try:
+        return int(scrape(child.metrics_url, timeout=1.0)["gspl_router_clients"])
+    except (OSError, KeyError, ValueError):
+        return 0
 
 
 def _serving(child: Child, killed_pid: int = 0) -> bool:
@@ -272,23 +319,28 @@ def verdict(
     configured = cfg.replay.samples_per_insert / cfg.learner.batch_size
     recoveries = [k.recovered_s for k in driver.kills if k.recovered_s is not None]
     kills = Counter(k.process.partition("-")[0] for k in driver.kills)
+    roles = driver.roles
+    router_kills = [k for k in driver.kills if k.process.startswith("router")]
     checks = {
-        "every_role_killed": all(kills[role] for role in ROLES),
+        "every_role_killed": all(kills[role] for role in roles),
         "acked_stored": bool(acked) and not missing,
         "no_duplicates": len(stored) == len(stored_set),
         "learner_restores_monotonic": _monotonic(restored),
         "finished": summary.get("env_steps", 0) >= cfg.run.env_steps,
         "update_ratio": ratio is not None and abs(ratio / configured - 1) <= RATIO_TOLERANCE,
     }
+    if "router" in roles:
+        checks["clients_reconnected"] = all(k.recovered_s is not None for k in router_kills)
     return {
         "preset": sup.spec.preset,
+        "topology": "router" if sup.spec.router is not None else "peer",
         "seed": cfg.run.seed,
         "actors": ACTORS,
         "env_steps_budget": cfg.run.env_steps,
         "env_steps": summary.get("env_steps"),
         "elapsed_s": round(soak[0], 1),
         "kill_every_s": list(driver.kill_every),
-        "kills": {role: kills[role] for role in ROLES},
+        "kills": {role: kills[role] for role in roles},
         "kill_log": [
             {
                 "at_s": round(k.at - driver.began, 1),
@@ -344,9 +396,10 @@ def run_chaos_bench(
         max_restarts=cfg.cluster.max_restarts,
         restart_window_s=cfg.cluster.restart_window_s,
     )
-    driver = ChaosDriver(sup, kill_every, cfg.run.seed)
+    driver = ChaosDriver(sup, kill_every, cfg.run.seed, router=spec.router is not None)
+    through = " through a router" if spec.router else ""
     log(
-        f"chaos: {ACTORS} actors, budget {cfg.run.env_steps} env steps, a kill every "
+        f"chaos: {ACTORS} actors{through}, budget {cfg.run.env_steps} env steps, a kill every "
         f"{kill_every[0]:g}-{kill_every[1]:g} s, at most {minutes:g} min"
     )
     return verdict(cfg, run, driver, sup, run_soak(sup, driver, minutes * 60.0, log))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Callable
-from typing import Any
+from typing import Annotated, Any
 
 import typer
 
@@ -280,35 +280,41 @@ def chaos(
         "", "--kill-every", help="Seconds between kills, LO-HI (default 30-90, less under 10 min)."
     ),
     steps: int = typer.Option(0, "--steps", min=0, help="Env-step budget; 0 = sized to fit."),
+    topology: str = typer.Option(
+        "peer", "--topology", help="peer (embedded Zenoh) or router (a gspl router, killed once)."
+    ),
     preset: PresetOption = DEFAULT_PRESET,
     overrides: OverridesOption = None,
 ) -> None:
     """A run of replay, the learner and 4 actors while a process is SIGKILLed every
     30-90 s: kills and recovery times, then whether every acknowledged episode is stored
     once, the learner never restored backwards, the run finished and kept its update
-    ratio. Exits 1 when a check fails."""
+    ratio (and, through a router, that every client reconnected after its kill). Exits 1
+    when a check fails."""
     import tempfile
     from pathlib import Path
 
     from services.bench.chaos import (
         check_preset,
+        check_topology,
         default_kill_every,
         parse_kill_every,
         run_chaos_bench,
         sized_budget,
         soak_overrides,
+        soak_spec,
     )
     from services.cli.config_cmd import resolve_config
-    from services.cluster.processes import LaunchSpec
 
     try:
+        check_topology(topology)
         every = parse_kill_every(kill_every) if kill_every else default_kill_every(minutes)
         budget = steps or sized_budget(preset, minutes)
         base = resolve_config(check_preset(preset), None, overrides or [])
         sets = [*soak_overrides(base, budget, seed), *(overrides or [])]
         cfg = resolve_config(preset, None, sets)
         with tempfile.TemporaryDirectory(prefix="gspl-chaos-") as tmp:
-            spec = LaunchSpec("chaos", preset, None, tuple(sets), Path(tmp))
+            spec = soak_spec(cfg, preset, sets, Path(tmp), topology)
             result = run_chaos_bench(cfg, spec, Path(tmp), minutes, every, log.info)
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)

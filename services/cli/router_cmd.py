@@ -41,6 +41,14 @@ def router(
             help="Largest message let in: the run's cluster.max_message_bytes.",
         ),
     ] = ClusterConfig.max_message_bytes,
+    metrics_port: Annotated[
+        int | None,
+        typer.Option(
+            "--metrics-port",
+            min=0,
+            help="Serve gspl_router_clients on /metrics from this port (0 = any); off if unset.",
+        ),
+    ] = None,
 ) -> None:
     """Serve as the run's Zenoh router until SIGINT/SIGTERM.
 
@@ -49,7 +57,7 @@ def router(
     import zenoh
 
     from common.run_dir import RunDir
-    from services.router.service import RouterSettings, open_router
+    from services.router.service import RouterSettings, open_router, serve_router_metrics
 
     if users is None and not insecure:
         typer.echo(
@@ -70,7 +78,17 @@ def router(
         typer.echo(f"error: cannot start the router: {exc}", err=True)
         raise typer.Exit(2) from None
     access = "credentials and access control" if users else "open (no credentials)"
-    announce("gspl router ready: run=%s listen=%s %s", run, ",".join(settings.listen), access)
+    served = ""
+    if metrics_port is not None:
+        try:
+            served = f" metrics={serve_router_metrics(session, metrics_port)}"
+        except OSError as exc:
+            session.close()
+            typer.echo(f"error: cannot serve the router's metrics: {exc}", err=True)
+            raise typer.Exit(2) from None
+    announce(
+        "gspl router ready: run=%s listen=%s %s%s", run, ",".join(settings.listen), access, served
+    )
     try:
         stop.wait()
     finally:

@@ -11,6 +11,9 @@ service prints (``... metrics=<url> ...``), since a service takes the next free 
 when its first one is busy. A spec with a ``ThreadPlan`` gives the learner and replay
 their torch threads in ``GSPL_TORCH_THREADS`` (actors always take 1); every child starts
 with the OpenMP defaults of ``common.thread_plan`` where the environment does not set them.
+A spec with a ``LocalRouter`` adds the child ``router-0`` (``gspl router`` with the run's
+users file); every other child then connects to it (``cluster.zenoh_router``) and logs in
+with its role's credentials.
 """
 
 from __future__ import annotations
@@ -25,10 +28,12 @@ from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
+from common.bus import CREDENTIALS_ENV
 from common.thread_plan import THREADS_ENV, ThreadPlan, apply_openmp_defaults
 from services.cluster.cluster_file import ProcessRecord
+from services.cluster.local_router import LocalRouter
 
-ROLES = ("replay", "learner", "actor")
+ROLES = ("router", "replay", "learner", "actor")
 READY_URL = re.compile(r"metrics=(http://\S+)")
 TAIL_BYTES = 64 * 1024
 """Most of a log that ``Child.log_tail`` reads."""
@@ -45,18 +50,28 @@ class LaunchSpec:
     root: Path | None = None  # runs folder (runs/<name>/: the run's files and its secret)
     python: str = sys.executable
     threads: ThreadPlan | None = None  # torch threads by role (run.torch_threads of each)
+    router: LocalRouter | None = None  # a router every other process is a client of
 
     def environment(self, role: str) -> dict[str, str]:
-        """What ``role`` adds to the environment: its planned torch threads, if planned."""
-        if self.threads is None or role not in ("replay", "learner"):
-            return {}
-        return {THREADS_ENV: str(getattr(self.threads, role))}
+        """What ``role`` adds to the environment: its planned torch threads, if planned,
+        and its router credentials, if the cluster has a router."""
+        env = {}
+        if self.threads is not None and role in ("replay", "learner"):
+            env[THREADS_ENV] = str(getattr(self.threads, role))
+        if self.router is not None and role != "router":
+            env[CREDENTIALS_ENV] = str(self.router.credentials(role))
+        return env
 
     def argv(self, role: str, ident: int, metrics_port: int) -> list[str]:
         """The command line of ``role`` number ``ident``."""
-        if role not in ROLES:
-            raise ValueError(f"unknown role {role!r}; expected one of {', '.join(ROLES)}")
+        if role not in ROLES or (role == "router" and self.router is None):
+            known = ROLES if self.router is not None else ROLES[1:]
+            raise ValueError(f"unknown role {role!r}; expected one of {', '.join(known)}")
         args = [self.python, "-m", "services.cli.main", role, "--run", self.run]
+        if self.router is not None and role == "router":
+            args += ["--listen", self.router.listen, "--users", str(self.router.users_file)]
+            args += ["--max-message-bytes", str(self.router.max_message_bytes)]
+            return [*args, "--metrics-port", str(metrics_port)]
         if role == "actor":
             args += ["--id", str(ident)]
         if self.preset is not None:
@@ -65,6 +80,8 @@ class LaunchSpec:
             args += ["--config", str(self.config_file)]
         for override in self.overrides:
             args += ["--set", override]
+        if self.router is not None:
+            args += ["--set", f"cluster.zenoh_router={self.router.listen}"]
         if self.root is not None:
             args += ["--root", str(self.root)]
         return [*args, "--metrics-port", str(metrics_port)]

@@ -16,7 +16,9 @@ exits 0 having written ``finished.json`` (the run reached ``run.stop_at_success`
 its env-step budget, and was evaluated), ``finished`` is set and nothing is restarted.
 Before the first process starts, the run's key pairs are made if absent
 (``run_secret.ensure_secret``): the learner signs its weights and replay its replies, and
-the others check them.
+the others check them. With a router in the spec, its credentials are made if absent and
+the router starts first; the other processes start once it has printed its ready line
+(a router restarted later is found again by its clients, which reconnect by themselves).
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ BACKOFF_MIN_S = 1.0
 BACKOFF_MAX_S = 30.0
 STABLE_S = 60.0
 STOP_TIMEOUT_S = 15.0
-STOP_ORDER = ("actor", "learner", "replay")
+STOP_ORDER = ("actor", "learner", "replay", "router")
 FINISHED_FILE = "finished.json"
 TAIL_LINES = 20
 """Log lines of a process given up on that ``GaveUp`` keeps."""
@@ -111,6 +113,7 @@ class Supervisor:
         self.started = time.time()
         self.finished = False
         self.gave_up: GaveUp | None = None
+        self._waiting_for_router = False
         self._dirty = True
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -120,16 +123,26 @@ class Supervisor:
         ensure_secret(self.run_path)
         remove_cluster(self.run_path)
         self.started = time.time()
-        now = time.monotonic()
-        for role in ("replay", "learner"):
-            self._launch(role, 0, now)
-        for ident in range(self.actors_target):
-            self._launch("actor", ident, now)
+        if self.spec.router is not None:
+            self.spec.router.ensure_credentials()
+            self._launch("router", 0, time.monotonic())
+            self._waiting_for_router = True
+        else:
+            self._launch_services(time.monotonic())
         self.write()
 
     def tick(self) -> None:
         """Restart what crashed, follow scale requests, reap retired actors, write the file."""
         now = time.monotonic()
+        if self._waiting_for_router:
+            for child in self.children:
+                self._watch(child, now)
+            if self.children[0].state() == "running":
+                self._waiting_for_router = False
+                self._launch_services(now)
+            if self._dirty:
+                self.write()
+            return
         self._follow_scale(now)
         for child in self.children:
             self._watch(child, now)
@@ -192,6 +205,12 @@ class Supervisor:
         return [c for c in self.children if c.role == "actor"]
 
     # -- internals ------------------------------------------------------------------------------
+    def _launch_services(self, now: float) -> None:
+        for role in ("replay", "learner"):
+            self._launch(role, 0, now)
+        for ident in range(self.actors_target):
+            self._launch("actor", ident, now)
+
     def _launch(self, role: str, ident: int, now: float) -> None:
         taken = {c.port for c in self.children + self.retiring}
         port = next_free_port(max(self.first_port, max(taken, default=0) + 1), taken)

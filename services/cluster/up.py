@@ -26,7 +26,7 @@ def snapshot(sup: Supervisor, replay_capacity: int) -> Snapshot:
     """Scrape every process of ``sup`` that has announced its metrics URL."""
     urls: dict[str, list[str]] = {"replay": [], "learner": [], "actor": []}
     for child in sup.children:
-        if child.metrics_url and child.pid:
+        if child.metrics_url and child.pid and child.role in urls:
             urls[child.role].append(child.metrics_url)
     pages = scrape_pages(urls)
     snap = build_snapshot(pages, sup.actors_target, sup.restarts, replay_capacity)

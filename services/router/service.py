@@ -14,9 +14,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
+from prometheus_client import CollectorRegistry
 
 from common.bus import bound_messages
 from common.config import ClusterConfig
+from common.metrics import RouterMetrics, start_metrics_server
 from services.router.acl import ROLE_USERS, access_control
 
 
@@ -92,3 +94,15 @@ def router_config(settings: RouterSettings) -> zenoh.Config:
 def open_router(settings: RouterSettings) -> zenoh.Session:
     """Start the router (it serves until the session is closed)."""
     return zenoh.open(router_config(settings))
+
+
+def client_count(session: zenoh.Session) -> int:
+    """Client sessions connected to the router ``session`` now."""
+    return sum(1 for t in session.info.transports() if t.whatami == zenoh.WhatAmI.CLIENT)
+
+
+def serve_router_metrics(session: zenoh.Session, first_port: int) -> str:
+    """Serve the router's metrics from the first free port from ``first_port``; the URL."""
+    registry = CollectorRegistry()
+    RouterMetrics(registry, lambda: client_count(session))
+    return start_metrics_server(first_port, registry)[1]
