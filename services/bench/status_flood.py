@@ -20,8 +20,6 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import re
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -38,11 +36,10 @@ from common.bus import Keys, open_session
 from common.config import ClusterConfig, Config
 from common.goal_graph import default_graph
 from common.metrics import scrape
-from common.run_secret import RunKeys, create_secret
+from common.run_secret import RunKeys
 from common.signed_replies import ReplyKind, ReplyRejected, new_nonce, open_reply
 from common.signing import Verifier
-from common.thread_plan import apply_openmp_defaults
-from services.cluster.processes import READY_URL, next_free_port
+from services.bench.replay_process import START_TIMEOUT_S, ReplayProcess
 from services.replay.synthetic import synthetic_episode
 
 EPISODE_STEPS = 2
@@ -56,7 +53,6 @@ WIDE_OPEN = (
 )
 """Overrides that keep replay's limiter and budget out of the way: any sampling is allowed
 and the insert slack (two longest episodes per actor) is never used up."""
-START_TIMEOUT_S = 90.0
 REPLY_TIMEOUT_S = 10.0
 ROUNDS = 5
 """Alternations of the windows without and with the flood."""
@@ -181,45 +177,6 @@ def _flood(
     session.close()
 
 
-class Replay:
-    """A ``gspl replay`` process with its output in ``log``."""
-
-    def __init__(self, cfg: Config, root: Path, sets: list[str], preset: str) -> None:
-        self.log = root / "replay.log"
-        run, port = cfg.run.name, next_free_port(cfg.cluster.metrics_port, set())
-        create_secret(root / run)  # as `gspl up` does
-        argv = [sys.executable, "-m", "services.cli.main", "replay", "--run", run]
-        argv += ["--preset", preset, "--root", str(root), "--metrics-port", str(port)]
-        argv += [arg for s in sets for arg in ("--set", s)]
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        apply_openmp_defaults(env)
-        with self.log.open("wb") as out:
-            self.proc = subprocess.Popen(
-                argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, env=env
-            )
-        self.url = self._wait_ready()
-
-    def _wait_ready(self) -> str:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while time.monotonic() < deadline:
-            text = self.log.read_text(errors="replace")
-            if match := READY_URL.search(text):
-                return match.group(1)
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"status-flood bench: replay exited:\n{text[-2000:]}")
-            time.sleep(0.1)
-        raise TimeoutError(f"status-flood bench: replay not ready in {START_TIMEOUT_S:.0f} s")
-
-    def stop(self) -> None:
-        """SIGTERM, then SIGKILL after 20 s."""
-        self.proc.terminate()
-        try:
-            self.proc.wait(20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-
-
 def _until(what: str, ready: Callable[[], bool], timeout: float) -> None:
     deadline = time.monotonic() + timeout
     while not ready():
@@ -275,7 +232,7 @@ def run_status_flood_bench(
     go, results = ctx.Event(), ctx.Queue()
     stop, counts = threading.Event(), Counts()
     with tempfile.TemporaryDirectory(prefix="gspl-bench-") as tmp:
-        replay = Replay(cfg, Path(tmp), sets, preset)
+        replay = ReplayProcess(cfg, Path(tmp), sets, preset)
         verifier = RunKeys.load(run, tmp, environ={}).replay_public
         flood = ctx.Process(
             target=_flood,

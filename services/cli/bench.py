@@ -272,6 +272,71 @@ def status_flood(
     typer.echo(json.dumps(result))
 
 
+@bench_app.command("replay")
+def replay_load(
+    producers: int = typer.Option(32, "--producers", min=1, help="Synthetic producers."),
+    steps_per_s: float = typer.Option(
+        1000.0, "--steps-per-s", min=0.0, help="Env steps/s the producers send together."
+    ),
+    episode_steps: int = typer.Option(
+        0, "--episode-steps", min=0, help="Steps per episode (0 = the run's longest, <= 10)."
+    ),
+    batch: Annotated[
+        list[int] | None,
+        typer.Option("--batch", min=1, help="Batch size to sample; repeatable (default 32, 128)."),
+    ] = None,
+    seconds: float = typer.Option(10.0, "--seconds", min=0.5, help="Measured window."),
+    in_flight: int = typer.Option(3, "--in-flight", min=1, help="Sample requests in flight."),
+    target: float = typer.Option(
+        300.0, "--target-batches", min=0.0, help="Paced batches/s of 32 to check (0 = skip)."
+    ),
+    find_ceiling: bool = typer.Option(
+        False, "--ceiling", help="Bisect for the most batches/s of 32 with inserts held."
+    ),
+    learn: bool = typer.Option(
+        False, "--learn", help="Also: a DDQN learner's updates/s on replay's batches vs bare."
+    ),
+    device: str = typer.Option("cpu", "--device", help="The consumer's: auto | cpu | cuda."),
+    preset: PresetOption = DEFAULT_PRESET,
+    overrides: OverridesOption = None,
+) -> None:
+    """One replay process loaded over the real wire: producers inserting at a target
+    rate, a consumer sampling with the learner's own fetch path. Per window: batches/s,
+    transitions/s, inserts/s, sample latency p50/p99, bytes/s, CPU seconds per role."""
+    from common.model import torch_device
+    from services.bench.replay_load import run_replay_bench
+    from services.cli.config_cmd import resolve_config
+    from services.cluster.processes import next_free_port
+
+    sets = [
+        "run.name=bench",
+        f"cluster.zenoh_listen=tcp/127.0.0.1:{next_free_port(17447, set())}",
+        *(overrides or []),
+    ]
+    try:
+        cfg = resolve_config(preset, None, sets)
+        result = run_replay_bench(
+            cfg,
+            preset,
+            sets,
+            producers=producers,
+            steps_per_s=steps_per_s,
+            episode_steps=episode_steps,
+            batch_sizes=batch or [32, 128],
+            seconds=seconds,
+            in_flight=in_flight,
+            target_batches=target,
+            find_ceiling=find_ceiling,
+            learn=learn,
+            device=torch_device(device),
+            log=log.info,
+        )
+    except (ValueError, TimeoutError, RuntimeError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(json.dumps(result))
+
+
 @bench_app.command("chaos")
 def chaos(
     minutes: float = typer.Option(10.0, "--minutes", min=1.0, help="Time limit of the soak."),
