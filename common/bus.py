@@ -68,6 +68,12 @@ class Keys:
         """Queryable of the learner answering with the latest WeightsMessage, signed."""
         return f"{self.root}/learner/weights/latest"
 
+    @property
+    def act(self) -> str:
+        """Queryable of the inference role (``cluster.inference = "central"``, in the
+        learner's process): ActRequest in, ActReply out, sealed with the learner's key."""
+        return f"{self.root}/inference/act"
+
     def stats(self, actor_id: int) -> str:
         """An actor's StatsMessage records."""
         return f"{self.root}/actor/{actor_id}/stats"

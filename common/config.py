@@ -38,6 +38,9 @@ the discount and relabelling probability it trains with when ``learner.gamma`` a
 META_CONTROLLER_METHODS = frozenset({"hdqn"})
 """Methods whose subgoals come from a learned meta-controller (``QNetwork.meta``) that the
 learner trains beside the Q-maps, instead of from the planner."""
+INFERENCE_MODES = ("local", "central")
+"""``cluster.inference``: each actor runs its own copy of the network (local), or the
+learner's process answers every actor's action requests (central)."""
 TRAIN_GOALS = ("end_goals", "all_goals")
 """``run.train_goals``: training end goals drawn from Λ_h's end goals (the paper's text)
 or from every goal of height <= h (the reference's UVFA)."""
@@ -147,6 +150,9 @@ class ClusterConfig:
     max_restarts: int = 5  # `gspl up` restarts a process at most this often per window...
     restart_window_s: float = 60.0  # ...of this many seconds; the next exit stops the run
     ack_log: bool = False  # each actor logs every acknowledged episode's digest (runs/<run>/acks/)
+    inference: str = "local"  # local: each actor runs the network | central: the learner's process
+    inference_max_batch: int = 64  # central: most observations in one forward pass
+    inference_wait_ms: float = 2.0  # central: how long a batch waits for more after its first
 
 
 @dataclass
@@ -320,8 +326,26 @@ def validate(cfg: Config) -> None:
                 f"run.init_from: not supported with run.method {cfg.run.method!r} (its "
                 "meta-controller chooses among the graph's goals, which a new graph changes)"
             )
+        if cfg.cluster.inference == "central":
+            problems += _central_inference_problems(cfg)
     if problems:
         raise ConfigError("; ".join(problems))
+
+
+def _central_inference_problems(cfg: Config) -> list[str]:
+    """Why the run cannot act through the learner's inference role."""
+    problems = []
+    if cfg.run.method in META_CONTROLLER_METHODS:
+        problems.append(
+            f"cluster.inference: central serves the Q-maps only, and run.method "
+            f"{cfg.run.method!r} chooses subgoals with the network in the actor; use local"
+        )
+    if cfg.cluster.inference_max_batch < cfg.env.num_envs:
+        problems.append(
+            f"cluster.inference_max_batch: must be >= env.num_envs ({cfg.env.num_envs!r}), "
+            f"so that one actor's request fits, got {cfg.cluster.inference_max_batch!r}"
+        )
+    return problems
 
 
 def _goal_set_problems(cfg: Config) -> list[str]:
@@ -634,4 +658,7 @@ _RULES: dict[str, Rule] = {
     "cluster.max_restarts": _at_least(0),
     "cluster.restart_window_s": _positive,
     "cluster.ack_log": lambda v: None,  # a bool, checked by its type
+    "cluster.inference": _one_of(*INFERENCE_MODES),
+    "cluster.inference_max_batch": _positive,
+    "cluster.inference_wait_ms": _at_least(0),
 }

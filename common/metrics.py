@@ -29,16 +29,22 @@ WEIGHTS_REJECT_REASONS = (
     "non_finite",
 )
 """Values of the ``reason`` label of gspl_actor_weights_rejected (``weights_inbox``)."""
+ACT_RETRIES = ("unanswered", "refused", "bad_reply")
+"""Values of the ``reason`` label of gspl_actor_act_retries: no valid reply in time, a
+signed refusal, a signed reply that does not answer the request."""
+INFERENCE_OUTCOMES = ("answered", "not_ready", "busy", "internal")
+"""Values of the ``outcome`` label of gspl_inference_requests (a malformed request counts in
+gspl_inference_malformed_messages instead)."""
 REPLY_REJECT_REASONS = ("too_large", "unsigned", "bad_signature", "wrong_nonce")
 """Values of the ``reason`` label of the replies-rejected counters (``signed_replies``)."""
 
 
 def _replies_rejected(role: str, kinds: tuple[str, ...], registry: CollectorRegistry) -> Counter:
-    """The counter of replay replies a role refused, by query kind and reason, every series
-    at 0 from the start."""
+    """The counter of signed replies a role refused (replay's; the inference role's for
+    kind ``act``), by query kind and reason, every series at 0 from the start."""
     counter = Counter(
         f"gspl_{role}_replies_rejected",
-        f"Replay replies refused unread, by query kind {'|'.join(kinds)} and reason "
+        f"Signed replies refused unread, by query kind {'|'.join(kinds)} and reason "
         + "|".join(REPLY_REJECT_REASONS),
         ["kind", "reason"],
         registry=registry,
@@ -250,7 +256,15 @@ class ActorMetrics:
         self.malformed = Counter(
             "gspl_actor_malformed_messages", "Messages that failed to decode", registry=r
         )
-        self.replies_rejected = _replies_rejected("actor", ("insert", "status"), r)
+        self.replies_rejected = _replies_rejected("actor", ("insert", "status", "act"), r)
+        self.act_retries = Counter(
+            "gspl_actor_act_retries",
+            "Action requests to the inference role retried, by reason: " + "|".join(ACT_RETRIES),
+            ["reason"],
+            registry=r,
+        )
+        for reason in ACT_RETRIES:
+            self.act_retries.labels(reason=reason)
         self.weights_rejected = Counter(
             "gspl_actor_weights_rejected",
             "Weights payloads dropped, by reason: " + "|".join(WEIGHTS_REJECT_REASONS),
@@ -294,6 +308,40 @@ JSONL_TO_PROMETHEUS: dict[str, str] = {
 """Each name of a run's ``metrics.jsonl`` record and the Prometheus series that shows the
 same figure live (``losses/td_loss`` is a mean over the record's updates, the gauge the
 last update's loss; ``eval/env_steps`` is the ``env_steps`` of an ``eval`` record)."""
+
+
+class InferenceMetrics:
+    """Metrics of the inference role (central inference, in the learner's process)."""
+
+    def __init__(self, registry: CollectorRegistry) -> None:
+        r = registry
+        self.requests = Counter(
+            "gspl_inference_requests",
+            "Valid action requests, by outcome " + "|".join(INFERENCE_OUTCOMES),
+            ["outcome"],
+            registry=r,
+        )
+        for outcome in INFERENCE_OUTCOMES:
+            self.requests.labels(outcome=outcome)
+        self.malformed = Counter(
+            "gspl_inference_malformed_messages",
+            "Action requests refused as malformed (size, nonce, decoding, values)",
+            registry=r,
+        )
+        self.observations = Counter(
+            "gspl_inference_observations", "Observations answered", registry=r
+        )
+        self.batch_size = Histogram(
+            "gspl_inference_batch_observations",
+            "Observations per forward pass",
+            buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256),
+            registry=r,
+        )
+        self.policy_version = Gauge(
+            "gspl_inference_policy_version",
+            "Weights version the inference role acts with",
+            registry=r,
+        )
 
 
 class PlannerMetrics:

@@ -1,27 +1,30 @@
-"""Replay's replies: ``signing`` envelopes of replay's key, bound to the query they answer.
+"""Signed replies: ``signing`` envelopes bound to the query they answer, of replay (its
+key) and of the inference role (the learner's key).
 
-Every query to replay (``keys.episodes``, ``keys.sample``, ``keys.replay_status``) carries a
-fresh random nonce of ``NONCE_BYTES`` as its Zenoh attachment (``new_nonce``). Replay seals
-every reply to it, error replies included, with its private key: label ``LABELS[kind]``
-(one per reply kind), the query's nonce as header, the encoded message as body. A query
-without such a nonce gets an unsigned Refusal ``malformed``: there is nothing to bind a
-signature to, and askers refuse it like any unsigned reply.
+Every query to replay (``keys.episodes``, ``keys.sample``, ``keys.replay_status``) and to the
+inference role (``keys.act``) carries a fresh random nonce of ``NONCE_BYTES`` as its Zenoh
+attachment (``new_nonce``). The service seals every reply to it, error replies included,
+with its private key: label ``LABELS[service, kind]`` (one per service and reply kind), the
+query's nonce as header, the encoded message as body. A query without such a nonce gets an
+unsigned Refusal ``malformed``: there is nothing to bind a signature to, and askers refuse
+it like any unsigned reply.
 
 The asker opens a reply (``open_reply``) before anything parses it; the first failure is
 the reason it is rejected for, one of ``REPLY_REJECT_REASONS``: longer than the reply kind
-allows (``too_large``), not an envelope (``unsigned``), not signed by replay's key for this
-reply kind (``bad_signature``), or signed for another query (``wrong_nonce``: a recorded
-reply). A rejected reply counts as no reply.
+allows (``too_large``), not an envelope (``unsigned``), not signed by the service's key for
+this reply kind (``bad_signature``), or signed for another query (``wrong_nonce``: a
+recorded reply). A rejected reply counts as no reply.
 """
 
 from __future__ import annotations
 
 import hmac
 import secrets
+from typing import Literal
 
 from common.metrics import REPLY_REJECT_REASONS
 from common.signing import NONCE_BYTES, SEAL_OVERHEAD, Signer, Unauthenticated, Unsigned, Verifier
-from common.wire import InsertReply, Refusal, RunStatus, SampleBatch
+from common.wire import ActReply, InsertReply, Refusal, RunStatus, SampleBatch
 
 __all__ = [
     "LABELS",
@@ -29,17 +32,25 @@ __all__ = [
     "REPLY_REJECT_REASONS",
     "ReplyKind",
     "ReplyRejected",
+    "Service",
     "new_nonce",
     "open_reply",
     "seal_reply",
 ]
 
-ReplyKind = type[InsertReply] | type[SampleBatch] | type[RunStatus] | type[Refusal]
-LABELS: dict[ReplyKind, bytes] = {
-    kind: f"gspl replay {kind.KIND} v1".encode()
-    for kind in (InsertReply, SampleBatch, RunStatus, Refusal)
+ReplyKind = type[InsertReply] | type[SampleBatch] | type[RunStatus] | type[Refusal] | type[ActReply]
+Service = Literal["replay", "inference"]
+REPLY_KINDS: dict[Service, tuple[ReplyKind, ...]] = {
+    "replay": (InsertReply, SampleBatch, RunStatus, Refusal),
+    "inference": (ActReply, Refusal),
 }
-"""The envelope label of each reply kind."""
+"""The reply kinds each service seals."""
+LABELS: dict[tuple[Service, ReplyKind], bytes] = {
+    (service, kind): f"gspl {service} {kind.KIND} v1".encode()
+    for service, kinds in REPLY_KINDS.items()
+    for kind in kinds
+}
+"""The envelope label of each service's reply kinds."""
 OVERHEAD = SEAL_OVERHEAD + NONCE_BYTES
 """Bytes the envelope adds to an encoded reply."""
 
@@ -57,22 +68,30 @@ def new_nonce() -> bytes:
     return secrets.token_bytes(NONCE_BYTES)
 
 
-def seal_reply(signer: Signer, nonce: bytes, kind: ReplyKind, body: bytes) -> bytes:
-    """``body`` (an encoded ``kind`` message) sealed as the reply to the query of ``nonce``."""
+def seal_reply(
+    signer: Signer, nonce: bytes, kind: ReplyKind, body: bytes, service: Service = "replay"
+) -> bytes:
+    """``body`` (an encoded ``kind`` message) sealed as ``service``'s reply to the query of
+    ``nonce``."""
     if len(nonce) != NONCE_BYTES:
         raise ValueError(f"a nonce has {NONCE_BYTES} bytes, got {len(nonce)}")
-    return signer.seal(LABELS[kind], nonce, body)
+    return signer.seal(LABELS[service, kind], nonce, body)
 
 
 def open_reply(
-    verifier: Verifier, nonce: bytes, kind: ReplyKind, payload: bytes, max_bytes: int
+    verifier: Verifier,
+    nonce: bytes,
+    kind: ReplyKind,
+    payload: bytes,
+    max_bytes: int,
+    service: Service = "replay",
 ) -> memoryview:
-    """The body of a ``kind`` reply of at most ``max_bytes`` that replay sealed for the
+    """The body of a ``kind`` reply of at most ``max_bytes`` that ``service`` sealed for the
     query of ``nonce``; raises ReplyRejected."""
     if len(payload) > max_bytes + OVERHEAD:
         raise ReplyRejected("too_large", f"{kind.KIND} reply of {len(payload)} bytes")
     try:
-        header, body = verifier.open(LABELS[kind], NONCE_BYTES, payload)
+        header, body = verifier.open(LABELS[service, kind], NONCE_BYTES, payload)
     except Unsigned as exc:
         raise ReplyRejected("unsigned", f"{kind.KIND} reply: {exc}") from None
     except Unauthenticated as exc:

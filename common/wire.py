@@ -38,7 +38,13 @@ import lz4.block
 import msgpack
 import numpy as np
 
-from common.episode import Episode, episode_array_bytes
+from common.episode import (
+    HEIGHTMAP_SIZE,
+    IN_HAND_MAX_M,
+    IN_HAND_SIZE,
+    Episode,
+    episode_array_bytes,
+)
 
 if TYPE_CHECKING:
     import torch
@@ -312,6 +318,101 @@ class SampleBatch:
         _check_non_negative(self, "request_id")
 
 
+ACT_ARRAYS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
+    "heightmaps": (np.dtype(np.float32), (HEIGHTMAP_SIZE, HEIGHTMAP_SIZE)),
+    "in_hands": (np.dtype(np.float32), (IN_HAND_SIZE, IN_HAND_SIZE)),
+    "holding": (np.dtype(np.bool_), ()),
+    "structures": (np.dtype(np.int16), ()),
+    "flags": (np.dtype(np.bool_), ()),
+    "goals": (np.dtype(np.int16), ()),
+    "noise_std": (np.dtype(np.float64), ()),
+    "noise_seeds": (np.dtype(np.int64), ()),
+}
+"""The arrays of an ActRequest: dtype and shape per observation."""
+
+
+def _check_rows(msg: object, arrays: Mapping[str, tuple[np.dtype, tuple[int, ...]]]) -> int:
+    """The row count the named arrays of ``msg`` share; ValueError naming the first array of
+    the wrong dtype or shape."""
+    rows = getattr(msg, next(iter(arrays))).shape[:1]
+    for name, (dtype, trailing) in arrays.items():
+        arr = getattr(msg, name)
+        if arr.dtype != dtype:
+            raise ValueError(f"{name} has dtype {arr.dtype}, expected {dtype}")
+        if arr.shape != (*rows, *trailing):
+            raise ValueError(f"{name} has shape {arr.shape}, expected {(*rows, *trailing)}")
+    if not rows or rows[0] < 1:
+        raise ValueError("needs at least one observation")
+    return rows[0]
+
+
+@dataclass(frozen=True, eq=False)
+class ActRequest:
+    """An actor asks the inference role for the pixels of a batch of observations: each
+    observation's images in metres, holding flag, abstract state and conditioning goal, and
+    what its epsilon-greedy draw left to the network (the std and seed of its Q-map noise;
+    std 0: the plain argmax)."""
+
+    KIND: ClassVar[str] = "act_request"
+
+    request_id: int
+    heightmaps: np.ndarray
+    in_hands: np.ndarray
+    holding: np.ndarray
+    structures: np.ndarray
+    flags: np.ndarray
+    goals: np.ndarray
+    noise_std: np.ndarray
+    noise_seeds: np.ndarray
+
+    @property
+    def size(self) -> int:
+        """The number of observations."""
+        return int(self.holding.shape[0])
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first inconsistent field: dtypes and shapes, images
+        finite and in range (heightmaps >= 0, in-hand images in 0..IN_HAND_MAX_M), indices,
+        stds and seeds >= 0. The graph's index bounds are the inference role's to check."""
+        _check_non_negative(self, "request_id")
+        _check_rows(self, ACT_ARRAYS)
+        if not (np.isfinite(self.heightmaps).all() and (self.heightmaps >= 0).all()):
+            raise ValueError("heightmaps must be finite and >= 0")
+        in_hands = self.in_hands
+        if not (
+            np.isfinite(in_hands).all() and ((in_hands >= 0) & (in_hands <= IN_HAND_MAX_M)).all()
+        ):
+            raise ValueError(f"in_hands must be finite and in [0, {IN_HAND_MAX_M}]")
+        for name in ("structures", "goals", "noise_seeds"):
+            if (getattr(self, name) < 0).any():
+                raise ValueError(f"{name} must be >= 0")
+        if not (np.isfinite(self.noise_std).all() and (self.noise_std >= 0).all()):
+            raise ValueError("noise_std must be finite and >= 0")
+
+
+@dataclass(frozen=True, eq=False)
+class ActReply:
+    """The inference role's answer to an ActRequest: one pixel (x, y) per observation, and
+    the weights version and learner incarnation (hex) that chose them."""
+
+    KIND: ClassVar[str] = "act_reply"
+
+    request_id: int
+    policy_version: int
+    incarnation: str
+    pixels: np.ndarray
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first inconsistent field."""
+        _check_non_negative(self, "request_id", "policy_version")
+        inc = self.incarnation
+        if len(inc) != 32 or any(c not in "0123456789abcdef" for c in inc):
+            raise ValueError(f"incarnation must be 32 lowercase hex digits, got {inc!r}")
+        _check_rows(self, {"pixels": (np.dtype(np.int16), (2,))})
+        if ((self.pixels < 0) | (self.pixels >= HEIGHTMAP_SIZE)).any():
+            raise ValueError(f"pixels must be in [0, {HEIGHTMAP_SIZE})")
+
+
 Message = (
     EpisodeMessage
     | WeightsMessage
@@ -321,6 +422,8 @@ Message = (
     | InsertReply
     | RunStatus
     | Refusal
+    | ActRequest
+    | ActReply
 )
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.KIND: cls
@@ -333,6 +436,8 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         InsertReply,
         RunStatus,
         Refusal,
+        ActRequest,
+        ActReply,
     )
 }
 """Message classes by their ``kind``."""
@@ -389,6 +494,20 @@ def weights_message_bytes(shapes: Mapping[str, tuple[int, ...]]) -> int:
         raw = 4 * math.prod(shape)
         total += raw + raw // 255 + 16 + 4 * MAX_STR_LEN
     return total
+
+
+def act_request_bytes(observations: int) -> int:
+    """The most bytes an encoded ActRequest of ``observations`` takes (lz4's worst case)."""
+    raw = observations * sum(
+        dtype.itemsize * math.prod(trailing) for dtype, trailing in ACT_ARRAYS.values()
+    )
+    return raw + raw // 255 + 16 * len(ACT_ARRAYS) + _MESSAGE_SLACK
+
+
+def act_reply_bytes(observations: int) -> int:
+    """The most bytes an encoded ActReply of ``observations`` takes (lz4's worst case)."""
+    raw = 4 * observations
+    return raw + raw // 255 + 16 + _MESSAGE_SLACK
 
 
 def _encode_array(value: Any, path: str) -> dict[str, Any]:

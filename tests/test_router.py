@@ -112,6 +112,22 @@ def test_only_replay_serves_inserts_and_batches(router, key, impostor, asker):
             s.close()
 
 
+def test_only_the_learner_serves_actions(router):
+    """Central inference: an actor's act queryable is never asked; the learner's is."""
+    sessions = [client(router, "learner"), client(router, "actor"), client(router, "actor")]
+    served: list[str] = []
+    try:
+        sessions[0].declare_queryable(KEYS.act, _answers(KEYS.act, served, "learner"))
+        sessions[1].declare_queryable(KEYS.act, _answers(KEYS.act, served, "impostor"))
+        assert wait_for(lambda: _replies(sessions[2], KEYS.act) == [b"learner"])
+        for _ in range(5):  # keep asking after the impostor's declaration had time to spread
+            assert _replies(sessions[2], KEYS.act) == [b"learner"]
+        assert "impostor" not in served
+    finally:
+        for s in sessions:
+            s.close()
+
+
 @pytest.mark.parametrize(
     ("asker", "key"),
     [

@@ -610,6 +610,8 @@ def test_wire_layout_is_a_flat_versioned_map() -> None:
         "insert_reply",
         "run_status",
         "refusal",
+        "act_request",
+        "act_reply",
     }
 
 

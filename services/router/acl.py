@@ -6,9 +6,11 @@ directions:
 
 - replay serves the episode, sample and status queryables;
 - the learner puts weights (and hears of the actors' subscriptions, which its publisher
-  needs), serves the latest-weights queryable, and queries sample and status;
-- actors subscribe to weights, query the latest weights, insert episodes (a query on the
-  episode key), query status and put their stats;
+  needs), serves the latest-weights queryable and the inference role's act queryable, and
+  queries sample and status;
+- actors subscribe to weights, query the latest weights, ask for actions (central
+  inference), insert episodes (a query on the episode key), query status and put their
+  stats;
 - the planner serves the plan queryable;
 - each role declares liveliness tokens under its own ``alive/<role>/`` key only.
 
@@ -56,6 +58,7 @@ def role_grants(run: str) -> dict[str, list[tuple[str, str, str]]]:
             ("put", "ingress", keys.weights),
             ("declare_subscriber", "egress", keys.weights),  # its publisher learns who listens
             *_serve(keys.weights_latest),
+            *_serve(keys.act),
             *_ask(keys.sample),
             *_ask(keys.replay_status),
             alive["learner"],
@@ -64,6 +67,7 @@ def role_grants(run: str) -> dict[str, list[tuple[str, str, str]]]:
             ("declare_subscriber", "ingress", keys.weights),
             ("put", "egress", keys.weights),
             *_ask(keys.weights_latest),
+            *_ask(keys.act),
             *_ask(keys.episodes),
             *_ask(keys.replay_status),
             ("put", "ingress", keys.all_stats),
