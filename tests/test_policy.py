@@ -106,18 +106,18 @@ def observation(seed: int, holding: bool) -> Observation:
 @pytest.fixture(scope="module")
 def policy() -> Policy:
     torch.manual_seed(0)
-    return Policy(QNetwork(GRAPH.state_size, 0.125, 0.04), GRAPH)
+    return Policy.of_network(QNetwork(GRAPH.state_size, 0.125, 0.04), GRAPH)
 
 
 def test_policy_batches_observations(policy: Policy) -> None:
     obs = [observation(0, False), observation(1, True), observation(2, False)]
     states = [AbstractState(0), AbstractState(1), AbstractState(2, True)]
     goals = [1, 3, GRAPH.end_goals()[5]]
-    maps = policy.q_maps(obs, states, goals)
+    maps = policy.actions.q_maps(obs, states, goals)
     assert maps.shape == (3, 90, 90)
     with torch.no_grad():
         for i, (o, s, g) in enumerate(zip(obs, states, goals, strict=True)):
-            single = policy.model(
+            single = policy.actions.model(
                 torch.from_numpy(o.heightmap)[None, None],
                 torch.from_numpy(o.in_hand)[None, None],
                 torch.from_numpy(GRAPH.encode_pair(s, g))[None],
@@ -130,6 +130,6 @@ def test_policy_batches_observations(policy: Policy) -> None:
 
 def test_policy_checks_its_inputs(policy: Policy) -> None:
     with pytest.raises(ValueError, match="goals"):
-        policy.q_maps([observation(0, False)], [AbstractState(0)], [])
+        policy.actions.q_maps([observation(0, False)], [AbstractState(0)], [])
     with pytest.raises(ValueError, match="state_size"):
-        Policy(QNetwork(GRAPH.extended().state_size, 0.125, 0.04), GRAPH)
+        Policy.of_network(QNetwork(GRAPH.extended().state_size, 0.125, 0.04), GRAPH)

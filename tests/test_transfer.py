@@ -194,7 +194,7 @@ def test_a_transfer_run_starts_from_the_checkpoint_and_records_it(base_run, tmp_
         assert all(torch.equal(target[n], online[n]) for n in online)  # the target: a copy
         assert trainer.learner.optimizer.state_dict()["state"] == {}  # Adam starts fresh
         assert trainer.learner.updates == 0
-        acting = trainer.actor.model.state_dict()
+        acting = trainer.actor.network.model.state_dict()
         assert all(torch.equal(acting[n], online[n]) for n in online)  # actor 0 acts with it
     finally:
         trainer.close()
@@ -308,9 +308,9 @@ def test_novelty_eps_explores_on_novel_subgoals_and_is_greedy_elsewhere() -> Non
         None,
     ]
     torch.manual_seed(0)
-    policy = Policy(QNetwork(NOVEL.state_size, 0.125, 0.1), NOVEL)
+    policy = Policy.of_network(QNetwork(NOVEL.state_size, 0.125, 0.1), NOVEL)
     inputs = _policy_inputs([plain] * 30 + [novel] * 30)
-    maps = policy.q_maps(
+    maps = policy.actions.q_maps(
         [p.observation for p in inputs], [p.state for p in inputs], [p.goal for p in inputs]
     )
     argmax = [np.unravel_index(int(np.argmax(q)), q.shape) for q in maps]

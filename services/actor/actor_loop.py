@@ -1,9 +1,11 @@
 """The actor's work without transport: Algorithm 1 over several simulators with one policy.
 
 ``ActorLoop`` owns ``cfg.env.num_envs`` BlockEnvs, an EpisodePool of SubgoalEpisodes and
-an epsilon-greedy Policy on its own QNetwork. Each ``step()`` takes one batched action
-in every environment and returns the episodes that finished, already wrapped as
-EpisodeMessages. The distributed actor (``services.actor.service``) feeds it weights
+an epsilon-greedy Policy: on its own QNetwork, or, given other ``Actions`` (the inference
+role's, with ``cluster.inference = "central"``), on none. Each ``step()`` takes one batched
+action in every environment and returns the episodes that finished, already wrapped as
+EpisodeMessages, each with the weights version its last action was chosen with. The
+distributed actor (``services.actor.service``) feeds it weights (or its inference client)
 and ships its episodes; ``gspl bench cluster`` runs it bare as the no-transport baseline.
 
 Seeding rule: the actor's root is ``numpy.random.SeedSequence([run.seed, actor_id])``.
@@ -27,14 +29,13 @@ import torch
 
 from common.config import Config
 from common.goal_graph import GoalGraph
-from common.model import load_weights
 from common.network import build_network
 from common.run_graph import run_graph
 from common.schedule import epsilon_schedule
 from common.wire import EpisodeMessage, WeightsMessage
 from services.actor.episode_loop import EpisodeOutcome, PolicyInput
 from services.actor.episode_pool import EpisodePool, training_episodes
-from services.actor.policy import Policy, novelty_exploration
+from services.actor.policy import Actions, NetworkActions, Policy, novelty_exploration
 from services.blocks.env import BlockEnv
 from services.methods import build_method, training_goals
 
@@ -68,32 +69,49 @@ class Finished:
 
 
 class ActorLoop:
-    """Algorithm 1 on ``cfg.env.num_envs`` simulators, acting with weights it is given."""
+    """Algorithm 1 on ``cfg.env.num_envs`` simulators, acting with weights it is given, or
+    through ``actions`` (then it holds no network)."""
 
-    def __init__(self, cfg: Config, actor_id: int, graph: GoalGraph | None = None) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        actor_id: int,
+        graph: GoalGraph | None = None,
+        actions: Actions | None = None,
+    ) -> None:
         self.cfg, self.actor_id = cfg, actor_id
         self.graph = graph or run_graph(cfg)
         self.seeds = actor_seeds(cfg.run.seed, actor_id, cfg.env.num_envs)
-        self.model = build_network(self.graph, cfg)
-        self.model.requires_grad_(False)
-        self.policy = Policy(self.model, self.graph, torch.device("cpu"), cfg.policy)
+        self.network: NetworkActions | None = None
+        if actions is None:
+            own = build_network(self.graph, cfg).requires_grad_(False)
+            self.network = actions = NetworkActions(own, self.graph, torch.device("cpu"))
+        self.actions = actions
+        self.policy = Policy(self.actions, cfg.policy)
         self.schedule = epsilon_schedule(cfg)
         self.goal_rng = np.random.default_rng(self.seeds.goals)
         self.method = build_method(self.graph, cfg)
         self.goals = self.method.goal_sampler(training_goals(self.graph, cfg), self.goal_rng)
         self.policy_rng = np.random.default_rng(self.seeds.policy)
-        self.subgoals = self.method.subgoal_source(self.model, self.epsilon, self.policy_rng)
-        self.version = -1
+        model = None if self.network is None else self.network.model
+        self.subgoals = self.method.subgoal_source(model, self.epsilon, self.policy_rng)
         self.env_steps = 0
         self._report = (0, 0)  # (the run's env steps at replay's last report, ours then)
         self.episodes = 0
         self.envs = [BlockEnv(self.graph, seed=s, config=cfg.env) for s in self.seeds.env_seeds]
         self._pool: EpisodePool | None = None
 
+    @property
+    def version(self) -> int:
+        """The weights version of the last action (-1 before any weights)."""
+        return self.actions.version
+
     def load(self, weights: WeightsMessage) -> None:
-        """Act with ``weights`` from now on (raises ValueError for tensors that do not fit)."""
-        load_weights(self.model, weights.tensors)
-        self.version = weights.version
+        """Act with ``weights`` from now on (raises ValueError for tensors that do not fit,
+        or when the actions come from elsewhere)."""
+        if self.network is None:
+            raise ValueError("this actor's actions come from the inference role: no weights")
+        self.network.load(weights)
 
     def observe_run_steps(self, run_env_steps: int) -> None:
         """Replay's count of the run's env steps, from an insert reply (any thread)."""

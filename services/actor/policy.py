@@ -7,24 +7,40 @@ adds the end noise. ``eps=None`` is the greedy policy of evaluation: the pure ar
 drawing nothing from the generator. A batch may take one epsilon per observation:
 with ``policy.novelty_eps`` only the steps whose conditioning goal holds a novel object
 explore and the others act greedily (``novelty_exploration``).
+
+An action is drawn in two parts, so that the network may run elsewhere with the same
+result. ``draw`` takes everything random from the policy's generator, observation by
+observation in order, before any network runs: the random-pixel coin, then either the
+random pixel or a seed for the Q-map's noise. ``pick`` then takes the argmax of the Q-map
+plus the noise that seed makes (float32, from its own generator). The network's part
+(``Actions``) is the actor's own network (``NetworkActions``) or, with
+``cluster.inference = "central"``, the inference role, which runs ``NetworkActions`` on the
+learner's last published weights; the same draws on the same weights give the same pixels.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import torch
 
 from common.config import PolicyConfig
-from common.episode import Observation
+from common.episode import HEIGHTMAP_SIZE, Observation
 from common.goal_graph import AbstractState, GoalGraph
-from common.model import QNetwork
+from common.model import QNetwork, load_weights
+from common.wire import WeightsMessage
 from services.actor.episode_loop import PolicyInput
 
 Pixel = tuple[int, int]
 Epsilon = float | None | Sequence[float | None]
 """One exploration rate for a whole batch, or one per observation (None: greedy)."""
+MAP_SHAPE = (HEIGHTMAP_SIZE, HEIGHTMAP_SIZE)
+"""The Q-map's shape: the heightmap's."""
+SEED_BOUND = 2**63
+"""Noise seeds are drawn from [0, SEED_BOUND), so that they travel as int64."""
 
 
 def exploration(eps: float, config: PolicyConfig | None = None) -> tuple[float, float]:
@@ -36,26 +52,61 @@ def exploration(eps: float, config: PolicyConfig | None = None) -> tuple[float, 
     return noise_std, eps * cfg.random_pixel_prob
 
 
+@dataclass(frozen=True)
+class Draw:
+    """What one action drew before the network: a random pixel, or the std and seed of the
+    Gaussian noise its Q-map gets (std 0: the plain argmax)."""
+
+    pixel: Pixel | None = None
+    noise_std: float = 0.0
+    noise_seed: int = 0
+
+
+def draw(
+    eps: float | None,
+    rng: np.random.Generator,
+    config: PolicyConfig | None = None,
+    shape: tuple[int, int] = MAP_SHAPE,
+) -> Draw:
+    """The random part of one action on a Q-map of ``shape``: with the random-pixel
+    probability a uniformly random pixel, else the noise's std and a seed; ``eps=None`` (the
+    greedy policy) draws nothing."""
+    if eps is None:
+        return Draw()
+    noise_std, random_prob = exploration(eps, config)
+    if rng.random() < random_prob:
+        return Draw(pixel=(int(rng.integers(shape[0])), int(rng.integers(shape[1]))))
+    return Draw(noise_std=noise_std, noise_seed=int(rng.integers(SEED_BOUND)))
+
+
+def pick(qmap: np.ndarray, drawn: Draw) -> Pixel:
+    """The pixel (px, py) ``drawn`` picks on a (H, W) Q-map: its random pixel, else the
+    argmax of the map plus the noise of its seed."""
+    if qmap.ndim != 2:
+        raise ValueError(f"qmap must be 2-D (H, W), got shape {qmap.shape}")
+    if drawn.pixel is not None:
+        return drawn.pixel
+    q = qmap
+    if drawn.noise_std > 0:
+        noise = np.random.default_rng(drawn.noise_seed).standard_normal(q.shape, np.float32)
+        q = q + np.float32(drawn.noise_std) * noise
+    px, py = np.unravel_index(int(np.argmax(q)), q.shape)
+    return int(px), int(py)
+
+
 def select_action(
     qmap: np.ndarray | torch.Tensor,
     eps: float | None,
     rng: np.random.Generator,
     config: PolicyConfig | None = None,
 ) -> Pixel:
-    """Pixel (px, py) of a (H, W) Q-map: a uniformly random pixel with the random-pixel
-    probability, else the argmax of the Q-map plus Gaussian noise. Training keeps the
-    end noise (``noise_std_end``) at eps == 0 as the paper does; ``eps=None`` is the
-    greedy policy of evaluation (pure argmax, draws nothing)."""
+    """Pixel (px, py) of one (H, W) Q-map: ``pick`` of ``draw``. Training keeps the end
+    noise (``noise_std_end``) at eps == 0 as the paper does; ``eps=None`` is the greedy
+    policy of evaluation (pure argmax, draws nothing)."""
     q = qmap.detach().cpu().numpy() if isinstance(qmap, torch.Tensor) else np.asarray(qmap)
     if q.ndim != 2:
         raise ValueError(f"qmap must be 2-D (H, W), got shape {q.shape}")
-    if eps is not None:
-        noise_std, random_prob = exploration(eps, config)
-        if rng.random() < random_prob:
-            return int(rng.integers(q.shape[0])), int(rng.integers(q.shape[1]))
-        q = q + rng.normal(0.0, noise_std, size=q.shape)
-    px, py = np.unravel_index(int(np.argmax(q)), q.shape)
-    return int(px), int(py)
+    return pick(q, draw(eps, rng, config, q.shape))
 
 
 def novelty_exploration(
@@ -67,21 +118,25 @@ def novelty_exploration(
     return [eps if graph.is_novel(p.goal) else None for p in inputs]
 
 
-class Policy:
-    """A Q-network acting for several environments at once (no gradients).
+class Actions(Protocol):
+    """The network's part of a batch of actions, and the weights version it acts with."""
+
+    @property
+    def version(self) -> int: ...
+
+    def pixels(self, inputs: Sequence[PolicyInput], draws: Sequence[Draw]) -> list[Pixel]: ...
+
+
+class NetworkActions:
+    """A Q-network's part of epsilon-greedy actions (no gradients): each observation's
+    Q-map, and the pixel each draw picks on it.
 
     The model may be shared with a learner: it is moved to ``device`` but its train/eval
     mode is left alone (the network has no mode-dependent layers). Torch's thread count
     is a process setting and is left to the caller (actors use one).
     """
 
-    def __init__(
-        self,
-        model: QNetwork,
-        graph: GoalGraph,
-        device: torch.device | None = None,
-        config: PolicyConfig | None = None,
-    ) -> None:
+    def __init__(self, model: QNetwork, graph: GoalGraph, device: torch.device | None = None):
         if model.state_size != graph.state_size:
             raise ValueError(
                 f"model state_size {model.state_size} != graph state_size {graph.state_size}"
@@ -89,7 +144,13 @@ class Policy:
         self.device = device or torch.device("cpu")
         self.model = model.to(self.device)
         self.graph = graph
-        self.config = config or PolicyConfig()
+        self.version = -1
+        """The weights version last loaded (-1: none)."""
+
+    def load(self, weights: WeightsMessage) -> None:
+        """Act with ``weights`` from now on (raises ValueError for tensors that do not fit)."""
+        load_weights(self.model, weights.tensors)
+        self.version = weights.version
 
     @torch.no_grad()
     def q_maps(
@@ -98,7 +159,7 @@ class Policy:
         states: Sequence[AbstractState],
         goals: Sequence[int],
     ) -> np.ndarray:
-        """(N, 90, 90) Q-maps of the head each observation's holding flag selects."""
+        """(N, 90, 90) float32 Q-maps of the head each observation's holding flag selects."""
         if not len(observations) == len(states) == len(goals) > 0:
             raise ValueError(
                 f"need as many states ({len(states)}) and goals ({len(goals)}) "
@@ -117,7 +178,36 @@ class Policy:
             torch.from_numpy(state_goal).to(dev),
             holding,
         )
-        return q.cpu().numpy()
+        return q.float().cpu().numpy()
+
+    def pixels(self, inputs: Sequence[PolicyInput], draws: Sequence[Draw]) -> list[Pixel]:
+        """The pixel each draw picks on its input's Q-map."""
+        if len(draws) != len(inputs):
+            raise ValueError(f"need one draw per input ({len(inputs)}), got {len(draws)}")
+        maps = self.q_maps(
+            [p.observation for p in inputs], [p.state for p in inputs], [p.goal for p in inputs]
+        )
+        return [pick(q, d) for q, d in zip(maps, draws, strict=True)]
+
+
+class Policy:
+    """Epsilon-greedy actions for several environments at once: the draws here, from the
+    caller's generator; the rest from ``actions`` (see the module docstring)."""
+
+    def __init__(self, actions: Actions, config: PolicyConfig | None = None) -> None:
+        self.actions = actions
+        self.config = config or PolicyConfig()
+
+    @classmethod
+    def of_network(
+        cls,
+        model: QNetwork,
+        graph: GoalGraph,
+        device: torch.device | None = None,
+        config: PolicyConfig | None = None,
+    ) -> Policy:
+        """The policy of a Q-network in this process."""
+        return cls(NetworkActions(model, graph, device), config)
 
     def act(
         self,
@@ -130,20 +220,22 @@ class Policy:
         """One epsilon-greedy pixel per observation (state = current abstract state,
         goal = the structure index pursued); ``eps=None`` acts greedily, a sequence gives
         each observation its own rate."""
-        maps = self.q_maps(observations, states, goals)
-        rates = [eps] * len(maps) if eps is None or isinstance(eps, float | int) else list(eps)
-        if len(rates) != len(maps):
-            raise ValueError(f"need one eps per observation ({len(maps)}), got {len(rates)}")
-        return [select_action(q, e, rng, self.config) for q, e in zip(maps, rates, strict=True)]
+        inputs = [PolicyInput(*row) for row in zip(observations, states, goals, strict=True)]
+        return self.choose(inputs, eps, rng)
 
     def choose(
         self, inputs: Sequence[PolicyInput], eps: Epsilon, rng: np.random.Generator
     ) -> list[Pixel]:
-        """``act`` on the inputs of an episode loop (observation, state, conditioning goal)."""
-        return self.act(
-            [p.observation for p in inputs],
-            [p.state for p in inputs],
-            [p.goal for p in inputs],
-            eps,
-            rng,
-        )
+        """``act`` on the inputs of an episode loop (observation, state, conditioning goal):
+        every draw first, then the network for the inputs left without a pixel."""
+        rates = [eps] * len(inputs) if eps is None or isinstance(eps, float | int) else list(eps)
+        if len(rates) != len(inputs):
+            raise ValueError(f"need one eps per observation ({len(inputs)}), got {len(rates)}")
+        draws = [
+            draw(e, rng, self.config, np.shape(p.observation.heightmap))
+            for p, e in zip(inputs, rates, strict=True)
+        ]
+        left = [i for i, d in enumerate(draws) if d.pixel is None]
+        asked = [inputs[i] for i in left], [draws[i] for i in left]
+        picked = iter(self.actions.pixels(*asked) if left else [])
+        return [d.pixel if d.pixel is not None else next(picked) for d in draws]

@@ -10,7 +10,11 @@ counts in gspl_actor_weights_rejected_total by reason. Every ``weights_latest`` 
 carries a new nonce as its attachment, which the learner signs into its reply: the first
 reply, and the one after a broadcast of an unconfirmed incarnation (a learner restart),
 tell the actor which incarnation is current, so a recorded broadcast of an earlier one is
-refused. Acting:
+refused. With ``cluster.inference = "central"`` there is no network, no subscriber and no
+weights query: each action's network part is asked of the inference role in the learner's
+process (``inference_client``: replies sealed with the learner's key for each request's
+nonce; no answer is retried with a backoff, so the actor waits out a missing or restarting
+learner), and its episodes record the weights version the role answered with. Acting:
 ``ActorLoop`` (the same loop ``gspl bench cluster`` runs without transport) with one torch
 thread; newer weights are swapped in between actions; each finished episode goes through the
 insert protocol (``outbox``), at most one per simulator unconfirmed, the loop waiting while
@@ -55,6 +59,7 @@ from common.wire import (
 )
 from services.actor.ack_log import AckLog, with_ack_log
 from services.actor.actor_loop import ActorLoop, Finished
+from services.actor.inference_client import CentralActions, Stopped
 from services.actor.outbox import (
     MAX_REPLY_BYTES,
     InsertResult,
@@ -112,25 +117,33 @@ class ActorService:
         """Serve until ``stop`` is set, then shut down cleanly."""
         torch.set_num_threads(1)
         _, url = start_metrics_server(self.metrics_port, self.registry)
-        loop = ActorLoop(self.cfg, self.actor_id)
         session = open_session(self.cfg.cluster, {"actor"})
         try:
-            self._serve(session, loop, url, stop)
+            central = None
+            if self.cfg.cluster.inference == "central":
+                verifier = self.key.learner_public
+                central = CentralActions(session, self.keys, verifier, self.metrics, stop)
+            loop = ActorLoop(self.cfg, self.actor_id, actions=central)
+            try:
+                self._serve(session, loop, url, stop)
+            finally:
+                loop.close()
         finally:
             session.close()
-            loop.close()
 
     def _serve(
         self, session: zenoh.Session, loop: ActorLoop, url: str, stop: threading.Event
     ) -> None:
         keys, cluster = self.keys, self.cfg.cluster
         token = session.liveliness().declare_token(keys.alive("actor", self.actor_id))
-        shapes = {name: tuple(t.shape) for name, t in loop.model.state_dict().items()}
-        max_bytes = min(cluster.max_message_bytes, weights_message_bytes(shapes))
-        inbox = WeightsInbox(shapes, max_bytes, self.key.learner_public, self._rejected)
-        subscriber = session.declare_subscriber(
-            keys.weights, lambda sample: inbox.offer(sample.payload.to_bytes())
-        )
+        inbox, subscriber = None, None
+        if loop.network is not None:
+            shapes = {n: tuple(t.shape) for n, t in loop.network.model.state_dict().items()}
+            max_bytes = min(cluster.max_message_bytes, weights_message_bytes(shapes))
+            inbox = WeightsInbox(shapes, max_bytes, self.key.learner_public, self._rejected)
+            subscriber = session.declare_subscriber(
+                keys.weights, lambda sample: inbox.offer(sample.payload.to_bytes())
+            )
         endpoint = cluster.zenoh_router or cluster.zenoh_listen
         announce(
             "gspl actor ready: role=actor id=%d pid=%d metrics=%s zenoh=%s",
@@ -139,11 +152,11 @@ class ActorService:
         send = with_ack_log(self.acks, lambda p: self._insert(session, p))
         sender = InsertSender(self.outbox, send, lambda r: self._on_insert(loop, r))
         try:
-            if self._await_weights(session, inbox, loop, stop):
+            if inbox is None or self._await_weights(session, inbox, loop, stop):
                 self._await_run_steps(session, loop, stop)
                 log.info(
-                    "acting with weights version %d at run step %d (epsilon %.3f)",
-                    loop.version,
+                    "acting with %s at run step %d (epsilon %.3f)",
+                    "the inference role" if inbox is None else f"weights version {loop.version}",
                     loop.run_steps(),
                     loop.epsilon(),
                 )
@@ -154,7 +167,8 @@ class ActorService:
         finally:
             if sender.is_alive():
                 sender.stop()
-            subscriber.undeclare()
+            if subscriber is not None:
+                subscriber.undeclare()
             token.undeclare()
 
     # -- weights ------------------------------------------------------------------------------
@@ -217,12 +231,15 @@ class ActorService:
                 return
             stop.wait(WEIGHTS_RETRY_S)
 
-    def _apply(self, inbox: WeightsInbox, loop: ActorLoop) -> bool:
-        msg = inbox.take()
+    def _apply(self, inbox: WeightsInbox | None, loop: ActorLoop) -> bool:
+        """Take the pending weights, if any (True then), and set the policy gauges; with
+        central inference there are none, and the role acts with the newest published."""
+        msg = None if inbox is None else inbox.take()
         if msg is not None:
             loop.load(msg)
-            self.metrics.policy_version.set(loop.version)
-        self.metrics.policy_lag.set(max(inbox.newest_version - loop.version, 0))
+        self.metrics.policy_version.set(loop.version)
+        newest = loop.version if inbox is None else inbox.newest_version
+        self.metrics.policy_lag.set(max(newest - loop.version, 0))
         return msg is not None
 
     def _open(
@@ -261,7 +278,7 @@ class ActorService:
         self,
         session: zenoh.Session,
         loop: ActorLoop,
-        inbox: WeightsInbox,
+        inbox: WeightsInbox | None,
         stop: threading.Event,
         budget_spent: threading.Event,
     ) -> None:
@@ -272,11 +289,15 @@ class ActorService:
                 log.info("the run's env-step budget is spent; idle")
                 stop.wait()
                 break
-            if inbox.wants_confirmation and time.monotonic() - last_ask >= WEIGHTS_RETRY_S:
+            due = time.monotonic() - last_ask >= WEIGHTS_RETRY_S
+            if inbox is not None and inbox.wants_confirmation and due:
                 self._confirm_incarnation(session, inbox)
                 last_ask = time.monotonic()
             self._apply(inbox, loop)
-            steps, finished = loop.step()
+            try:
+                steps, finished = loop.step()
+            except Stopped:  # told to stop while waiting for the inference role
+                break
             self.metrics.env_steps.inc(steps)
             for item in finished:
                 self._record(loop, item)

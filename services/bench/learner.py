@@ -67,7 +67,7 @@ def _timed(fn: Callable[[], object], device: torch.device) -> float:
 def _action_latency_ms(model: QNetwork, device: torch.device, repeats: int) -> float:
     """Median latency of one epsilon-greedy action for a single observation."""
     graph = default_graph()
-    policy = Policy(model, graph, device)
+    policy = Policy.of_network(model, graph, device)
     rng = np.random.default_rng(0)
     obs = [
         Observation(

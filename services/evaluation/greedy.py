@@ -73,7 +73,7 @@ def greedy_evaluation(
     trial (``evaluate``'s hook: ``privileged_score`` on learned-abstraction envs); the
     policy's noise comes from ``rng`` (default: one seeded by ``run.seed``, the same at
     every call)."""
-    policy = Policy(model, graph, device, cfg.policy)
+    policy = Policy.of_network(model, graph, device, cfg.policy)
     rng = rng if rng is not None else np.random.default_rng([cfg.run.seed, 99])
     eps = None if cfg.eval.policy == "greedy" else 0.0
 

@@ -148,9 +148,10 @@ class Method:
         return UniformGoals(goals, rng)
 
     def subgoal_source(
-        self, model: QNetwork, explore: Explore, rng: np.random.Generator
+        self, model: QNetwork | None, explore: Explore, rng: np.random.Generator
     ) -> SubgoalSource:
-        """Where episodes take their subgoals: the goal graph's planner."""
+        """Where episodes take their subgoals: the goal graph's planner (``model``: the
+        acting network, None where the actor holds none, as with central inference)."""
         return self.planner
 
     def check(self, episode: Episode) -> None:

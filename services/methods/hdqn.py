@@ -105,9 +105,11 @@ class Hdqn(Ours):
         )
 
     def subgoal_source(
-        self, model: QNetwork, explore: Explore, rng: np.random.Generator
+        self, model: QNetwork | None, explore: Explore, rng: np.random.Generator
     ) -> SubgoalSource:
-        """The network's meta-controller."""
+        """The network's meta-controller; raises ValueError without a network."""
+        if model is None:
+            raise ValueError("h-DQN chooses subgoals with the network: the actor needs its own")
         return MetaSubgoals(model, self.graph, self.subgoals, explore, rng, self.eps_min)
 
     def attempts(self, episode: Episode) -> list[tuple[int, int]]:
