@@ -1,5 +1,9 @@
 """Service roles in one process: replay, learner and planner over one Zenoh session.
 
+With ``cluster.inference = "central"`` the learner's process also runs the inference role
+(``services.inference``) on the learner's device: it is told of every publish and declares
+its queryable after the learner's first one.
+
 Each process serves one /metrics port, logs one line when ready (``gspl <command> ready:
 role=... pid=... metrics=<url> zenoh=<endpoint>``; ``gspl up`` and the tests wait on it)
 and stops cleanly when ``stop`` is set: the learner checkpoints, every service undeclares
@@ -54,12 +58,19 @@ def serve_roles(
     from common.bus import network_exposure, open_session
     from common.config import dump_toml
     from common.hardware import usable_cores
-    from common.metrics import LearnerMetrics, PlannerMetrics, ReplayMetrics, start_metrics_server
+    from common.metrics import (
+        InferenceMetrics,
+        LearnerMetrics,
+        PlannerMetrics,
+        ReplayMetrics,
+        start_metrics_server,
+    )
     from common.model import torch_device
     from common.run_dir import RunDir
     from common.run_graph import run_graph
     from common.thread_plan import service_threads
     from services.evaluation.greedy import RunEvaluator
+    from services.inference.service import InferenceService
     from services.learner.service import LearnerService
     from services.planner.search import Planner
     from services.planner.service import PlannerService
@@ -79,6 +90,7 @@ def serve_roles(
         run_dir.config.write_text(dump_toml(cfg))
     replay: ReplayService | None = None
     learner: LearnerService | None = None
+    inference: InferenceService | None = None
     try:
         if "replay" in roles:
             replay = ReplayService(cfg, run_dir, graph, ReplayMetrics(registry), key=key)
@@ -88,6 +100,11 @@ def serve_roles(
             learner = LearnerService(
                 cfg, run_dir, graph, LearnerMetrics(registry), device, evaluate, key=key
             )
+            if cfg.cluster.inference == "central":
+                metrics = InferenceMetrics(registry)
+                signer, incarnation = learner.signer, learner.incarnation
+                inference = InferenceService(cfg, graph, signer, metrics, device, incarnation)
+                learner.publish_listeners.append(inference.offer)
     except (ValueError, OSError) as e:
         if replay is not None:
             replay.close()
@@ -109,7 +126,7 @@ def serve_roles(
         raise ServeError(
             f"cannot start serving (metrics from port {first_port}, zenoh {endpoint}): {e}"
         ) from None
-    started = [s for s in (replay, planner, learner) if s is not None]
+    started = [s for s in (replay, planner, learner, inference) if s is not None]
     try:
         for service in started:
             service.start(session)

@@ -39,6 +39,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -123,6 +124,8 @@ class LearnerService:
         self._latest: tuple[Stamp, bytes, bytes] | None = None
         """The last publish's stamp, encoded message and its digest."""
         self._latest_lock = threading.Lock()
+        self.publish_listeners: list[Callable[[WeightsMessage], None]] = []
+        """Told of every WeightsMessage published, on the update thread (the inference role)."""
         self._publisher: zenoh.Publisher | None = None
         self.agent = build_agent(
             cfg,
@@ -170,7 +173,7 @@ class LearnerService:
         self.agent.publish()
 
     def _send_weights(self, message: WeightsMessage) -> None:
-        """The agent's weights sink: sign, keep as the latest, broadcast."""
+        """The agent's weights sink: sign, keep as the latest, broadcast, tell the listeners."""
         body = encode(message)
         stamp, body_digest = Stamp(self.incarnation, message.version), digest(body)
         data = seal_weights(self.signer, stamp, body_digest, body)
@@ -178,6 +181,8 @@ class LearnerService:
             self._latest = stamp, body, body_digest
         if self._publisher is not None:
             self._publisher.put(data)
+        for listener in self.publish_listeners:
+            listener(message)
 
     def _on_weights_query(self, query: zenoh.Query) -> None:
         with query:
