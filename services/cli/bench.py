@@ -244,6 +244,35 @@ def cluster(
     typer.echo(json.dumps(result))
 
 
+@bench_app.command("inference")
+def inference(
+    widths: str = typer.Option("1,0.25", "--widths", help="Comma-separated network widths."),
+    actors: str = typer.Option("2,4,8", "--actors", help="Comma-separated actor counts."),
+    seconds: float = typer.Option(8.0, "--seconds", min=0.5, help="Measured window per cell."),
+    preset: PresetOption = DEFAULT_PRESET,
+    config_file: ConfigFileOption = None,
+    overrides: OverridesOption = None,
+) -> None:
+    """Actor env steps/s with local inference (a network per actor) against central
+    inference (the inference role answering every actor), per width and actor count."""
+    from services.bench.inference import run_inference_bench
+    from services.cli.config_cmd import resolve_config
+    from services.cluster.processes import next_free_port
+
+    sets = [
+        "run.name=bench-inference",
+        f"cluster.zenoh_listen=tcp/127.0.0.1:{next_free_port(17447, set())}",
+        *(overrides or []),
+    ]
+    cfg = resolve_config(preset, config_file, sets)
+    try:
+        counts = [int(a) for a in _listed(actors)]
+    except ValueError:
+        typer.echo(f"error: --actors must be comma-separated integers, got {actors!r}", err=True)
+        raise typer.Exit(2) from None
+    _emit(lambda: run_inference_bench(cfg, _widths(widths), counts, seconds, log.info))
+
+
 @bench_app.command("status-flood")
 def status_flood(
     seconds: float = typer.Option(10.0, "--seconds", min=0.5, help="Measured window per phase."),
