@@ -374,6 +374,19 @@ class GoalGraph:
         g = goal if isinstance(goal, AbstractState) else AbstractState(goal, False)
         return np.concatenate([self.encode_state(state), self.encode_state(g)])
 
+    def encode_pairs(
+        self, structures: np.ndarray, flags: np.ndarray, goals: np.ndarray
+    ) -> np.ndarray:
+        """``encode_pair`` of many (state, goal structure) pairs at once: (N, 2 * state_size)
+        float32 rows for the states ``structures[i]``, ``flags[i]`` and the goals
+        ``goals[i]`` (flag clear)."""
+        rows = np.arange(len(structures))
+        out = np.zeros((len(structures), 2 * self.state_size), dtype=np.float32)
+        out[rows, structures] = 1.0
+        out[:, self.state_size - 1] = flags
+        out[rows, self.state_size + np.asarray(goals)] = 1.0
+        return out
+
     def decode_pair(self, vector: np.ndarray) -> tuple[AbstractState, AbstractState]:
         """Inverse of ``encode_pair``."""
         v = np.asarray(vector)

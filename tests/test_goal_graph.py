@@ -111,6 +111,19 @@ def test_encoding_round_trips(s, flag, g, gflag):
     assert GRAPH.decode_pair(vec) == (state, goal)
 
 
+def test_many_pairs_encode_as_one_pair_each():
+    rng = np.random.default_rng(0)
+    structures = rng.integers(len(GRAPH), size=64)
+    flags = rng.random(64) < 0.5
+    goals = rng.integers(len(GRAPH), size=64)
+    rows = GRAPH.encode_pairs(structures, flags, goals)
+    one_by_one = [
+        GRAPH.encode_pair(AbstractState(int(s), bool(f)), int(g))
+        for s, f, g in zip(structures, flags, goals, strict=True)
+    ]
+    assert rows.dtype == np.float32 and np.array_equal(rows, np.stack(one_by_one))
+
+
 def test_decode_rejects_non_one_hot():
     bad = np.zeros(GRAPH.state_size, dtype=np.float32)
     with pytest.raises(ValueError, match="not a one-hot"):

@@ -15,7 +15,7 @@ import numpy as np
 
 from common.batch import Batch
 from common.episode import HEIGHTMAP_SIZE, Episode
-from common.goal_graph import AbstractState, GoalGraph
+from common.goal_graph import GoalGraph
 from services.methods import Method
 from services.methods.ours import Ours
 
@@ -107,36 +107,42 @@ class ReplayStore:
 
     def _batch(self, slots: np.ndarray, steps: np.ndarray) -> Batch:
         picked = [self._episodes[s] for s in slots]
-        labels = [
-            self.method.label(e, int(t), self.rng) for e, t in zip(picked, steps, strict=True)
-        ]
+        labels = np.array(
+            [self.method.label(e, int(t), self.rng) for e, t in zip(picked, steps, strict=True)]
+        )
 
-        def obs(t_of: np.ndarray, field: str) -> np.ndarray:
-            return np.stack([getattr(e, field)[t] for e, t in zip(picked, t_of, strict=True)])
+        def obs(field: str) -> tuple[np.ndarray, np.ndarray]:
+            """Step ``t`` and ``t + 1`` of ``field`` for every pick: one gather of pairs."""
+            both = np.stack(
+                [getattr(e, field)[t : t + 2] for e, t in zip(picked, steps, strict=True)]
+            )
+            return both[:, 0], both[:, 1]
 
         def pairs(t_of: np.ndarray) -> np.ndarray:
-            return np.stack(
-                [
-                    self.graph.encode_pair(AbstractState(int(e.structures[t]), bool(e.flags[t])), g)
-                    for e, t, g in zip(picked, t_of, labels, strict=True)
-                ]
-            )
+            structures = np.array([e.structures[t] for e, t in zip(picked, t_of, strict=True)])
+            flags = np.array([e.flags[t] for e, t in zip(picked, t_of, strict=True)])
+            return self.graph.encode_pairs(structures, flags, labels)
 
         nxt = steps + 1
         rewards = [
-            self.method.reward(e, int(t), g) for e, t, g in zip(picked, steps, labels, strict=True)
+            self.method.reward(e, int(t), int(g))
+            for e, t, g in zip(picked, steps, labels, strict=True)
         ]
+        heightmap, next_heightmap = obs("heightmaps")
+        in_hand, next_in_hand = obs("in_hands")
+        holding, next_holding = obs("holding")
+        actions = np.stack([e.actions[t] for e, t in zip(picked, steps, strict=True)])
         return Batch(
-            heightmap=obs(steps, "heightmaps"),
-            in_hand=obs(steps, "in_hands"),
-            holding=obs(steps, "holding"),
+            heightmap=np.ascontiguousarray(heightmap),
+            in_hand=np.ascontiguousarray(in_hand),
+            holding=holding.copy(),
             state_goal=pairs(steps),
-            action=obs(steps, "actions").astype(np.int64),
+            action=actions.astype(np.int64),
             reward=np.array([r for r, _ in rewards], dtype=np.float32),
             done=np.array([d for _, d in rewards], dtype=np.bool_),
-            next_heightmap=obs(nxt, "heightmaps"),
-            next_in_hand=obs(nxt, "in_hands"),
-            next_holding=obs(nxt, "holding"),
+            next_heightmap=np.ascontiguousarray(next_heightmap),
+            next_in_hand=np.ascontiguousarray(next_in_hand),
+            next_holding=next_holding.copy(),
             next_state_goal=pairs(nxt),
             meta=self.method.meta_batch(picked, self.rng),
         )
