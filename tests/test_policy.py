@@ -11,7 +11,7 @@ from common.episode import Observation
 from common.goal_graph import AbstractState, default_graph
 from common.model import QNetwork
 from common.schedule import LinearSchedule
-from services.actor.policy import Policy, exploration, select_action
+from services.actor.policy import Draw, Policy, draw, exploration, pick
 
 GRAPH = default_graph()
 
@@ -48,14 +48,32 @@ def peaked_map() -> np.ndarray:
     return q
 
 
+def select_action(
+    q: np.ndarray, eps: float | None, rng: np.random.Generator, config: PolicyConfig | None = None
+) -> tuple[int, int]:
+    """One action on one Q-map: its draw, then its pick."""
+    return pick(q, draw(eps, rng, config, q.shape))
+
+
 def test_greedy_is_the_pure_argmax_and_draws_nothing() -> None:
     rng = np.random.default_rng(0)
     before = rng.bit_generator.state
     q = np.random.default_rng(1).normal(size=(90, 90))
     px, py = np.unravel_index(np.argmax(q), q.shape)
-    assert select_action(q, None, rng) == (px, py)
-    assert select_action(torch.from_numpy(q), None, rng) == (px, py)
+    assert draw(None, rng) == Draw() and select_action(q, None, rng) == (px, py)
     assert rng.bit_generator.state == before
+
+
+def test_a_draw_is_the_coin_then_a_pixel_or_a_noise_seed() -> None:
+    config = PolicyConfig(random_pixel_prob=0.5)
+    draws = [draw(1.0, np.random.default_rng(s), config) for s in range(40)]
+    pixels = [d for d in draws if d.pixel is not None]
+    noisy = [d for d in draws if d.pixel is None]
+    assert pixels and noisy and all(d.noise_std == 0.5 for d in noisy)
+    assert len({d.noise_seed for d in noisy}) == len(noisy)
+    q = peaked_map()
+    assert pick(q, noisy[0]) == pick(q, noisy[0])  # the seed fixes the noise
+    assert pick(q, Draw(noise_std=0.0, noise_seed=3)) == (17, 63)  # no noise: the argmax
 
 
 def test_eps_zero_keeps_the_end_noise_of_training() -> None:
@@ -89,9 +107,9 @@ def test_random_pixels_are_uniform() -> None:
         assert counts.min() > 800 and counts.max() < 1000
 
 
-def test_select_action_rejects_a_non_2d_map() -> None:
+def test_pick_rejects_a_non_2d_map() -> None:
     with pytest.raises(ValueError, match="2-D"):
-        select_action(np.zeros((1, 90, 90)), 0.0, np.random.default_rng(0))
+        pick(np.zeros((1, 90, 90)), Draw())
 
 
 def observation(seed: int, holding: bool) -> Observation:

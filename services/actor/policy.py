@@ -94,21 +94,6 @@ def pick(qmap: np.ndarray, drawn: Draw) -> Pixel:
     return int(px), int(py)
 
 
-def select_action(
-    qmap: np.ndarray | torch.Tensor,
-    eps: float | None,
-    rng: np.random.Generator,
-    config: PolicyConfig | None = None,
-) -> Pixel:
-    """Pixel (px, py) of one (H, W) Q-map: ``pick`` of ``draw``. Training keeps the end
-    noise (``noise_std_end``) at eps == 0 as the paper does; ``eps=None`` is the greedy
-    policy of evaluation (pure argmax, draws nothing)."""
-    q = qmap.detach().cpu().numpy() if isinstance(qmap, torch.Tensor) else np.asarray(qmap)
-    if q.ndim != 2:
-        raise ValueError(f"qmap must be 2-D (H, W), got shape {q.shape}")
-    return pick(q, draw(eps, rng, config, q.shape))
-
-
 def novelty_exploration(
     graph: GoalGraph, inputs: Sequence[PolicyInput], eps: float
 ) -> list[float | None]:
