@@ -10,7 +10,7 @@ SEED    ?= 0
 UP_FLAGS ?=
 TEST_WORKERS ?= 2
 
-.PHONY: install test lint smoke up down bench clean
+.PHONY: install test lint smoke up down bench gpu-check clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || python3 -m venv $(VENV)
@@ -35,6 +35,12 @@ smoke: install
 # `make down` stops it earlier. UP_FLAGS=--no-tui prints a line every few seconds instead.
 # --resume: the first `make up` starts runs/$(RUN)/, `make up` again carries it on (a
 # finished run says so and changes nothing); `gspl up --overwrite` starts it again.
+# The GPU node check (at most 8 minutes): learner, replay feeding a CUDA learner, and
+# `gspl up --preset gpu` on Λ1 until 90% success; one JSON file, never overwritten unasked.
+GPU_CHECK_OUT ?= gpu-check.json
+gpu-check: install
+	$(GSPL) bench gpu-check --out $(GPU_CHECK_OUT)
+
 up: install
 	$(GSPL) up --run $(RUN) --actors $(ACTORS) --preset $(PRESET) --seed $(SEED) --resume $(UP_FLAGS)
 

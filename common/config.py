@@ -18,6 +18,7 @@ from typing import Any, get_type_hints
 from common.episode import check_heightmap_range, reference_heightmap_max_m
 from common.goal_graph import novel_graph, parse_objects
 from common.goal_sets import parse_goal_set
+from common.hardware import usable_cores
 from common.precision import PRECISION_CHOICES
 
 INITIALISATIONS = ("xavier", "torch")
@@ -141,7 +142,7 @@ class EvalConfig:
 class ClusterConfig:
     """Distributed run: Zenoh and metrics."""
 
-    actors: int = 2
+    actors: int = 2  # 0 = derived: usable cores less 2
     zenoh_listen: str = "tcp/127.0.0.1:7447"
     zenoh_router: str = ""  # a router endpoint when deployed; empty = peer mode
     zenoh_tls_ca: str = ""  # CA certificate (PEM) a tls/ router endpoint is checked against
@@ -260,6 +261,8 @@ def resolve_derived(cfg: Config) -> Config:
     - model.heightmap_max_m 0 -> the reference's range for run.max_height
     - learner.gamma and replay.relabel_prob 0 -> the method's (``METHOD_DEFAULTS``)
     - run.objects -> its letters in extension order (``"y,t"`` -> ``"t,y"``)
+    - cluster.actors 0 -> this machine's usable cores less 2 (the learner's and replay's),
+      at least 1
     """
     env_steps = cfg.run.env_steps or 50_000 * cfg.run.max_height
     anneal = cfg.policy.eps_anneal_steps or env_steps
@@ -267,8 +270,10 @@ def resolve_derived(cfg: Config) -> Config:
     heightmap_max_m = cfg.model.heightmap_max_m or reference_heightmap_max_m(cfg.run.max_height)
     gamma, relabel = METHOD_DEFAULTS[cfg.run.method]
     objects = ",".join(parse_objects(cfg.run.objects))
+    actors = cfg.cluster.actors or max(1, usable_cores() - 2)
     return replace(
         cfg,
+        cluster=replace(cfg.cluster, actors=actors),
         run=replace(cfg.run, env_steps=env_steps, objects=objects),
         model=replace(cfg.model, heightmap_max_m=heightmap_max_m),
         policy=replace(cfg.policy, eps_anneal_steps=anneal),
@@ -649,7 +654,7 @@ _RULES: dict[str, Rule] = {
     "eval.trials": _positive,
     "eval.every_env_steps": _at_least(0),
     "eval.policy": _EVAL_POLICY,
-    "cluster.actors": _positive,
+    "cluster.actors": _at_least(0),
     "cluster.zenoh_listen": _endpoint,
     "cluster.zenoh_router": lambda v: None if v == "" else _endpoint(v),
     "cluster.zenoh_tls_ca": lambda v: None,

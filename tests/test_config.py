@@ -39,10 +39,24 @@ def write(tmp_path: Path, text: str) -> Path:
 
 
 def test_available_presets() -> None:
-    assert available_presets() == ["cpu", "paper", "smoke"]
+    assert available_presets() == ["cpu", "gpu", "paper", "smoke"]
 
 
-@pytest.mark.parametrize("name", ["cpu", "paper", "smoke"])
+def test_the_gpu_preset_is_the_papers_task_with_central_inference_on_all_but_two_cores(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr("common.config.usable_cores", lambda: 16)
+    gpu, paper = load_config("gpu"), load_config("paper")
+    assert gpu.cluster.actors == 14 and gpu.cluster.inference == "central"
+    assert gpu.model.width == 1.0 and gpu.learner.precision == "auto"
+    assert (gpu.run.max_height, gpu.run.env_steps) == (paper.run.max_height, paper.run.env_steps)
+    assert gpu.learner == replace(paper.learner, precision="auto")
+    monkeypatch.setattr("common.config.usable_cores", lambda: 2)
+    assert load_config("gpu").cluster.actors == 1
+    assert load_config("gpu", overrides=["cluster.actors=3"]).cluster.actors == 3
+
+
+@pytest.mark.parametrize("name", ["cpu", "gpu", "paper", "smoke"])
 def test_every_preset_loads_validates_and_is_resolved(name: str) -> None:
     cfg = load_config(name)
     validate(cfg)
@@ -276,8 +290,8 @@ def test_valid_endpoints_pass() -> None:
 
 def test_unknown_preset_lists_the_available_ones() -> None:
     with pytest.raises(ConfigError) as info:
-        load_config("gpu")
-    assert str(info.value) == "unknown preset 'gpu'; available presets: cpu, paper, smoke"
+        load_config("tpu")
+    assert str(info.value) == "unknown preset 'tpu'; available presets: cpu, gpu, paper, smoke"
 
 
 @pytest.mark.parametrize(
@@ -363,7 +377,7 @@ def test_resolve_is_idempotent() -> None:
 # --- TOML round-trip -----------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["cpu", "paper", "smoke"])
+@pytest.mark.parametrize("name", ["cpu", "gpu", "paper", "smoke"])
 def test_dump_and_load_round_trip(tmp_path: Path, name: str) -> None:
     cfg = load_config(name, overrides=["run.name=resume.me", "learner.lr=3.3e-5"])
     path = tmp_path / "config.toml"
@@ -408,7 +422,7 @@ def test_cli_show_toml_with_file_and_overrides(tmp_path: Path) -> None:
         (["--set", "lerner.lr=1"], "'lerner.lr'"),
         (["--set", "learner.lr=fast"], "learner.lr: expected float, got 'fast'"),
         (["--set", "learner.lr"], "malformed override"),
-        (["--preset", "gpu"], "available presets: cpu, paper, smoke"),
+        (["--preset", "tpu"], "available presets: cpu, gpu, paper, smoke"),
     ],
 )
 def test_cli_bad_input_exits_2_with_the_message(args: list[str], message: str) -> None:

@@ -45,15 +45,16 @@ def learner(
         False, "--profile", help="Also profile the plain update: the convolutions' share (CPU)."
     ),
     widths: str = typer.Option("1,0.25", "--widths", help="Comma-separated network widths."),
+    batch: int = typer.Option(32, "--batch", min=1, help="Batch size of every update."),
     peak_gflops: str = typer.Option(
         "",
         "--peak-gflops",
         help="Nominal peaks to compare with, e.g. fp32=157,bf16=314 (cores x GHz x FLOP/cycle).",
     ),
 ) -> None:
-    """DDQN update rate (batch 32) and action latency at the paper and CPU widths, the
-    update's FLOPs and their fraction of this machine's matrix-product rate, the precision
-    `auto` chooses, and the speed-up of each update option over the plain update."""
+    """DDQN update rate (batch 32 unless --batch) and action latency at the paper and CPU
+    widths, the update's FLOPs and their fraction of this machine's matrix-product rate,
+    the precision `auto` chooses, and the speed-up of each update option over the plain update."""
     # Imported here so other `gspl` commands do not pay torch's import time.
     from common.model import torch_device
     from services.bench.learner import run_learner_bench
@@ -68,6 +69,7 @@ def learner(
             profile=profile,
             nominal_peak_gflops=_peaks(peak_gflops),
             widths=_widths(widths),
+            batch_size=batch,
         )
     )
 
@@ -364,6 +366,35 @@ def replay_load(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     typer.echo(json.dumps(result))
+
+
+@bench_app.command("gpu-check")
+def gpu_check(
+    out: str = typer.Option("gpu-check.json", "--out", help="Where the JSON goes."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
+    tiny: bool = typer.Option(
+        False, "--tiny", help="Toy sizes on the CPU (what the test runs), not the GPU check."
+    ),
+    device: str = typer.Option("", "--device", help="cuda (default) or, with --tiny, cpu."),
+) -> None:
+    """The GPU node check, at most 8 minutes: the learner bench on CUDA at widths 1 and
+    0.25, fp32 and bf16, batch 32 and 128; replay feeding a CUDA learner; gspl up --preset
+    gpu on Λ1 until 90% success; nvidia-smi and lscpu lines. One JSON file at --out."""
+    from pathlib import Path
+
+    from services.bench.gpu_check import run_gpu_check
+
+    path = Path(out)
+    if path.exists() and not overwrite:
+        typer.echo(f"error: {path} exists; --overwrite replaces it", err=True)
+        raise typer.Exit(2)
+    result = run_gpu_check(tiny, device or ("cpu" if tiny else "cuda"), Path.cwd())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
+    summary = {"out": str(path), "passed": result["passed"], "wall_s": result["wall_s"]}
+    typer.echo(json.dumps(summary))
+    if not result["passed"]:
+        raise typer.Exit(1)
 
 
 @bench_app.command("chaos")
