@@ -1,10 +1,12 @@
-"""`gspl up` end to end (smoke preset, 2 actors): the cluster stops by itself at its
-env-step budget after a final evaluation and leaves the run record `gspl train` leaves,
-with the configured update ratio and actors that never ran far ahead of replay."""
+"""`gspl up` end to end (smoke preset, 2 actors), in peer mode and through its own router
+(`--router`): the cluster stops by itself at its env-step budget after a final evaluation
+and leaves the run record `gspl train` leaves, with the configured update ratio and
+actors that never ran far ahead of replay."""
 
 from __future__ import annotations
 
 import json
+import stat
 import subprocess
 from pathlib import Path
 
@@ -19,7 +21,8 @@ STEPS = 200  # a short budget past learning_starts (40): about 20 s on 2 idle co
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_up_finishes_the_run_and_writes_the_run_record(tmp_path: Path) -> None:
+@pytest.mark.parametrize("topology", [[], ["--router"]], ids=["peer", "router"])
+def test_up_finishes_the_run_and_writes_the_run_record(tmp_path: Path, topology: list[str]) -> None:
     root = tmp_path / "runs"
     argv = ct.gspl(
         "up",
@@ -38,6 +41,7 @@ def test_up_finishes_the_run_and_writes_the_run_record(tmp_path: Path) -> None:
         f"cluster.zenoh_listen=tcp/127.0.0.1:{ct.free_port()}",
         "--set",
         f"cluster.metrics_port={ct.free_port()}",
+        *topology,
     )
     done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=450)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -64,3 +68,9 @@ def test_up_finishes_the_run_and_writes_the_run_record(tmp_path: Path) -> None:
         assert "budget is spent" in log and "Traceback" not in log
     learner_log = (run.path / "logs" / "learner-0.log").read_text()
     assert "finished" in learner_log and "Traceback" not in learner_log
+    if topology:  # every process was a client of the router, logged in as its role
+        router_log = (run.path / "logs" / "router-0.log").read_text()
+        assert "credentials and access control" in router_log
+        users = run.path / "router" / "users.txt"
+        assert stat.S_IMODE(users.stat().st_mode) == 0o600
+        assert 'zenoh_router = "tcp/127.0.0.1:' in run.config.read_text()

@@ -118,6 +118,14 @@ def up(
     ] = False,
     resume: Annotated[bool, typer.Option("--resume", help=RESUME_HELP)] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help=OVERWRITE_HELP)] = False,
+    router: Annotated[
+        bool,
+        typer.Option(
+            "--router",
+            help="Also run a gspl router on cluster.zenoh_listen, with per-role credentials "
+            "in the run folder; every process is its client.",
+        ),
+    ] = False,
     root: RootOption = Path("runs"),
 ) -> None:
     """Launch replay, learner and N actors; supervise them until the run ends.
@@ -128,7 +136,9 @@ def up(
     run.env_steps (or --steps), or earlier on Ctrl-C; crashed processes are restarted, but
     one that exits more than cluster.max_restarts times within cluster.restart_window_s
     stops the run (exit 3, with its last log lines). With --init-from a fresh run's learner
-    starts from that checkpoint's network, widened to the run's goal graph."""
+    starts from that checkpoint's network, widened to the run's goal graph. With --router
+    the processes meet at a gspl router started first, with credentials and access control,
+    instead of in Zenoh's peer mode."""
     from rich.console import Console
 
     from common.hardware import competing_load, other_work, usable_cores
@@ -136,6 +146,7 @@ def up(
     from common.run_secret import SecretError, ensure_secret
     from common.thread_plan import cluster_plan
     from services.cluster.cluster_file import read_cluster
+    from services.cluster.local_router import LocalRouter
     from services.cluster.processes import LaunchSpec
     from services.cluster.supervisor import Supervisor
     from services.cluster.up import run_cluster
@@ -150,6 +161,8 @@ def up(
     if tensorboard:
         sets.append("run.tensorboard=true")
     cfg = resolve_config(preset, config_file, sets)
+    if router and cfg.cluster.zenoh_router:
+        raise _fail("--router runs the run's own router; cluster.zenoh_router names another")
     check_tensorboard_installed(cfg)
     _check_weights_fit(cfg)
     count = cfg.cluster.actors if actors is None else actors
@@ -187,6 +200,11 @@ def up(
         overrides=tuple(sets[1:]),
         root=root.resolve(),
         threads=cluster_plan(usable_cores(), count, cfg.run.torch_threads),
+        router=LocalRouter(
+            cfg.cluster.zenoh_listen, run_dir.path / "router", cfg.cluster.max_message_bytes
+        )
+        if router
+        else None,
     )
     console = Console(stderr=True)
 
