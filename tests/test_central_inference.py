@@ -352,7 +352,7 @@ def test_a_rogue_peers_actions_are_refused_and_counted(sessions, how) -> None:
 # -- malformed requests -------------------------------------------------------------------------
 
 
-def ask_raw(session: zenoh.Session, payload: bytes, attach: bool = True) -> Refusal:
+def ask_raw(session: zenoh.Session, payload: bytes | None, attach: bool = True) -> Refusal:
     """The one reply to a raw query, which must be a refusal: checked with the learner's key
     when a nonce was attached, read unsigned otherwise."""
     nonce = new_nonce()
@@ -394,6 +394,7 @@ def test_malformed_requests_are_refused_with_a_reason_and_counted(sessions) -> N
     nan[0, 3, 4] = np.nan
     cases = {
         "no nonce": (encode(good), False, "nonce"),
+        "no payload": (None, True, "malformed act request"),
         "not msgpack": (b"\x00garbage", True, "not a valid msgpack"),
         "another kind": (encode(Refusal.of("busy")), True, "expected kind"),
         "NaN pixel": (with_array(good, "heightmaps", nan), True, "heightmaps must be finite"),

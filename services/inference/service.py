@@ -9,15 +9,18 @@ the ``keys.act`` queryable when ``cluster.inference = "central"`` (as in SEED RL
   nonce is refused ``malformed`` unsigned.
 - **Checks**, in the Zenoh callback before anything queues: the nonce; the payload's size
   and its arrays' decompressed size, at most ``act_request_bytes`` of
-  ``cluster.inference_max_batch`` observations (so no request holds more); decoding and
-  validation (``wire``: dtypes, shapes, finite images in range, indices, stds and seeds
-  >= 0); every structure and goal index against the run's graph
-  (``act_request.request_inputs``). A failure is refused ``malformed`` with a one-line
-  reason and counted in gspl_inference_malformed_messages_total.
+  ``cluster.inference_max_batch`` observations; decoding and validation (``wire``:
+  dtypes, shapes, finite images in range, indices, stds and seeds >= 0); every structure
+  and goal index against the run's graph (``act_request.request_inputs``); at most
+  ``cluster.inference_max_batch`` observations.
+  A failure is refused ``malformed`` with a one-line reason and counted in
+  gspl_inference_malformed_messages_total.
 - **Batching.** One worker thread takes the first queued request, then gathers more for at
   most ``cluster.inference_wait_ms``, up to ``cluster.inference_max_batch`` observations
   (``batching.gather``), runs them in one forward pass and answers each with its pixels.
-  A full queue (``QUEUE_SIZE`` requests) is refused ``busy``.
+  A full queue (``QUEUED_BATCHES`` batches' worth of observations) is refused ``busy``,
+  which bounds the memory waiting requests hold. A reply that fails to go out is logged
+  and the worker goes on.
 - **Weights.** The network is a copy of the learner's, refreshed at each publish: the
   learner service hands every WeightsMessage it publishes to ``offer`` (a reference, on
   its update thread), and the worker loads the newest before its next batch. So the role
@@ -60,8 +63,8 @@ from services.actor.episode_loop import PolicyInput
 from services.actor.policy import Draw, NetworkActions
 from services.inference.batching import gather
 
-QUEUE_SIZE = 1024
-"""Requests waiting for a forward pass before more are refused ``busy``."""
+QUEUED_BATCHES = 8
+"""Forward passes' worth of observations that may wait before more are refused ``busy``."""
 POLL_S = 0.2
 """How often the idle worker checks whether it should stop."""
 
@@ -103,7 +106,9 @@ class InferenceService:
         self.actions = NetworkActions(model, graph, device)
         self._pending: WeightsMessage | None = None
         self._lock = threading.Lock()
-        self._queue: queue.Queue[_Asked] = queue.Queue(QUEUE_SIZE)
+        self._queue: queue.Queue[_Asked] = queue.Queue()
+        self._queued = 0  # observations waiting in the queue
+        self._queued_lock = threading.Lock()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
         self._declared: list[Any] = []
@@ -147,9 +152,12 @@ class InferenceService:
             with query:
                 self._refuse(query, nonce, Refusal.of("malformed", f"malformed act request: {exc}"))
             return
-        try:
-            self._queue.put_nowait(asked)
-        except queue.Full:
+        with self._queued_lock:
+            room = self._queued + len(asked.inputs) <= QUEUED_BATCHES * self.max_batch
+            if room:
+                self._queued += len(asked.inputs)
+                self._queue.put_nowait(asked)
+        if not room:
             self.metrics.requests.labels(outcome="busy").inc()
             with query:
                 self._refuse(query, nonce, Refusal.of("busy"))
@@ -162,9 +170,13 @@ class InferenceService:
                 f"{size} bytes exceed the {self.max_bytes} of {self.max_batch} observations "
                 "(cluster.inference_max_batch)"
             )
-        assert query.payload is not None  # an empty payload fails to decode below
-        request = decode(query.payload.to_bytes(), self.max_bytes, expect=ActRequest)
+        payload = b"" if query.payload is None else query.payload.to_bytes()
+        request = decode(payload, self.max_bytes, expect=ActRequest)
         inputs, draws = request_inputs(request, self.graph)
+        if len(inputs) > self.max_batch:
+            raise ValueError(
+                f"{len(inputs)} observations exceed cluster.inference_max_batch={self.max_batch}"
+            )
         return _Asked(query, nonce, request.request_id, inputs, draws)
 
     def _refuse(self, query: zenoh.Query, nonce: bytes, refusal: Refusal) -> None:
@@ -185,6 +197,8 @@ class InferenceService:
             batch, carried = gather(
                 self._queue, carried, lambda a: len(a.inputs), self.max_batch, self.wait_s
             )
+            with self._queued_lock:
+                self._queued -= sum(len(a.inputs) for a in batch)
             self._answer(batch)
         if carried is not None:
             with carried.query:
@@ -218,14 +232,22 @@ class InferenceService:
                 np.array(pixels[start:end], dtype=np.int16),
             )
             start = end
-            with asked.query:
-                asked.query.reply(self.keys.act, self._sealed(asked.nonce, ActReply, encode(reply)))
+            try:
+                with asked.query:
+                    sealed = self._sealed(asked.nonce, ActReply, encode(reply))
+                    asked.query.reply(self.keys.act, sealed)
+            except Exception:  # one reply that fails to go out must not end the role
+                log.exception("an inference reply failed")
+                continue
             self.metrics.requests.labels(outcome="answered").inc()
 
     def _refuse_all(self, batch: list[_Asked], refusal: Refusal) -> None:
         for asked in batch:
-            with asked.query:
-                self._refuse(asked.query, asked.nonce, refusal)
+            try:
+                with asked.query:
+                    self._refuse(asked.query, asked.nonce, refusal)
+            except Exception:
+                log.exception("an inference refusal failed")
 
     def _refresh(self) -> None:
         """Load the newest published weights, if new ones came."""
