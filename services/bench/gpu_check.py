@@ -1,8 +1,10 @@
 """``gspl bench gpu-check`` (``make gpu-check``): one short check of a GPU node, one JSON file.
 
-Each step is a ``gspl`` command in its own process with its own time limit, so a step that
-fails or overruns is recorded (exit code, the tail of its stderr) and the next one still
-runs. Full mode (a GPU node, at most ``FULL_BUDGET_S`` in all):
+Each step is a ``gspl`` command in its own process session with its own time limit (cut to
+what is left of the check's ``BUDGET_S``), so a step that fails or overruns is recorded
+(exit code, the tail of its stderr) and the next one still runs; one that overruns gets
+SIGTERM (``gspl up`` then stops its cluster), then SIGKILL after ``STOP_GRACE_S``. Full
+mode (a GPU node):
 
 - ``learner_b32``, ``learner_b128``: ``gspl bench learner --device cuda`` at widths 1 and
   0.25, fp32 and bf16, batch 32 and 128;
@@ -19,10 +21,12 @@ Tiny mode runs the same steps on the CPU at toy sizes (width 0.125, batches of 4
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -36,7 +40,9 @@ import torch
 from common.hardware import cpu_identity
 from services.cluster.processes import next_free_port
 
-FULL_BUDGET_S = 480
+BUDGET_S = {"full": 480.0, "tiny": 600.0}
+"""The most the whole check may take (the full one: 8 minutes)."""
+STOP_GRACE_S = 20.0
 STDERR_TAIL = 2000
 
 
@@ -107,35 +113,60 @@ def steps(tiny: bool, device: str, root: Path) -> list[Step]:
     ]
 
 
-def run_step(step: Step, cwd: Path) -> dict[str, Any]:
-    """Run ``step``; its exit code, wall time and the JSON object its stdout ends with."""
+def run_step(step: Step, cwd: Path, limit_s: float) -> dict[str, Any]:
+    """Run ``step`` for at most ``limit_s``; its exit code, wall time and the JSON object
+    its stdout ends with."""
+    command = " ".join(["gspl", *step.argv])
     if step.needs_pybullet and importlib.util.find_spec("pybullet") is None:
         return {"status": "skipped", "why": "pybullet is not installed (the actors need it)"}
+    if limit_s <= 0:
+        return {"status": "skipped", "why": "the check's time budget is spent"}
     argv = [sys.executable, "-m", "services.cli.main", *step.argv]
     began = time.monotonic()
+    proc = subprocess.Popen(
+        argv,
+        cwd=cwd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
-        done = subprocess.run(
-            argv, cwd=cwd, capture_output=True, text=True, timeout=step.limit_s, check=False
-        )
-    except subprocess.TimeoutExpired as exc:
-        tail = (exc.stderr or b"")[-STDERR_TAIL:]
+        stdout, stderr = proc.communicate(timeout=limit_s)
+    except subprocess.TimeoutExpired:
+        _stop_session(proc)
+        stdout, stderr = proc.communicate()
         return {
             "status": "timeout",
-            "limit_s": step.limit_s,
-            "stderr_tail": tail.decode(errors="replace") if isinstance(tail, bytes) else tail,
+            "limit_s": round(limit_s, 1),
+            "command": command,
+            "stderr_tail": stderr[-STDERR_TAIL:],
         }
     row: dict[str, Any] = {
-        "status": "ok" if done.returncode == 0 else "failed",
-        "exit_code": done.returncode,
+        "status": "ok" if proc.returncode == 0 else "failed",
+        "exit_code": proc.returncode,
         "wall_s": round(time.monotonic() - began, 1),
-        "command": " ".join(["gspl", *step.argv]),
+        "command": command,
     }
-    result = _last_json(done.stdout)
+    result = _last_json(stdout)
     if result is not None:
         row["result"] = result
-    if done.returncode != 0:
-        row["stderr_tail"] = done.stderr[-STDERR_TAIL:]
+    if proc.returncode != 0:
+        row["stderr_tail"] = stderr[-STDERR_TAIL:]
     return row
+
+
+def _stop_session(proc: subprocess.Popen[str]) -> None:
+    """SIGTERM the step's process session (``gspl up`` stops its cluster on it), then
+    SIGKILL what is left after ``STOP_GRACE_S``."""
+    for sig, wait_s in ((signal.SIGTERM, STOP_GRACE_S), (signal.SIGKILL, None)):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, sig)
+        try:
+            proc.wait(wait_s)
+            return
+        except subprocess.TimeoutExpired:
+            continue
 
 
 def _last_json(stdout: str) -> Any:
@@ -191,10 +222,12 @@ def _short_flags(line: str) -> str:
 def run_gpu_check(tiny: bool, device: str, cwd: Path) -> dict[str, Any]:
     """Every step of the check, then the node's description, as one JSON-ready dict."""
     began = time.monotonic()
-    result: dict[str, Any] = {"mode": "tiny" if tiny else "full", "device": device}
+    mode = "tiny" if tiny else "full"
+    result: dict[str, Any] = {"mode": mode, "device": device}
     with tempfile.TemporaryDirectory(prefix="gspl-gpu-check-") as tmp:
         for step in steps(tiny, device, Path(tmp)):
-            result[step.name] = run_step(step, cwd)
+            left = BUDGET_S[mode] - (time.monotonic() - began)
+            result[step.name] = run_step(step, cwd, min(step.limit_s, left))
     result["machine"] = machine()
     result["wall_s"] = round(time.monotonic() - began, 1)
     result["passed"] = all(
