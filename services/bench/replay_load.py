@@ -31,10 +31,12 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import queue
 import tempfile
 import threading
 import time
 from collections.abc import Callable, Sequence
+from contextlib import ExitStack
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -213,8 +215,14 @@ class Producers:
             first += share
         for proc in self.procs:
             proc.start()
-        for _ in self.procs:
-            ready.get(timeout=START_TIMEOUT_S)
+        try:
+            for _ in self.procs:
+                ready.get(timeout=START_TIMEOUT_S)
+        except queue.Empty:
+            self.stop()
+            raise TimeoutError(
+                f"bench replay: the producers were not ready in {START_TIMEOUT_S:.0f} s"
+            ) from None
 
     def pace(self, steps_per_s: float | None) -> None:
         """Send ``steps_per_s`` env steps/s together; None = as fast as replay answers,
@@ -468,13 +476,16 @@ def run_replay_bench(
         "in_flight": in_flight,
         "window_s": seconds,
     }
-    with tempfile.TemporaryDirectory(prefix="gspl-bench-replay-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="gspl-bench-replay-") as tmp, ExitStack() as stack:
         replay = ReplayProcess(cfg, Path(tmp), sets, preset)
+        stack.callback(replay.stop)
         verifier = RunKeys.load(cfg.run.name, tmp, environ={}).replay_public
         pool = Producers(cfg, verifier, producers, episode_steps)
+        stack.callback(pool.stop)
         load = Load(replay, pool, steps_per_s)
         fetchers: list[SampleFetcher] = []
         session = open_session(ClusterConfig(zenoh_listen=cfg.cluster.zenoh_listen), {"bench"})
+        stack.callback(session.close)
         try:
             log(f"bench replay: filling replay to {PREFILL_STEPS} env steps")
             pool.pace(None)
@@ -509,9 +520,6 @@ def run_replay_bench(
         finally:
             for fetcher in fetchers:
                 fetcher.stop()
-            session.close()
-            pool.stop()
-            replay.stop()
     return result
 
 
