@@ -6,10 +6,11 @@ and validate the batch, dequantize it and move it to the learner's device (on CU
 pinned host memory, non-blocking), and put it on a bounded queue. The update thread only
 takes ready batches (``get``): no decoding, checking or host copy runs on it. A refusal
 (``not_ready``, ``rate_limited``, ``busy``) or no answer makes that fetcher back off
-(doubling from ``MIN_BACKOFF_S`` up to ``MAX_BACKOFF_S``) and ask again; ``finished`` also
-sets ``finished``. A malformed answer is counted (gspl_learner_malformed_messages) and
-dropped, a reply sealed by anyone else is counted by kind and reason
-(gspl_learner_replies_rejected) and taken for no reply.
+(doubling from ``MIN_BACKOFF_S`` up to ``MAX_BACKOFF_S``) and ask again; ``finished`` sets
+``finished``, after which no fetcher asks again, and ``drained`` is true once every request
+still in flight has been answered and its batch taken. A malformed answer is counted
+(gspl_learner_malformed_messages) and dropped, a reply sealed by anyone else is counted by
+kind and reason (gspl_learner_replies_rejected) and taken for no reply.
 """
 
 from __future__ import annotations
@@ -75,6 +76,8 @@ class SampleFetcher:
         self.finished = threading.Event()
         """Set once replay answered ``finished``: the budget is spent and its updates drawn."""
         self._batches: queue.Queue[TensorBatch] = queue.Queue(in_flight)
+        self._in_hand = 0  # batches fetched and not yet queued
+        self._in_hand_lock = threading.Lock()
         self._stop = threading.Event()
         self._ids = itertools.count()
         self._threads: list[threading.Thread] = []
@@ -97,7 +100,9 @@ class SampleFetcher:
 
     def drained(self) -> bool:
         """True once replay said ``finished`` and every fetched batch has been taken."""
-        return self.finished.is_set() and self._batches.empty()
+        with self._in_hand_lock:
+            in_hand = self._in_hand
+        return self.finished.is_set() and in_hand == 0 and self._batches.empty()
 
     def stop(self) -> None:
         """Stop the fetchers and wait for them (each ends within one request's timeout)."""
@@ -161,14 +166,18 @@ class SampleFetcher:
 
     def _loop(self, session: zenoh.Session) -> None:
         backoff = MIN_BACKOFF_S
-        while not self._stop.is_set():
+        while not self._stop.is_set() and not self.finished.is_set():
+            with self._in_hand_lock:
+                self._in_hand += 1  # counted before the request, so no batch is ever uncounted
             try:
                 outcome = self.fetch_one(session)
             except zenoh.ZError:
-                if self._stop.is_set():
-                    return
                 outcome = "error"
             if isinstance(outcome, str):
+                with self._in_hand_lock:
+                    self._in_hand -= 1
+                if self._stop.is_set():
+                    return
                 self.metrics.sample_refused.labels(reason=outcome).inc()
                 if outcome == "finished":
                     self.finished.set()
@@ -182,3 +191,5 @@ class SampleFetcher:
                     break
                 except queue.Full:
                     continue
+            with self._in_hand_lock:
+                self._in_hand -= 1
