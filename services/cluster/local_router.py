@@ -5,7 +5,8 @@ any other process, with ``--users`` (so the router's access control applies), an
 other process is its client (``cluster.zenoh_router``), logging in as its role with the
 file ``GSPL_ZENOH_CREDENTIALS_FILE`` names. The credentials are made once per run folder:
 ``users.txt`` for the router and ``<role>.cred`` for each role, random 24-byte passwords,
-mode 0600, each written atomically; a folder that holds all of them is kept as it is.
+mode 0600 in a folder of mode 0700, each written atomically; a folder that holds all of
+them keeps them.
 """
 
 from __future__ import annotations
@@ -45,10 +46,10 @@ class LocalRouter:
     def ensure_credentials(self) -> None:
         """Make the users file and every role's credentials unless all of them exist."""
         files = [self.users_file, *(self.credentials(r) for r in CLIENT_ROLES)]
-        if all(f.is_file() for f in files):
-            return
         self.folder.mkdir(parents=True, exist_ok=True)
         os.chmod(self.folder, 0o700)
+        if all(f.is_file() for f in files):
+            return
         lines = {role: f"{role}:{secrets.token_hex(24)}\n" for role in CLIENT_ROLES}
         for role, line in lines.items():
             _write_private(self.credentials(role), line)

@@ -106,8 +106,9 @@ def serve_roles(
                 inference = InferenceService(cfg, graph, signer, metrics, device, incarnation)
                 learner.publish_listeners.append(inference.offer)
     except (ValueError, OSError) as e:
-        if replay is not None:
-            replay.close()
+        for built in (replay, learner, inference):
+            if built is not None:
+                built.close()
         raise ServeError(str(e)) from None
     planner = (
         PlannerService(cfg.run.name, Planner(graph), PlannerMetrics(registry))
@@ -120,9 +121,9 @@ def serve_roles(
         _, url = start_metrics_server(first_port, registry)
         session = open_session(cfg.cluster, set(roles))
     except (OSError, ValueError, zenoh.ZError) as e:
-        for service in (replay, learner):
-            if service is not None:
-                service.close()
+        for built in (replay, learner, inference):
+            if built is not None:
+                built.close()
         raise ServeError(
             f"cannot start serving (metrics from port {first_port}, zenoh {endpoint}): {e}"
         ) from None
