@@ -154,6 +154,10 @@ queue is full (ask again later); the run's budget is spent; a failure on the ser
 side (for an insert: send the episode again)."""
 
 
+MAX_REFUSAL_BYTES = 4096
+"""Largest encoded Refusal a peer reads (a reason and a one-line detail)."""
+
+
 @dataclass(frozen=True)
 class Refusal:
     """The error reply of any queryable: a reason from ``REFUSAL_REASONS`` and a detail."""

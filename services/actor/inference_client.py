@@ -28,7 +28,15 @@ from common.bus import Keys
 from common.metrics import ActorMetrics
 from common.signed_replies import ReplyKind, ReplyRejected, new_nonce, open_reply
 from common.signing import Verifier
-from common.wire import ActReply, Refusal, WireError, act_reply_bytes, decode, encode
+from common.wire import (
+    MAX_REFUSAL_BYTES,
+    ActReply,
+    Refusal,
+    WireError,
+    act_reply_bytes,
+    decode,
+    encode,
+)
 from services.actor.act_request import act_request
 from services.actor.episode_loop import PolicyInput
 from services.actor.policy import Draw, Pixel
@@ -37,7 +45,6 @@ ACT_TIMEOUT_S = 5.0
 """How long one action request waits for the inference role."""
 MIN_BACKOFF_S, MAX_BACKOFF_S = 0.05, 2.0
 """Retry delays after a request that got no valid answer."""
-MAX_REFUSAL_BYTES = 4096
 LOGGED = 1
 """Retries logged at the start of a row of them; after that every hundredth."""
 

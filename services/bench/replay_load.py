@@ -56,7 +56,7 @@ from common.model import QNetwork
 from common.run_secret import RunKeys
 from common.signed_replies import ReplyRejected, new_nonce, open_reply
 from common.signing import Verifier
-from services.bench.replay_process import START_TIMEOUT_S, ReplayProcess
+from services.bench.replay_process import START_TIMEOUT_S, ReplayProcess, wait_until
 from services.bench.status_flood import WIDE_OPEN
 from services.bench.wire import synthetic_episode
 from services.learner.ddqn import DDQNLearner
@@ -489,7 +489,7 @@ def run_replay_bench(
         try:
             log(f"bench replay: filling replay to {PREFILL_STEPS} env steps")
             pool.pace(None)
-            _until(lambda: pool.stored()[1] >= PREFILL_STEPS, START_TIMEOUT_S, "prefill")
+            wait_until(lambda: pool.stored()[1] >= PREFILL_STEPS, START_TIMEOUT_S, "prefill")
             pool.pace(steps_per_s)
             rows = []
             for size in batch_sizes:
@@ -527,11 +527,3 @@ def _replay_side(url: str) -> dict[str, float]:
     page = scrape(url)
     keys = ("gspl_replay_inserts_total", "gspl_replay_samples_total", "gspl_replay_episodes")
     return {key: page.get(key, 0.0) for key in keys}
-
-
-def _until(ready: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not ready():
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"bench replay: no {what} within {timeout:.0f} s")
-        time.sleep(0.05)

@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from common.config import Config
@@ -15,6 +16,16 @@ from services.cluster.processes import READY_URL, next_free_port
 
 START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 20.0
+POLL_S = 0.05
+
+
+def wait_until(ready: Callable[[], bool], timeout: float, what: str) -> None:
+    """Return once ``ready()``; TimeoutError naming ``what`` after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not ready():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"no {what} within {timeout:.0f} s")
+        time.sleep(POLL_S)
 
 
 class ReplayProcess:

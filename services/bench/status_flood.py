@@ -23,7 +23,6 @@ import re
 import tempfile
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,7 +38,7 @@ from common.metrics import scrape
 from common.run_secret import RunKeys
 from common.signed_replies import ReplyKind, ReplyRejected, new_nonce, open_reply
 from common.signing import Verifier
-from services.bench.replay_process import START_TIMEOUT_S, ReplayProcess
+from services.bench.replay_process import START_TIMEOUT_S, ReplayProcess, wait_until
 from services.replay.synthetic import synthetic_episode
 
 EPISODE_STEPS = 2
@@ -177,14 +176,6 @@ def _flood(
     session.close()
 
 
-def _until(what: str, ready: Callable[[], bool], timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while not ready():
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"status-flood bench: no {what} within {timeout:.0f} s")
-        time.sleep(0.05)
-
-
 def _window(counts: Counts, seconds: float, into: list[float]) -> None:
     """Add the inserts, sampled batches and seconds of the next ``seconds`` to ``into``."""
     inserted, sampled, began = counts.inserted, counts.sampled, time.monotonic()
@@ -257,7 +248,7 @@ def run_status_flood_bench(
             results.get(timeout=START_TIMEOUT_S)
             for thread in drivers:
                 thread.start()
-            _until("sampled batch", lambda: counts.sampled > 0, START_TIMEOUT_S)
+            wait_until(lambda: counts.sampled > 0, START_TIMEOUT_S, "sampled batch")
             without, flooded = _alternate(counts, seconds, go)
             sent = results.get(timeout=seconds + 2 * REPLY_TIMEOUT_S)
             replay_side = _status_metrics(replay.url)

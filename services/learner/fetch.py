@@ -29,7 +29,15 @@ from common.bus import Keys
 from common.metrics import LearnerMetrics
 from common.signed_replies import ReplyKind, ReplyRejected, new_nonce, open_reply
 from common.signing import Verifier
-from common.wire import Refusal, SampleBatch, SampleRequest, WireError, decode, encode
+from common.wire import (
+    MAX_REFUSAL_BYTES,
+    Refusal,
+    SampleBatch,
+    SampleRequest,
+    WireError,
+    decode,
+    encode,
+)
 
 IN_FLIGHT = 3
 """Sample requests kept in flight (one fetcher thread each)."""
@@ -39,7 +47,6 @@ MIN_BACKOFF_S, MAX_BACKOFF_S = 0.02, 1.0
 """Retry delays of a fetcher after a refusal or no answer."""
 REFUSALS = frozenset({"not_ready", "rate_limited", "busy", "finished"})
 """Refusals after which a fetcher asks again later (any other counts as an error)."""
-MAX_REFUSAL_BYTES = 4096
 
 Progress = Callable[[], tuple[int, str]]
 """The asking learner's (updates, incarnation hex), sent with every request."""

@@ -57,6 +57,7 @@ from common.signed_replies import new_nonce
 from common.signed_weights import OVERHEAD, Stamp, new_incarnation, seal_weights
 from common.signing import NONCE_BYTES, digest
 from common.wire import (
+    MAX_REFUSAL_BYTES,
     Refusal,
     RunStatus,
     WeightsMessage,
@@ -66,7 +67,7 @@ from common.wire import (
     weights_message_bytes,
 )
 from services.learner.agent import CheckpointClock, build_agent
-from services.learner.fetch import MAX_REFUSAL_BYTES, SAMPLE_TIMEOUT_S, SampleFetcher
+from services.learner.fetch import SAMPLE_TIMEOUT_S, SampleFetcher
 from services.learner.run_record import Evaluate
 
 log = logging.getLogger(__name__)
