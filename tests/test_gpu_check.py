@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from common.hardware import cpu_identity
+
 REPO = Path(__file__).resolve().parents[1]
 GSPL = [sys.executable, "-m", "services.cli.main", "bench", "gpu-check"]
 
@@ -29,9 +31,10 @@ def test_the_tiny_check_runs_every_step(tmp_path: Path) -> None:
     assert batches == [4, 8]
     learn = result["replay_learn"]["result"]["learn"]
     assert learn["updates_per_s"] > 0 and learn["device"] == "cpu"
-    if result["up"]["status"] == "ok":  # pybullet is installed here: the run finished
-        assert result["up"]["result"]["env_steps"] >= 200
+    assert result["up"]["status"] == "ok"  # pybullet is a dependency: the run finished
+    assert result["up"]["result"]["env_steps"] >= 200
     assert result["machine"]["lscpu"][0].startswith("Model name")
+    assert result["machine"]["cpu_speed_flags"] == list(cpu_identity().flags)
     assert json.loads(done.stdout.strip().splitlines()[-1])["out"] == str(out)
 
 

@@ -58,7 +58,7 @@ from common.metrics import scrape
 from common.run_dir import RunDir
 from services.actor.ack_log import read_acks
 from services.cluster.local_router import LocalRouter
-from services.cluster.processes import Child, LaunchSpec, next_free_port
+from services.cluster.processes import Child, LaunchSpec, free_loopback_endpoint, next_free_port
 from services.cluster.supervisor import Supervisor
 from services.replay.segments import ReadStats, read_segments
 
@@ -123,7 +123,7 @@ def soak_overrides(cfg: Config, budget: int, seed: int) -> list[str]:
         "eval.every_env_steps=0",
         f"cluster.actors={ACTORS}",
         "cluster.ack_log=true",
-        f"cluster.zenoh_listen=tcp/127.0.0.1:{next_free_port(17447, set())}",
+        f"cluster.zenoh_listen={free_loopback_endpoint()}",
         f"replay.capacity_episodes={max(cfg.replay.capacity_episodes, budget)}",
     ]
 

@@ -38,7 +38,7 @@ from typing import Any
 import torch
 
 from common.hardware import cpu_identity
-from services.cluster.processes import next_free_port
+from services.cluster.processes import free_loopback_endpoint
 
 BUDGET_S = {"full": 480.0, "tiny": 600.0}
 """The most the whole check may take (the full one: 8 minutes)."""
@@ -59,7 +59,7 @@ class Step:
 def steps(tiny: bool, device: str, root: Path) -> list[Step]:
     """The check's commands, full or tiny, on ``device``; the run on a free Zenoh port."""
     up_root = str(root / "runs")
-    listen = f"cluster.zenoh_listen=tcp/127.0.0.1:{next_free_port(17447, set())}"
+    listen = f"cluster.zenoh_listen={free_loopback_endpoint()}"
     if tiny:
         learner = ("--widths", "0.125", "--precision", "fp32", "--updates", "1")
         return [
@@ -179,20 +179,21 @@ def _last_json(stdout: str) -> Any:
 
 
 def machine() -> dict[str, Any]:
-    """The node: CPU (lscpu's model name, bf16 flags), GPUs (nvidia-smi), torch."""
+    """The node: CPU (lscpu's model name, its speed flags), GPUs (nvidia-smi), torch."""
+    cpu = cpu_identity()
     info: dict[str, Any] = {
-        "cpu": cpu_identity().describe(),
+        "cpu": cpu.describe(),
+        "cpu_speed_flags": list(cpu.flags),
         "cpus": os.cpu_count(),
         "torch": torch.__version__,
         "cuda_available": torch.cuda.is_available(),
-        "lscpu": _command_lines(["lscpu"], ("Model name", "Flags")),
+        "lscpu": [line for line in _command_lines(["lscpu"]) if line.startswith("Model name")],
         "nvidia_smi": _command_lines(
             [
                 "nvidia-smi",
                 "--query-gpu=name,driver_version,memory.total,clocks.max.sm",
                 "--format=csv,noheader",
-            ],
-            None,
+            ]
         ),
     }
     if torch.cuda.is_available():
@@ -200,23 +201,11 @@ def machine() -> dict[str, Any]:
     return info
 
 
-def _command_lines(argv: list[str], keep: tuple[str, ...] | None) -> list[str]:
+def _command_lines(argv: list[str]) -> list[str]:
     if shutil.which(argv[0]) is None:
         return [f"{argv[0]}: not installed"]
     done = subprocess.run(argv, capture_output=True, text=True, timeout=30, check=False)
-    lines = done.stdout.strip().splitlines()
-    if keep is not None:
-        lines = [_short_flags(line) for line in lines if line.startswith(keep)]
-    return lines
-
-
-def _short_flags(line: str) -> str:
-    """lscpu's flag line cut to the speed flags that matter here."""
-    if not line.startswith("Flags"):
-        return line
-    wanted = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
-    present = [f for f in wanted if f in line.split()]
-    return f"Flags (speed): {' '.join(present) or 'none of ' + ' '.join(wanted)}"
+    return done.stdout.strip().splitlines()
 
 
 def run_gpu_check(tiny: bool, device: str, cwd: Path) -> dict[str, Any]:

@@ -23,10 +23,11 @@ def _listed(text: str) -> list[str]:
 
 
 def _emit(run: Callable[[], dict[str, Any]]) -> None:
-    """Print ``run``'s result as one JSON object, or its ValueError as an error (exit 2)."""
+    """Print ``run``'s result as one JSON object, or its error (a bad value, a process that
+    did not start in time or died) as one line (exit 2)."""
     try:
         result = run()
-    except ValueError as exc:
+    except (ValueError, TimeoutError, RuntimeError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     typer.echo(json.dumps(result))
@@ -224,12 +225,12 @@ def cluster(
     per env step, measured against configured), and vs actors without transport."""
     from services.bench.cluster import run_cluster_bench
     from services.cli.config_cmd import resolve_config
-    from services.cluster.processes import LaunchSpec, next_free_port
+    from services.cluster.processes import LaunchSpec, free_loopback_endpoint
 
     sets = [
         "run.name=bench",
         f"cluster.actors={actors}",
-        f"cluster.zenoh_listen=tcp/127.0.0.1:{next_free_port(17447, set())}",
+        f"cluster.zenoh_listen={free_loopback_endpoint()}",
         *([f"replay.samples_per_insert={spi}"] if spi > 0 else []),
         "run.env_steps=1000000000",  # the bench measures a window, not a whole run
         "eval.every_env_steps=0",
@@ -238,12 +239,7 @@ def cluster(
     cfg = resolve_config(preset, config_file, sets)
     spec = LaunchSpec("bench", preset, config_file.resolve() if config_file else None, tuple(sets))
 
-    try:
-        result = run_cluster_bench(cfg, spec, actors, seconds, log.info)
-    except (ValueError, TimeoutError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
-    typer.echo(json.dumps(result))
+    _emit(lambda: run_cluster_bench(cfg, spec, actors, seconds, log.info))
 
 
 @bench_app.command("inference")
@@ -259,11 +255,11 @@ def inference(
     inference (the inference role answering every actor), per width and actor count."""
     from services.bench.inference import run_inference_bench
     from services.cli.config_cmd import resolve_config
-    from services.cluster.processes import next_free_port
+    from services.cluster.processes import free_loopback_endpoint
 
     sets = [
         "run.name=bench-inference",
-        f"cluster.zenoh_listen=tcp/127.0.0.1:{next_free_port(17447, set())}",
+        f"cluster.zenoh_listen={free_loopback_endpoint()}",
         *(overrides or []),
     ]
     cfg = resolve_config(preset, config_file, sets)
@@ -286,21 +282,16 @@ def status_flood(
     another local peer (spread over the window), their ratios and the flood's replies."""
     from services.bench.status_flood import WIDE_OPEN, run_status_flood_bench
     from services.cli.config_cmd import resolve_config
-    from services.cluster.processes import next_free_port
+    from services.cluster.processes import free_loopback_endpoint
 
     sets = [
         "run.name=bench",
-        f"cluster.zenoh_listen=tcp/127.0.0.1:{next_free_port(17447, set())}",
+        f"cluster.zenoh_listen={free_loopback_endpoint()}",
         *WIDE_OPEN,
         *(overrides or []),
     ]
     cfg = resolve_config(preset, None, sets)
-    try:
-        result = run_status_flood_bench(cfg, preset, sets, seconds, queries)
-    except (ValueError, TimeoutError, RuntimeError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
-    typer.echo(json.dumps(result))
+    _emit(lambda: run_status_flood_bench(cfg, preset, sets, seconds, queries))
 
 
 @bench_app.command("replay")
@@ -337,16 +328,16 @@ def replay_load(
     from common.model import torch_device
     from services.bench.replay_load import run_replay_bench
     from services.cli.config_cmd import resolve_config
-    from services.cluster.processes import next_free_port
+    from services.cluster.processes import free_loopback_endpoint
 
     sets = [
         "run.name=bench",
-        f"cluster.zenoh_listen=tcp/127.0.0.1:{next_free_port(17447, set())}",
+        f"cluster.zenoh_listen={free_loopback_endpoint()}",
         *(overrides or []),
     ]
-    try:
-        cfg = resolve_config(preset, None, sets)
-        result = run_replay_bench(
+    cfg = resolve_config(preset, None, sets)
+    _emit(
+        lambda: run_replay_bench(
             cfg,
             preset,
             sets,
@@ -362,10 +353,7 @@ def replay_load(
             device=torch_device(device),
             log=log.info,
         )
-    except (ValueError, TimeoutError, RuntimeError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
-    typer.echo(json.dumps(result))
+    )
 
 
 @bench_app.command("gpu-check")

@@ -105,6 +105,15 @@ def next_free_port(first: int, taken: set[int]) -> int:
     raise OSError(f"no free TCP port from {first}")
 
 
+BENCH_PORT = 17447
+"""Where benchmarks and soaks look for a free Zenoh port (away from ``make up``'s 7447)."""
+
+
+def free_loopback_endpoint(first: int = BENCH_PORT) -> str:
+    """A Zenoh endpoint on loopback at the lowest free port from ``first``."""
+    return f"tcp/127.0.0.1:{next_free_port(first, set())}"
+
+
 class Child:
     """One supervised process; restarted by the supervisor under the same role, id and port."""
 

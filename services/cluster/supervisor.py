@@ -134,16 +134,11 @@ class Supervisor:
     def tick(self) -> None:
         """Restart what crashed, follow scale requests, reap retired actors, write the file."""
         now = time.monotonic()
-        if self._waiting_for_router:
-            for child in self.children:
-                self._watch(child, now)
-            if self.children[0].state() == "running":
-                self._waiting_for_router = False
-                self._launch_services(now)
-            if self._dirty:
-                self.write()
-            return
-        self._follow_scale(now)
+        if not self._waiting_for_router:
+            self._follow_scale(now)
+        elif self.children[0].state() == "running":  # the router is ready: the rest start
+            self._waiting_for_router = False
+            self._launch_services(now)
         for child in self.children:
             self._watch(child, now)
         for child in list(self.retiring):
@@ -156,7 +151,7 @@ class Supervisor:
             self.write()
 
     def stop(self) -> None:
-        """Stop every process: actors, then the learner, then replay; remove the files."""
+        """Stop every process: actors, the learner, replay, then the router; remove the files."""
         for role in STOP_ORDER:
             group = [c for c in self.children + self.retiring if c.role == role]
             now = time.monotonic()
